@@ -1,0 +1,44 @@
+"""Exceptions raised by prismdepth.
+
+Every class also inherits the builtin it refines, so callers that only know
+``ValueError`` or ``OSError`` still catch it (gpiozero's ``exc.py`` does the
+same). Messages say what was expected, what was found and what to do; the
+values are carried as attributes as well, so code need not parse messages.
+"""
+
+from __future__ import annotations
+
+
+class PrismDepthError(Exception):
+    """Base class of every error prismdepth raises on purpose."""
+
+
+class RigError(PrismDepthError, ValueError):
+    """A rig file is malformed or describes an impossible rig."""
+
+    def __init__(self, message: str, *, path: str | None = None, key: str | None = None):
+        prefix = f"{path}: " if path else ""
+        where = f"[{key}] " if key else ""
+        super().__init__(f"{prefix}{where}{message}")
+        self.path = path
+        self.key = key
+
+
+class SceneError(PrismDepthError, ValueError):
+    """A scene file is malformed."""
+
+    def __init__(self, message: str, *, path: str | None = None, key: str | None = None):
+        prefix = f"{path}: " if path else ""
+        where = f"[{key}] " if key else ""
+        super().__init__(f"{prefix}{where}{message}")
+        self.path = path
+        self.key = key
+
+
+class CaptureError(PrismDepthError, ValueError):
+    """A capture set (``prismdepth.capture/1``) is malformed or inconsistent."""
+
+    def __init__(self, message: str, *, path: str | None = None):
+        prefix = f"{path}: " if path else ""
+        super().__init__(f"{prefix}{message}")
+        self.path = path
