@@ -1356,6 +1356,25 @@ class CaptureWriter:
         self._entries.append(entry)
         return entry
 
+    def sidecar_path(self, name: str) -> Path:
+        """Where to write an extra file (ground truth, metadata) that travels with the set.
+
+        The file goes into the temporary directory and moves into place with
+        the images; readers of ``prismdepth.capture/1`` ignore it. Record its
+        name in ``extra`` so tools can find it.
+        """
+        if self._tmp is None:
+            raise CaptureError("CaptureWriter.sidecar_path() called outside its with block",
+                               path=os.fspath(self.path))
+        rel = PurePosixPath(name)
+        if rel.is_absolute() or ".." in rel.parts or name.casefold() in self._names or name == CAPTURE_JSON:
+            raise CaptureError(f"sidecar file name {name!r} must be a new relative path inside the set",
+                               path=os.fspath(self.path))
+        self._names.add(name.casefold())
+        out = self._tmp / rel
+        out.parent.mkdir(parents=True, exist_ok=True)
+        return out
+
     def _commit(self) -> None:
         assert self._tmp is not None
         if not self._entries:

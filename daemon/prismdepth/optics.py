@@ -537,7 +537,7 @@ def trace_fast(prism: Prism, direction: NDArray[np.float64], wavelength_nm: Arra
     n_rays = direction.shape[0]
     rot = np.ascontiguousarray(_rotation(prism.pose.roll_deg, prism.pose.yaw_deg, prism.pose.pitch_deg))
     shift = np.array([prism.pose.apex_offset_mm, 0.0, prism.pose.gap_mm])
-    n_glass = np.ascontiguousarray(np.broadcast_to(prism.index(wavelength_nm), (n_rays,)), dtype=np.float64)
+    n_glass = np.array(np.broadcast_to(prism.index(wavelength_nm), (n_rays,)), dtype=np.float64)  # writable copy
     normals, offsets = prism._planes_local()
     out_o = np.empty((n_rays, 3))
     out_d = np.empty((n_rays, 3))

@@ -1,0 +1,165 @@
+"""The ``prismdepth`` command.
+
+Subcommands::
+
+    prismdepth design   --rig RIG [--z 600:1200:100] [--precision 0.1] [--plot FILE.png] [--json]
+    prismdepth simulate calibration --rig RIG --z 600:1200:100 --out DIR [--frames N] [--size WxH]
+    prismdepth simulate scene --rig RIG --scene SCENE --out DIR [--cycles N] [--size WxH]
+    prismdepth render   --rig RIG --scene SCENE --band red --out FILE.png   (one frame, for a look)
+
+``RIG`` and ``SCENE`` are files (TOML or JSON) or the names of packaged ones
+(``default``). Errors print one clear line and exit with status 2; set
+``DEBUG=1`` to see the traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import traceback
+from typing import Sequence
+
+from . import __version__
+from .errors import PrismDepthError
+
+__all__ = ["main"]
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(p) for p in text.lower().split("x"))
+        if w <= 0 or h <= 0:
+            raise ValueError
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 820x616, found {text!r}") from None
+    return w, h
+
+
+def _z_list(text: str) -> list[float]:
+    from .simulate import parse_z_list
+
+    try:
+        return parse_z_list(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="prismdepth", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--version", action="version", version=f"prismdepth {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    d = sub.add_parser("design", help="print the design figures of a rig")
+    d.add_argument("--rig", default="default", help="rig file or packaged rig name (default: %(default)s)")
+    d.add_argument("--z", type=_z_list, default=_z_list("600:1200:100"), help="distances, mm (default 600:1200:100)")
+    d.add_argument("--precision", type=float, default=0.1, help="matching precision Delta d, px (default 0.1)")
+    d.add_argument("--size", type=_size, help="image size WxH (default: the rig's)")
+    d.add_argument("--plot", metavar="FILE.png", help="also draw the binocular region and disparity curves")
+    d.add_argument("--json", action="store_true", help="print the figures as JSON")
+
+    s = sub.add_parser("simulate", help="render capture sets with the built-in simulated rig")
+    ssub = s.add_subparsers(dest="what", required=True, metavar="WHAT")
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--rig", default="default", help="rig file or packaged rig name (default: %(default)s)")
+    common.add_argument("--out", required=True, help="capture set directory to write")
+    common.add_argument("--size", type=_size, help="render size WxH, same aspect as the rig (default: the rig's)")
+    common.add_argument("--seed", type=int, default=0, help="noise seed (default 0): same seed, same bytes")
+    common.add_argument("--overwrite", action="store_true", help="replace an existing capture set at --out")
+    sc = ssub.add_parser("calibration", parents=[common], help="the dot board at known distances, each band")
+    sc.add_argument("--z", type=_z_list, required=True, help="distances, mm: START:STOP:STEP or Z1,Z2,...")
+    sc.add_argument("--frames", type=int, default=1, help="frames per (distance, band) (default 1)")
+    sc.add_argument("--truth", action="store_true", help="also save per-pixel ground truth (large)")
+    ss = ssub.add_parser("scene", parents=[common], help="R/G/B cycles of a scene")
+    ss.add_argument("--scene", default="default", help="scene file or packaged scene name (default: %(default)s)")
+    ss.add_argument("--cycles", type=int, default=1, help="R/G/B cycles to render (default 1)")
+    ss.add_argument("--no-truth", action="store_true", help="do not save per-pixel ground truth")
+
+    r = sub.add_parser("render", help="render one band frame to a PNG, for a look")
+    r.add_argument("--rig", default="default")
+    r.add_argument("--scene", default="default", help="scene file, packaged scene name, or board:Z_MM")
+    r.add_argument("--band", choices=("red", "green", "blue"), default="green")
+    r.add_argument("--size", type=_size)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--out", required=True, help="PNG file to write")
+    return parser
+
+
+def _cmd_design(args: argparse.Namespace) -> int:
+    from .design import design_report, format_report, plot_report
+    from .rig import load_rig
+
+    rig = load_rig(args.rig)
+    w, h = args.size or (None, None)
+    report = design_report(rig, args.z, args.precision, width=w, height=h)
+    if args.json:
+        print(json.dumps(report.to_dict(), indent=2))
+    else:
+        print(format_report(report))
+    if args.plot:
+        plot_report(report, args.plot)
+        print(f"wrote {args.plot}", file=sys.stderr)
+    return 0
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from .rig import load_rig
+    from .scene import load_scene
+    from .simulate import simulate_calibration, simulate_scene
+
+    rig = load_rig(args.rig)
+    w, h = args.size or (None, None)
+    if args.what == "calibration":
+        if args.frames < 1:
+            raise PrismDepthError(f"--frames: expected 1 or more, found {args.frames}")
+        cs = simulate_calibration(rig, args.z, args.out, frames=args.frames, width=w, height=h, seed=args.seed,
+                                  truth=args.truth, overwrite=args.overwrite)
+    else:
+        if args.cycles < 1:
+            raise PrismDepthError(f"--cycles: expected 1 or more, found {args.cycles}")
+        cs = simulate_scene(rig, load_scene(args.scene), args.out, cycles=args.cycles, width=w, height=h,
+                            seed=args.seed, truth=not args.no_truth, overwrite=args.overwrite)
+    print(f"wrote {len(cs.frames)} frames ({cs.width}x{cs.height}) to {args.out}")
+    return 0
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    import cv2
+
+    from .render import render_band
+    from .rig import load_rig
+    from .scene import calibration_scene, load_scene
+    from .simulate import DEFAULT_TARGET
+
+    rig = load_rig(args.rig)
+    if args.scene.startswith("board:"):
+        scene = calibration_scene(DEFAULT_TARGET, _z_list(args.scene[6:])[0])
+    else:
+        scene = load_scene(args.scene)
+    w, h = args.size or (None, None)
+    frame = render_band(rig, scene, args.band, width=w, height=h, seed=args.seed)
+    if not cv2.imwrite(args.out, frame.image[:, :, ::-1]):
+        raise PrismDepthError(f"{args.out}: could not write the PNG (does the folder exist and end in .png?)")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``prismdepth`` command; returns the exit status."""
+    args = _parser().parse_args(argv)
+    handlers = {"design": _cmd_design, "simulate": _cmd_simulate, "render": _cmd_render}
+    try:
+        return handlers[args.command](args)
+    except (PrismDepthError, RuntimeError) as exc:
+        if os.environ.get("DEBUG"):
+            traceback.print_exc()
+        print(f"prismdepth {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"prismdepth {args.command}: interrupted; nothing half-written was left behind", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

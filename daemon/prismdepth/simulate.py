@@ -1,0 +1,138 @@
+"""Write simulated capture sets: the dot board at known distances, or a scene.
+
+The thin I/O edge around :mod:`prismdepth.render`: render each (distance or
+cycle, band) frame and stream it into a ``prismdepth.capture/1`` set with
+:class:`~prismdepth.capture.CaptureWriter` (atomic: an interrupted run leaves
+nothing half-written). What the simulator knew is recorded in the set's
+``simulation`` key: the rig, the scene, the seed and, per image, the file of
+its per-pixel ground truth (``<image stem>.truth.npz`` holding ``xyz_mm``,
+float32 (H, W, 3), NaN where the pixel sees nothing).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+
+from . import __version__
+from .capture import BANDS, CaptureSet, CaptureWriter, Target
+from .render import render_band
+from .rig import Rig
+from .scene import Scene, calibration_scene
+
+__all__ = ["DEFAULT_TARGET", "parse_z_list", "simulate_calibration", "simulate_scene"]
+
+#: The board of FORMATS.md's example: 31 x 21 dots of 10 mm at a 20 mm pitch.
+DEFAULT_TARGET = Target(rows=31, cols=21, pitch_mm=20.0, dot_diameter_mm=10.0, ref_row=15, ref_col=10,
+                        inner_diameter_mm=5.0)
+
+Progress = Callable[[str], None]
+
+
+def _stderr(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def parse_z_list(text: str) -> list[float]:
+    """Distances from ``START:STOP:STEP`` (STOP included) or ``Z1,Z2,...``, in mm."""
+    try:
+        if ":" in text:
+            parts = [float(p) for p in text.split(":")]
+            if len(parts) != 3 or parts[2] <= 0 or parts[1] < parts[0]:
+                raise ValueError
+            start, stop, step = parts
+            count = int(np.floor((stop - start) / step + 1e-9)) + 1
+            values = [start + i * step for i in range(count)]
+        else:
+            values = [float(p) for p in text.split(",") if p.strip()]
+        if not values or any(v <= 0 for v in values):
+            raise ValueError
+    except ValueError:
+        raise ValueError(f"expected distances as START:STOP:STEP (e.g. 600:1200:100) or a list "
+                         f"(e.g. 600,900,1200), all positive mm; found {text!r}") from None
+    return sorted(set(values))
+
+
+def _size(rig: Rig, width: int | None, height: int | None) -> tuple[int, int]:
+    camera = rig.pinhole(width, height)
+    return camera.width, camera.height
+
+
+def _save_truth(writer: CaptureWriter, image_file: str, xyz_mm: np.ndarray, index: dict[str, str]) -> None:
+    name = image_file[:-4] + ".truth.npz"
+    np.savez_compressed(writer.sidecar_path(name), xyz_mm=xyz_mm)
+    index[image_file] = name
+
+
+def simulate_calibration(rig: Rig, z_mm: Sequence[float], out: str | Path, *, frames: int = 1,
+                         target: Target = DEFAULT_TARGET, bands: Iterable[str] = BANDS,
+                         width: int | None = None, height: int | None = None, seed: int = 0,
+                         truth: bool = False, overwrite: bool = False,
+                         progress: Progress | None = _stderr) -> CaptureSet:
+    """Render the dot board at each distance under each LED, ``frames`` times, into a capture set.
+
+    Each frame gets its own noise (seeded from ``seed``, the frame's z, band and
+    index), so averaging frames behaves as on the real rig.
+    """
+    w, h = _size(rig, width, height)
+    bands = tuple(bands)
+    truth_files: dict[str, str] = {}
+    extra = {"simulation": {"generator": f"prismdepth {__version__}", "kind": "calibration",
+                            "rig": rig.to_dict(), "seed": seed, "truth": truth_files}}
+    total = len(z_mm) * len(bands) * frames
+    done = 0
+    t0 = time.monotonic()
+    with CaptureWriter(out, width=w, height=h, target=target, extra=extra, overwrite=overwrite) as writer:
+        for z in z_mm:
+            scene = calibration_scene(target, float(z))
+            for band in bands:
+                for k in range(frames):
+                    frame = render_band(rig, scene, band, width=w, height=h,
+                                        seed=_frame_seed(seed, int(round(z * 10)), k))
+                    entry = writer.add(frame.image, band, z_mm=float(z))
+                    if truth:
+                        _save_truth(writer, entry.file, frame.truth_xyz_mm, truth_files)
+                    done += 1
+                    if progress:
+                        progress(_progress_line(done, total, t0, entry.file))
+    assert writer.capture_set is not None
+    return writer.capture_set
+
+
+def simulate_scene(rig: Rig, scene: Scene, out: str | Path, *, cycles: int = 1, width: int | None = None,
+                   height: int | None = None, seed: int = 0, truth: bool = True, overwrite: bool = False,
+                   progress: Progress | None = _stderr) -> CaptureSet:
+    """Render ``cycles`` R/G/B cycles of a static scene into a capture set (``seq`` = cycle)."""
+    w, h = _size(rig, width, height)
+    truth_files: dict[str, str] = {}
+    extra = {"simulation": {"generator": f"prismdepth {__version__}", "kind": "scene", "rig": rig.to_dict(),
+                            "scene": {"name": scene.name, **scene.source}, "seed": seed, "truth": truth_files}}
+    total = cycles * len(BANDS)
+    done = 0
+    t0 = time.monotonic()
+    with CaptureWriter(out, width=w, height=h, extra=extra, overwrite=overwrite) as writer:
+        for seq in range(cycles):
+            for band in BANDS:
+                frame = render_band(rig, scene, band, width=w, height=h, seed=_frame_seed(seed, seq, 0))
+                entry = writer.add(frame.image, band, seq=seq)
+                if truth:
+                    _save_truth(writer, entry.file, frame.truth_xyz_mm, truth_files)
+                done += 1
+                if progress:
+                    progress(_progress_line(done, total, t0, entry.file))
+    assert writer.capture_set is not None
+    return writer.capture_set
+
+
+def _frame_seed(seed: int, a: int, b: int) -> int:
+    return int(np.random.SeedSequence([seed, a, b]).generate_state(1)[0])
+
+
+def _progress_line(done: int, total: int, t0: float, name: str) -> str:
+    elapsed = time.monotonic() - t0
+    eta = elapsed / done * (total - done)
+    return f"  [{done:3d}/{total}] {name}  {elapsed:6.1f} s elapsed, ~{eta:5.0f} s left"
