@@ -412,9 +412,12 @@ class Prism:
             face[sel] = np.where(which[leaves] == 1, 1, -1)
             # Out through the ground end faces (or back out of the base towards
             # the camera): nothing from the scene arrives along this ray.
-            status[idx[(which >= 3) & ~tir]] = RAY_END_FACE
+            # The end faces are ground, not polished: light that reaches them
+            # scatters away (no TIR there), so nothing of the scene arrives.
+            end = which >= 3
+            status[idx[end]] = RAY_END_FACE
             status[idx[(which == 0) & ~tir]] = RAY_TIR
-            keep = tir
+            keep = tir & ~end
             idx, p, d_in, weight = idx[keep], p[keep], d_out[keep], weight[keep]
 
         ok = status == RAY_OK
@@ -500,6 +503,9 @@ def _trace_kernel(direction, n_glass, normals, offsets, rot, shift, half_base, h
             f0, f1, f2 = normals[which, 0], normals[which, 1], normals[which, 2]
             cos_i = f0 * d0 + f1 * d1 + f2 * d2  # > 0: leaving through this face
             sin2_t = n * n * (1.0 - cos_i * cos_i)
+            if which >= 3:
+                out_status[i] = 3  # RAY_END_FACE: ground face, the light scatters away
+                break
             if sin2_t > 1.0:
                 # Total internal reflection: mirror and go on.
                 d0, d1, d2 = d0 - 2.0 * cos_i * f0, d1 - 2.0 * cos_i * f1, d2 - 2.0 * cos_i * f2
@@ -516,8 +522,6 @@ def _trace_kernel(direction, n_glass, normals, offsets, rot, shift, half_base, h
                 out_t[i] = weight * _fresnel_t_scalar(cos_i, n, 1.0)
                 out_status[i] = 0  # RAY_OK
                 out_face[i] = 1 if which == 1 else -1
-            elif which >= 3:
-                out_status[i] = 3  # RAY_END_FACE
             # which == 0: back out through the base towards the camera: stays RAY_TIR
             break
 

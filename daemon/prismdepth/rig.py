@@ -55,7 +55,7 @@ class CameraSpec:
         w = width or self.width
         h = height or self.height
         scale = w / self.width
-        if abs(h / self.height - scale) > 1e-6:
+        if abs(h - self.height * scale) > 1.0:  # one row of rounding (1232 / 5 = 246.4)
             raise RigError(
                 f"a {w}x{h} render does not keep the {self.width}x{self.height} aspect ratio; "
                 f"pick a size with the same ratio, e.g. {w}x{round(self.height * scale)}"
@@ -64,7 +64,7 @@ class CameraSpec:
         # Scaling pixel-centre coordinates: the sensor edge (-0.5) stays the edge.
         f = self.focal_length_px * scale
         return PinholeCamera(
-            w, h, f, f, (cx + 0.5) * scale - 0.5, (cy + 0.5) * scale - 0.5, *self.distortion
+            w, h, f, f, (cx + 0.5) * scale - 0.5, (cy + 0.5) * (h / self.height) - 0.5, *self.distortion
         )
 
 
