@@ -574,7 +574,7 @@ def test_add_outside_with_block(tmp_path: Path, rng: np.random.Generator) -> Non
 
 def test_overwrite_false_refuses(good_set: Path, rng: np.random.Generator) -> None:
     before = (good_set / "capture.json").read_bytes()
-    with pytest.raises(CaptureError, match=r"already exists; pass overwrite=True to replace it"):
+    with pytest.raises(CaptureError, match=r"already exists; pass overwrite=True \(--overwrite on the command line\) to replace it"):
         write_capture_set(good_set, width=W, height=H, frames=[(FrameEntry("a.png", "red", seq=0), _image(rng))])
     assert (good_set / "capture.json").read_bytes() == before
     assert sorted(p.name for p in good_set.parent.iterdir()) == ["set"]

@@ -1117,7 +1117,8 @@ def _check_destination(path: Path, overwrite: bool) -> None:
         return
     if not overwrite:
         raise CaptureError(
-            "already exists; pass overwrite=True to replace it or choose another path",
+            "already exists; pass overwrite=True (--overwrite on the command line) to replace it "
+            "or choose another path",
             path=os.fspath(path),
         )
     if not _is_capture_set_dir(path):

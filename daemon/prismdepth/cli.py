@@ -132,6 +132,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
     from .scene import calibration_scene, load_scene
     from .simulate import DEFAULT_TARGET
 
+    if not args.out.lower().endswith(".png"):
+        raise PrismDepthError(f"--out {args.out}: expected a file name ending in .png (frames are stored as PNG)")
     rig = load_rig(args.rig)
     if args.scene.startswith("board:"):
         scene = calibration_scene(DEFAULT_TARGET, _z_list(args.scene[6:])[0])
@@ -139,8 +141,12 @@ def _cmd_render(args: argparse.Namespace) -> int:
         scene = load_scene(args.scene)
     w, h = args.size or (None, None)
     frame = render_band(rig, scene, args.band, width=w, height=h, seed=args.seed)
-    if not cv2.imwrite(args.out, frame.image[:, :, ::-1]):
-        raise PrismDepthError(f"{args.out}: could not write the PNG (does the folder exist and end in .png?)")
+    try:
+        written = cv2.imwrite(args.out, frame.image[:, :, ::-1])
+    except cv2.error:
+        written = False
+    if not written:
+        raise PrismDepthError(f"{args.out}: could not write the PNG; does its folder exist and is it writable?")
     print(f"wrote {args.out}")
     return 0
 

@@ -353,7 +353,9 @@ def load_rig(path_or_name: str | Path) -> Rig:
         text, source = res.read_text(), f"<packaged rig {text_path}>"
     else:
         try:
-            text = candidate.read_text()
+            text = candidate.read_text(encoding="utf-8")
+        except UnicodeDecodeError:
+            raise RigError("not a text file (not UTF-8); give a .toml or .json rig file", path=text_path) from None
         except OSError as exc:
             raise RigError(f"cannot read rig file: {exc.strerror}; give a .toml or .json rig file "
                            f"or a packaged rig name ({', '.join(packaged_rigs())})", path=text_path) from None

@@ -171,13 +171,17 @@ def _unit(v: Sequence[float], what: str) -> NDArray[np.float64]:
 
 
 def _frame(normal: NDArray[np.float64], up_hint=(0.0, 1.0, 0.0)) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """In-plane axes (a, b) for a plane of ``normal``: b follows +Y (down) when it can."""
+    """In-plane axes (a, b) for a plane of ``normal``: b follows +Y (down) when it can.
+
+    For a plane facing the camera (normal (0, 0, -1)), a = normal x Y = +X
+    (right) and b = a x normal = +Y (down), so textures are not mirrored.
+    """
     up = np.asarray(up_hint, dtype=np.float64)
     if abs(float(np.dot(up, normal))) > 0.99:
         up = np.array([0.0, 0.0, 1.0])
-    a = np.cross(up, normal)
+    a = np.cross(normal, up)
     a /= np.linalg.norm(a)
-    b = np.cross(normal, a)
+    b = np.cross(a, normal)
     return a, b
 
 
@@ -185,8 +189,8 @@ def _frame(normal: NDArray[np.float64], up_hint=(0.0, 1.0, 0.0)) -> tuple[NDArra
 class Plane:
     """A rectangle of ``size_mm`` centred on ``centre_mm``, facing along ``normal``.
 
-    Its surface axes: ``a`` = Y x normal (to the right, seen from the camera
-    when the normal faces it) and ``b`` = normal x a (downward).
+    Its surface axes: ``a`` = normal x Y (to the right, seen from the camera
+    when the normal faces it) and ``b`` = a x normal (downward).
     """
 
     centre_mm: NDArray[np.float64]
@@ -208,10 +212,10 @@ class Plane:
     def intersect(self, o: NDArray[np.float64], d: NDArray[np.float64]) -> NDArray[np.float64]:
         """Ray parameter (N,) of the first hit, ``inf`` where the ray misses."""
         denom = d @ self.normal
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore"):  # rays parallel to the plane: t = inf
             t = ((self.centre_mm - o) @ self.normal) / denom
-        p = o + t[:, None] * d
-        a, b = self.local(p)
+            p = o + t[:, None] * d
+            a, b = self.local(p)
         hit = (t > 1e-6) & (np.abs(a) <= 0.5 * self.size_mm[0]) & (np.abs(b) <= 0.5 * self.size_mm[1])
         return np.where(hit, t, np.inf)
 
@@ -273,9 +277,9 @@ class DotBoard:
 
     def intersect(self, o: NDArray[np.float64], d: NDArray[np.float64]) -> NDArray[np.float64]:
         _, _, n = self._plane_axes
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore"):  # rays parallel to the board: t = inf
             t = ((self.origin_mm - o) @ n) / (d @ n)
-        a, b = self.board_coords(o + t[:, None] * d)
+            a, b = self.board_coords(o + t[:, None] * d)
         a0, a1, b0, b1 = self.extent_mm()
         hit = (t > 1e-6) & (a >= a0) & (a <= a1) & (b >= b0) & (b <= b1)
         return np.where(hit, t, np.inf)
@@ -447,7 +451,10 @@ def _object_from_dict(od: Any, where: str) -> SceneObject:
     spec = od.get("texture", "noise:0")
     if not isinstance(spec, str):
         raise SceneError(f"{where}.texture: expected a string such as photo:astronaut, found {spec!r}")
-    texture = Texture.parse(spec, float(scale))
+    try:
+        texture = Texture.parse(spec, float(scale))
+    except SceneError as exc:
+        raise SceneError(f"{where}.texture: {exc}") from None
     centre = _vec(od, "centre_mm", 3, where)
     if kind == "plane":
         size = _vec(od, "size_mm", 2, where)
@@ -485,7 +492,9 @@ def load_scene(path_or_name: str | Path) -> Scene:
         text, source = res.read_text(), f"<packaged scene {text_path}>"
     else:
         try:
-            text = candidate.read_text()
+            text = candidate.read_text(encoding="utf-8")
+        except UnicodeDecodeError:
+            raise SceneError("not a text file (not UTF-8); give a .toml or .json scene file", path=text_path) from None
         except OSError as exc:
             raise SceneError(f"cannot read scene file: {exc.strerror}", path=text_path) from None
         source = text_path
