@@ -120,8 +120,12 @@ def detect_dots(channel: NDArray, columns: tuple[int, int], max_dot_px: float,
     white = white_level(img, max_dot_px)
     ref_level = float(np.percentile(white, 99))
     valid = white > min_white * ref_level
-    # Stay clear of the edge of the valid region: a dot cut by it has a false centre.
-    edge = cv2.erode(valid.astype(np.uint8), np.ones((5, 5), np.uint8)) == 0
+    # Stay clear of the edge of the valid region and of the half's own borders
+    # (the frame edge, the split): a dot cut by them has a false centre.
+    bounded = valid.copy()
+    bounded[[0, -1], :] = False
+    bounded[:, [0, -1]] = False
+    edge = cv2.erode(bounded.astype(np.uint8), np.ones((5, 5), np.uint8)) == 0
     norm = np.where(valid, img / np.maximum(white, 1e-6), 1.0).astype(np.float32)
     binary = ((norm < 0.5) & valid).astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
