@@ -42,3 +42,15 @@ class CaptureError(PrismDepthError, ValueError):
         prefix = f"{path}: " if path else ""
         super().__init__(f"{prefix}{message}")
         self.path = path
+
+
+class CalibrationError(PrismDepthError, ValueError):
+    """Calibration cannot go on with these frames (no reference dot, too few dots, a band missing, ...)."""
+
+
+class TablesError(PrismDepthError, ValueError):
+    """A calibration table set is missing, corrupt or does not fit the frames it is used with."""
+
+    def __init__(self, message: str, *, path: str | None = None):
+        super().__init__(f"{path}: {message}" if path else message)
+        self.path = path

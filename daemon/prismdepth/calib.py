@@ -1,0 +1,421 @@
+"""Model-free calibration: from dot-board frames to look-up tables. Pure maths.
+
+Paper sections 3.5-3.7. For every band and calibrated distance z_k the board
+gives two lattices of dot centres, one per image half, indexed from the
+reference dot; a dot seen in both halves is one sample of C_P (u, v, du) with
+its distance in C_Z, and its board position gives X and Y. From these:
+
+* the **epipolar table**: for a regular grid over the left half's binocular
+  region, where the match lies in the right half at each z_k -- the
+  calibrated curve the matcher searches along (and the same from right to
+  left, for the left-right check);
+* the **depth table**: for the same grid and a regular axis of disparity
+  offset, (X, Y, Z) -- so a run-time lookup is a bilinear read of the
+  disparity at z_min plus one trilinear interpolation.
+
+Between distances, 1/Z is interpolated monotonically (PCHIP) in disparity --
+disparity is close to linear in 1/Z for any stereo rig -- and X, Y linearly
+in Z along the pixel's ray. Nothing is extrapolated: outside the calibrated
+distances or the dots' quads the tables hold NaN.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .capture import BANDS, CaptureSet, Target
+from .dots import detect_dots, find_split
+from .errors import CalibrationError
+from .grid import UNLINKED, centroid_bias_correction, lattice_from_links, link_grid
+from .lattice import bicubic, bilinear, fill_small_holes, invert, invert_cubic, smooth
+
+__all__ = ["FrameLattices", "BandSamples", "BandTables", "measure_frame", "collect_samples",
+           "build_band_tables", "leave_one_distance_out", "dense_lookup_numpy", "paper_lookup"]
+
+CHANNEL = {"red": 0, "green": 1, "blue": 2}
+#: Fewer dots seen by both halves than this at one (z, band) and calibration stops.
+MIN_SHARED_DOTS = 12
+
+
+@dataclass(frozen=True)
+class FrameLattices:
+    """Dot lattices (rows, cols, 2) of both halves of one (z, band), and where the halves split."""
+
+    left: NDArray[np.float64]
+    right: NDArray[np.float64]
+    split_px: int
+    dots_left: int
+    dots_right: int
+
+    @property
+    def shared(self) -> NDArray[np.bool_]:
+        return np.isfinite(self.left[..., 0]) & np.isfinite(self.right[..., 0])
+
+
+def band_channel(image: NDArray, band: str) -> NDArray[np.float32]:
+    """The colour channel the band's LED lights, as float32 in [0, 1]."""
+    scale = 1.0 / (65535.0 if image.dtype == np.uint16 else 255.0)
+    return image[..., CHANNEL[band]].astype(np.float32) * scale
+
+
+def measure_frame(channel: NDArray[np.float32], target: Target, focal_px_hint: float, z_mm: float,
+                  where: str = "") -> FrameLattices:
+    """Detect, link and index the dots of both halves of one frame (or an average of frames).
+
+    ``focal_px_hint`` only bounds the dot size searched for (it need not be accurate).
+    """
+    try:
+        first, last, split = find_split(channel)
+    except ValueError as exc:
+        raise CalibrationError(f"{where}: {exc}") from None
+    max_dot_px = 1.5 * target.dot_diameter_mm * focal_px_hint / z_mm
+    out = []
+    counts = []
+    for name, cols in (("left", (0, first)), ("right", (last + 1, channel.shape[1]))):
+        dots = detect_dots(channel, cols, max_dot_px)
+        counts.append(len(dots))
+        if dots.reference < 0:
+            raise CalibrationError(
+                f"{where}: no reference dot (the dot with a white inner dot) found in the {name} half "
+                f"among {len(dots)} dots; check that the board's centre is in view of both halves "
+                f"and lit, and that target.reference in capture.json names the right dot"
+            )
+        links = link_grid(dots.uv_px, dots.reference)
+        lattice = lattice_from_links(dots.uv_px, links, target.ref_row, target.ref_col, target.rows, target.cols)
+        unlinked = int((links[:, 0] == UNLINKED).sum())
+        del unlinked  # reported through the coverage figures, not an error
+        out.append(centroid_bias_correction(lattice, target.pitch_mm, 0.5 * target.dot_diameter_mm))
+    lat = FrameLattices(out[0], out[1], split, counts[0], counts[1])
+    n_shared = int(lat.shared.sum())
+    if n_shared < MIN_SHARED_DOTS:
+        raise CalibrationError(
+            f"{where}: only {n_shared} dots are seen by both halves (need {MIN_SHARED_DOTS}); "
+            f"is the board in the binocular region and the whole frame in focus?"
+        )
+    return lat
+
+
+@dataclass(frozen=True)
+class BandSamples:
+    """All calibration samples of one band: the lattices at each distance."""
+
+    band: str
+    z_mm: NDArray[np.float64]  #: (K,) ascending
+    left: NDArray[np.float64]  #: (K, rows, cols, 2)
+    right: NDArray[np.float64]  #: (K, rows, cols, 2)
+
+    def without(self, k: int) -> "BandSamples":
+        keep = np.arange(self.z_mm.size) != k
+        return BandSamples(self.band, self.z_mm[keep], self.left[keep], self.right[keep])
+
+    def sparse(self, target: Target) -> NDArray[np.float64]:
+        """The paper's C_P with C_Z: rows (row, col, z, x, y, u_l, v_l, u_r, v_r) of dots seen by both halves."""
+        rows = []
+        for k, z in enumerate(self.z_mm):
+            both = np.isfinite(self.left[k, ..., 0]) & np.isfinite(self.right[k, ..., 0])
+            rr, cc = np.nonzero(both)
+            x, y = target.dot_xy_mm(rr, cc)
+            rows.append(np.column_stack([rr, cc, np.full(rr.size, z), x, y,
+                                         self.left[k, rr, cc], self.right[k, rr, cc]]))
+        return np.concatenate(rows) if rows else np.zeros((0, 9))
+
+
+def collect_samples(cs: CaptureSet, focal_px_hint: float | None = None,
+                    progress=None) -> tuple[dict[str, BandSamples], dict]:
+    """Measure every (z, band) of a calibration capture set.
+
+    Several frames of one (z, band) are averaged before detection. Raises
+    :class:`CalibrationError` when the set lacks a band or a distance, or any
+    (z, band) has no reference dot or too few shared dots.
+    """
+    if cs.target is None:
+        raise CalibrationError(f"{cs.root}: not a calibration set (no target in capture.json)")
+    zs = cs.distances_mm()
+    if len(zs) < 3:
+        raise CalibrationError(f"{cs.root}: {len(zs)} calibration distance(s) {list(zs)}; need at least 3 "
+                               f"(e.g. 600:1200:100) so depths between them can be interpolated")
+    missing = [(z, b) for z in zs for b in BANDS if not cs.calibration_frames(z_mm=z, band=b)]
+    if missing:
+        listed = ", ".join(f"z={z:g} {b}" for z, b in missing[:8])
+        raise CalibrationError(f"{cs.root}: every distance needs a frame per band; missing: {listed}"
+                               f"{' ...' if len(missing) > 8 else ''}; re-capture those or drop the distance")
+    f_hint = focal_px_hint or 0.83 * cs.width  # ~62 degree field of view, as a Pi camera
+    t = cs.target
+    samples: dict[str, BandSamples] = {}
+    info: dict = {"dots": {}}
+    for band in BANDS:
+        lefts, rights = [], []
+        for z in zs:
+            entries = cs.calibration_frames(z_mm=z, band=band)
+            acc = None
+            for e in entries:
+                img = band_channel(cs.load_image(e), band)
+                acc = img if acc is None else acc + img
+            channel = acc / len(entries)
+            lat = measure_frame(channel, t, f_hint, z, where=f"{cs.root} z={z:g} mm {band}")
+            lefts.append(smooth(fill_small_holes(lat.left)))
+            rights.append(smooth(fill_small_holes(lat.right)))
+            info["dots"][f"{band}@{z:g}"] = {"left": lat.dots_left, "right": lat.dots_right,
+                                             "shared": int(lat.shared.sum()), "frames": len(entries)}
+            if progress:
+                progress(f"  {band:5s} z={z:6.0f} mm: {lat.dots_left} + {lat.dots_right} dots, "
+                         f"{int(lat.shared.sum())} in both halves ({len(entries)} frame(s))")
+        samples[band] = BandSamples(band, np.asarray(zs, dtype=np.float64), np.stack(lefts), np.stack(rights))
+    return samples, info
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """A regular pixel grid: ``u = u0 + i * step``, ``v = v0 + j * step``."""
+
+    u0: float
+    v0: float
+    step: float
+    nu: int
+    nv: int
+
+    def points(self) -> NDArray[np.float64]:
+        u = self.u0 + self.step * np.arange(self.nu)
+        v = self.v0 + self.step * np.arange(self.nv)
+        uu, vv = np.meshgrid(u, v)
+        return np.column_stack([uu.ravel(), vv.ravel()])
+
+
+@dataclass(frozen=True)
+class BandTables:
+    """The dense tables of one band (see module docstring)."""
+
+    band: str
+    z_mm: NDArray[np.float64]  #: (K,) C_Z
+    grid: GridSpec  #: over the left half
+    epi: NDArray[np.float32]  #: (K, nv, nu, 2) right-half match at each z_k
+    back_grid: GridSpec  #: over the right half
+    epi_back: NDArray[np.float32]  #: (K, nv', nu', 2) left-half match at each z_k
+    disp0: NDArray[np.float32]  #: (nv, nu) disparity u_R - u_L at z_min
+    disp_step: float  #: disparity offset step of the depth table, px
+    disp_sign: float  #: +1 if disparity grows with z, -1 if it shrinks
+    xyz: NDArray[np.float32]  #: (J, nv, nu, 3) X, Y, Z at offset j * disp_step
+    sparse: NDArray[np.float64]  #: (M, 9) the paper's C_P with C_Z (see BandSamples.sparse)
+
+
+def _grid_over(lattices: NDArray[np.float64], step: float) -> GridSpec:
+    pts = lattices.reshape(-1, 2)
+    pts = pts[np.isfinite(pts[:, 0])]
+    u0, v0 = np.floor(pts.min(axis=0) / step) * step
+    u1, v1 = np.ceil(pts.max(axis=0) / step) * step
+    return GridSpec(float(u0), float(v0), float(step), int(round((u1 - u0) / step)) + 1,
+                    int(round((v1 - v0) / step)) + 1)
+
+
+def _shared_only(src: NDArray[np.float64], other: NDArray[np.float64]) -> NDArray[np.float64]:
+    out = src.copy()
+    out[~np.isfinite(other[..., 0])] = np.nan
+    return out
+
+
+def _map_through(src: NDArray[np.float64], dst: NDArray[np.float64], grid: GridSpec) -> NDArray[np.float64]:
+    """For each z: grid points located in the src lattices -> the same fractional index in dst."""
+    pts = grid.points()
+    out = np.full((src.shape[0], grid.nv, grid.nu, 2), np.nan)
+    for k in range(src.shape[0]):
+        s = _shared_only(src[k], dst[k])
+        r, c = invert_cubic(s, pts)
+        out[k] = bicubic(_shared_only(dst[k], src[k]), r, c).reshape(grid.nv, grid.nu, 2)
+    return out
+
+
+def _board_xy(src: NDArray[np.float64], dst: NDArray[np.float64], grid: GridSpec, target: Target) -> NDArray[np.float64]:
+    pts = grid.points()
+    out = np.full((src.shape[0], grid.nv, grid.nu, 2), np.nan)
+    for k in range(src.shape[0]):
+        r, c = invert_cubic(_shared_only(src[k], dst[k]), pts)
+        x, y = target.dot_xy_mm(r, c)
+        out[k, ..., 0] = np.asarray(x).reshape(grid.nv, grid.nu)
+        out[k, ..., 1] = np.asarray(y).reshape(grid.nv, grid.nu)
+    return out
+
+
+def _pchip_slopes(x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Fritsch-Carlson monotone slopes along the last axis (x strictly increasing per row)."""
+    h = np.diff(x, axis=-1)
+    delta = np.diff(y, axis=-1) / h
+    m = np.zeros_like(y)
+    if y.shape[-1] == 2:
+        m[..., 0] = m[..., 1] = delta[..., 0]
+        return m
+    w1 = 2 * h[..., 1:] + h[..., :-1]
+    w2 = h[..., 1:] + 2 * h[..., :-1]
+    same = delta[..., :-1] * delta[..., 1:] > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        hm = (w1 + w2) / (w1 / delta[..., :-1] + w2 / delta[..., 1:])
+    m[..., 1:-1] = np.where(same, hm, 0.0)
+    # One-sided three-point ends, limited to keep monotonicity.
+    for end, (d0, d1, h0, h1) in ((0, (delta[..., 0], delta[..., 1], h[..., 0], h[..., 1])),
+                                  (-1, (delta[..., -1], delta[..., -2], h[..., -1], h[..., -2]))):
+        e = ((2 * h0 + h1) * d0 - h0 * d1) / (h0 + h1)
+        e = np.where(np.sign(e) != np.sign(d0), 0.0, e)
+        e = np.where((np.sign(d0) != np.sign(d1)) & (np.abs(e) > np.abs(3 * d0)), 3 * d0, e)
+        m[..., end] = e
+    return m
+
+
+def _pchip_eval(x, y, m, xq):
+    """Evaluate per-row PCHIP (rows along axis 0 of x/y/m: (P, K)) at xq (P, Q); NaN outside [x0, xK]."""
+    k = np.empty(xq.shape, dtype=np.int64)
+    for p in range(x.shape[0]):
+        k[p] = np.clip(np.searchsorted(x[p], xq[p], side="right") - 1, 0, x.shape[1] - 2)
+    rows = np.arange(x.shape[0])[:, None]
+    x0, x1 = x[rows, k], x[rows, k + 1]
+    y0, y1 = y[rows, k], y[rows, k + 1]
+    m0, m1 = m[rows, k], m[rows, k + 1]
+    h = x1 - x0
+    t = (xq - x0) / h
+    h00 = (1 + 2 * t) * (1 - t) ** 2
+    h10 = t * (1 - t) ** 2
+    h01 = t * t * (3 - 2 * t)
+    h11 = t * t * (t - 1)
+    val = h00 * y0 + h10 * h * m0 + h01 * y1 + h11 * h * m1
+    outside = (xq < x[:, :1]) | (xq > x[:, -1:])
+    return np.where(outside, np.nan, val), k, t
+
+
+def build_band_tables(samples: BandSamples, target: Target, grid_step_px: float = 4.0,
+                      disp_step_px: float = 0.1) -> BandTables:
+    """Build the epipolar and depth tables of one band from its samples."""
+    K = samples.z_mm.size
+    if K < 2:
+        raise CalibrationError(f"{samples.band}: need samples at 2 or more distances, found {K}")
+    left = np.stack([_shared_only(samples.left[k], samples.right[k]) for k in range(K)])
+    right = np.stack([_shared_only(samples.right[k], samples.left[k]) for k in range(K)])
+    grid = _grid_over(left, grid_step_px)
+    back_grid = _grid_over(right, grid_step_px)
+    epi = _map_through(samples.left, samples.right, grid)  # (K, nv, nu, 2)
+    epi_back = _map_through(samples.right, samples.left, back_grid)
+    xy = _board_xy(samples.left, samples.right, grid, target)  # (K, nv, nu, 2)
+    pts = grid.points().reshape(grid.nv, grid.nu, 2)
+    disp = epi[..., 0] - pts[None, ..., 0]  # (K, nv, nu)
+    valid = np.all(np.isfinite(disp), axis=0)
+    dd = np.diff(disp, axis=0)
+    sign = 1.0 if np.nanmedian(dd) > 0 else -1.0
+    valid &= np.all(sign * dd > 1e-3, axis=0)  # strictly monotonic in z, or the cell is unusable
+    disp0 = np.where(valid, disp[0], np.nan)
+    offsets = sign * (disp - disp[0])  # (K, nv, nu), 0 at z_min, increasing
+    max_off = float(np.nanmax(np.where(valid, offsets[-1], np.nan))) if valid.any() else 0.0
+    J = int(np.ceil(max_off / disp_step_px)) + 2
+    xq_all = np.arange(J) * disp_step_px
+    xyz = np.full((J, grid.nv, grid.nu, 3), np.nan, dtype=np.float32)
+    cells = np.argwhere(valid)
+    if cells.size:
+        x = offsets[:, cells[:, 0], cells[:, 1]].T  # (P, K)
+        inv_z = np.broadcast_to(1.0 / samples.z_mm, x.shape).copy()
+        m = _pchip_slopes(x, inv_z)
+        xq = np.broadcast_to(xq_all, (x.shape[0], J))
+        inv, k, _ = _pchip_eval(x, inv_z, m, xq)
+        z = 1.0 / inv
+        # X, Y are linear in Z along a pixel's ray: interpolate them in Z.
+        rows = np.arange(x.shape[0])[:, None]
+        zk, zk1 = samples.z_mm[k], samples.z_mm[k + 1]
+        w = (z - zk) / (zk1 - zk)
+        for comp in (0, 1):
+            val = xy[:, cells[:, 0], cells[:, 1], comp].T  # (P, K)
+            xyz[:, cells[:, 0], cells[:, 1], comp] = (val[rows, k] * (1 - w) + val[rows, k + 1] * w).T
+        xyz[:, cells[:, 0], cells[:, 1], 2] = z.T
+    return BandTables(samples.band, samples.z_mm.copy(), grid, epi.astype(np.float32), back_grid,
+                      epi_back.astype(np.float32), disp0.astype(np.float32), float(disp_step_px), sign, xyz,
+                      samples.sparse(target))
+
+
+def dense_lookup_numpy(t: BandTables, u: NDArray[np.float64], v: NDArray[np.float64],
+                       disparity_px: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(X, Y, Z) (N, 3) at (u, v, disparity) from the depth table: bilinear disp0, then trilinear.
+
+    The plain-numpy form of :func:`prismdepth.lookup.lookup_dense`; NaN
+    outside the calibrated volume.
+    """
+    g = t.grid
+    fu = (u - g.u0) / g.step
+    fv = (v - g.v0) / g.step
+    d0 = bilinear(t.disp0[..., None].astype(np.float64), fv, fu)[:, 0]
+    off = t.disp_sign * (disparity_px - d0) / t.disp_step
+    J = t.xyz.shape[0]
+    out = np.full((u.size, 3), np.nan)
+    ok = np.isfinite(off) & (off >= 0) & (off <= J - 1)
+    j = np.minimum(np.floor(off[ok]).astype(np.int64), J - 2)
+    w = (off[ok] - j)[:, None]
+    vol = t.xyz.astype(np.float64)
+    a = np.full((ok.sum(), 3), np.nan)
+    b = np.full((ok.sum(), 3), np.nan)
+    for s in np.unique(j):
+        sel = j == s
+        a[sel] = bilinear(vol[s], fv[ok][sel], fu[ok][sel])
+        b[sel] = bilinear(vol[s + 1], fv[ok][sel], fu[ok][sel])
+    out[ok] = a * (1 - w) + b * w
+    return out
+
+
+def paper_lookup(samples: BandSamples, u: NDArray[np.float64], v: NDArray[np.float64],
+                 disparity_px: NDArray[np.float64], target: Target) -> NDArray[np.float64]:
+    """The paper's lookup (section 3.5.1, steps 6-7): the 8 C_P samples around (u, v, d).
+
+    At each calibrated distance, the four dots of the quad that contains
+    (u, v) give the disparity there (bilinear); the two distances whose
+    disparities bracket d give Z by linear interpolation in d, and X, Y from
+    the same quads. NaN outside the calibrated volume.
+    """
+    K = samples.z_mm.size
+    pts = np.column_stack([u, v])
+    disp = np.full((K, u.size), np.nan)
+    xs = np.full((K, u.size), np.nan)
+    ys = np.full((K, u.size), np.nan)
+    for k in range(K):
+        L = _shared_only(samples.left[k], samples.right[k])
+        R = _shared_only(samples.right[k], samples.left[k])
+        r, c = invert(L, pts)
+        disp[k] = bilinear(R, r, c)[:, 0] - u
+        x, y = target.dot_xy_mm(r, c)
+        xs[k], ys[k] = x, y
+    sign = 1.0 if np.nanmedian(np.diff(disp, axis=0)) > 0 else -1.0
+    out = np.full((u.size, 3), np.nan)
+    s = sign * disp
+    d = sign * disparity_px
+    for k in range(K - 1):
+        sel = (s[k] <= d) & (d <= s[k + 1]) & np.isnan(out[:, 2])
+        w = (d[sel] - s[k, sel]) / (s[k + 1, sel] - s[k, sel])
+        out[sel, 2] = samples.z_mm[k] * (1 - w) + samples.z_mm[k + 1] * w
+        out[sel, 0] = xs[k, sel] * (1 - w) + xs[k + 1, sel] * w
+        out[sel, 1] = ys[k, sel] * (1 - w) + ys[k + 1, sel] * w
+    return out
+
+
+def leave_one_distance_out(samples: BandSamples, target: Target, **build) -> list[dict]:
+    """Rebuild without each interior z_k and predict z_k's dots: the rig's accuracy from the board alone.
+
+    Returns one row per calibrated distance: the number of dots predicted,
+    median and RMS of |dZ|/Z, the largest |dZ| and the RMS of the X, Y error.
+    The two end distances cannot be predicted without extrapolating; their
+    rows say so (``points`` 0, NaN errors).
+    """
+    rows = []
+    for k, z in enumerate(samples.z_mm):
+        row = {"band": samples.band, "z_mm": float(z), "points": 0, "median_rel": float("nan"),
+               "rms_rel": float("nan"), "max_abs_mm": float("nan"), "rms_xy_mm": float("nan")}
+        if 0 < k < samples.z_mm.size - 1:
+            tables = build_band_tables(samples.without(k), target, **build)
+            both = np.isfinite(samples.left[k, ..., 0]) & np.isfinite(samples.right[k, ..., 0])
+            rr, cc = np.nonzero(both)
+            uv_l = samples.left[k, rr, cc]
+            d = samples.right[k, rr, cc, 0] - uv_l[:, 0]
+            xyz = dense_lookup_numpy(tables, uv_l[:, 0], uv_l[:, 1], d)
+            ok = np.isfinite(xyz[:, 2])
+            if ok.any():
+                x, y = target.dot_xy_mm(rr[ok], cc[ok])
+                rel = np.abs(xyz[ok, 2] - z) / z
+                row.update(points=int(ok.sum()), median_rel=float(np.median(rel)),
+                           rms_rel=float(np.sqrt(np.mean(rel**2))),
+                           max_abs_mm=float(np.max(np.abs(xyz[ok, 2] - z))),
+                           rms_xy_mm=float(np.sqrt(np.mean((xyz[ok, 0] - x) ** 2 + (xyz[ok, 1] - y) ** 2))))
+        rows.append(row)
+    return rows

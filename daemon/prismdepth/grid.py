@@ -1,0 +1,171 @@
+"""Link detected dots into the board's grid, indexed from the reference dot.
+
+Paper section 3.5, steps 8-9 ("targets were linked into a rectangular grid
+... grid points were assigned indices to label corresponding targets in left
+and right halves"). Through the prism the grid's rows curve and its pitch in
+pixels changes across the image, so no global lattice fits; instead the grid
+grows outward from the reference dot, each dot predicting its four
+neighbours from the *local* lattice vectors of the dot it was reached from.
+A missing dot is bridged by a two-step prediction. Pure numpy, no I/O.
+"""
+
+from __future__ import annotations
+
+import heapq
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["UNLINKED", "link_grid", "lattice_from_links", "centroid_bias_correction"]
+
+#: Index value of a dot that could not be linked to the grid.
+UNLINKED = np.iinfo(np.int32).min
+
+
+def _nearest(uv: NDArray[np.float64], p: NDArray[np.float64]) -> tuple[int, float]:
+    d2 = np.sum((uv - p) ** 2, axis=1)
+    j = int(np.argmin(d2))
+    return j, float(np.sqrt(d2[j]))
+
+
+def link_grid(uv_px: NDArray[np.float64], reference: int, tolerance: float = 0.3) -> NDArray[np.int32]:
+    """Grid index (row, col) of each dot relative to the reference dot.
+
+    Parameters
+    ----------
+    uv_px : ndarray, shape (N, 2)
+        Dot centres in one half of the image.
+    reference : int
+        Index of the reference dot in ``uv_px``.
+    tolerance : float
+        A predicted neighbour is accepted within ``tolerance`` times the local
+        pitch of where it was predicted.
+
+    Returns
+    -------
+    ndarray, shape (N, 2), int32
+        ``(d_row, d_col)`` of each dot from the reference (rows grow with v,
+        columns with u); :data:`UNLINKED` for dots not reached.
+    """
+    n = uv_px.shape[0]
+    idx = np.full((n, 2), UNLINKED, dtype=np.int32)
+    if n == 0 or not 0 <= reference < n:
+        return idx
+    if n == 1:
+        idx[reference] = 0
+        return idx
+    # Initial lattice vectors from the reference's nearest neighbours.
+    d = uv_px - uv_px[reference]
+    dist = np.hypot(d[:, 0], d[:, 1])
+    dist[reference] = np.inf
+    others = np.sqrt(np.sort(np.sum((uv_px[:, None, :] - uv_px[None, :, :]) ** 2, axis=2), axis=1)[:, 1])
+    pitch = float(np.median(others))
+    near = np.flatnonzero(dist < 1.5 * pitch)
+    a = np.array([pitch, 0.0])
+    b = np.array([0.0, pitch])
+    horiz = near[np.abs(d[near, 0]) > np.abs(d[near, 1])]
+    vert = near[np.abs(d[near, 1]) >= np.abs(d[near, 0])]
+    if horiz.size:
+        k = horiz[np.argmin(dist[horiz])]
+        a = d[k] * np.sign(d[k, 0])
+    if vert.size:
+        k = vert[np.argmin(dist[vert])]
+        b = d[k] * np.sign(d[k, 1])
+
+    idx[reference] = 0
+    owner = {(0, 0): reference}
+    vec_a = {reference: a}
+    vec_b = {reference: b}
+    heap: list[tuple[float, int]] = [(0.0, reference)]
+    while heap:
+        _, i = heapq.heappop(heap)
+        r, c = int(idx[i, 0]), int(idx[i, 1])
+        ai, bi = vec_a[i], vec_b[i]
+        for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+            for steps in (1, 2):
+                key = (r + steps * dr, c + steps * dc)
+                if key in owner:
+                    break
+                step_vec = dc * ai + dr * bi
+                pred = uv_px[i] + steps * step_vec
+                j, err = _nearest(uv_px, pred)
+                local = float(np.hypot(*step_vec))
+                if err > tolerance * local:
+                    continue  # try bridging a missing dot with two steps
+                if idx[j, 0] != UNLINKED:
+                    break  # already part of the grid under another index: leave it
+                idx[j] = key
+                owner[key] = j
+                seen = (uv_px[j] - uv_px[i]) / steps
+                vec_a[j] = seen * dc if dc else ai
+                vec_b[j] = seen * dr if dr else bi
+                heapq.heappush(heap, (float(np.hypot(*(uv_px[j] - uv_px[reference]))), j))
+                break
+    return idx
+
+
+def lattice_from_links(uv_px: NDArray[np.float64], links: NDArray[np.int32], ref_row: int, ref_col: int,
+                       rows: int, cols: int) -> NDArray[np.float64]:
+    """Scatter linked dots into a (rows, cols, 2) lattice of centres (NaN where no dot)."""
+    lattice = np.full((rows, cols, 2), np.nan)
+    ok = links[:, 0] != UNLINKED
+    r = links[ok, 0] + ref_row
+    c = links[ok, 1] + ref_col
+    inside = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
+    lattice[r[inside], c[inside]] = uv_px[ok][inside]
+    return lattice
+
+
+def centroid_bias_correction(lattice: NDArray[np.float64], pitch_mm: float, radius_mm: float) -> NDArray[np.float64]:
+    """Move each dot's centroid to the image of the dot's centre.
+
+    The image of a round dot is not symmetric where the mapping from board to
+    image bends (the prism compresses the image towards the TIR band), so its
+    centroid is not the image of its centre. For a mapping ``p(x)`` from board
+    coordinates (mm) to pixels, the centroid of the image of a disc of radius
+    R centred at c is, to second order,
+
+    .. math::
+
+        \\bar p = p(c) + \\frac{R^2}{8} (p_{xx} + p_{yy})
+                  + \\frac{R^2}{4} J \\nabla \\log \\det J
+
+    with the derivatives estimated from the grid itself by finite differences
+    over the pitch: no optical model, only the board's known geometry. Dots
+    without both neighbours along an axis keep their centroid along it.
+
+    Parameters
+    ----------
+    lattice : ndarray, shape (rows, cols, 2)
+        Dot centroids (NaN where missing).
+    pitch_mm, radius_mm : float
+        The board's pitch and dot radius.
+
+    Returns
+    -------
+    ndarray, shape (rows, cols, 2)
+        Corrected centres.
+    """
+    p = lattice
+    h = pitch_mm
+    pxx = np.full_like(p, np.nan)
+    pyy = np.full_like(p, np.nan)
+    pxx[:, 1:-1] = (p[:, 2:] - 2 * p[:, 1:-1] + p[:, :-2]) / h**2
+    pyy[1:-1, :] = (p[2:, :] - 2 * p[1:-1, :] + p[:-2, :]) / h**2
+    jx = np.full_like(p, np.nan)
+    jy = np.full_like(p, np.nan)
+    jx[:, 1:-1] = (p[:, 2:] - p[:, :-2]) / (2 * h)
+    jy[1:-1, :] = (p[2:, :] - p[:-2, :]) / (2 * h)
+    det = jx[..., 0] * jy[..., 1] - jx[..., 1] * jy[..., 0]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        logdet = np.log(np.abs(det))
+    gx = np.full(det.shape, np.nan)
+    gy = np.full(det.shape, np.nan)
+    gx[:, 1:-1] = (logdet[:, 2:] - logdet[:, :-2]) / (2 * h)
+    gy[1:-1, :] = (logdet[2:, :] - logdet[:-2, :]) / (2 * h)
+    r2 = radius_mm**2
+    second = np.nan_to_num(pxx) + np.nan_to_num(pyy)
+    first = jx * np.nan_to_num(gx)[..., None] + jy * np.nan_to_num(gy)[..., None]
+    first = np.nan_to_num(first)
+    offset = r2 / 8.0 * second + r2 / 4.0 * first
+    return p - offset
