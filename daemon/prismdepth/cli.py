@@ -76,6 +76,13 @@ def _parser() -> argparse.ArgumentParser:
     ss.add_argument("--cycles", type=int, default=1, help="R/G/B cycles to render (default 1)")
     ss.add_argument("--no-truth", action="store_true", help="do not save per-pixel ground truth")
 
+    c = sub.add_parser("calibrate", help="build look-up tables from a calibration capture set")
+    c.add_argument("--captures", required=True, help="calibration capture set (prismdepth.capture/1)")
+    c.add_argument("--out", required=True, help="table directory to write, e.g. calib_tables/NAME")
+    c.add_argument("--grid-step", type=float, default=4.0, help="pixel grid step of the dense tables (default 4)")
+    c.add_argument("--disp-step", type=float, default=0.1, help="disparity step of the depth table, px (default 0.1)")
+    c.add_argument("--no-plots", action="store_true", help="write report.json only")
+
     r = sub.add_parser("render", help="render one band frame to a PNG, for a look")
     r.add_argument("--rig", default="default")
     r.add_argument("--scene", default="default", help="scene file, packaged scene name, or board:Z_MM")
@@ -124,6 +131,18 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from .calibrate import format_loo, run_calibration
+
+    tables, report = run_calibration(args.captures, args.out, grid_step_px=args.grid_step,
+                                     disp_step_px=args.disp_step, plots=not args.no_plots)
+    print(format_loo(report["leave_one_distance_out"]))
+    print(f"wrote tables {args.out} (id {tables.table_id}, bands {', '.join(tables.bands)}) "
+          f"and report.json{' with ' + ', '.join(report['plots']) if report['plots'] else ''} "
+          f"in {report['elapsed_s']:.0f} s")
+    return 0
+
+
 def _cmd_render(args: argparse.Namespace) -> int:
     import cv2
 
@@ -154,7 +173,8 @@ def _cmd_render(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``prismdepth`` command; returns the exit status."""
     args = _parser().parse_args(argv)
-    handlers = {"design": _cmd_design, "simulate": _cmd_simulate, "render": _cmd_render}
+    handlers = {"design": _cmd_design, "simulate": _cmd_simulate, "render": _cmd_render,
+                "calibrate": _cmd_calibrate}
     try:
         return handlers[args.command](args)
     except (PrismDepthError, RuntimeError) as exc:

@@ -1,0 +1,264 @@
+"""The calibration table set ``prismdepth.tables/1``: plain ``.npy`` files plus ``tables.json``.
+
+Layout of a table directory (one per rig)::
+
+    tables.json                 format, image size, bands, z range, grids, every file's
+                                shape, dtype and SHA-256, source capture set, target,
+                                quality figures, creation time
+    cz.npy                      (K,) float64 calibrated distances, mm (the paper's C_Z)
+    <band>_epi.npy              (K, nv, nu, 2) float32 right-half match of each left grid point at z_k
+    <band>_epi_back.npy         (K, nv', nu', 2) float32 left-half match of each right grid point
+    <band>_disp0.npy            (nv, nu) float32 disparity u_R - u_L at z_min (NaN: not calibrated)
+    <band>_xyz.npy              (J, nv, nu, 3) float32 X, Y, Z at disparity offset j * disp_step_px
+    <band>_samples.npy          (M, 9) float64 the paper's C_P with C_Z: row, col, z, x, y, u_l, v_l, u_r, v_r
+    <band>_lattice_left.npy     (K, rows, cols, 2) float64 dot centres per distance, left half
+    <band>_lattice_right.npy    (K, rows, cols, 2) float64 the same, right half
+
+Every array loads with ``np.load(path, mmap_mode="r")``. :func:`load_tables`
+checks everything against ``tables.json`` and refuses a bad set with an error
+naming the file and what is wrong; :func:`write_tables` builds the set in a
+temporary directory and renames it into place, so an interrupted calibration
+never leaves a half-written set where a good one was.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .calib import BandSamples, BandTables, GridSpec
+from .capture import BANDS, Target, _fsync_dir, _make_temp_dir, _sibling
+from .errors import TablesError
+
+__all__ = ["FORMAT", "Tables", "write_tables", "load_tables"]
+
+FORMAT = "prismdepth.tables/1"
+_PER_BAND = ("epi", "epi_back", "disp0", "xyz", "samples", "lattice_left", "lattice_right")
+
+
+@dataclass(frozen=True)
+class Tables:
+    """A loaded table set: per band the dense tables and the sparse samples."""
+
+    root: Path
+    meta: dict[str, Any]
+    width: int
+    height: int
+    target: Target
+    bands: dict[str, BandTables]
+    samples: dict[str, BandSamples]
+
+    @property
+    def table_id(self) -> str:
+        """Short identity of the set: the first 12 hex digits of its tables.json SHA-256."""
+        return self.meta.get("_sha256", "")[:12]
+
+    def check_frame_size(self, width: int, height: int, what: str) -> None:
+        if (width, height) != (self.width, self.height):
+            raise TablesError(
+                f"built for {self.width}x{self.height} frames but {what} is {width}x{height}; "
+                f"recalibrate at this size or capture at {self.width}x{self.height}",
+                path=str(self.root / "tables.json"),
+            )
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _grid_json(g: GridSpec) -> dict[str, Any]:
+    return {"u0": g.u0, "v0": g.v0, "step": g.step, "nu": g.nu, "nv": g.nv}
+
+
+def write_tables(path: str | Path, *, width: int, height: int, target: Target, tables: dict[str, BandTables],
+                 samples: dict[str, BandSamples], source: dict[str, Any], quality: dict[str, Any],
+                 overwrite: bool = True) -> Path:
+    """Write a table set atomically; returns the path of its ``tables.json``."""
+    dest = Path(os.path.abspath(path))
+    if dest.exists() and not overwrite:
+        raise TablesError("already exists; pass --overwrite to replace it", path=str(dest))
+    if dest.exists() and not (dest / "tables.json").is_file():
+        raise TablesError("exists and is not a table set (no tables.json); refusing to replace it; "
+                          "choose another --out or remove it yourself", path=str(dest))
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _make_temp_dir(dest)
+    try:
+        files: dict[str, Any] = {}
+
+        def save(name: str, array: np.ndarray) -> None:
+            p = tmp / f"{name}.npy"
+            np.save(p, np.ascontiguousarray(array))
+            files[p.name] = {"shape": list(array.shape), "dtype": str(array.dtype), "sha256": _sha256(p)}
+
+        z_all = None
+        band_meta = {}
+        for band, t in tables.items():
+            if z_all is None:
+                z_all = t.z_mm
+            s = samples[band]
+            save(f"{band}_epi", t.epi)
+            save(f"{band}_epi_back", t.epi_back)
+            save(f"{band}_disp0", t.disp0)
+            save(f"{band}_xyz", t.xyz)
+            save(f"{band}_samples", t.sparse)
+            save(f"{band}_lattice_left", s.left)
+            save(f"{band}_lattice_right", s.right)
+            band_meta[band] = {"z_mm": [float(z) for z in t.z_mm], "grid": _grid_json(t.grid),
+                               "back_grid": _grid_json(t.back_grid), "disp_step_px": t.disp_step,
+                               "disp_sign": t.disp_sign}
+        assert z_all is not None
+        save("cz", np.asarray(z_all, dtype=np.float64))
+        meta = {
+            "format": FORMAT,
+            "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            "image": {"width": width, "height": height},
+            "bands": list(tables),
+            "z_mm": {"min": float(min(z_all)), "max": float(max(z_all)), "values": [float(z) for z in z_all]},
+            "target": target.to_json(),
+            "band_tables": band_meta,
+            "files": files,
+            "source": source,
+            "quality": quality,
+        }
+        (tmp / "tables.json").write_text(json.dumps(meta, indent=2, allow_nan=True) + "\n")
+        _fsync_dir(tmp)
+        if dest.exists():
+            old = _sibling(dest, "old")
+            os.rename(dest, old)
+            try:
+                os.rename(tmp, dest)
+            except BaseException:
+                os.rename(old, dest)
+                raise
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.rename(tmp, dest)
+        _fsync_dir(dest.parent)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return dest / "tables.json"
+
+
+def _grid_from(d: Any, where: str, problems: list[str]) -> GridSpec | None:
+    try:
+        g = GridSpec(float(d["u0"]), float(d["v0"]), float(d["step"]), int(d["nu"]), int(d["nv"]))
+    except (KeyError, TypeError, ValueError):
+        problems.append(f"{where}: expected an object with u0, v0, step, nu, nv; found {d!r}")
+        return None
+    if g.step <= 0 or g.nu < 1 or g.nv < 1:
+        problems.append(f"{where}: a grid needs step > 0 and nu, nv >= 1; found {d!r}")
+        return None
+    return g
+
+
+def load_tables(path: str | Path, *, verify_hashes: bool = True) -> Tables:
+    """Load and validate a table set; arrays are memory-mapped read-only.
+
+    Raises
+    ------
+    TablesError
+        Naming the file and what is wrong: a missing or unreadable file, a
+        format, shape, dtype or SHA-256 that differs from ``tables.json``, or
+        tables that contradict each other.
+    """
+    root = Path(path)
+    meta_path = root / "tables.json"
+    try:
+        raw = meta_path.read_bytes()
+        meta = json.loads(raw)
+    except FileNotFoundError:
+        raise TablesError(f"no tables.json in {root}; calibrate first (prismdepth calibrate --captures DIR "
+                          f"--out {root})", path=str(root)) from None
+    except (OSError, ValueError) as exc:
+        raise TablesError(f"unreadable or not JSON ({exc}); recalibrate to rebuild it", path=str(meta_path)) from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+        raise TablesError(f"expected format {FORMAT!r}, found {found!r}", path=str(meta_path))
+    meta["_sha256"] = hashlib.sha256(raw).hexdigest()
+    problems: list[str] = []
+    try:
+        width, height = int(meta["image"]["width"]), int(meta["image"]["height"])
+        bands = list(meta["bands"])
+        target = Target.from_json(meta["target"])
+        files = dict(meta["files"])
+        band_meta = dict(meta["band_tables"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise TablesError(f"missing or malformed key ({exc}); recalibrate to rebuild it", path=str(meta_path)) from None
+    bad_bands = [b for b in bands if b not in BANDS]
+    if bad_bands or not bands:
+        raise TablesError(f"bands must be some of {list(BANDS)}, found {bands}", path=str(meta_path))
+
+    arrays: dict[str, np.ndarray] = {}
+    for name, spec in files.items():
+        p = root / name
+        if not p.is_file():
+            problems.append(f"{name}: missing (listed in tables.json)")
+            continue
+        try:
+            arr = np.load(p, mmap_mode="r", allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            problems.append(f"{name}: not a readable .npy file ({exc})")
+            continue
+        if list(arr.shape) != list(spec.get("shape", [])) or str(arr.dtype) != spec.get("dtype"):
+            problems.append(f"{name}: tables.json says {spec.get('dtype')} {spec.get('shape')}, "
+                            f"the file holds {arr.dtype} {list(arr.shape)}")
+            continue
+        if verify_hashes and _sha256(p) != spec.get("sha256"):
+            problems.append(f"{name}: SHA-256 differs from tables.json (the file was changed or is corrupt)")
+            continue
+        arrays[name] = arr
+    band_tables: dict[str, BandTables] = {}
+    band_samples: dict[str, BandSamples] = {}
+    for band in bands:
+        need = [f"{band}_{k}.npy" for k in _PER_BAND] + ["cz.npy"]
+        missing = [n for n in need if n not in files]
+        if missing:
+            problems.append(f"band {band}: tables.json lists no {', '.join(missing)}")
+            continue
+        if any(n not in arrays for n in need):
+            continue  # already reported
+        bm = band_meta.get(band, {})
+        grid = _grid_from(bm.get("grid"), f"band_tables.{band}.grid", problems)
+        back = _grid_from(bm.get("back_grid"), f"band_tables.{band}.back_grid", problems)
+        if grid is None or back is None:
+            continue
+        z = np.asarray(bm.get("z_mm", []), dtype=np.float64)
+        epi, epi_back = arrays[f"{band}_epi.npy"], arrays[f"{band}_epi_back.npy"]
+        disp0, xyz = arrays[f"{band}_disp0.npy"], arrays[f"{band}_xyz.npy"]
+        lat_l, lat_r = arrays[f"{band}_lattice_left.npy"], arrays[f"{band}_lattice_right.npy"]
+        checks = [
+            (epi.shape == (z.size, grid.nv, grid.nu, 2), f"{band}_epi.npy", f"(K={z.size}, {grid.nv}, {grid.nu}, 2)", epi.shape),
+            (epi_back.shape == (z.size, back.nv, back.nu, 2), f"{band}_epi_back.npy",
+             f"(K={z.size}, {back.nv}, {back.nu}, 2)", epi_back.shape),
+            (disp0.shape == (grid.nv, grid.nu), f"{band}_disp0.npy", f"({grid.nv}, {grid.nu})", disp0.shape),
+            (xyz.ndim == 4 and xyz.shape[1:] == (grid.nv, grid.nu, 3), f"{band}_xyz.npy",
+             f"(J, {grid.nv}, {grid.nu}, 3)", xyz.shape),
+            (lat_l.shape == (z.size, target.rows, target.cols, 2) and lat_r.shape == lat_l.shape,
+             f"{band}_lattice_*.npy", f"(K={z.size}, {target.rows}, {target.cols}, 2)", lat_l.shape),
+            (z.size >= 2 and bool(np.all(np.diff(z) > 0)), "tables.json", "z_mm ascending, 2 or more", z.tolist()),
+        ]
+        bad = [f"{f}: expected shape {e}, found {tuple(found) if not isinstance(found, list) else found}"
+               for ok, f, e, found in checks if not ok]
+        if bad:
+            problems.extend(bad)
+            continue
+        band_tables[band] = BandTables(band, z, grid, epi, back, epi_back, disp0, float(bm.get("disp_step_px", 0.1)),
+                                       float(bm.get("disp_sign", 1.0)), xyz, arrays[f"{band}_samples.npy"])
+        band_samples[band] = BandSamples(band, z, np.asarray(lat_l), np.asarray(lat_r))
+    if problems:
+        raise TablesError(f"{len(problems)} problem(s) in the table set; recalibrate to rebuild it:\n  "
+                          + "\n  ".join(problems), path=str(root))
+    return Tables(root, meta, width, height, target, band_tables, band_samples)
