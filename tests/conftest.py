@@ -24,5 +24,51 @@ def rig():
 
 @pytest.fixture
 def rng(request):
-    # One seed per test, derived from its name: reproducible, never global.
-    return np.random.default_rng(abs(hash(request.node.nodeid)) % 2**32)
+    # One seed per test, derived from its name: reproducible across runs (crc32,
+    # not hash(), which Python salts per process), never global.
+    import zlib
+
+    return np.random.default_rng(zlib.crc32(request.node.nodeid.encode()))
+
+
+#: Distances of the small test calibration (820x616 renders of the default rig).
+CALIB_Z = (600.0, 750.0, 900.0, 1050.0, 1200.0)
+
+
+def _read_only(root):
+    import os
+    for dirpath, dirnames, filenames in os.walk(root):
+        for f in filenames:
+            os.chmod(os.path.join(dirpath, f), 0o444)
+        os.chmod(dirpath, 0o555)
+
+
+@pytest.fixture(scope="session")
+def small_calibration(tmp_path_factory, rig):
+    """A calibration capture set and its tables, at half size, built once and made read-only.
+
+    Tests that need to damage or rewrite them take ``tables_copy`` instead.
+    """
+    from types import SimpleNamespace
+
+    from prismdepth.calibrate import run_calibration
+    from prismdepth.simulate import simulate_calibration
+
+    root = tmp_path_factory.mktemp("small-calibration")
+    captures = root / "captures"
+    simulate_calibration(rig, CALIB_Z, captures, width=HALF[0], height=HALF[1], seed=11, progress=None)
+    tables, report = run_calibration(captures, root / "tables", progress=None, plots=False)
+    _read_only(root)
+    return SimpleNamespace(captures=captures, tables_dir=root / "tables", tables=tables, report=report)
+
+
+@pytest.fixture
+def tables_copy(small_calibration, tmp_path):
+    """A writable copy of the small calibration's tables."""
+    import shutil
+
+    dest = tmp_path / "tables"
+    shutil.copytree(small_calibration.tables_dir, dest)
+    for p in [dest, *dest.iterdir()]:
+        p.chmod(0o755 if p.is_dir() else 0o644)
+    return dest

@@ -36,6 +36,9 @@ __all__ = ["FrameLattices", "BandSamples", "BandTables", "measure_frame", "colle
            "build_band_tables", "leave_one_distance_out", "dense_lookup_numpy", "paper_lookup"]
 
 CHANNEL = {"red": 0, "green": 1, "blue": 2}
+#: A lookup within this many px of disparity beyond z_min or z_max is taken as at
+#: that end (the calibration's own disparity noise is ~0.03 px); further out, nothing.
+END_TOLERANCE_PX = 0.02
 #: Fewer dots seen by both halves than this at one (z, band) and calibration stops.
 MIN_SHARED_DOTS = 12
 
@@ -195,6 +198,7 @@ class BandTables:
     back_grid: GridSpec  #: over the right half
     epi_back: NDArray[np.float32]  #: (K, nv', nu', 2) left-half match at each z_k
     disp0: NDArray[np.float32]  #: (nv, nu) disparity u_R - u_L at z_min
+    off_max: NDArray[np.float32]  #: (nv, nu) disparity offset of z_max: lookups stop there
     disp_step: float  #: disparity offset step of the depth table, px
     disp_sign: float  #: +1 if disparity grows with z, -1 if it shrinks
     xyz: NDArray[np.float32]  #: (J, nv, nu, 3) X, Y, Z at offset j * disp_step
@@ -262,8 +266,8 @@ def _pchip_slopes(x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.
     return m
 
 
-def _pchip_eval(x, y, m, xq):
-    """Evaluate per-row PCHIP (rows along axis 0 of x/y/m: (P, K)) at xq (P, Q); NaN outside [x0, xK]."""
+def _pchip_eval(x, y, m, xq, extend=0.0):
+    """Evaluate per-row PCHIP (rows along axis 0 of x/y/m: (P, K)) at xq (P, Q); NaN outside [x0, xK + extend]."""
     k = np.empty(xq.shape, dtype=np.int64)
     for p in range(x.shape[0]):
         k[p] = np.clip(np.searchsorted(x[p], xq[p], side="right") - 1, 0, x.shape[1] - 2)
@@ -278,7 +282,10 @@ def _pchip_eval(x, y, m, xq):
     h01 = t * t * (3 - 2 * t)
     h11 = t * t * (t - 1)
     val = h00 * y0 + h10 * h * m0 + h01 * y1 + h11 * h * m1
-    outside = (xq < x[:, :1]) | (xq > x[:, -1:])
+    # Up to one table step past the last sample the end segment is extended,
+    # so a trilinear read at exactly the last calibrated distance has both of
+    # its neighbours; the off_max table stops lookups from going past it.
+    outside = (xq < x[:, :1]) | (xq > x[:, -1:] + extend)
     return np.where(outside, np.nan, val), k, t
 
 
@@ -303,6 +310,7 @@ def build_band_tables(samples: BandSamples, target: Target, grid_step_px: float 
     valid &= np.all(sign * dd > 1e-3, axis=0)  # strictly monotonic in z, or the cell is unusable
     disp0 = np.where(valid, disp[0], np.nan)
     offsets = sign * (disp - disp[0])  # (K, nv, nu), 0 at z_min, increasing
+    off_max = np.where(valid, offsets[-1], np.nan)
     max_off = float(np.nanmax(np.where(valid, offsets[-1], np.nan))) if valid.any() else 0.0
     J = int(np.ceil(max_off / disp_step_px)) + 2
     xq_all = np.arange(J) * disp_step_px
@@ -313,7 +321,7 @@ def build_band_tables(samples: BandSamples, target: Target, grid_step_px: float 
         inv_z = np.broadcast_to(1.0 / samples.z_mm, x.shape).copy()
         m = _pchip_slopes(x, inv_z)
         xq = np.broadcast_to(xq_all, (x.shape[0], J))
-        inv, k, _ = _pchip_eval(x, inv_z, m, xq)
+        inv, k, _ = _pchip_eval(x, inv_z, m, xq, extend=1.01 * disp_step_px)
         z = 1.0 / inv
         # X, Y are linear in Z along a pixel's ray: interpolate them in Z.
         rows = np.arange(x.shape[0])[:, None]
@@ -324,8 +332,8 @@ def build_band_tables(samples: BandSamples, target: Target, grid_step_px: float 
             xyz[:, cells[:, 0], cells[:, 1], comp] = (val[rows, k] * (1 - w) + val[rows, k + 1] * w).T
         xyz[:, cells[:, 0], cells[:, 1], 2] = z.T
     return BandTables(samples.band, samples.z_mm.copy(), grid, epi.astype(np.float32), back_grid,
-                      epi_back.astype(np.float32), disp0.astype(np.float32), float(disp_step_px), sign, xyz,
-                      samples.sparse(target))
+                      epi_back.astype(np.float32), disp0.astype(np.float32), off_max.astype(np.float32),
+                      float(disp_step_px), sign, xyz, samples.sparse(target))
 
 
 def dense_lookup_numpy(t: BandTables, u: NDArray[np.float64], v: NDArray[np.float64],
@@ -339,10 +347,15 @@ def dense_lookup_numpy(t: BandTables, u: NDArray[np.float64], v: NDArray[np.floa
     fu = (u - g.u0) / g.step
     fv = (v - g.v0) / g.step
     d0 = bilinear(t.disp0[..., None].astype(np.float64), fv, fu)[:, 0]
+    off_max = bilinear(t.off_max[..., None].astype(np.float64), fv, fu)[:, 0] / t.disp_step
     off = t.disp_sign * (disparity_px - d0) / t.disp_step
+    # Within END_TOLERANCE_PX of the calibrated ends counts as at them.
+    tol = END_TOLERANCE_PX / t.disp_step
+    off = np.where((off < 0) & (off > -tol), 0.0, off)
+    off = np.where((off > off_max) & (off < off_max + tol), off_max, off)
     J = t.xyz.shape[0]
     out = np.full((u.size, 3), np.nan)
-    ok = np.isfinite(off) & (off >= 0) & (off <= J - 1)
+    ok = np.isfinite(off) & (off >= 0) & (off <= J - 1) & (off <= off_max)
     j = np.minimum(np.floor(off[ok]).astype(np.int64), J - 2)
     w = (off[ok] - j)[:, None]
     vol = t.xyz.astype(np.float64)

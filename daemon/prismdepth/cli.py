@@ -83,6 +83,13 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--disp-step", type=float, default=0.1, help="disparity step of the depth table, px (default 0.1)")
     c.add_argument("--no-plots", action="store_true", help="write report.json only")
 
+    dp = sub.add_parser("depth", help="3-D points from the R/G/B cycles of a scene capture set")
+    dp.add_argument("--tables", required=True, help="table directory written by prismdepth calibrate")
+    dp.add_argument("--captures", required=True, help="scene capture set (frames with seq)")
+    dp.add_argument("--out", required=True, help="output .npz (format in FORMATS.md)")
+    dp.add_argument("--lookup", choices=("dense", "paper"), default="dense",
+                    help="dense table (default) or the paper's 8-sample lookup in C_P")
+
     r = sub.add_parser("render", help="render one band frame to a PNG, for a look")
     r.add_argument("--rig", default="default")
     r.add_argument("--scene", default="default", help="scene file, packaged scene name, or board:Z_MM")
@@ -143,6 +150,15 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_depth(args: argparse.Namespace) -> int:
+    from .depthfile import depth_capture_set
+
+    summary = depth_capture_set(args.tables, args.captures, args.out, lookup=args.lookup)
+    print(f"wrote {summary['points']} points from {summary['cycles']} cycle(s) to {args.out} "
+          f"({summary['per_band']})")
+    return 0
+
+
 def _cmd_render(args: argparse.Namespace) -> int:
     import cv2
 
@@ -174,7 +190,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``prismdepth`` command; returns the exit status."""
     args = _parser().parse_args(argv)
     handlers = {"design": _cmd_design, "simulate": _cmd_simulate, "render": _cmd_render,
-                "calibrate": _cmd_calibrate}
+                "calibrate": _cmd_calibrate, "depth": _cmd_depth}
     try:
         return handlers[args.command](args)
     except (PrismDepthError, RuntimeError) as exc:

@@ -60,17 +60,23 @@ def link_grid(uv_px: NDArray[np.float64], reference: int, tolerance: float = 0.3
     dist[reference] = np.inf
     others = np.sqrt(np.sort(np.sum((uv_px[:, None, :] - uv_px[None, :, :]) ** 2, axis=2), axis=1)[:, 1])
     pitch = float(np.median(others))
-    near = np.flatnonzero(dist < 1.5 * pitch)
-    a = np.array([pitch, 0.0])
-    b = np.array([0.0, pitch])
-    horiz = near[np.abs(d[near, 0]) > np.abs(d[near, 1])]
-    vert = near[np.abs(d[near, 1]) >= np.abs(d[near, 0])]
-    if horiz.size:
-        k = horiz[np.argmin(dist[horiz])]
-        a = d[k] * np.sign(d[k, 0])
-    if vert.size:
-        k = vert[np.argmin(dist[vert])]
-        b = d[k] * np.sign(d[k, 1])
+    near = np.flatnonzero(dist < 1.4 * pitch)
+    # Within 27 degrees of the image axes: a diagonal neighbour (when the
+    # direct one is missing) is never taken for a lattice vector.
+    horiz = near[np.abs(d[near, 1]) < 0.5 * np.abs(d[near, 0])]
+    vert = near[np.abs(d[near, 0]) < 0.5 * np.abs(d[near, 1])]
+    a = d[horiz[np.argmin(dist[horiz])]] if horiz.size else None
+    b = d[vert[np.argmin(dist[vert])]] if vert.size else None
+    if a is not None:
+        a = a * np.sign(a[0])
+    if b is not None:
+        b = b * np.sign(b[1])
+    if a is None and b is not None:
+        a = np.array([b[1], -b[0]])
+    if b is None and a is not None:
+        b = np.array([-a[1], a[0]])
+    if a is None or b is None:
+        a, b = np.array([pitch, 0.0]), np.array([0.0, pitch])
 
     idx[reference] = 0
     owner = {(0, 0): reference}
@@ -94,6 +100,8 @@ def link_grid(uv_px: NDArray[np.float64], reference: int, tolerance: float = 0.3
                     continue  # try bridging a missing dot with two steps
                 if idx[j, 0] != UNLINKED:
                     break  # already part of the grid under another index: leave it
+                if not _consistent(uv_px, owner, key, j, local):
+                    break
                 idx[j] = key
                 owner[key] = j
                 seen = (uv_px[j] - uv_px[i]) / steps
@@ -102,6 +110,22 @@ def link_grid(uv_px: NDArray[np.float64], reference: int, tolerance: float = 0.3
                 heapq.heappush(heap, (float(np.hypot(*(uv_px[j] - uv_px[reference]))), j))
                 break
     return idx
+
+
+def _consistent(uv_px: NDArray[np.float64], owner: dict, key: tuple[int, int], j: int, pitch: float) -> bool:
+    """A candidate for grid position ``key`` must sit about one pitch from every linked neighbour of ``key``.
+
+    Catches the one way growth goes wrong: a prediction that lands on a dot of
+    the next row where the rows bend strongly.
+    """
+    r, c = key
+    for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        n = owner.get((r + dr, c + dc))
+        if n is not None:
+            dist = float(np.hypot(*(uv_px[j] - uv_px[n])))
+            if not 0.6 * pitch <= dist <= 1.5 * pitch:
+                return False
+    return True
 
 
 def lattice_from_links(uv_px: NDArray[np.float64], links: NDArray[np.int32], ref_row: int, ref_col: int,
@@ -114,6 +138,40 @@ def lattice_from_links(uv_px: NDArray[np.float64], links: NDArray[np.int32], ref
     inside = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
     lattice[r[inside], c[inside]] = uv_px[ok][inside]
     return lattice
+
+
+def _shifted(a: NDArray[np.float64], axis: int, k: int) -> NDArray[np.float64]:
+    """``a`` moved by ``k`` nodes along ``axis`` (value of node i + k at i), NaN past the edge."""
+    out = np.full_like(a, np.nan)
+    n = a.shape[axis]
+    src = [slice(None)] * a.ndim
+    dst = [slice(None)] * a.ndim
+    if k >= 0:
+        src[axis], dst[axis] = slice(k, n), slice(0, n - k)
+    else:
+        src[axis], dst[axis] = slice(0, n + k), slice(-k, n)
+    out[tuple(dst)] = a[tuple(src)]
+    return out
+
+
+def _first_diff(a: NDArray[np.float64], axis: int, h: float) -> NDArray[np.float64]:
+    """Central difference, one-sided (second order) where a neighbour is missing."""
+    p1, m1 = _shifted(a, axis, 1), _shifted(a, axis, -1)
+    p2, m2 = _shifted(a, axis, 2), _shifted(a, axis, -2)
+    d = (p1 - m1) / (2 * h)
+    fwd = (-3 * a + 4 * p1 - p2) / (2 * h)
+    bwd = (3 * a - 4 * m1 + m2) / (2 * h)
+    d = np.where(np.isfinite(d), d, fwd)
+    return np.where(np.isfinite(d), d, bwd)
+
+
+def _second_diff(a: NDArray[np.float64], axis: int, h: float) -> NDArray[np.float64]:
+    """Central second difference, or the one next to it where a neighbour is missing."""
+    p1, m1 = _shifted(a, axis, 1), _shifted(a, axis, -1)
+    p2, m2 = _shifted(a, axis, 2), _shifted(a, axis, -2)
+    d = (p1 - 2 * a + m1) / h**2
+    d = np.where(np.isfinite(d), d, (a - 2 * p1 + p2) / h**2)
+    return np.where(np.isfinite(d), d, (a - 2 * m1 + m2) / h**2)
 
 
 def centroid_bias_correction(lattice: NDArray[np.float64], pitch_mm: float, radius_mm: float) -> NDArray[np.float64]:
@@ -131,8 +189,9 @@ def centroid_bias_correction(lattice: NDArray[np.float64], pitch_mm: float, radi
                   + \\frac{R^2}{4} J \\nabla \\log \\det J
 
     with the derivatives estimated from the grid itself by finite differences
-    over the pitch: no optical model, only the board's known geometry. Dots
-    without both neighbours along an axis keep their centroid along it.
+    over the pitch (one-sided at the lattice's edge): no optical model, only
+    the board's known geometry. A dot with no neighbour along an axis keeps
+    its centroid along it.
 
     Parameters
     ----------
@@ -148,21 +207,15 @@ def centroid_bias_correction(lattice: NDArray[np.float64], pitch_mm: float, radi
     """
     p = lattice
     h = pitch_mm
-    pxx = np.full_like(p, np.nan)
-    pyy = np.full_like(p, np.nan)
-    pxx[:, 1:-1] = (p[:, 2:] - 2 * p[:, 1:-1] + p[:, :-2]) / h**2
-    pyy[1:-1, :] = (p[2:, :] - 2 * p[1:-1, :] + p[:-2, :]) / h**2
-    jx = np.full_like(p, np.nan)
-    jy = np.full_like(p, np.nan)
-    jx[:, 1:-1] = (p[:, 2:] - p[:, :-2]) / (2 * h)
-    jy[1:-1, :] = (p[2:, :] - p[:-2, :]) / (2 * h)
+    pxx = _second_diff(p, 1, h)
+    pyy = _second_diff(p, 0, h)
+    jx = _first_diff(p, 1, h)
+    jy = _first_diff(p, 0, h)
     det = jx[..., 0] * jy[..., 1] - jx[..., 1] * jy[..., 0]
     with np.errstate(invalid="ignore", divide="ignore"):
-        logdet = np.log(np.abs(det))
-    gx = np.full(det.shape, np.nan)
-    gy = np.full(det.shape, np.nan)
-    gx[:, 1:-1] = (logdet[:, 2:] - logdet[:, :-2]) / (2 * h)
-    gy[1:-1, :] = (logdet[2:, :] - logdet[:-2, :]) / (2 * h)
+        logdet = np.log(np.abs(det))[..., None]
+    gx = _first_diff(logdet, 1, h)[..., 0]
+    gy = _first_diff(logdet, 0, h)[..., 0]
     r2 = radius_mm**2
     second = np.nan_to_num(pxx) + np.nan_to_num(pyy)
     first = jx * np.nan_to_num(gx)[..., None] + jy * np.nan_to_num(gy)[..., None]

@@ -33,7 +33,7 @@ def bilinear(lattice: NDArray[np.float64], r: NDArray[np.float64], c: NDArray[np
 
 
 def invert(lattice: NDArray[np.float64], uv: NDArray[np.float64], iterations: int = 12,
-           tol: float = 1e-7) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+           tol: float = 1e-7, exact_only: bool = True) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Fractional lattice indices ``(r, c)`` whose bilinear image is ``uv`` (N, 2).
 
     NaN where the point lies outside the lattice's quads (or in a quad with a
@@ -61,8 +61,8 @@ def invert(lattice: NDArray[np.float64], uv: NDArray[np.float64], iterations: in
         if idx.size == 0:
             break
         ri, ci = r[idx], c[idx]
-        i = np.clip(np.floor(ri).astype(np.int64), 0, rows - 2)
-        j = np.clip(np.floor(ci).astype(np.int64), 0, cols - 2)
+        i = np.clip(np.floor(np.nan_to_num(ri)).astype(np.int64), 0, rows - 2)
+        j = np.clip(np.floor(np.nan_to_num(ci)).astype(np.int64), 0, cols - 2)
         fr = (ri - i)[:, None]
         fc = (ci - j)[:, None]
         p00, p01 = lattice[i, j], lattice[i, j + 1]
@@ -82,6 +82,8 @@ def invert(lattice: NDArray[np.float64], uv: NDArray[np.float64], iterations: in
         c[idx] = np.clip(ci + dc, 0.0, cols - 1.0)
         done = np.nan_to_num(np.abs(dr) + np.abs(dc), nan=np.inf) < tol
         active[idx[done]] = False
+    if not exact_only:
+        return r, c  # the closest index found, for callers that refine it further
     # Accept only exact solutions inside a complete quad.
     back = bilinear(lattice, r, c)
     err = np.hypot(back[:, 0] - uv[:, 0], back[:, 1] - uv[:, 1])
@@ -171,18 +173,19 @@ def bicubic(lattice: NDArray[np.float64], r: NDArray[np.float64], c: NDArray[np.
     j = np.floor(np.where(ok, c, 0)).astype(np.int64)
     i = np.minimum(i, rows - 2)
     j = np.minimum(j, cols - 2)
-    inner = ok & (i >= 1) & (i <= rows - 3) & (j >= 1) & (j <= cols - 3)
-    idx = np.flatnonzero(inner)
+    idx = np.flatnonzero(ok)
     if idx.size == 0:
         return out
     ii, jj = i[idx], j[idx]
-    stencil = _ghosted(lattice)
+    # One ring of padding, ghost-filled, so that edge quads get a full stencil:
+    # node (i, j) of the lattice is node (i + 1, j + 1) of the stencil.
+    stencil = _ghosted(np.pad(lattice, ((1, 1), (1, 1), (0, 0)), constant_values=np.nan))
     wr = _catmull_rom(r[idx] - ii)
     wc = _catmull_rom(c[idx] - jj)
     acc = np.zeros((idx.size, lattice.shape[2]))
     for a in range(4):
         for b in range(4):
-            acc += (wr[:, a] * wc[:, b])[:, None] * stencil[ii + a - 1, jj + b - 1]
+            acc += (wr[:, a] * wc[:, b])[:, None] * stencil[ii + a, jj + b]
     good = np.isfinite(acc[:, 0])
     out[idx[good]] = acc[good]
     return out
@@ -190,8 +193,12 @@ def bicubic(lattice: NDArray[np.float64], r: NDArray[np.float64], c: NDArray[np.
 
 def invert_cubic(lattice: NDArray[np.float64], uv: NDArray[np.float64], iterations: int = 4
                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Like :func:`invert`, for the :func:`bicubic` interpolant (Newton from the bilinear solution)."""
-    r, c = invert(lattice, uv)
+    """Like :func:`invert`, for the :func:`bicubic` interpolant (Newton from the bilinear estimate).
+
+    The bilinear estimate is taken even where it is not exact: on the
+    lattice's edge the cubic bulges slightly beyond the bilinear quads.
+    """
+    r, c = invert(lattice, uv, exact_only=False)
     ok = np.flatnonzero(np.isfinite(r))
     h = 1e-4
     for _ in range(iterations):
@@ -207,8 +214,9 @@ def invert_cubic(lattice: NDArray[np.float64], uv: NDArray[np.float64], iteratio
             dc = (res[:, 0] * fr[:, 1] - res[:, 1] * fr[:, 0]) / det
             dr = (fc[:, 0] * res[:, 1] - fc[:, 1] * res[:, 0]) / det
         step_ok = np.isfinite(dc) & np.isfinite(dr)
-        r[ok[step_ok]] = rr[step_ok] + np.clip(dr[step_ok], -0.5, 0.5)
-        c[ok[step_ok]] = cc[step_ok] + np.clip(dc[step_ok], -0.5, 0.5)
+        rows, cols = lattice.shape[:2]
+        r[ok[step_ok]] = np.clip(rr[step_ok] + np.clip(dr[step_ok], -0.5, 0.5), 0.0, rows - 1.0)
+        c[ok[step_ok]] = np.clip(cc[step_ok] + np.clip(dc[step_ok], -0.5, 0.5), 0.0, cols - 1.0)
     back = bicubic(lattice, r, c)
     bad = ~(np.hypot(back[:, 0] - uv[:, 0], back[:, 1] - uv[:, 1]) < 1e-4)
     r[bad] = np.nan
@@ -226,7 +234,10 @@ def _ghosted(lattice: NDArray[np.float64]) -> NDArray[np.float64]:
     miss = ~np.isfinite(lattice[..., 0])
     rows, cols = lattice.shape[:2]
     p = np.pad(lattice, ((3, 3), (3, 3), (0, 0)), constant_values=np.nan)
-    for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+    # Two passes: the second fills the corners from the ghosts of the first.
+    for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0), (0, 1), (0, -1)):
+        if (dr, dc) == (0, 1) and np.isfinite(out[..., 0]).sum() > np.isfinite(lattice[..., 0]).sum():
+            p = np.pad(out, ((3, 3), (3, 3), (0, 0)), constant_values=np.nan)
         p1 = p[3 + dr:3 + dr + rows, 3 + dc:3 + dc + cols]
         p2 = p[3 + 2 * dr:3 + 2 * dr + rows, 3 + 2 * dc:3 + 2 * dc + cols]
         p3 = p[3 + 3 * dr:3 + 3 * dr + rows, 3 + 3 * dc:3 + 3 * dc + cols]

@@ -9,6 +9,7 @@ Layout of a table directory (one per rig)::
     <band>_epi.npy              (K, nv, nu, 2) float32 right-half match of each left grid point at z_k
     <band>_epi_back.npy         (K, nv', nu', 2) float32 left-half match of each right grid point
     <band>_disp0.npy            (nv, nu) float32 disparity u_R - u_L at z_min (NaN: not calibrated)
+    <band>_off_max.npy          (nv, nu) float32 disparity offset of z_max from disp0 (lookups stop there)
     <band>_xyz.npy              (J, nv, nu, 3) float32 X, Y, Z at disparity offset j * disp_step_px
     <band>_samples.npy          (M, 9) float64 the paper's C_P with C_Z: row, col, z, x, y, u_l, v_l, u_r, v_r
     <band>_lattice_left.npy     (K, rows, cols, 2) float64 dot centres per distance, left half
@@ -41,7 +42,7 @@ from .errors import TablesError
 __all__ = ["FORMAT", "Tables", "write_tables", "load_tables"]
 
 FORMAT = "prismdepth.tables/1"
-_PER_BAND = ("epi", "epi_back", "disp0", "xyz", "samples", "lattice_left", "lattice_right")
+_PER_BAND = ("epi", "epi_back", "disp0", "off_max", "xyz", "samples", "lattice_left", "lattice_right")
 
 
 @dataclass(frozen=True)
@@ -111,6 +112,7 @@ def write_tables(path: str | Path, *, width: int, height: int, target: Target, t
             save(f"{band}_epi", t.epi)
             save(f"{band}_epi_back", t.epi_back)
             save(f"{band}_disp0", t.disp0)
+            save(f"{band}_off_max", t.off_max)
             save(f"{band}_xyz", t.xyz)
             save(f"{band}_samples", t.sparse)
             save(f"{band}_lattice_left", s.left)
@@ -238,12 +240,14 @@ def load_tables(path: str | Path, *, verify_hashes: bool = True) -> Tables:
         z = np.asarray(bm.get("z_mm", []), dtype=np.float64)
         epi, epi_back = arrays[f"{band}_epi.npy"], arrays[f"{band}_epi_back.npy"]
         disp0, xyz = arrays[f"{band}_disp0.npy"], arrays[f"{band}_xyz.npy"]
+        off_max = arrays[f"{band}_off_max.npy"]
         lat_l, lat_r = arrays[f"{band}_lattice_left.npy"], arrays[f"{band}_lattice_right.npy"]
         checks = [
             (epi.shape == (z.size, grid.nv, grid.nu, 2), f"{band}_epi.npy", f"(K={z.size}, {grid.nv}, {grid.nu}, 2)", epi.shape),
             (epi_back.shape == (z.size, back.nv, back.nu, 2), f"{band}_epi_back.npy",
              f"(K={z.size}, {back.nv}, {back.nu}, 2)", epi_back.shape),
             (disp0.shape == (grid.nv, grid.nu), f"{band}_disp0.npy", f"({grid.nv}, {grid.nu})", disp0.shape),
+            (off_max.shape == (grid.nv, grid.nu), f"{band}_off_max.npy", f"({grid.nv}, {grid.nu})", off_max.shape),
             (xyz.ndim == 4 and xyz.shape[1:] == (grid.nv, grid.nu, 3), f"{band}_xyz.npy",
              f"(J, {grid.nv}, {grid.nu}, 3)", xyz.shape),
             (lat_l.shape == (z.size, target.rows, target.cols, 2) and lat_r.shape == lat_l.shape,
@@ -255,7 +259,8 @@ def load_tables(path: str | Path, *, verify_hashes: bool = True) -> Tables:
         if bad:
             problems.extend(bad)
             continue
-        band_tables[band] = BandTables(band, z, grid, epi, back, epi_back, disp0, float(bm.get("disp_step_px", 0.1)),
+        band_tables[band] = BandTables(band, z, grid, epi, back, epi_back, disp0, off_max,
+                                       float(bm.get("disp_step_px", 0.1)),
                                        float(bm.get("disp_sign", 1.0)), xyz, arrays[f"{band}_samples.npy"])
         band_samples[band] = BandSamples(band, z, np.asarray(lat_l), np.asarray(lat_r))
     if problems:

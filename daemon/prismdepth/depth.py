@@ -1,0 +1,150 @@
+"""Depth from band frames: select points, match along calibrated curves, look up, fuse.
+
+Paper section 3.5.1. For one band frame: recognisable points (Shi-Tomasi
+texture score, one per cell) are picked in the left half's calibrated
+region, each is matched along its calibrated epipolar curve in the right
+half (:func:`prismdepth.match.match_along_curves`), confirmed by matching
+back along the reverse curve, and its (u, v, disparity) converted to
+(X, Y, Z) by the dense table (``lookup="dense"``) or by the paper's 8-sample
+lookup in C_P (``lookup="paper"``). The bands of one R/G/B cycle are then
+fused (:func:`prismdepth.fuse.fuse_bands`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .calib import BandTables, band_channel, paper_lookup
+from .fuse import BandPoints, FusedPoints, fuse_bands
+from .lattice import bilinear
+from .lookup import lookup_dense
+from .match import Matches, MatchParams, left_right_check, match_along_curves, select_points, texture_score
+from .tables import Tables
+
+__all__ = ["DepthParams", "BandResult", "depth_band", "depth_cycle", "MATCH_SIGMA_PX"]
+
+#: 1-sigma disparity error of the matcher on textured surfaces, px (measured on
+#: the sim rig; see scripts/bench_accuracy.py). Used for the points' sigma_mm.
+MATCH_SIGMA_PX = 0.05
+
+
+@dataclass(frozen=True)
+class DepthParams:
+    """Parameters of point selection, matching and fusion."""
+
+    cell_px: int = 5  #: one candidate point per cell_px x cell_px block
+    min_score: float = 0.02  #: texture threshold (px^-2 of relative gradient, see texture_score)
+    match: MatchParams = field(default_factory=MatchParams)
+    lr_check: bool = True
+    lookup: str = "dense"  #: "dense" or "paper"
+    fuse_radius_mm: float = 1.0
+
+
+@dataclass(frozen=True)
+class BandResult:
+    """Points of one band frame; ``xyz_mm`` NaN-free (rejected points are dropped)."""
+
+    band: str
+    u_px: NDArray[np.float64]
+    v_px: NDArray[np.float64]
+    disparity_px: NDArray[np.float64]
+    xyz_mm: NDArray[np.float64]
+    sigma_mm: NDArray[np.float64]
+    candidates: int  #: points selected before matching
+
+
+def _cell_mask(t: BandTables, shape: tuple[int, int]) -> NDArray[np.bool_]:
+    """Pixels of the frame whose four surrounding grid nodes are all calibrated."""
+    g = t.grid
+    ok = np.isfinite(t.disp0)
+    quad = ok[:-1, :-1] & ok[1:, :-1] & ok[:-1, 1:] & ok[1:, 1:]
+    h, w = shape
+    v, u = np.mgrid[0:h, 0:w]
+    fu = (u - g.u0) / g.step
+    fv = (v - g.v0) / g.step
+    inside = (fu >= 0) & (fv >= 0) & (fu < g.nu - 1) & (fv < g.nv - 1)
+    mask = np.zeros(shape, dtype=bool)
+    mask[inside] = quad[fv[inside].astype(int), fu[inside].astype(int)]
+    return mask
+
+
+def _curves(epi: NDArray[np.float32], grid, uv: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(N, K, 2) calibrated curve of each point, bilinear in the table grid."""
+    fu = (uv[:, 0] - grid.u0) / grid.step
+    fv = (uv[:, 1] - grid.v0) / grid.step
+    out = np.empty((uv.shape[0], epi.shape[0], 2))
+    for k in range(epi.shape[0]):
+        out[:, k] = bilinear(np.asarray(epi[k], dtype=np.float64), fv, fu)
+    return out
+
+
+def depth_band(tables: Tables, band: str, image: NDArray, params: DepthParams = DepthParams(),
+               mask_cache: dict | None = None) -> BandResult:
+    """Depth points of one band frame (an RGB image lit by ``band``'s LED)."""
+    t = tables.bands[band]
+    channel = band_channel(image, band)
+    if mask_cache is not None and band in mask_cache:
+        mask = mask_cache[band]
+    else:
+        mask = _cell_mask(t, channel.shape)
+        if mask_cache is not None:
+            mask_cache[band] = mask
+    score = texture_score(channel, params.match.radius_px)
+    pts = select_points(score, mask, params.cell_px, params.min_score).astype(np.float64)
+    n_cand = pts.shape[0]
+    curves = _curves(t.epi, t.grid, pts)
+    m = match_along_curves(channel, channel, pts, curves, params.match)
+    ok = m.ok.copy()
+    if params.lr_check and ok.any():
+        right = np.column_stack([m.u_px, m.v_px])
+        idx = np.flatnonzero(ok)
+        back_curves = _curves(t.epi_back, t.back_grid, right[idx])
+        back = match_along_curves(channel, channel, right[idx], back_curves, params.match)
+        full_back_u = np.full(pts.shape[0], np.nan)
+        full_back_v = np.full(pts.shape[0], np.nan)
+        full_back_ok = np.zeros(pts.shape[0], dtype=bool)
+        full_back_u[idx], full_back_v[idx], full_back_ok[idx] = back.u_px, back.v_px, back.ok
+        back_all = Matches(full_back_u, full_back_v, np.full(pts.shape[0], np.nan),
+                           np.zeros(pts.shape[0], np.float32), full_back_ok)
+        ok &= left_right_check(m, back_all, pts, params.match.lr_tolerance_px)
+    u, v = pts[ok, 0], pts[ok, 1]
+    d = m.u_px[ok] - u
+    if params.lookup == "dense":
+        xyz = lookup_dense(t, u, v, d)
+        # Sensitivity of Z to disparity at each point, for its sigma.
+        xyz2 = lookup_dense(t, u, v, d + 0.1 * t.disp_sign)
+    elif params.lookup == "paper":
+        s = tables.samples[band]
+        xyz = paper_lookup(s, u, v, d, tables.target)
+        xyz2 = paper_lookup(s, u, v, d + 0.1 * t.disp_sign, tables.target)
+    else:
+        raise ValueError(f"lookup must be 'dense' or 'paper', not {params.lookup!r}")
+    dz_dd = np.abs(xyz2[:, 2] - xyz[:, 2]) / 0.1
+    calib_rel = _calibration_sigma_rel(tables, band)
+    sigma = np.hypot(dz_dd * MATCH_SIGMA_PX, calib_rel * xyz[:, 2])
+    good = np.all(np.isfinite(xyz), axis=1)
+    sigma = np.where(np.isfinite(sigma), sigma, calib_rel * xyz[:, 2])
+    return BandResult(band, u[good], v[good], d[good], xyz[good], sigma[good], n_cand)
+
+
+def _calibration_sigma_rel(tables: Tables, band: str) -> float:
+    rows = [r for r in tables.meta.get("quality", {}).get("leave_one_distance_out", [])
+            if r.get("band") == band and r.get("points")]
+    vals = [r["median_rel"] * 1.4826 for r in rows if np.isfinite(r.get("median_rel", np.nan))]
+    return float(np.median(vals)) if vals else 0.002
+
+
+def depth_cycle(tables: Tables, images: dict[str, NDArray], params: DepthParams = DepthParams(),
+                mask_cache: dict | None = None) -> tuple[FusedPoints, dict[str, BandResult]]:
+    """Depth of one R/G/B cycle: every band's points, then fused (green anchors the groups)."""
+    order = [b for b in ("green", "red", "blue") if b in images and b in tables.bands]
+    per_band = {b: depth_band(tables, b, images[b], params, mask_cache) for b in order}
+    pts = []
+    for b in order:
+        r = per_band[b]
+        rel = np.where(r.xyz_mm[:, 2] > 0, r.sigma_mm / r.xyz_mm[:, 2], np.nan)
+        pts.append(BandPoints(b, r.u_px, r.v_px, r.xyz_mm, float(np.nanmedian(rel)) if rel.size else 0.002))
+    return fuse_bands(pts, radius_mm=params.fuse_radius_mm), per_band

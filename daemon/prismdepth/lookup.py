@@ -1,0 +1,89 @@
+"""Run-time depth lookup: (u, v, disparity) -> (X, Y, Z) through the dense table.
+
+One lookup is a fixed number of reads: a bilinear read of the disparity at
+z_min (4 values) and a trilinear interpolation of the (X, Y, Z) volume at
+the disparity offset (8 x 3 values). The kernel reads the memory-mapped
+tables in place (``readonly`` arrays); its plain-numpy twin is
+:func:`prismdepth.calib.dense_lookup_numpy`, against which the tests check it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+from numba import types
+from numpy.typing import NDArray
+
+from .calib import END_TOLERANCE_PX, BandTables
+
+__all__ = ["lookup_dense"]
+
+_ro4 = types.Array(types.float32, 4, "C", readonly=True)
+_ro2 = types.Array(types.float32, 2, "C", readonly=True)
+_f8 = types.Array(types.float64, 1, "C")
+_out = types.Array(types.float64, 2, "C")
+
+
+@nb.njit(types.void(_ro4, _ro2, _ro2, _f8, _f8, _f8, _f8, _out), cache=True, nogil=True)
+def _lookup_kernel(xyz, disp0, off_max, grid, u, v, d, out):  # pragma: no cover - compiled
+    # grid = (u0, v0, step, disp_step, disp_sign, end_tolerance_px)
+    J, nv, nu = xyz.shape[0], xyz.shape[1], xyz.shape[2]
+    for n in range(u.size):
+        out[n, 0] = out[n, 1] = out[n, 2] = math.nan
+        fu = (u[n] - grid[0]) / grid[2]
+        fv = (v[n] - grid[1]) / grid[2]
+        if not (fu >= 0.0 and fv >= 0.0 and fu <= nu - 1 and fv <= nv - 1):
+            continue
+        i = min(int(fv), nv - 2)
+        j = min(int(fu), nu - 2)
+        wv = fv - i
+        wu = fu - j
+        d0 = ((disp0[i, j] * (1 - wu) + disp0[i, j + 1] * wu) * (1 - wv)
+              + (disp0[i + 1, j] * (1 - wu) + disp0[i + 1, j + 1] * wu) * wv)
+        if not math.isfinite(d0):
+            continue
+        top = ((off_max[i, j] * (1 - wu) + off_max[i, j + 1] * wu) * (1 - wv)
+               + (off_max[i + 1, j] * (1 - wu) + off_max[i + 1, j + 1] * wu) * wv) / grid[3]
+        off = grid[4] * (d[n] - d0) / grid[3]
+        tol = grid[5] / grid[3]
+        if off < 0.0 and off > -tol:
+            off = 0.0  # within END_TOLERANCE_PX of z_min counts as at it
+        if off > top and off < top + tol:
+            off = top
+        if not (off >= 0.0 and off <= J - 1 and off <= top):
+            continue  # outside the calibrated distances: nothing is reported
+        k = min(int(off), J - 2)
+        wk = off - k
+        for c in range(3):
+            a = ((xyz[k, i, j, c] * (1 - wu) + xyz[k, i, j + 1, c] * wu) * (1 - wv)
+                 + (xyz[k, i + 1, j, c] * (1 - wu) + xyz[k, i + 1, j + 1, c] * wu) * wv)
+            b = ((xyz[k + 1, i, j, c] * (1 - wu) + xyz[k + 1, i, j + 1, c] * wu) * (1 - wv)
+                 + (xyz[k + 1, i + 1, j, c] * (1 - wu) + xyz[k + 1, i + 1, j + 1, c] * wu) * wv)
+            out[n, c] = a * (1 - wk) + b * wk  # NaN if any corner is outside the calibration
+
+
+def _readonly(a: np.ndarray, dtype) -> np.ndarray:
+    a = np.ascontiguousarray(a, dtype=dtype)
+    if a.flags.writeable:
+        a = a.view()
+        a.flags.writeable = False
+    return a
+
+
+def lookup_dense(t: BandTables, u_px: NDArray[np.float64], v_px: NDArray[np.float64],
+                 disparity_px: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(X, Y, Z) in mm, shape (N, 3), of left-half points (u, v) matched at ``disparity_px``.
+
+    NaN rows lie outside the calibrated volume (outside the tables' grid, the
+    dots' quads or the calibrated distances).
+    """
+    u = np.ascontiguousarray(u_px, dtype=np.float64).ravel()
+    v = np.ascontiguousarray(v_px, dtype=np.float64).ravel()
+    d = np.ascontiguousarray(disparity_px, dtype=np.float64).ravel()
+    out = np.empty((u.size, 3))
+    grid = np.array([t.grid.u0, t.grid.v0, t.grid.step, t.disp_step, t.disp_sign, END_TOLERANCE_PX])
+    _lookup_kernel(_readonly(t.xyz, np.float32), _readonly(t.disp0, np.float32), _readonly(t.off_max, np.float32),
+                   grid, u, v, d, out)
+    return out

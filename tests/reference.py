@@ -1,0 +1,160 @@
+"""Plain-numpy twins of the numba kernels, for tests: clarity first, loops are fine.
+
+Each twin states the same definition as its kernel in the most direct form,
+in float64, so that a disagreement points at the kernel (stumpy's
+``tests/naive.py`` plays this part there).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+# ---------------------------------------------------------------------------
+# prismdepth.match
+
+
+def select_points_reference(score, mask, cell_px, min_score):
+    """Twin of :func:`prismdepth.match.select_points`: (N, 2) int32 ``(u, v)``, blocks in raster order."""
+    score = np.asarray(score, dtype=np.float32)
+    mask = np.asarray(mask, dtype=bool)
+    height, width = score.shape
+    out = []
+    for by in range(0, height, cell_px):
+        for bx in range(0, width, cell_px):
+            block = score[by:by + cell_px, bx:bx + cell_px].astype(np.float64)
+            inside = mask[by:by + cell_px, bx:bx + cell_px] & ~np.isnan(block)
+            if not inside.any():
+                continue
+            candidates = np.where(inside, block, -np.inf)
+            row, col = np.unravel_index(np.argmax(candidates), block.shape)  # first maximum in raster order
+            if candidates[row, col] >= min_score:
+                out.append((bx + col, by + row))
+    return np.array(out, dtype=np.int32).reshape(-1, 2)
+
+
+def _patch_inside_reference(img, u, v, r):
+    height, width = img.shape
+    return u - r >= 0 and v - r >= 0 and u + r <= width - 1 and v + r <= height - 1
+
+
+def _bilinear_patch_reference(img, u, v, r):
+    """The (2r+1, 2r+1) patch of ``img`` centred on (u, v), bilinear, float64."""
+    height, width = img.shape
+    x0, y0 = math.floor(u), math.floor(v)
+    # On the last column/row the tap pair before it is used (weight 1 on the last pixel).
+    if x0 + r >= width - 1:
+        x0 -= 1
+    if y0 + r >= height - 1:
+        y0 -= 1
+    fx, fy = u - x0, v - y0
+    rows = np.arange(y0 - r, y0 + r + 1)[:, None]
+    cols = np.arange(x0 - r, x0 + r + 1)[None, :]
+    img = img.astype(np.float64)
+    return ((1 - fy) * ((1 - fx) * img[rows, cols] + fx * img[rows, cols + 1])
+            + fy * ((1 - fx) * img[rows + 1, cols] + fx * img[rows + 1, cols + 1]))
+
+
+def _is_flat_reference(patch):
+    from prismdepth.match import FLAT_ABS_STD, FLAT_REL_STD
+
+    return patch.std() <= FLAT_REL_STD * abs(patch.mean()) + FLAT_ABS_STD
+
+
+def _zncc_reference(a, b):
+    a = a - a.mean()
+    b = b - b.mean()
+    return float((a * b).sum() / math.sqrt((a * a).sum() * (b * b).sum()))
+
+
+def _curve_point_reference(curve, s):
+    """(u, v, t) at arc length ``s`` along the polyline ``curve`` (K, 2), extended along its end segments."""
+    seg = np.hypot(*np.diff(curve, axis=0).T)  # (K-1,)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    n_seg = len(seg)
+    if s < 0:
+        k = int(np.flatnonzero(seg > 0)[0])
+        return (*(curve[0] + s * (curve[k + 1] - curve[k]) / seg[k]), s / seg[k])
+    if s > cum[-1]:
+        k = int(np.flatnonzero(seg > 0)[-1])
+        f = (s - cum[-1]) / seg[k]
+        return (*(curve[-1] + f * (curve[k + 1] - curve[k])), n_seg + f)
+    k = min(int(np.searchsorted(cum[1:], s, side="left")), n_seg - 1)  # first k with s <= cum[k+1]
+    f = min((s - cum[k]) / seg[k], 1.0) if seg[k] > 0 else 0.0
+    return (*(curve[k] + f * (curve[k + 1] - curve[k])), k + f)
+
+
+def zncc_along_curve_reference(src, dst, pt_uv, curve_uv, params):
+    """Twin of :func:`prismdepth.match.match_along_curves` for ONE point.
+
+    Returns ``(u, v, t, score, ok)`` as the kernel fills them (NaN where the
+    kernel leaves NaN).
+    """
+    r = params.radius_px
+    nan = (math.nan, math.nan, math.nan, math.nan, False)
+    pt_uv = np.asarray(pt_uv, dtype=np.float64)
+    curve = np.asarray(curve_uv, dtype=np.float64)
+    if np.isnan(pt_uv).any() or np.isnan(curve).any():
+        return nan
+    total = float(np.hypot(*np.diff(curve, axis=0).T).sum())
+    if not total > 0:
+        return nan
+    if not _patch_inside_reference(src, *pt_uv, r):
+        return nan
+    a = _bilinear_patch_reference(src, *pt_uv, r)
+    if _is_flat_reference(a):
+        return nan
+
+    def zncc_at(u, v):
+        b = _bilinear_patch_reference(dst, u, v, r)
+        return 0.0 if _is_flat_reference(b) else _zncc_reference(a, b)
+
+    # Candidates every step of arc length, centred on the curve, reaching margin beyond both ends.
+    n_cand = math.floor((total + 2 * params.margin_px) / params.step_px + 1e-9) + 1
+    s_cand = 0.5 * (total - (n_cand - 1) * params.step_px) + params.step_px * np.arange(n_cand)
+    scores = np.full(n_cand, np.nan)
+    for j, s in enumerate(s_cand):
+        u, v, _ = _curve_point_reference(curve, s)
+        if _patch_inside_reference(dst, u, v, r):
+            scores[j] = zncc_at(u, v)
+    valid = ~np.isnan(scores)
+    if not valid.any():
+        return nan
+    j = int(np.argmax(np.where(valid, scores, -np.inf)))
+    best = scores[j]
+    rejected = (math.nan, math.nan, math.nan, best, False)
+    if j == 0 or j == n_cand - 1:
+        return rejected  # still rising at the end of the search
+    if not (valid[j - 1] and valid[j + 1]):
+        return rejected
+    if best < params.min_zncc:
+        return rejected
+    # Uniqueness: any other local maximum of the valid profile.
+    for i in range(n_cand):
+        if i == j or not valid[i]:
+            continue
+        left_ok = i == 0 or not valid[i - 1] or scores[i] > scores[i - 1]
+        right_ok = i == n_cand - 1 or not valid[i + 1] or scores[i] >= scores[i + 1]
+        if left_ok and right_ok and scores[i] > params.uniqueness * best:
+            return rejected
+
+    def vertex(f_m, f_0, f_p):
+        curv = f_m - 2 * f_0 + f_p
+        return 0.5 * (f_m - f_p) / curv if curv < 0 else 0.0
+
+    s_peak = s_cand[j] + float(np.clip(vertex(scores[j - 1], best, scores[j + 1]), -0.5, 0.5)) * params.step_px
+    score = best
+    h = params.refine_px
+    if h > 0:
+        fine = [_curve_point_reference(curve, s_peak + d)[:2] for d in (-h, 0.0, h)]
+        if not all(_patch_inside_reference(dst, u, v, r) for u, v in fine):
+            return rejected
+        g = [zncc_at(u, v) for u, v in fine]
+        s_peak += float(np.clip(vertex(*g), -1.0, 1.0)) * h
+        score = max(best, *g)
+    if not 0 <= s_peak <= total:
+        return (math.nan, math.nan, math.nan, score, False)  # the peak is in the margin
+    u, v, t = _curve_point_reference(curve, s_peak)
+    return u, v, float(np.clip(t, 0, len(curve) - 1)), score, True
