@@ -37,10 +37,10 @@ class DepthParams:
 
     cell_px: int = 5  #: one candidate point per cell_px x cell_px block
     min_score: float = 0.02  #: texture threshold (px^-2 of relative gradient, see texture_score)
-    match: MatchParams = field(default_factory=MatchParams)
+    match: MatchParams = field(default_factory=lambda: MatchParams(radius_px=6))
     lr_check: bool = True
     lookup: str = "dense"  #: "dense" or "paper"
-    fuse_radius_mm: float = 1.0
+    fuse_radius_mm: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -81,28 +81,60 @@ def _curves(epi: NDArray[np.float32], grid, uv: NDArray[np.float64]) -> NDArray[
     return out
 
 
+def _jacobian_table(t: BandTables) -> NDArray[np.float64]:
+    """(nv, nu, 4) local Jacobian d(u_R, v_R)/d(u_L, v_L) at the middle calibrated distance.
+
+    How the right half's image of a surface near that distance is scaled and
+    sheared against the left half's: the matcher samples its left patch on the
+    parallelogram this maps the right patch to.
+    """
+    k = t.epi.shape[0] // 2
+    epi = np.asarray(t.epi[k], dtype=np.float64)
+    du = np.gradient(epi, t.grid.step, axis=1)  # d/d u_L
+    dv = np.gradient(epi, t.grid.step, axis=0)  # d/d v_L
+    return np.stack([du[..., 0], dv[..., 0], du[..., 1], dv[..., 1]], axis=-1)
+
+
+def _affines(jac: NDArray[np.float64], grid, uv: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Per point Jacobian (N, 4) = (du_R/du_L, du_R/dv_L, dv_R/du_L, dv_R/dv_L), identity where unknown."""
+    fu = (uv[:, 0] - grid.u0) / grid.step
+    fv = (uv[:, 1] - grid.v0) / grid.step
+    a = bilinear(jac, fv, fu)
+    bad = ~np.all(np.isfinite(a), axis=1)
+    a[bad] = (1.0, 0.0, 0.0, 1.0)
+    return a
+
+
+def _inverse2(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    det = a[:, 0] * a[:, 3] - a[:, 1] * a[:, 2]
+    return np.column_stack([a[:, 3], -a[:, 1], -a[:, 2], a[:, 0]]) / det[:, None]
+
+
 def depth_band(tables: Tables, band: str, image: NDArray, params: DepthParams = DepthParams(),
-               mask_cache: dict | None = None) -> BandResult:
-    """Depth points of one band frame (an RGB image lit by ``band``'s LED)."""
+               cache: dict | None = None) -> BandResult:
+    """Depth points of one band frame (an RGB image lit by ``band``'s LED).
+
+    ``cache`` (a dict kept by the caller) holds per-band work that depends on
+    the tables only (the calibrated mask, the Jacobian table).
+    """
     t = tables.bands[band]
     channel = band_channel(image, band)
-    if mask_cache is not None and band in mask_cache:
-        mask = mask_cache[band]
-    else:
-        mask = _cell_mask(t, channel.shape)
-        if mask_cache is not None:
-            mask_cache[band] = mask
+    cache = {} if cache is None else cache
+    if band not in cache:
+        cache[band] = (_cell_mask(t, channel.shape), _jacobian_table(t))
+    mask, jac = cache[band]
     score = texture_score(channel, params.match.radius_px)
     pts = select_points(score, mask, params.cell_px, params.min_score).astype(np.float64)
     n_cand = pts.shape[0]
     curves = _curves(t.epi, t.grid, pts)
-    m = match_along_curves(channel, channel, pts, curves, params.match)
+    jac_pts = _affines(jac, t.grid, pts)
+    m = match_along_curves(channel, channel, pts, curves, params.match, src_affine=_inverse2(jac_pts))
     ok = m.ok.copy()
     if params.lr_check and ok.any():
         right = np.column_stack([m.u_px, m.v_px])
         idx = np.flatnonzero(ok)
         back_curves = _curves(t.epi_back, t.back_grid, right[idx])
-        back = match_along_curves(channel, channel, right[idx], back_curves, params.match)
+        back = match_along_curves(channel, channel, right[idx], back_curves, params.match, src_affine=jac_pts[idx])
         full_back_u = np.full(pts.shape[0], np.nan)
         full_back_v = np.full(pts.shape[0], np.nan)
         full_back_ok = np.zeros(pts.shape[0], dtype=bool)
@@ -138,10 +170,11 @@ def _calibration_sigma_rel(tables: Tables, band: str) -> float:
 
 
 def depth_cycle(tables: Tables, images: dict[str, NDArray], params: DepthParams = DepthParams(),
-                mask_cache: dict | None = None) -> tuple[FusedPoints, dict[str, BandResult]]:
+                cache: dict | None = None) -> tuple[FusedPoints, dict[str, BandResult]]:
     """Depth of one R/G/B cycle: every band's points, then fused (green anchors the groups)."""
     order = [b for b in ("green", "red", "blue") if b in images and b in tables.bands]
-    per_band = {b: depth_band(tables, b, images[b], params, mask_cache) for b in order}
+    cache = {} if cache is None else cache
+    per_band = {b: depth_band(tables, b, images[b], params, cache) for b in order}
     pts = []
     for b in order:
         r = per_band[b]

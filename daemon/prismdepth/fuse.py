@@ -2,11 +2,11 @@
 
 Glass dispersion moves a scene point's image by pixels from band to band, so
 the bands do not sample the same pixels; they are joined in the scene
-instead. Points of the bands are grouped when their (X, Y) lie within
-``radius_mm`` of each other (one point per band at most, the nearest);
-within a group, a band whose Z is further than ``reject_sigma`` of its
-expected error from the group's median is rejected as an outlier, and the
-rest are averaged with inverse-variance weights. Paper section 4.1: "depth
+instead: at each point of the anchor band (green, in the middle of the
+dispersion), every other band contributes the depth its own points give at
+the same (X, Y). A band whose Z is further than ``reject_sigma`` of its
+expected error from the median of the bands is rejected as an outlier, and
+the rest are averaged with inverse-variance weights. Paper section 4.1: "depth
 maps derived from each band can be reliably averaged to increase depth
 accuracy". Pure numpy.
 """
@@ -47,81 +47,130 @@ class FusedPoints:
         return int(self.u_px.size)
 
 
-def fuse_bands(points: list[BandPoints], radius_mm: float = 1.0, reject_sigma: float = 4.0,
+def fuse_bands(points: list[BandPoints], radius_mm: float = 3.0, reject_sigma: float = 3.0,
                min_bands: int = 1) -> FusedPoints:
-    """Group and average the bands' points (see module docstring).
+    """Fuse the bands at the anchor band's points (see module docstring).
+
+    Each anchor point (the first band's) takes, from every other band, the
+    depth that band's points give at the anchor's (X, Y): a local plane
+    through that band's points within ``radius_mm`` (the nearest one if there
+    are fewer than three). A band further than ``reject_sigma`` of the
+    expected error from the median of the bands is rejected; the rest are
+    averaged with inverse-variance weights. Points of the other bands with no
+    anchor within ``radius_mm`` are reported as they are, so fusing never
+    loses coverage.
 
     Parameters
     ----------
     points : list of BandPoints
-        The first band is the anchor order: groups are seeded from its points
-        first, so its (u, v) are the ones reported where it took part.
+        The first is the anchor band.
     radius_mm : float
-        Largest (X, Y) distance between two bands' points of one group.
+        Neighbourhood, in X and Y, from which another band's depth is taken.
     reject_sigma : float
-        A band further than this many expected sigmas from the group median is dropped.
+        Outlier threshold in expected sigmas.
     min_bands : int
-        Groups with fewer agreeing bands are not reported.
+        Points with fewer agreeing bands are not reported.
     """
-    all_xyz = np.concatenate([p.xyz_mm for p in points]) if points else np.zeros((0, 3))
-    band_of = np.concatenate([np.full(len(p), i) for i, p in enumerate(points)]) if points else np.zeros(0, int)
-    uv = np.concatenate([np.column_stack([p.u_px, p.v_px]) for p in points]) if points else np.zeros((0, 2))
-    sig_rel = np.array([p.sigma_rel for p in points]) if points else np.zeros(0)
-    n = all_xyz.shape[0]
-    if n == 0:
-        return FusedPoints(*(np.zeros(0, dt) for dt in (np.float32, np.float32)), np.zeros((0, 3), np.float32),
+    if not points:
+        return FusedPoints(np.zeros(0, np.float32), np.zeros(0, np.float32), np.zeros((0, 3), np.float32),
                            np.zeros(0, np.uint8), np.zeros(0, np.float32))
-    cell = np.floor(all_xyz[:, :2] / radius_mm).astype(np.int64)
+    anchor = points[0]
+    n = len(anchor)
+    zs = [anchor.xyz_mm[:, 2].astype(np.float64)]
+    sig_rel = [np.full(n, max(anchor.sigma_rel, 1e-6))]
+    used_other = []
+    for other in points[1:]:
+        z_at, used = _depth_at(other, anchor.xyz_mm[:, :2], radius_mm)
+        zs.append(z_at)
+        sig_rel.append(np.full(n, max(other.sigma_rel, 1e-6)))
+        used_other.append(used)
+    z = np.stack(zs, axis=1)  # (n, B)
+    sig = np.stack(sig_rel, axis=1) * np.where(np.isfinite(z), z, 1.0)
+    med = np.nanmedian(z, axis=1)
+    keep = np.isfinite(z) & (np.abs(z - med[:, None]) <= reject_sigma * sig)
+    # Two bands that disagree: trust the anchor alone.
+    two = np.isfinite(z).sum(axis=1) == 2
+    clash = two & (keep.sum(axis=1) < 2)
+    keep[clash] = False
+    keep[clash, 0] = True
+    keep[:, 0] |= keep.sum(axis=1) == 0
+    w = np.where(keep, 1.0 / sig**2, 0.0)
+    z_f = np.nansum(np.where(keep, z, 0.0) * w, axis=1) / w.sum(axis=1)
+    sigma = np.sqrt(1.0 / w.sum(axis=1))
+    n_b = keep.sum(axis=1)
+    spread = np.nanstd(np.where(keep, z, np.nan), axis=1, ddof=1) if z.shape[1] > 1 else np.zeros(n)
+    spread = np.where(n_b >= 2, spread / np.sqrt(np.maximum(n_b, 1)), 0.0)
+    sigma = np.maximum(sigma, np.nan_to_num(spread))
+    # X, Y follow the fused Z along the anchor pixel's ray (X, Y proportional to Z near the axis).
+    scale = z_f / anchor.xyz_mm[:, 2]
+    xyz = np.column_stack([anchor.xyz_mm[:, 0] * scale, anchor.xyz_mm[:, 1] * scale, z_f])
+    u = [anchor.u_px]
+    v = [anchor.v_px]
+    out_xyz = [xyz]
+    out_n = [n_b]
+    out_sigma = [sigma]
+    for other, used in zip(points[1:], used_other):
+        alone = ~used & ~_near_any(other.xyz_mm[:, :2], anchor.xyz_mm[:, :2], radius_mm)
+        u.append(other.u_px[alone])
+        v.append(other.v_px[alone])
+        out_xyz.append(other.xyz_mm[alone])
+        out_n.append(np.ones(int(alone.sum()), dtype=int))
+        out_sigma.append(other.sigma_rel * other.xyz_mm[alone, 2])
+    keep_all = np.concatenate(out_n) >= min_bands
+    return FusedPoints(np.concatenate(u).astype(np.float32)[keep_all], np.concatenate(v).astype(np.float32)[keep_all],
+                       np.concatenate(out_xyz).astype(np.float32)[keep_all],
+                       np.concatenate(out_n).astype(np.uint8)[keep_all],
+                       np.concatenate(out_sigma).astype(np.float32)[keep_all])
+
+
+def _grid_index(xy: NDArray[np.float64], cell: float) -> dict[tuple[int, int], list[int]]:
     buckets: dict[tuple[int, int], list[int]] = {}
-    for i, (a, b) in enumerate(cell):
+    for i, (a, b) in enumerate(np.floor(xy / cell).astype(np.int64)):
         buckets.setdefault((int(a), int(b)), []).append(i)
-    used = np.zeros(n, dtype=bool)
-    out_uv, out_xyz, out_n, out_sigma = [], [], [], []
-    for i in range(n):  # anchor band first: points are concatenated in band order
-        if used[i]:
+    return buckets
+
+
+def _neighbours(buckets, xy_all, p, radius):
+    a, b = (int(x) for x in np.floor(p / radius))
+    cand = [j for da in (-1, 0, 1) for db in (-1, 0, 1) for j in buckets.get((a + da, b + db), ())]
+    if not cand:
+        return np.zeros(0, dtype=np.int64)
+    cand = np.asarray(cand)
+    d = np.hypot(*(xy_all[cand] - p).T)
+    return cand[d <= radius]
+
+
+def _depth_at(band: BandPoints, xy: NDArray[np.float64], radius: float) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Depth of ``band``'s surface at each (X, Y): a local plane fit, NaN where it has no point near."""
+    out = np.full(xy.shape[0], np.nan)
+    used = np.zeros(len(band), dtype=bool)
+    if len(band) == 0:
+        return out, used
+    pxy = band.xyz_mm[:, :2]
+    pz = band.xyz_mm[:, 2]
+    buckets = _grid_index(pxy, radius)
+    for i, p in enumerate(xy):
+        nb = _neighbours(buckets, pxy, p, radius)
+        if nb.size == 0:
             continue
-        used[i] = True
-        members = [i]
-        a, b = cell[i]
-        for band in range(len(points)):
-            if band == band_of[i]:
-                continue
-            best, best_d = -1, radius_mm
-            for da in (-1, 0, 1):
-                for db in (-1, 0, 1):
-                    for j in buckets.get((int(a + da), int(b + db)), ()):
-                        if used[j] or band_of[j] != band:
-                            continue
-                        dist = float(np.hypot(*(all_xyz[j, :2] - all_xyz[i, :2])))
-                        if dist <= best_d:
-                            best, best_d = j, dist
-            if best >= 0:
-                members.append(best)
-                used[best] = True
-        m = np.asarray(members)
-        z = all_xyz[m, 2]
-        sig = np.maximum(sig_rel[band_of[m]], 1e-6) * z
-        if m.size >= 3:
-            med = np.median(z)
-            keep = np.abs(z - med) <= reject_sigma * sig
-        elif m.size == 2:
-            keep = np.full(2, abs(z[0] - z[1]) <= reject_sigma * np.hypot(sig[0], sig[1]))
-            if not keep.any():
-                keep = np.array([True, False])  # disagreeing pair: keep the anchor, count one band
-        else:
-            keep = np.ones(1, dtype=bool)
-        if keep.sum() < min_bands:
-            continue
-        w = 1.0 / sig[keep] ** 2
-        xyz = (all_xyz[m[keep]] * w[:, None]).sum(axis=0) / w.sum()
-        sigma = float(np.sqrt(1.0 / w.sum()))
-        if keep.sum() >= 2:
-            # The bands' own spread, where it exceeds what calibration expects.
-            sigma = max(sigma, float(np.std(z[keep], ddof=1) / np.sqrt(keep.sum())))
-        out_uv.append(uv[m[keep][0]])
-        out_xyz.append(xyz)
-        out_n.append(int(keep.sum()))
-        out_sigma.append(sigma)
-    uv_a = np.asarray(out_uv, dtype=np.float32).reshape(-1, 2)
-    return FusedPoints(uv_a[:, 0].copy(), uv_a[:, 1].copy(), np.asarray(out_xyz, dtype=np.float32).reshape(-1, 3),
-                       np.asarray(out_n, dtype=np.uint8), np.asarray(out_sigma, dtype=np.float32))
+        used[nb] = True
+        if nb.size >= 3:
+            a = np.column_stack([np.ones(nb.size), pxy[nb] - p])
+            coef, _, rank, _ = np.linalg.lstsq(a, pz[nb], rcond=None)
+            if rank == 3:
+                # A robust guard: the plane must not leave the neighbours' range (edges, outliers).
+                if pz[nb].min() - 1e-6 <= coef[0] <= pz[nb].max() + 1e-6:
+                    out[i] = coef[0]
+                    continue
+        out[i] = pz[nb[np.argmin(np.hypot(*(pxy[nb] - p).T))]]
+    return out, used
+
+
+def _near_any(xy: NDArray[np.float64], ref: NDArray[np.float64], radius: float) -> NDArray[np.bool_]:
+    near = np.zeros(xy.shape[0], dtype=bool)
+    if ref.shape[0] == 0:
+        return near
+    buckets = _grid_index(ref, radius)
+    for i, p in enumerate(xy):
+        near[i] = _neighbours(buckets, ref, p, radius).size > 0
+    return near

@@ -412,13 +412,15 @@ _F8_3D_RO = _nt.Array(_nt.float64, 3, "C", readonly=True)
 
 
 @_nb.njit(
-    _nt.void(_F4_2D_RO, _F4_2D_RO, _F8_2D_RO, _F8_3D_RO, _F8_1D_RO,
+    _nt.void(_F4_2D_RO, _F4_2D_RO, _F8_2D_RO, _F8_3D_RO, _F8_2D_RO, _F8_1D_RO,
              _nt.float64[:, ::1], _nt.float32[::1], _nt.int8[::1]),
     cache=True, nogil=True,
 )
-def _match_kernel(src, dst, pts_uv, curves_uv, prm, out_uvt, out_score, out_reason):  # pragma: no cover
+def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, out_uvt, out_score, out_reason):  # pragma: no cover
     """ZNCC search along the curves for a chunk of points; see match_along_curves.
 
+    ``src_affine`` (N, 4) maps a dst patch offset (dx, dy) to the src offset
+    (a0 dx + a1 dy, a2 dx + a3 dy); all rows (1, 0, 0, 1) for a plain patch.
     ``prm`` = (radius_px, step_px, margin_px, min_zncc, uniqueness, refine_px);
     ``out_uvt`` (N, 3) gets (u, v, t), ``out_score`` (N,) and ``out_reason`` (N,) the rest.
     """
@@ -470,26 +472,56 @@ def _match_kernel(src, dst, pts_uv, curves_uv, prm, out_uvt, out_score, out_reas
         while cum[last_seg + 1] - cum[last_seg] <= 0.0:
             last_seg -= 1
         # --- the source patch, normalised once: a_hat = (a - mean) / ||a - mean||
-        if not _patch_inside(pu, pv, r, s_width, s_height):
-            out_reason[i] = 2  # MATCH_SRC_OUTSIDE
-            continue
-        x0 = int(math.floor(pu))
-        y0 = int(math.floor(pv))
-        if x0 + r >= s_width - 1:
-            x0 -= 1
-        if y0 + r >= s_height - 1:
-            y0 -= 1
-        fx = pu - x0
-        fy = pv - y0
+        a0, a1, a2, a3 = src_affine[i, 0], src_affine[i, 1], src_affine[i, 2], src_affine[i, 3]
+        plain = a0 == 1.0 and a1 == 0.0 and a2 == 0.0 and a3 == 1.0
+        if plain:
+            if not _patch_inside(pu, pv, r, s_width, s_height):
+                out_reason[i] = 2  # MATCH_SRC_OUTSIDE
+                continue
+        else:
+            # The warped patch is a parallelogram: its corners bound it.
+            ext_u = r * (abs(a0) + abs(a1))
+            ext_v = r * (abs(a2) + abs(a3))
+            if not (pu - ext_u >= 0.0 and pv - ext_v >= 0.0 and pu + ext_u < s_width - 1.0
+                    and pv + ext_v < s_height - 1.0):
+                out_reason[i] = 2  # MATCH_SRC_OUTSIDE
+                continue
         total_a = 0.0
-        for dy in range(size):
-            yy = y0 - r + dy
-            for dx in range(size):
-                xx = x0 - r + dx
-                val = ((1.0 - fy) * ((1.0 - fx) * src[yy, xx] + fx * src[yy, xx + 1])
-                       + fy * ((1.0 - fx) * src[yy + 1, xx] + fx * src[yy + 1, xx + 1]))
-                a_hat[dy * size + dx] = val
-                total_a += val
+        if plain:
+            x0 = int(math.floor(pu))
+            y0 = int(math.floor(pv))
+            if x0 + r >= s_width - 1:
+                x0 -= 1
+            if y0 + r >= s_height - 1:
+                y0 -= 1
+            fx = pu - x0
+            fy = pv - y0
+            for dy in range(size):
+                yy = y0 - r + dy
+                for dx in range(size):
+                    xx = x0 - r + dx
+                    val = ((1.0 - fy) * ((1.0 - fx) * src[yy, xx] + fx * src[yy, xx + 1])
+                           + fy * ((1.0 - fx) * src[yy + 1, xx] + fx * src[yy + 1, xx + 1]))
+                    a_hat[dy * size + dx] = val
+                    total_a += val
+        else:
+            # Sample src where the dst patch's pixels map back to: the two
+            # halves see a surface with different scale and shear, and a
+            # square patch in each would not show the same texture.
+            for dy in range(size):
+                oy = dy - r
+                for dx in range(size):
+                    ox = dx - r
+                    su = pu + a0 * ox + a1 * oy
+                    sv = pv + a2 * ox + a3 * oy
+                    xx = int(math.floor(su))
+                    yy = int(math.floor(sv))
+                    fx = su - xx
+                    fy = sv - yy
+                    val = ((1.0 - fy) * ((1.0 - fx) * src[yy, xx] + fx * src[yy, xx + 1])
+                           + fy * ((1.0 - fx) * src[yy + 1, xx] + fx * src[yy + 1, xx + 1]))
+                    a_hat[dy * size + dx] = val
+                    total_a += val
         mean_a = total_a / n_pix
         ssd_a = 0.0
         for q in range(n_pix):
@@ -611,7 +643,8 @@ def _as_c(a, dtype):
 
 
 def match_along_curves(src: NDArray[np.float32], dst: NDArray[np.float32], pts_uv: NDArray[np.float64],
-                       curves_uv: NDArray[np.float64], params: MatchParams = MatchParams()) -> Matches:
+                       curves_uv: NDArray[np.float64], params: MatchParams = MatchParams(),
+                       src_affine: NDArray[np.float64] | None = None) -> Matches:
     """Find each point's match along its curve by ZNCC, to sub-pixel precision.
 
     For point ``i``, the ``(2r+1)^2`` patch of ``src`` centred on
@@ -662,6 +695,13 @@ def match_along_curves(src: NDArray[np.float32], dst: NDArray[np.float32], pts_u
         ``(u, v)`` in ``dst`` of each point's match at the K calibrated
         distances, K >= 2, px.
     params : MatchParams
+    src_affine : ndarray, shape (N, 4), float64, optional
+        Per point, the linear map ``(a0, a1, a2, a3)`` from a dst patch offset
+        ``(dx, dy)`` to the src offset ``(a0 dx + a1 dy, a2 dx + a3 dy)``: the
+        inverse of the local Jacobian d(dst)/d(src). The src patch is then
+        sampled on that parallelogram so that both patches show the same piece
+        of surface (the prism's halves image it with different scale and
+        shear). Default: plain square patches.
 
     Returns
     -------
@@ -688,6 +728,11 @@ def match_along_curves(src: NDArray[np.float32], dst: NDArray[np.float32], pts_u
             f"curves_uv must be (N, K, 2) with N = {n_pts} (one curve per point) and K >= 2, "
             f"got shape {curves_uv.shape}"
         )
+    if src_affine is None:
+        src_affine = np.broadcast_to(np.array([1.0, 0.0, 0.0, 1.0]), (n_pts, 4))
+    src_affine = _as_c(src_affine, np.float64)
+    if src_affine.shape != (n_pts, 4):
+        raise ValueError(f"src_affine must be (N, 4) with N = {n_pts}, got shape {src_affine.shape}")
     prm = np.array([params.radius_px, params.step_px, params.margin_px, params.min_zncc, params.uniqueness,
                     params.refine_px], dtype=np.float64)
     uvt = np.empty((n_pts, 3))
@@ -697,7 +742,8 @@ def match_along_curves(src: NDArray[np.float32], dst: NDArray[np.float32], pts_u
     bounds = np.linspace(0, n_pts, n_chunks + 1).astype(np.int64)
 
     def run(lo, hi):
-        _match_kernel(src, dst, pts_uv[lo:hi], curves_uv[lo:hi], prm, uvt[lo:hi], score[lo:hi], reason[lo:hi])
+        _match_kernel(src, dst, pts_uv[lo:hi], curves_uv[lo:hi], src_affine[lo:hi], prm, uvt[lo:hi], score[lo:hi],
+                      reason[lo:hi])
 
     if n_chunks == 1:
         run(0, n_pts)
