@@ -110,21 +110,40 @@ def _inverse2(a: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.column_stack([a[:, 3], -a[:, 1], -a[:, 2], a[:, 0]]) / det[:, None]
 
 
+def select_candidates(t: BandTables, channel: NDArray[np.float32], params: DepthParams,
+                      cache: dict) -> NDArray[np.float64]:
+    """Recognisable points (N, 2) of the left half's calibrated region, one per cell at most.
+
+    Texture is scored only over the calibrated region's bounding box (about a
+    sixth of the frame): nothing outside it could be looked up. ``cache``
+    keeps, per band, what depends on the tables only: the calibrated mask,
+    the Jacobian table and that box.
+    """
+    if t.band not in cache:
+        mask = _cell_mask(t, channel.shape)
+        rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+        pad = params.match.radius_px + 2
+        roi = ((slice(max(0, rows[0] - pad), rows[-1] + pad + 1), slice(max(0, cols[0] - pad), cols[-1] + pad + 1))
+               if rows.size else (slice(0, 0), slice(0, 0)))
+        cache[t.band] = (mask, _jacobian_table(t), roi)
+    mask, _jac, roi = cache[t.band]
+    score = texture_score(channel[roi], params.match.radius_px)
+    pts = select_points(score, mask[roi], params.cell_px, params.min_score).astype(np.float64)
+    return pts + (roi[1].start, roi[0].start)
+
+
 def depth_band(tables: Tables, band: str, image: NDArray, params: DepthParams = DepthParams(),
                cache: dict | None = None) -> BandResult:
     """Depth points of one band frame (an RGB image lit by ``band``'s LED).
 
     ``cache`` (a dict kept by the caller) holds per-band work that depends on
-    the tables only (the calibrated mask, the Jacobian table).
+    the tables only (see :func:`select_candidates`).
     """
     t = tables.bands[band]
     channel = band_channel(image, band)
     cache = {} if cache is None else cache
-    if band not in cache:
-        cache[band] = (_cell_mask(t, channel.shape), _jacobian_table(t))
-    mask, jac = cache[band]
-    score = texture_score(channel, params.match.radius_px)
-    pts = select_points(score, mask, params.cell_px, params.min_score).astype(np.float64)
+    pts = select_candidates(t, channel, params, cache)
+    _mask, jac, _roi = cache[band]
     n_cand = pts.shape[0]
     curves = _curves(t.epi, t.grid, pts)
     jac_pts = _affines(jac, t.grid, pts)

@@ -42,6 +42,8 @@ class FusedPoints:
     xyz_mm: NDArray[np.float32]  #: (N, 3)
     n_bands: NDArray[np.uint8]
     sigma_mm: NDArray[np.float32]
+    #: which of the input bands each point's (u, v) belongs to (index into the list given to fuse_bands)
+    source: NDArray[np.uint8] | None = None
 
     def __len__(self) -> int:
         return int(self.u_px.size)
@@ -73,7 +75,7 @@ def fuse_bands(points: list[BandPoints], radius_mm: float = 3.0, reject_sigma: f
     """
     if not points:
         return FusedPoints(np.zeros(0, np.float32), np.zeros(0, np.float32), np.zeros((0, 3), np.float32),
-                           np.zeros(0, np.uint8), np.zeros(0, np.float32))
+                           np.zeros(0, np.uint8), np.zeros(0, np.float32), np.zeros(0, np.uint8))
     anchor = points[0]
     n = len(anchor)
     zs = [anchor.xyz_mm[:, 2].astype(np.float64)]
@@ -109,18 +111,20 @@ def fuse_bands(points: list[BandPoints], radius_mm: float = 3.0, reject_sigma: f
     out_xyz = [xyz]
     out_n = [n_b]
     out_sigma = [sigma]
-    for other, used in zip(points[1:], used_other):
+    out_src = [np.zeros(n, dtype=np.uint8)]
+    for b, (other, used) in enumerate(zip(points[1:], used_other), start=1):
         alone = ~used & ~_near_any(other.xyz_mm[:, :2], anchor.xyz_mm[:, :2], radius_mm)
         u.append(other.u_px[alone])
         v.append(other.v_px[alone])
         out_xyz.append(other.xyz_mm[alone])
         out_n.append(np.ones(int(alone.sum()), dtype=int))
         out_sigma.append(other.sigma_rel * other.xyz_mm[alone, 2])
+        out_src.append(np.full(int(alone.sum()), b, dtype=np.uint8))
     keep_all = np.concatenate(out_n) >= min_bands
     return FusedPoints(np.concatenate(u).astype(np.float32)[keep_all], np.concatenate(v).astype(np.float32)[keep_all],
                        np.concatenate(out_xyz).astype(np.float32)[keep_all],
                        np.concatenate(out_n).astype(np.uint8)[keep_all],
-                       np.concatenate(out_sigma).astype(np.float32)[keep_all])
+                       np.concatenate(out_sigma).astype(np.float32)[keep_all], np.concatenate(out_src)[keep_all])
 
 
 def _grid_index(xy: NDArray[np.float64], cell: float) -> dict[tuple[int, int], list[int]]:

@@ -1,0 +1,149 @@
+#!/usr/bin/env python3
+"""Speed of prismdepth's matcher + lookup against OpenCV StereoBM and StereoSGBM on the same frames.
+
+Uses the renders and tables of scripts/bench_accuracy.py (``--work``, default
+``out/bench``; they are made if missing). For each band frame of a textured
+plane at 980 mm, times in this one process, JIT warm, medians over
+``--repeat`` runs:
+
+* ``prismdepth``: a whole band frame -- texture score, point selection,
+  matching along the calibrated curves, the reverse (left-right) check and
+  the dense lookup (``depth.depth_band``), and the match + lookup part alone;
+* ``opencv_bm`` / ``opencv_sgbm``: StereoBM and StereoSGBM (3-way) on the
+  same two half-images: the left half's calibrated columns and the right
+  half's columns that hold their matches, cropped so that the disparity
+  range covers the calibrated 600..1200 mm (numDisparities 16) with the
+  same patch size.
+
+Also the table set's load time (SHA-256 checked, memory-mapped) and the peak
+RSS. ``--json`` prints one object with at least ``prismdepth_ms``,
+``opencv_bm_ms``, ``opencv_sgbm_ms``, ``ratio_bm``, ``ratio_sgbm``,
+``points_per_frame``, ``image``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import bench_accuracy  # noqa: E402  (same renders, same tables)
+
+from prismdepth.calib import band_channel  # noqa: E402
+from prismdepth.capture import read_capture_set  # noqa: E402
+from prismdepth.depth import DepthParams, _affines, _curves, _inverse2, depth_band, select_candidates  # noqa: E402
+from prismdepth.lookup import lookup_dense  # noqa: E402
+from prismdepth.match import match_along_curves  # noqa: E402
+from prismdepth.tables import load_tables  # noqa: E402
+
+
+def _median_ms(fn, repeat: int) -> float:
+    fn()  # warm: JIT, caches, first-touch of the memory maps
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(1000 * (time.perf_counter() - t0))
+    return statistics.median(times)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--rig", default="bench-a")
+    parser.add_argument("--work", default="out/bench")
+    parser.add_argument("--scene", default="plane-980")
+    parser.add_argument("--repeat", type=int, default=15)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    warnings.simplefilter("ignore", RuntimeWarning)
+    work = Path(args.work)
+    root = work / args.rig
+    if not (root / "tables" / "tables.json").exists() or not (root / "scenes" / args.scene / "capture.json").exists():
+        print("making renders and tables first (scripts/bench_accuracy.py) ...", file=sys.stderr)
+        bench_accuracy.run(args.rig, work, None, lambda m: print(m, file=sys.stderr))
+    t0 = time.perf_counter()
+    tables = load_tables(root / "tables")
+    load_ms = 1000 * (time.perf_counter() - t0)
+    cs = read_capture_set(root / "scenes" / args.scene)
+    frames = cs.scene_cycles()[0]
+    params = DepthParams()
+    result: dict = {"image": f"{cs.width}x{cs.height}", "rig": args.rig, "scene": args.scene,
+                    "machine": f"{platform.machine()}, {os.cpu_count()} cores", "repeat": args.repeat,
+                    "table_load_ms": load_ms, "bands": {}}
+    cache: dict = {}
+    for band, entries in frames.items():
+        image = cs.load_image(entries[0])
+        t = tables.bands[band]
+        channel = band_channel(image, band)
+        frame_ms = _median_ms(lambda: depth_band(tables, band, image, params, cache), args.repeat)
+        pts = select_candidates(t, channel, params, cache)
+        _mask, jac, _roi = cache[band]
+        curves = _curves(t.epi, t.grid, pts)
+        aff = _inverse2(_affines(jac, t.grid, pts))
+
+        def match_lookup():
+            m = match_along_curves(channel, channel, pts, curves, params.match, src_affine=aff)
+            lookup_dense(t, pts[m.ok, 0], pts[m.ok, 1], m.u_px[m.ok] - pts[m.ok, 0])
+
+        match_ms = _median_ms(match_lookup, args.repeat)
+        points = len(depth_band(tables, band, image, params, cache).u_px)
+        # The same two half-images for OpenCV: left calibrated columns, and the
+        # right columns holding their matches, offset so disparity >= 0.
+        g = t.grid
+        c0, c1 = int(g.u0), int(g.u0 + g.step * (g.nu - 1)) + 1
+        d0 = np.asarray(t.disp0)
+        d_min = float(np.nanmin(d0)) if t.disp_sign > 0 else float(np.nanmin(d0 + t.disp_sign * np.asarray(t.off_max)))
+        margin = 4
+        shift = int(np.floor(d_min)) - margin
+        width = c1 - c0
+        img8 = np.clip(channel * 255.0, 0, 255).astype(np.uint8)
+        left = np.ascontiguousarray(img8[:, c0:c1])
+        right = np.ascontiguousarray(img8[:, c0 + shift:c0 + shift + width + 16])
+        left = np.ascontiguousarray(np.pad(left, ((0, 0), (0, right.shape[1] - left.shape[1])), mode="edge"))
+        # StereoBM wants the match at x - disparity in its second image: the
+        # right half's crop goes first.
+        block = 2 * params.match.radius_px + 1
+        bm = cv2.StereoBM_create(numDisparities=16, blockSize=block)
+        sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=16, blockSize=block, P1=8 * block * block,
+                                     P2=32 * block * block, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+        bm_ms = _median_ms(lambda: bm.compute(right, left), args.repeat)
+        sgbm_ms = _median_ms(lambda: sgbm.compute(right, left), args.repeat)
+        result["bands"][band] = {"prismdepth_frame_ms": frame_ms, "prismdepth_match_lookup_ms": match_ms,
+                                 "opencv_bm_ms": bm_ms, "opencv_sgbm_ms": sgbm_ms, "points": points,
+                                 "candidates": int(pts.shape[0]), "opencv_image": f"{right.shape[1]}x{right.shape[0]}"}
+    b = result["bands"].values()
+    result["prismdepth_ms"] = statistics.median(x["prismdepth_frame_ms"] for x in b)
+    result["prismdepth_match_lookup_ms"] = statistics.median(x["prismdepth_match_lookup_ms"] for x in b)
+    result["opencv_bm_ms"] = statistics.median(x["opencv_bm_ms"] for x in b)
+    result["opencv_sgbm_ms"] = statistics.median(x["opencv_sgbm_ms"] for x in b)
+    result["ratio_bm"] = result["prismdepth_ms"] / result["opencv_bm_ms"]
+    result["ratio_sgbm"] = result["prismdepth_ms"] / result["opencv_sgbm_ms"]
+    result["ratio_bm_match_lookup"] = result["prismdepth_match_lookup_ms"] / result["opencv_bm_ms"]
+    result["points_per_frame"] = statistics.median(x["points"] for x in b)
+    result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    if args.json:
+        print(json.dumps(result, indent=1))
+    else:
+        print(f"{result['image']} frames of {args.rig}/{args.scene} on {result['machine']}; medians of {args.repeat}")
+        print(f"  prismdepth, whole band frame     {result['prismdepth_ms']:8.2f} ms "
+              f"({result['points_per_frame']:.0f} points)")
+        print(f"  prismdepth, match + lookup       {result['prismdepth_match_lookup_ms']:8.2f} ms")
+        print(f"  OpenCV StereoBM                  {result['opencv_bm_ms']:8.2f} ms   ratio {result['ratio_bm']:.2f}")
+        print(f"  OpenCV StereoSGBM (3-way)        {result['opencv_sgbm_ms']:8.2f} ms   ratio {result['ratio_sgbm']:.2f}")
+        print(f"  table load (SHA-256 + mmap)      {load_ms:8.1f} ms; peak RSS {result['peak_rss_mb']:.0f} MB")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
