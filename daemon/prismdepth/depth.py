@@ -40,7 +40,10 @@ class DepthParams:
     match: MatchParams = field(default_factory=lambda: MatchParams(radius_px=6))
     lr_check: bool = True
     lookup: str = "dense"  #: "dense" or "paper"
-    fuse_radius_mm: float = 3.0
+    fuse_radius_mm: float | None = None  #: None: 1.5 x the anchor band's median point spacing
+    #: points must be confirmed by this many bands: a false match in one band
+    #: (0.1 % of candidates on a plane beyond z_max) is almost never repeated in another
+    min_bands: int = 2
 
 
 @dataclass(frozen=True)
@@ -199,4 +202,4 @@ def depth_cycle(tables: Tables, images: dict[str, NDArray], params: DepthParams 
         r = per_band[b]
         rel = np.where(r.xyz_mm[:, 2] > 0, r.sigma_mm / r.xyz_mm[:, 2], np.nan)
         pts.append(BandPoints(b, r.u_px, r.v_px, r.xyz_mm, float(np.nanmedian(rel)) if rel.size else 0.002))
-    return fuse_bands(pts, radius_mm=params.fuse_radius_mm), per_band
+    return fuse_bands(pts, radius_mm=params.fuse_radius_mm, min_bands=min(params.min_bands, len(pts))), per_band

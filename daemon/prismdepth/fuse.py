@@ -49,7 +49,7 @@ class FusedPoints:
         return int(self.u_px.size)
 
 
-def fuse_bands(points: list[BandPoints], radius_mm: float = 3.0, reject_sigma: float = 3.0,
+def fuse_bands(points: list[BandPoints], radius_mm: float | None = None, reject_sigma: float = 3.0,
                min_bands: int = 1) -> FusedPoints:
     """Fuse the bands at the anchor band's points (see module docstring).
 
@@ -66,8 +66,11 @@ def fuse_bands(points: list[BandPoints], radius_mm: float = 3.0, reject_sigma: f
     ----------
     points : list of BandPoints
         The first is the anchor band.
-    radius_mm : float
+    radius_mm : float, optional
         Neighbourhood, in X and Y, from which another band's depth is taken.
+        Default: 1.5 times the anchor points' median spacing (so that the nearest
+        points of each other band are used, whatever the sampling density),
+        at least 1 mm.
     reject_sigma : float
         Outlier threshold in expected sigmas.
     min_bands : int
@@ -78,6 +81,8 @@ def fuse_bands(points: list[BandPoints], radius_mm: float = 3.0, reject_sigma: f
                            np.zeros(0, np.uint8), np.zeros(0, np.float32), np.zeros(0, np.uint8))
     anchor = points[0]
     n = len(anchor)
+    if radius_mm is None:
+        radius_mm = max(1.0, 1.5 * _median_spacing(anchor.xyz_mm[:, :2]))
     zs = [anchor.xyz_mm[:, 2].astype(np.float64)]
     sig_rel = [np.full(n, max(anchor.sigma_rel, 1e-6))]
     used_other = []
@@ -100,8 +105,10 @@ def fuse_bands(points: list[BandPoints], radius_mm: float = 3.0, reject_sigma: f
     z_f = np.nansum(np.where(keep, z, 0.0) * w, axis=1) / w.sum(axis=1)
     sigma = np.sqrt(1.0 / w.sum(axis=1))
     n_b = keep.sum(axis=1)
-    spread = np.nanstd(np.where(keep, z, np.nan), axis=1, ddof=1) if z.shape[1] > 1 else np.zeros(n)
-    spread = np.where(n_b >= 2, spread / np.sqrt(np.maximum(n_b, 1)), 0.0)
+    spread = np.zeros(n)
+    multi = n_b >= 2
+    if multi.any():
+        spread[multi] = np.nanstd(np.where(keep, z, np.nan)[multi], axis=1, ddof=1) / np.sqrt(n_b[multi])
     sigma = np.maximum(sigma, np.nan_to_num(spread))
     # X, Y follow the fused Z along the anchor pixel's ray (X, Y proportional to Z near the axis).
     scale = z_f / anchor.xyz_mm[:, 2]
@@ -178,3 +185,23 @@ def _near_any(xy: NDArray[np.float64], ref: NDArray[np.float64], radius: float) 
     for i, p in enumerate(xy):
         near[i] = _neighbours(buckets, ref, p, radius).size > 0
     return near
+
+
+def _median_spacing(xy: NDArray[np.float64]) -> float:
+    """Median distance from each point to its nearest neighbour (0 for fewer than 2 points)."""
+    if xy.shape[0] < 2:
+        return 0.0
+    span = np.ptp(xy, axis=0)
+    cell = max(float(np.sqrt(span[0] * span[1] / xy.shape[0])), 1e-3) if np.all(span > 0) else 1.0
+    buckets = _grid_index(xy, cell)
+    nearest = np.full(xy.shape[0], np.inf)
+    for i, p in enumerate(xy):
+        a, b = (int(x) for x in np.floor(p / cell))
+        for ring in (1, 2, 3):
+            cand = [j for da in range(-ring, ring + 1) for db in range(-ring, ring + 1)
+                    for j in buckets.get((a + da, b + db), ()) if j != i]
+            if cand:
+                nearest[i] = float(np.min(np.hypot(*(xy[cand] - p).T)))
+                break
+    finite = nearest[np.isfinite(nearest)]
+    return float(np.median(finite)) if finite.size else 0.0

@@ -1,0 +1,136 @@
+"""End to end on the small sim rig: simulate -> calibrate -> depth, plus fusion and the output file."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import HALF
+from prismdepth.capture import read_capture_set
+from prismdepth.cli import main
+from prismdepth.depth import DepthParams, depth_cycle
+from prismdepth.depthfile import DEPTH_KEYS
+from prismdepth.fuse import BandPoints, fuse_bands
+from prismdepth.scene import plane_scene
+from prismdepth.simulate import simulate_scene
+
+#: Measured on this half-size rig (820x616, the default rig): fused median |dZ|/Z
+#: on planes between the calibration distances was 0.6-0.9 %; the bound leaves room
+#: for other seeds, not for a regression to the 2 % of square patches.
+FUSED_MEDIAN_BOUND = 0.015
+
+
+@pytest.fixture(scope="module")
+def plane_sets(rig, tmp_path_factory):
+    root = tmp_path_factory.mktemp("planes")
+    out = {}
+    for z in (820.0, 1130.0, 1450.0):
+        out[z] = simulate_scene(rig, plane_scene(z), root / f"plane-{z:g}", width=HALF[0], height=HALF[1],
+                                seed=int(z), progress=None)
+    return out
+
+
+def _cycle(cs):
+    frames = cs.scene_cycles()[0]
+    images = {b: cs.load_image(e[0]) for b, e in frames.items()}
+    truth = {b: np.load(cs.root / cs.extra["simulation"]["truth"][e[0].file])["xyz_mm"] for b, e in frames.items()}
+    return images, truth
+
+
+@pytest.mark.parametrize("z_mm", [820.0, 1130.0])
+def test_planes_between_calibration_distances(small_calibration, plane_sets, z_mm):
+    images, truth = _cycle(plane_sets[z_mm])
+    fused, per_band = depth_cycle(small_calibration.tables, images)
+    assert len(fused) > 300
+    order = list(per_band)
+    zt = np.empty(len(fused))
+    for i, band in enumerate(order):
+        sel = fused.source == i
+        zt[sel] = truth[band][fused.v_px[sel].astype(int), fused.u_px[sel].astype(int), 2]
+    rel = np.abs(fused.xyz_mm[:, 2] - zt) / zt
+    assert np.median(rel) < FUSED_MEDIAN_BOUND, np.median(rel)
+    assert np.mean(rel > 0.05) < 0.05
+    # Every band finds the plane on its own, too.
+    for band, r in per_band.items():
+        zb = truth[band][r.v_px.astype(int), r.u_px.astype(int), 2]
+        assert np.median(np.abs(r.xyz_mm[:, 2] - zb) / zb) < 2 * FUSED_MEDIAN_BOUND
+    # Fusing used several bands for most points.
+    assert np.mean(fused.n_bands >= 2) > 0.5
+
+
+def test_nothing_is_reported_outside_the_calibrated_range(small_calibration, plane_sets):
+    images, _ = _cycle(plane_sets[1450.0])
+    fused, per_band = depth_cycle(small_calibration.tables, images)
+    assert len(fused) == 0
+    # A band alone may be fooled by a rare candidate (measured: 3 of ~2500 at
+    # 1450 mm); the second band fusion asks for never agrees with it.
+    assert all(len(r.u_px) <= 0.005 * r.candidates for r in per_band.values())
+
+
+def test_paper_lookup_runs_on_the_same_points(small_calibration, plane_sets):
+    images, truth = _cycle(plane_sets[820.0])
+    fused, per_band = depth_cycle(small_calibration.tables, images, DepthParams(lookup="paper"))
+    r = per_band["green"]
+    zt = truth["green"][r.v_px.astype(int), r.u_px.astype(int), 2]
+    assert len(r.u_px) > 100
+    assert np.median(np.abs(r.xyz_mm[:, 2] - zt) / zt) < 0.05
+
+
+def test_depth_cli_writes_the_formats_npz(small_calibration, plane_sets, tmp_path):
+    out = tmp_path / "depth.npz"
+    status = main(["depth", "--tables", str(small_calibration.tables_dir),
+                   "--captures", str(plane_sets[820.0].root), "--out", str(out)])
+    assert status == 0
+    d = np.load(out)
+    assert set(d.files) == set(DEPTH_KEYS)
+    n = d["seq"].size
+    assert n > 300
+    for key, dtype in DEPTH_KEYS.items():
+        assert d[key].dtype == dtype and d[key].shape == (n,)
+    assert np.all(d["seq"] == 0)
+    assert np.all((d["n_bands"] >= 1) & (d["n_bands"] <= 3))
+    assert np.all(d["u"] < HALF[0] / 2)  # left half only
+    assert np.all(np.isfinite(d["z_mm"])) and np.all(d["sigma_mm"] > 0)
+    z = read_capture_set(small_calibration.captures).distances_mm()
+    assert d["z_mm"].min() >= z[0] - 1 and d["z_mm"].max() <= z[-1] + 1
+
+
+def test_depth_cli_refuses_a_calibration_set_and_a_size_mismatch(small_calibration, tmp_path, capsys):
+    status = main(["depth", "--tables", str(small_calibration.tables_dir), "--captures",
+                   str(small_calibration.captures), "--out", str(tmp_path / "d.npz")])
+    assert status == 2
+    assert "no scene frames" in capsys.readouterr().err
+
+
+def _band(name, xyz, sigma_rel=0.005):
+    xyz = np.asarray(xyz, dtype=float)
+    return BandPoints(name, np.arange(len(xyz), dtype=float), np.zeros(len(xyz)), xyz, sigma_rel)
+
+
+def test_fusion_averages_agreeing_bands_and_rejects_an_outlier_band(rng):
+    n = 400
+    xy = rng.uniform(-50, 50, (n, 2))
+    z_true = 900.0 + 0.1 * xy[:, 0]
+    bands = []
+    for name, bias in (("green", 0.0), ("red", 0.0), ("blue", 80.0)):  # blue is off by 9 %
+        z = z_true + rng.normal(0, 4.5, n) + bias
+        bands.append(_band(name, np.column_stack([xy, z])))
+    fused = fuse_bands(bands, radius_mm=0.5)
+    anchor = fused.source == 0
+    err_fused = np.abs(fused.xyz_mm[anchor, 2] - z_true)
+    err_green = np.abs(bands[0].xyz_mm[:, 2] - z_true)
+    assert np.median(err_fused) < 0.85 * np.median(err_green)  # two agreeing bands beat one
+    assert not np.any(fused.n_bands[anchor] == 3)  # the outlier band was dropped everywhere
+    # Two good bands 3 sigma apart (their difference has sqrt(2) sigma) leave one: ~3 %.
+    assert np.mean(fused.n_bands[anchor] == 2) > 0.93
+    assert np.all(np.isfinite(fused.sigma_mm)) and np.all(fused.sigma_mm > 0)
+
+
+def test_fusion_keeps_points_only_other_bands_see():
+    green = _band("green", [[0.0, 0.0, 900.0]])
+    red = _band("red", [[0.1, 0.0, 901.0], [40.0, 0.0, 950.0]])
+    fused = fuse_bands([green, red], radius_mm=1.0)
+    assert len(fused) == 2
+    assert fused.n_bands.tolist() == [2, 1]
+    assert fused.source.tolist() == [0, 1]
+    assert fused.xyz_mm[1, 2] == pytest.approx(950.0)
