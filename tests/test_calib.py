@@ -180,20 +180,24 @@ def test_tables_return_the_calibration_distance_at_its_own_dots(green, k):
 
 
 @settings(max_examples=80, deadline=None)
-@given(st.floats(0.05, 0.95), st.floats(0.05, 0.95), st.floats(0.0, 1.0), st.floats(0.001, 0.5))
-def test_lookup_is_monotonic_in_disparity(green_tables_for_hypothesis, fu, fv, frac, step):
+@given(st.integers(0, 10**9), st.floats(0.0, 0.999), st.floats(0.0, 0.999), st.floats(0.0, 0.95),
+       st.floats(0.001, 0.5))
+def test_lookup_is_monotonic_in_disparity(green_tables_for_hypothesis, pick, fu, fv, frac, step):
     tab = green_tables_for_hypothesis
     g = tab.grid
-    u = np.array([g.u0 + fu * g.step * (g.nu - 1)])
-    v = np.array([g.v0 + fv * g.step * (g.nv - 1)])
-    d0 = dense_lookup_numpy  # noqa: F841  (keeps the twin's name in the failure report)
-    base = float(bilinear(np.asarray(tab.disp0, float)[..., None], (v - g.v0) / g.step, (u - g.u0) / g.step)[0, 0])
-    assume(math.isfinite(base))
-    span = (tab.xyz.shape[0] - 1) * tab.disp_step
-    d1 = base + tab.disp_sign * frac * span * 0.95
+    ok = np.isfinite(np.asarray(tab.disp0))
+    quads = np.argwhere(ok[:-1, :-1] & ok[1:, :-1] & ok[:-1, 1:] & ok[1:, 1:])
+    j, i = quads[pick % len(quads)]
+    u = np.array([g.u0 + (i + fu) * g.step])
+    v = np.array([g.v0 + (j + fv) * g.step])
+    fv_, fu_ = (v - g.v0) / g.step, (u - g.u0) / g.step
+    base = float(bilinear(np.asarray(tab.disp0, float)[..., None], fv_, fu_)[0, 0])
+    top = float(bilinear(np.asarray(tab.off_max, float)[..., None], fv_, fu_)[0, 0])
+    d1 = base + tab.disp_sign * frac * top
+    d2 = base + tab.disp_sign * min(frac * top + step, top)
     a = lookup_dense(tab, u, v, np.array([d1]))[0, 2]
-    b = lookup_dense(tab, u, v, np.array([d1 + tab.disp_sign * step]))[0, 2]
-    assume(math.isfinite(a) and math.isfinite(b))
+    b = lookup_dense(tab, u, v, np.array([d2]))[0, 2]
+    assume(math.isfinite(a) and math.isfinite(b) and d2 != d1)
     assert b > a  # further along the calibrated disparity axis is further away
 
 

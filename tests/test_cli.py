@@ -320,7 +320,7 @@ def test_bad_rig_file(tmp_path: Path, capsys: pytest.CaptureFixture[str], comman
 def test_unknown_rig_name(capsys: pytest.CaptureFixture[str]) -> None:
     status, _, err = _run(capsys, "design", "--rig", "no-such-rig")
     assert status == 2
-    assert "no packaged rig of that name; packaged rigs: default" in err
+    assert "no packaged rig of that name; packaged rigs: bench-a, bench-b, default" in err
 
 
 def test_missing_rig_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -307,7 +307,7 @@ def test_missing_file(tmp_path: Path) -> None:
     path = tmp_path / "nope.toml"
     with pytest.raises(RigError, match=re.escape(f"{path}: cannot read rig file: No such file or directory")) as info:
         load_rig(path)
-    assert "packaged rig name (default)" in str(info.value)
+    assert "packaged rig name (bench-a, bench-b, default)" in str(info.value)
     assert isinstance(info.value, ValueError)
 
 

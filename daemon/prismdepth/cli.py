@@ -5,6 +5,9 @@ Subcommands::
     prismdepth design   --rig RIG [--z 600:1200:100] [--precision 0.1] [--plot FILE.png] [--json]
     prismdepth simulate calibration --rig RIG --z 600:1200:100 --out DIR [--frames N] [--size WxH]
     prismdepth simulate scene --rig RIG --scene SCENE --out DIR [--cycles N] [--size WxH]
+    prismdepth calibrate --captures DIR --out calib_tables/NAME
+    prismdepth depth    --tables DIR --captures DIR --out FILE.npz [--lookup dense|paper]
+    prismdepth score    --depth FILE.npz --captures DIR   (against the simulator's ground truth)
     prismdepth render   --rig RIG --scene SCENE --band red --out FILE.png   (one frame, for a look)
 
 ``RIG`` and ``SCENE`` are files (TOML or JSON) or the names of packaged ones
@@ -67,6 +70,8 @@ def _parser() -> argparse.ArgumentParser:
     common.add_argument("--size", type=_size, help="render size WxH, same aspect as the rig (default: the rig's)")
     common.add_argument("--seed", type=int, default=0, help="noise seed (default 0): same seed, same bytes")
     common.add_argument("--overwrite", action="store_true", help="replace an existing capture set at --out")
+    common.add_argument("--reuse", action="store_true",
+                        help="keep a set at --out simulated from the same rig, request and seed (else render it)")
     sc = ssub.add_parser("calibration", parents=[common], help="the dot board at known distances, each band")
     sc.add_argument("--z", type=_z_list, required=True, help="distances, mm: START:STOP:STEP or Z1,Z2,...")
     sc.add_argument("--frames", type=int, default=1, help="frames per (distance, band) (default 1)")
@@ -89,6 +94,10 @@ def _parser() -> argparse.ArgumentParser:
     dp.add_argument("--out", required=True, help="output .npz (format in FORMATS.md)")
     dp.add_argument("--lookup", choices=("dense", "paper"), default="dense",
                     help="dense table (default) or the paper's 8-sample lookup in C_P")
+
+    sc = sub.add_parser("score", help="compare a depth file with a simulated scene's ground truth")
+    sc.add_argument("--depth", required=True, help="depth .npz written by prismdepth depth")
+    sc.add_argument("--captures", required=True, help="the simulated scene capture set it came from")
 
     r = sub.add_parser("render", help="render one band frame to a PNG, for a look")
     r.add_argument("--rig", default="default")
@@ -128,12 +137,13 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         if args.frames < 1:
             raise PrismDepthError(f"--frames: expected 1 or more, found {args.frames}")
         cs = simulate_calibration(rig, args.z, args.out, frames=args.frames, width=w, height=h, seed=args.seed,
-                                  truth=args.truth, overwrite=args.overwrite)
+                                  truth=args.truth, overwrite=args.overwrite or args.reuse, reuse=args.reuse)
     else:
         if args.cycles < 1:
             raise PrismDepthError(f"--cycles: expected 1 or more, found {args.cycles}")
         cs = simulate_scene(rig, load_scene(args.scene), args.out, cycles=args.cycles, width=w, height=h,
-                            seed=args.seed, truth=not args.no_truth, overwrite=args.overwrite)
+                            seed=args.seed, truth=not args.no_truth, overwrite=args.overwrite or args.reuse,
+                            reuse=args.reuse)
     print(f"wrote {len(cs.frames)} frames ({cs.width}x{cs.height}) to {args.out}")
     return 0
 
@@ -156,6 +166,13 @@ def _cmd_depth(args: argparse.Namespace) -> int:
     summary = depth_capture_set(args.tables, args.captures, args.out, lookup=args.lookup)
     print(f"wrote {summary['points']} points from {summary['cycles']} cycle(s) to {args.out} "
           f"({summary['per_band']})")
+    return 0
+
+
+def _cmd_score(args: argparse.Namespace) -> int:
+    from .score import format_scores, score_depth
+
+    print(format_scores(score_depth(args.depth, args.captures)))
     return 0
 
 
@@ -190,7 +207,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``prismdepth`` command; returns the exit status."""
     args = _parser().parse_args(argv)
     handlers = {"design": _cmd_design, "simulate": _cmd_simulate, "render": _cmd_render,
-                "calibrate": _cmd_calibrate, "depth": _cmd_depth}
+                "calibrate": _cmd_calibrate, "depth": _cmd_depth, "score": _cmd_score}
     try:
         return handlers[args.command](args)
     except (PrismDepthError, RuntimeError) as exc:

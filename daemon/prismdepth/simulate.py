@@ -11,6 +11,7 @@ float32 (H, W, 3), NaN where the pixel sees nothing).
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from pathlib import Path
@@ -71,18 +72,27 @@ def _save_truth(writer: CaptureWriter, image_file: str, xyz_mm: np.ndarray, inde
 def simulate_calibration(rig: Rig, z_mm: Sequence[float], out: str | Path, *, frames: int = 1,
                          target: Target = DEFAULT_TARGET, bands: Iterable[str] = BANDS,
                          width: int | None = None, height: int | None = None, seed: int = 0,
-                         truth: bool = False, overwrite: bool = False,
+                         truth: bool = False, overwrite: bool = False, reuse: bool = False,
                          progress: Progress | None = _stderr) -> CaptureSet:
     """Render the dot board at each distance under each LED, ``frames`` times, into a capture set.
 
     Each frame gets its own noise (seeded from ``seed``, the frame's z, band and
-    index), so averaging frames behaves as on the real rig.
+    index), so averaging frames behaves as on the real rig. With ``reuse``, a
+    set already at ``out`` that was simulated with the same rig, request and
+    seed is kept instead of rendered again.
     """
     w, h = _size(rig, width, height)
     bands = tuple(bands)
     truth_files: dict[str, str] = {}
     extra = {"simulation": {"generator": f"prismdepth {__version__}", "kind": "calibration",
-                            "rig": rig.to_dict(), "seed": seed, "truth": truth_files}}
+                            "rig": rig.to_dict(), "seed": seed, "truth": truth_files,
+                            "request": {"z_mm": [float(z) for z in z_mm], "frames": frames, "bands": list(bands),
+                                        "target": target.to_json(), "truth": truth}}}
+    existing = _reusable(out, extra, w, h) if reuse else None
+    if existing is not None:
+        if progress:
+            progress(f"  {out}: already holds this calibration set (same rig, distances, seed); kept")
+        return existing
     total = len(z_mm) * len(bands) * frames
     done = 0
     t0 = time.monotonic()
@@ -105,12 +115,18 @@ def simulate_calibration(rig: Rig, z_mm: Sequence[float], out: str | Path, *, fr
 
 def simulate_scene(rig: Rig, scene: Scene, out: str | Path, *, cycles: int = 1, width: int | None = None,
                    height: int | None = None, seed: int = 0, truth: bool = True, overwrite: bool = False,
-                   progress: Progress | None = _stderr) -> CaptureSet:
+                   reuse: bool = False, progress: Progress | None = _stderr) -> CaptureSet:
     """Render ``cycles`` R/G/B cycles of a static scene into a capture set (``seq`` = cycle)."""
     w, h = _size(rig, width, height)
     truth_files: dict[str, str] = {}
     extra = {"simulation": {"generator": f"prismdepth {__version__}", "kind": "scene", "rig": rig.to_dict(),
-                            "scene": {"name": scene.name, **scene.source}, "seed": seed, "truth": truth_files}}
+                            "scene": {"name": scene.name, **scene.source}, "seed": seed, "truth": truth_files,
+                            "request": {"cycles": cycles, "truth": truth}}}
+    existing = _reusable(out, extra, w, h) if reuse else None
+    if existing is not None:
+        if progress:
+            progress(f"  {out}: already holds this scene set (same rig, scene, seed); kept")
+        return existing
     total = cycles * len(BANDS)
     done = 0
     t0 = time.monotonic()
@@ -126,6 +142,22 @@ def simulate_scene(rig: Rig, scene: Scene, out: str | Path, *, cycles: int = 1, 
                     progress(_progress_line(done, total, t0, entry.file))
     assert writer.capture_set is not None
     return writer.capture_set
+
+
+def _reusable(out: str | Path, extra: dict, width: int, height: int) -> CaptureSet | None:
+    """The set at ``out`` if it was simulated from exactly this request, else None."""
+    from .capture import read_capture_set
+    from .errors import CaptureError
+
+    try:
+        cs = read_capture_set(out)
+    except CaptureError:
+        return None
+    old = cs.extra.get("simulation", {})
+    new = json.loads(json.dumps(extra["simulation"]))  # tuples -> lists, as stored
+    same = (cs.width, cs.height) == (width, height) and all(
+        old.get(k) == new.get(k) for k in ("generator", "kind", "rig", "seed", "request", "scene"))
+    return cs if same else None
 
 
 def _frame_seed(seed: int, a: int, b: int) -> int:
