@@ -20,7 +20,8 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 
 from . import __version__
-from .capture import BANDS, CaptureSet, CaptureWriter, Target
+from .capture import BANDS, CaptureSet, CaptureWriter, Target, read_capture_set
+from .errors import CaptureError
 from .render import render_band
 from .rig import Rig
 from .scene import Scene, calibration_scene
@@ -93,22 +94,10 @@ def simulate_calibration(rig: Rig, z_mm: Sequence[float], out: str | Path, *, fr
         if progress:
             progress(f"  {out}: already holds this calibration set (same rig, distances, seed); kept")
         return existing
-    total = len(z_mm) * len(bands) * frames
-    done = 0
-    t0 = time.monotonic()
+    jobs = [(calibration_scene(target, float(z)), band, _frame_seed(seed, int(round(z * 10)), k), {"z_mm": float(z)})
+            for z in z_mm for band in bands for k in range(frames)]
     with CaptureWriter(out, width=w, height=h, target=target, extra=extra, overwrite=overwrite) as writer:
-        for z in z_mm:
-            scene = calibration_scene(target, float(z))
-            for band in bands:
-                for k in range(frames):
-                    frame = render_band(rig, scene, band, width=w, height=h,
-                                        seed=_frame_seed(seed, int(round(z * 10)), k))
-                    entry = writer.add(frame.image, band, z_mm=float(z))
-                    if truth:
-                        _save_truth(writer, entry.file, frame.truth_xyz_mm, truth_files)
-                    done += 1
-                    if progress:
-                        progress(_progress_line(done, total, t0, entry.file))
+        _render_into(writer, rig, jobs, w, h, truth_files if truth else None, progress)
     assert writer.capture_set is not None
     return writer.capture_set
 
@@ -127,28 +116,28 @@ def simulate_scene(rig: Rig, scene: Scene, out: str | Path, *, cycles: int = 1, 
         if progress:
             progress(f"  {out}: already holds this scene set (same rig, scene, seed); kept")
         return existing
-    total = cycles * len(BANDS)
-    done = 0
-    t0 = time.monotonic()
+    jobs = [(scene, band, _frame_seed(seed, seq, 0), {"seq": seq}) for seq in range(cycles) for band in BANDS]
     with CaptureWriter(out, width=w, height=h, extra=extra, overwrite=overwrite) as writer:
-        for seq in range(cycles):
-            for band in BANDS:
-                frame = render_band(rig, scene, band, width=w, height=h, seed=_frame_seed(seed, seq, 0))
-                entry = writer.add(frame.image, band, seq=seq)
-                if truth:
-                    _save_truth(writer, entry.file, frame.truth_xyz_mm, truth_files)
-                done += 1
-                if progress:
-                    progress(_progress_line(done, total, t0, entry.file))
+        _render_into(writer, rig, jobs, w, h, truth_files if truth else None, progress)
     assert writer.capture_set is not None
     return writer.capture_set
 
 
+def _render_into(writer: CaptureWriter, rig: Rig, jobs: list, width: int, height: int,
+                 truth_files: dict[str, str] | None, progress: Progress | None) -> None:
+    """Render each (scene, band, seed, frame keys) job and add it to the set, with its truth if asked."""
+    t0 = time.monotonic()
+    for done, (scene, band, frame_seed, keys) in enumerate(jobs, start=1):
+        frame = render_band(rig, scene, band, width=width, height=height, seed=frame_seed)
+        entry = writer.add(frame.image, band, **keys)
+        if truth_files is not None:
+            _save_truth(writer, entry.file, frame.truth_xyz_mm, truth_files)
+        if progress:
+            progress(_progress_line(done, len(jobs), t0, entry.file))
+
+
 def _reusable(out: str | Path, extra: dict, width: int, height: int) -> CaptureSet | None:
     """The set at ``out`` if it was simulated from exactly this request, else None."""
-    from .capture import read_capture_set
-    from .errors import CaptureError
-
     try:
         cs = read_capture_set(out)
     except CaptureError:
