@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 from .capture import BANDS, CaptureSet, Target
 from .dots import detect_dots, find_split
 from .errors import CalibrationError
-from .grid import UNLINKED, centroid_bias_correction, lattice_from_links, link_grid
+from .grid import centroid_bias_correction, lattice_from_links, link_grid
 from .lattice import bicubic, bilinear, fill_small_holes, invert, invert_cubic, smooth
 
 __all__ = ["FrameLattices", "BandSamples", "BandTables", "measure_frame", "collect_samples",
@@ -88,8 +88,6 @@ def measure_frame(channel: NDArray[np.float32], target: Target, focal_px_hint: f
             )
         links = link_grid(dots.uv_px, dots.reference)
         lattice = lattice_from_links(dots.uv_px, links, target.ref_row, target.ref_col, target.rows, target.cols)
-        unlinked = int((links[:, 0] == UNLINKED).sum())
-        del unlinked  # reported through the coverage figures, not an error
         out.append(centroid_bias_correction(lattice, target.pitch_mm, 0.5 * target.dot_diameter_mm))
     lat = FrameLattices(out[0], out[1], split, counts[0], counts[1])
     n_shared = int(lat.shared.sum())
