@@ -11,6 +11,21 @@ import pytest
 
 from prismdepth.rig import load_rig
 
+#: The three LED tables every rig file needs; the rest of a rig file is optional.
+LEDS = """
+[leds.red]
+centre_nm = 625.0
+fwhm_nm = 18.0
+
+[leds.green]
+centre_nm = 525.0
+fwhm_nm = 32.0
+
+[leds.blue]
+centre_nm = 465.0
+fwhm_nm = 22.0
+"""
+
 #: Half the sensor size: dots of 10 mm at 600-1200 mm are 6-11 px across.
 HALF = (820, 616)
 #: A fifth of the sensor size, for tests about geometry rather than detail.

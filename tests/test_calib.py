@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 
 import numpy as np
 import pytest
@@ -29,7 +28,6 @@ from prismdepth.grid import UNLINKED, centroid_bias_correction, link_grid
 from prismdepth.lattice import bicubic, bilinear, invert, invert_cubic
 from prismdepth.lookup import lookup_dense
 from prismdepth.scene import DotBoard
-from prismdepth.simulate import DEFAULT_TARGET
 from prismdepth.tables import load_tables
 
 

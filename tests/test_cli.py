@@ -20,6 +20,7 @@ from prismdepth.capture import BANDS, read_capture_set
 from prismdepth.cli import main
 from prismdepth.rig import load_rig
 from prismdepth.simulate import DEFAULT_TARGET
+from conftest import LEDS
 
 DAEMON = Path(__file__).resolve().parents[1] / "daemon"
 SIZE = "82x62"
@@ -28,17 +29,7 @@ W, H = 82, 62
 BAD_RIG = """
 [camera]
 width = "1640"
-
-[leds.red]
-centre_nm = 625.0
-fwhm_nm = 18.0
-[leds.green]
-centre_nm = 525.0
-fwhm_nm = 32.0
-[leds.blue]
-centre_nm = 465.0
-fwhm_nm = 22.0
-"""
+""" + LEDS
 
 
 def _run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:

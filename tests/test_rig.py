@@ -27,20 +27,7 @@ from prismdepth.rig import (
     packaged_rigs,
 )
 
-# The three LED tables every rig file needs; the rest of a rig file is optional.
-LEDS = """
-[leds.red]
-centre_nm = 625.0
-fwhm_nm = 18.0
-
-[leds.green]
-centre_nm = 525.0
-fwhm_nm = 32.0
-
-[leds.blue]
-centre_nm = 465.0
-fwhm_nm = 22.0
-"""
+from conftest import LEDS  # noqa: E402  (the three LED tables every rig file needs)
 
 
 @pytest.fixture(scope="module")
