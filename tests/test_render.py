@@ -96,7 +96,6 @@ def test_bands_differ_by_the_dispersion_design_predicts(rig, boards):
     rep = design_report(rig, (900.0,), width=HALF[0], height=HALF[1])
     predicted_left, predicted_right = rep.dispersion_red_blue_px
     assert abs(predicted_left) > 3.0  # N-BK7 disperses red and blue by pixels, not fractions
-    ref = np.array([[0.0, 0.0, 900.0]])  # the reference dot (white inner dot: still centred)
     for half, predicted in ((-1, predicted_left), (1, predicted_right)):
         centres = {}
         for band in ("red", "blue"):
@@ -104,7 +103,6 @@ def test_bands_differ_by_the_dispersion_design_predicts(rig, boards):
             centres[band] = _dark_centroid(boards[band].electrons[..., CHANNEL[band]], uv[0], uv[1], 6)
         measured = centres["red"][0] - centres["blue"][0]
         assert measured == pytest.approx(predicted, abs=0.3)
-    assert ref.shape == (1, 3)
 
 
 def test_ground_truth_agrees_with_the_trace(rig, boards, rng):

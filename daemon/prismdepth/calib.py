@@ -218,26 +218,23 @@ def _shared_only(src: NDArray[np.float64], other: NDArray[np.float64]) -> NDArra
     return out
 
 
-def _map_through(src: NDArray[np.float64], dst: NDArray[np.float64], grid: GridSpec) -> NDArray[np.float64]:
-    """For each z: grid points located in the src lattices -> the same fractional index in dst."""
-    pts = grid.points()
-    out = np.full((src.shape[0], grid.nv, grid.nu, 2), np.nan)
-    for k in range(src.shape[0]):
-        s = _shared_only(src[k], dst[k])
-        r, c = invert_cubic(s, pts)
-        out[k] = bicubic(_shared_only(dst[k], src[k]), r, c).reshape(grid.nv, grid.nu, 2)
-    return out
+def _map_through(src: NDArray[np.float64], dst: NDArray[np.float64], grid: GridSpec,
+                 target: Target) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """For each z: grid points located in the src lattices -> the same fractional index in dst.
 
-
-def _board_xy(src: NDArray[np.float64], dst: NDArray[np.float64], grid: GridSpec, target: Target) -> NDArray[np.float64]:
+    Returns the dst positions (K, nv, nu, 2) and the board coordinates X, Y
+    (K, nv, nu, 2) of that index: one lattice inversion serves both.
+    """
     pts = grid.points()
-    out = np.full((src.shape[0], grid.nv, grid.nu, 2), np.nan)
+    matches = np.full((src.shape[0], grid.nv, grid.nu, 2), np.nan)
+    board = np.full_like(matches, np.nan)
     for k in range(src.shape[0]):
         r, c = invert_cubic(_shared_only(src[k], dst[k]), pts)
+        matches[k] = bicubic(_shared_only(dst[k], src[k]), r, c).reshape(grid.nv, grid.nu, 2)
         x, y = target.dot_xy_mm(r, c)
-        out[k, ..., 0] = np.asarray(x).reshape(grid.nv, grid.nu)
-        out[k, ..., 1] = np.asarray(y).reshape(grid.nv, grid.nu)
-    return out
+        board[k, ..., 0] = np.asarray(x).reshape(grid.nv, grid.nu)
+        board[k, ..., 1] = np.asarray(y).reshape(grid.nv, grid.nu)
+    return matches, board
 
 
 def _pchip_slopes(x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -297,9 +294,8 @@ def build_band_tables(samples: BandSamples, target: Target, grid_step_px: float 
     right = np.stack([_shared_only(samples.right[k], samples.left[k]) for k in range(K)])
     grid = _grid_over(left, grid_step_px)
     back_grid = _grid_over(right, grid_step_px)
-    epi = _map_through(samples.left, samples.right, grid)  # (K, nv, nu, 2)
-    epi_back = _map_through(samples.right, samples.left, back_grid)
-    xy = _board_xy(samples.left, samples.right, grid, target)  # (K, nv, nu, 2)
+    epi, xy = _map_through(samples.left, samples.right, grid, target)  # (K, nv, nu, 2) each
+    epi_back, _ = _map_through(samples.right, samples.left, back_grid, target)
     pts = grid.points().reshape(grid.nv, grid.nu, 2)
     disp = epi[..., 0] - pts[None, ..., 0]  # (K, nv, nu)
     valid = np.all(np.isfinite(disp), axis=0)

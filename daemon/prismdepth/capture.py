@@ -1130,6 +1130,35 @@ def _check_destination(path: Path, overwrite: bool) -> None:
         )
 
 
+def _swap_into_place(tmp: Path, dest: Path) -> None:
+    """Rename the finished directory ``tmp`` to ``dest``, replacing what is there.
+
+    There is no portable atomic directory swap (Linux renameat2
+    RENAME_EXCHANGE is not in the stdlib), so: old aside, new in, old
+    deleted. If we die between the two renames the old directory is intact
+    under .NAME.old-*, never half-written. Used by capture sets and table sets.
+    """
+    parent = dest.parent
+    if dest.exists() or dest.is_symlink():
+        old = _sibling(dest, "old")
+        os.rename(dest, old)
+        try:
+            os.rename(tmp, dest)
+        except BaseException:
+            os.rename(old, dest)
+            raise
+        _fsync_dir(parent)
+        # The new one is in place; failing to delete the old copy wastes disk
+        # space but must not turn a successful write into an error.
+        if old.is_symlink():
+            old.unlink()
+        else:
+            shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.rename(tmp, dest)
+        _fsync_dir(parent)
+
+
 def _sibling(path: Path, tag: str) -> Path:
     """An unused hidden name beside `path`, like ``.NAME.old-1a2b3c4d``."""
     while True:
@@ -1396,31 +1425,8 @@ class CaptureWriter:
         _fsync_dir(self._tmp)
         # Check again: something may have appeared at the destination meanwhile.
         _check_destination(self._dest, self.overwrite)
-        parent = self._dest.parent
-        if self._dest.exists() or self._dest.is_symlink():
-            # There is no portable atomic directory swap (Linux renameat2
-            # RENAME_EXCHANGE is not in the stdlib), so: old aside, new in,
-            # old deleted. If we die between the two renames the old set is
-            # intact under .NAME.old-*, never half-written.
-            old = _sibling(self._dest, "old")
-            os.rename(self._dest, old)
-            try:
-                os.rename(self._tmp, self._dest)
-            except BaseException:
-                os.rename(old, self._dest)
-                raise
-            self._tmp = None
-            _fsync_dir(parent)
-            # The new set is in place; failing to delete the old copy wastes
-            # disk space but must not turn a successful write into an error.
-            if old.is_symlink():
-                old.unlink()
-            else:
-                shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.rename(self._tmp, self._dest)
-            self._tmp = None
-            _fsync_dir(parent)
+        _swap_into_place(self._tmp, self._dest)
+        self._tmp = None
         self.capture_set = capture_set
 
     def _abort(self) -> None:

@@ -68,9 +68,9 @@ def find_split(channel: NDArray, lit_fraction: float = 0.08) -> tuple[int, int, 
     ValueError
         If no dark band crosses the middle half of the frame.
     """
-    profile = cv2.blur(channel.astype(np.float32), (1, 9)).mean(axis=0) if channel.ndim == 2 else None
-    if profile is None:
+    if channel.ndim != 2:
         raise ValueError(f"expected one channel (H, W), found shape {channel.shape}")
+    profile = cv2.blur(channel.astype(np.float32), (1, 9)).mean(axis=0)
     w = profile.size
     smooth = np.convolve(profile, np.ones(5) / 5, mode="same")
     dark = smooth < lit_fraction * smooth.max()
@@ -171,10 +171,7 @@ def detect_dots(channel: NDArray, columns: tuple[int, int], max_dot_px: float,
         uv[j] = (wgt * uu).sum() / s + c0, (wgt * vv).sum() / s
     hole_frac = holes[idx] / np.maximum(filled_area[idx], 1)
     candidates = np.flatnonzero((hole_frac > 0.08) & (hole_frac < 0.6))
-    if candidates.size:
-        reference = int(candidates[np.argmax(hole_frac[candidates])]) if candidates.size else -1
-    else:
-        reference = -1
+    reference = int(candidates[np.argmax(hole_frac[candidates])]) if candidates.size else -1
     return Dots(uv, filled_area[idx], reference)
 
 

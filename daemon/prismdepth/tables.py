@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from .calib import BandSamples, BandTables, GridSpec
-from .capture import BANDS, Target, _fsync_dir, _make_temp_dir, _sibling
+from .capture import BANDS, Target, _fsync_dir, _make_temp_dir, _swap_into_place
 from .errors import TablesError
 
 __all__ = ["FORMAT", "Tables", "write_tables", "load_tables"]
@@ -136,18 +136,7 @@ def write_tables(path: str | Path, *, width: int, height: int, target: Target, t
         }
         (tmp / "tables.json").write_text(json.dumps(meta, indent=2, allow_nan=True) + "\n")
         _fsync_dir(tmp)
-        if dest.exists():
-            old = _sibling(dest, "old")
-            os.rename(dest, old)
-            try:
-                os.rename(tmp, dest)
-            except BaseException:
-                os.rename(old, dest)
-                raise
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.rename(tmp, dest)
-        _fsync_dir(dest.parent)
+        _swap_into_place(tmp, dest)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
