@@ -24,7 +24,7 @@ from .lookup import lookup_dense
 from .match import Matches, MatchParams, left_right_check, match_along_curves, select_points, texture_score
 from .tables import Tables
 
-__all__ = ["DepthParams", "BandResult", "depth_band", "depth_cycle", "MATCH_SIGMA_PX"]
+__all__ = ["DepthParams", "BandResult", "depth_band", "depth_cycle", "fuse_results", "MATCH_SIGMA_PX"]
 
 #: 1-sigma disparity error of the matcher on textured surfaces, px (measured on
 #: the sim rig; see scripts/bench_accuracy.py). Used for the points' sigma_mm.
@@ -200,9 +200,19 @@ def depth_cycle(tables: Tables, images: dict[str, NDArray], params: DepthParams 
     order = [b for b in ("green", "red", "blue") if b in images and b in tables.bands]
     cache = {} if cache is None else cache
     per_band = {b: depth_band(tables, b, images[b], params, cache) for b in order}
+    return fuse_results(per_band, params), per_band
+
+
+def fuse_results(per_band: dict[str, BandResult], params: DepthParams = DepthParams()) -> FusedPoints:
+    """Fuse the band results of one R/G/B cycle (green anchors the groups).
+
+    Split from :func:`depth_cycle` so that the daemon, which computes the bands
+    on different workers, fuses the same way.
+    """
+    order = [b for b in ("green", "red", "blue") if b in per_band]
     pts = []
     for b in order:
         r = per_band[b]
         rel = np.where(r.xyz_mm[:, 2] > 0, r.sigma_mm / r.xyz_mm[:, 2], np.nan)
         pts.append(BandPoints(b, r.u_px, r.v_px, r.xyz_mm, float(np.nanmedian(rel)) if rel.size else 0.002))
-    return fuse_bands(pts, radius_mm=params.fuse_radius_mm, min_bands=min(params.min_bands, len(pts))), per_band
+    return fuse_bands(pts, radius_mm=params.fuse_radius_mm, min_bands=min(params.min_bands, len(pts)))
