@@ -54,3 +54,11 @@ class TablesError(PrismDepthError, ValueError):
     def __init__(self, message: str, *, path: str | None = None):
         super().__init__(f"{path}: {message}" if path else message)
         self.path = path
+
+
+class ConfigError(PrismDepthError, ValueError):
+    """The daemon's config file or a command-line override is malformed."""
+
+    def __init__(self, message: str, *, path: str | None = None):
+        super().__init__(f"{path}: {message}" if path else message)
+        self.path = path
