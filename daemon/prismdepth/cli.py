@@ -9,6 +9,8 @@ Subcommands::
     prismdepth depth    --tables DIR --captures DIR --out FILE.npz [--lookup dense|paper]
     prismdepth score    --depth FILE.npz --captures DIR   (against the simulator's ground truth)
     prismdepth render   --rig RIG --scene SCENE --band red --out FILE.png   (one frame, for a look)
+    prismdepth run      [--config FILE] [--sim] [--connect EP] [--listen EP] [--duration S]   (the daemon)
+    prismdepth config   default | check FILE
 
 ``RIG`` and ``SCENE`` are files (TOML or JSON) or the names of packaged ones
 (``default``). Errors print one clear line and exit with status 2; set
@@ -98,6 +100,24 @@ def _parser() -> argparse.ArgumentParser:
     sc = sub.add_parser("score", help="compare a depth file with a simulated scene's ground truth")
     sc.add_argument("--depth", required=True, help="depth .npz written by prismdepth depth")
     sc.add_argument("--captures", required=True, help="the simulated scene capture set it came from")
+
+    rn = sub.add_parser("run", help="the depth daemon: LEDs, camera, matching, Zenoh (runs until stopped)")
+    rn.add_argument("--config", help="daemon config file (TOML; default: the packaged defaults)")
+    rn.add_argument("--sim", action="store_true",
+                    help="run against the built-in sim rig: sim camera, mock pins, calib_tables/sim-default")
+    rn.add_argument("--zenoh-config", help="Zenoh JSON5 config file (overrides [zenoh] config_file)")
+    rn.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to (repeatable)")
+    rn.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on (repeatable)")
+    rn.add_argument("--device", help="device name in the Zenoh keys (overrides [device] name)")
+    rn.add_argument("--tables", help="table directory (overrides [tables] dir)")
+    rn.add_argument("--duration", type=float, metavar="SECONDS", help="stop cleanly after this long")
+    rn.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+
+    cf = sub.add_parser("config", help="the daemon's config: print the commented default, or check a file")
+    cfsub = cf.add_subparsers(dest="what", required=True, metavar="WHAT")
+    cfsub.add_parser("default", help="print the packaged default config (every key, commented)")
+    cfc = cfsub.add_parser("check", help="validate a config file and print the effective config as JSON")
+    cfc.add_argument("file")
 
     r = sub.add_parser("render", help="render one band frame to a PNG, for a look")
     r.add_argument("--rig", default="default")
@@ -203,11 +223,33 @@ def _cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    import logging
+
+    from .daemon import run
+
+    logging.basicConfig(level=args.log_level, format="%(levelname)s %(name)s: %(message)s")
+    overrides = {"zenoh__config_file": args.zenoh_config, "zenoh__connect": args.connect,
+                 "zenoh__listen": args.listen, "device__name": args.device, "tables__dir": args.tables}
+    return run(args.config, overrides=overrides, duration_s=args.duration, sim=args.sim)
+
+
+def _cmd_config(args: argparse.Namespace) -> int:
+    from .config import config_to_dict, default_config_text, load_config
+
+    if args.what == "default":
+        sys.stdout.write(default_config_text())
+        return 0
+    print(json.dumps(config_to_dict(load_config(args.file)), indent=2))
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``prismdepth`` command; returns the exit status."""
     args = _parser().parse_args(argv)
     handlers = {"design": _cmd_design, "simulate": _cmd_simulate, "render": _cmd_render,
-                "calibrate": _cmd_calibrate, "depth": _cmd_depth, "score": _cmd_score}
+                "calibrate": _cmd_calibrate, "depth": _cmd_depth, "score": _cmd_score,
+                "run": _cmd_run, "config": _cmd_config}
     try:
         return handlers[args.command](args)
     except (PrismDepthError, RuntimeError) as exc:
