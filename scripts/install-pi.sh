@@ -189,6 +189,12 @@ run tar -C "$build_dir/src" -xf "$build_dir/src.tar"
 pip_args=(install --upgrade)
 if [ "$offline" = 1 ]; then
     pip_args+=(--no-deps --no-index --no-build-isolation)
+    # Without build isolation the venv's own setuptools builds the wheel; old
+    # setuptools (< 70.1) needs the wheel package for that.
+    if [ "$dry_run" = 0 ] && ! "$venv/bin/python" -c 'import importlib.util as u, sys
+sys.exit(not (u.find_spec("setuptools") and (u.find_spec("wheel") or u.find_spec("setuptools.command.bdist_wheel"))))'; then
+        die "--offline builds without downloading, but $venv/bin/python has no setuptools with wheel support; apt-get install python3-setuptools python3-wheel, or leave out --offline"
+    fi
 fi
 # picamera2's apt packages (simplejpeg, python3-libcamera) are built against
 # the system's numpy (1.24 on bookworm); a numpy 2 that pip put into the venv
