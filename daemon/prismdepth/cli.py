@@ -6,6 +6,7 @@ Subcommands::
     prismdepth simulate calibration --rig RIG --z 600:1200:100 --out DIR [--frames N] [--size WxH]
     prismdepth simulate scene --rig RIG --scene SCENE --out DIR [--cycles N] [--size WxH]
     prismdepth calibrate --captures DIR --out calib_tables/NAME
+    prismdepth calibrate --live --z 600:1200:100 [--frames N] [--yes] [--sim] [--config FILE]
     prismdepth depth    --tables DIR --captures DIR --out FILE.npz [--lookup dense|paper]
     prismdepth score    --depth FILE.npz --captures DIR   (against the simulator's ground truth)
     prismdepth render   --rig RIG --scene SCENE --band red --out FILE.png   (one frame, for a look)
@@ -84,8 +85,18 @@ def _parser() -> argparse.ArgumentParser:
     ss.add_argument("--no-truth", action="store_true", help="do not save per-pixel ground truth")
 
     c = sub.add_parser("calibrate", help="build look-up tables from a calibration capture set")
-    c.add_argument("--captures", required=True, help="calibration capture set (prismdepth.capture/1)")
-    c.add_argument("--out", required=True, help="table directory to write, e.g. calib_tables/NAME")
+    c.add_argument("--captures", help="calibration capture set (prismdepth.capture/1); with --live, "
+                   "where to save the one captured (default: beside --out, named by the date)")
+    c.add_argument("--out", help="table directory to write, e.g. calib_tables/NAME "
+                   "(with --live, default: the config's [tables] dir)")
+    c.add_argument("--live", action="store_true",
+                   help="capture the board with the camera and LEDs now, one distance at a time, then calibrate")
+    c.add_argument("--z", type=_z_list, help="--live: board distances, mm (e.g. 600:1200:100)")
+    c.add_argument("--frames", type=int, default=3, help="--live: frames per band and distance (default 3)")
+    c.add_argument("--yes", action="store_true",
+                   help="--live: do not wait for Enter (the sim rig moves its own board)")
+    c.add_argument("--sim", action="store_true", help="--live: the built-in sim rig, its camera and mock pins")
+    c.add_argument("--config", help="--live: daemon config for the camera and LEDs (default: packaged)")
     c.add_argument("--grid-step", type=float, default=4.0, help="pixel grid step of the dense tables (default 4)")
     c.add_argument("--disp-step", type=float, default=0.1, help="disparity step of the depth table, px (default 0.1)")
     c.add_argument("--no-plots", action="store_true", help="write report.json only")
@@ -171,6 +182,12 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from .calibrate import format_loo, run_calibration
 
+    if args.live:
+        from .livecalib import run_live
+
+        return run_live(args)
+    if not args.captures or not args.out:
+        raise PrismDepthError("calibrate needs --captures DIR and --out DIR (or --live to capture the board now)")
     tables, report = run_calibration(args.captures, args.out, grid_step_px=args.grid_step,
                                      disp_step_px=args.disp_step, plots=not args.no_plots)
     print(format_loo(report["leave_one_distance_out"]))
