@@ -847,9 +847,10 @@ class ReplayCamera:
 
     Frames go out in ``seq`` order, R, G, B within a cycle (the file order
     within a band), each image decoded once up front so replay is not limited
-    by PNG decoding. Each frame's ``t_ns`` is the monotonic clock when it is
-    emitted, ``band_hint`` the band recorded in the set; exposure and readout
-    are unknown (0).
+    by PNG decoding. Each frame's ``t_ns`` is the monotonic time it was due
+    (``fps`` set: a regular clock, like a sensor's; it is emitted at or just
+    after that time) or emitted (``fps`` None), ``band_hint`` the band
+    recorded in the set; exposure and readout are unknown (0).
 
     Parameters
     ----------
@@ -927,9 +928,13 @@ class ReplayCamera:
                                   f"at {1e9 / self.period_ns:g} fps")
             if wait_s > 0:
                 time.sleep(wait_s)
+            # Stamped with its due time, as a sensor stamps frames on its own regular clock.
+            t_ns = self._due_ns
             self._due_ns += self.period_ns
+        else:
+            t_ns = time.monotonic_ns()
         image, band = self._frames[self._i]
-        frame = CameraFrame(image, self._seq, time.monotonic_ns(), 0.0, self.period_ns / 1000.0, 0, band_hint=band)
+        frame = CameraFrame(image, self._seq, t_ns, 0.0, self.period_ns / 1000.0, 0, band_hint=band)
         self._i += 1
         self._seq += 1
         self.stats["frames"] += 1
