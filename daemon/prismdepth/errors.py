@@ -62,3 +62,20 @@ class ConfigError(PrismDepthError, ValueError):
     def __init__(self, message: str, *, path: str | None = None):
         super().__init__(f"{path}: {message}" if path else message)
         self.path = path
+
+
+class WireError(PrismDepthError, ValueError):
+    """A payload is not a valid ``prismdepth.points/1`` message (truncated, oversized, foreign, other version)."""
+
+    def __init__(self, message: str, *, expected: object = None, found: object = None):
+        super().__init__(message)
+        self.expected = expected
+        self.found = found
+
+
+class ZenohError(PrismDepthError, RuntimeError):
+    """A Zenoh session cannot be configured or opened (bad config file, bad endpoint, port in use)."""
+
+    def __init__(self, message: str, *, path: str | None = None):
+        super().__init__(f"{path}: {message}" if path else message)
+        self.path = path
