@@ -264,3 +264,29 @@ def test_a_child_process_notifies_through_its_environment(path_socket):
     message = recv(sock)
     assert message.startswith(b"READY=1\nSTATUS=pid ")
     assert int(message.rsplit(b" ", 1)[1]) > 0
+
+
+def test_watchdog_never_blocks_on_a_full_queue(path_socket):
+    # systemd not reading (PID 1 busy): a ping from the capture thread is
+    # dropped instead of stalling capture; once there is room again it goes through.
+    address, sock = path_socket
+    notifier = Notifier(address)
+    results: list[bool] = []
+    pinger = threading.Thread(target=lambda: results.extend(notifier.watchdog() for _ in range(2000)))
+    pinger.start()
+    pinger.join(timeout=30)
+    assert not pinger.is_alive(), "watchdog() blocked on a full queue"
+    assert results[0] is True and False in results
+    queued = results.count(True)
+    sock.setblocking(False)
+    drained = 0
+    while True:
+        try:
+            assert sock.recv(4096) == b"WATCHDOG=1"
+        except BlockingIOError:
+            break
+        drained += 1
+    assert drained == queued
+    sock.setblocking(True)
+    assert notifier.watchdog() is True
+    assert recv(sock) == b"WATCHDOG=1"

@@ -176,8 +176,12 @@ class Notifier:
         return self.notify(f"STATUS={_one_line(text)}")
 
     def watchdog(self) -> bool:
-        """``WATCHDOG=1``: the pipeline is alive. Call from the frame loop, after each frame."""
-        return self.notify("WATCHDOG=1")
+        """``WATCHDOG=1``: the pipeline is alive. Call from the frame loop, after each frame.
+
+        Never blocks: when systemd's queue is full the ping is dropped (False)
+        and the next one, a frame later, goes through.
+        """
+        return self.notify("WATCHDOG=1", wait=False)
 
     def stopping(self, status: str | None = None) -> bool:
         """``STOPPING=1``: shutting down (on SIGTERM/SIGINT)."""
@@ -210,8 +214,15 @@ class Notifier:
             return self.notify(head)
         return self.notify(f"{head}\nSTATUS={_one_line(status)}")
 
-    def notify(self, message: str) -> bool:
+    def notify(self, message: str, *, wait: bool = True) -> bool:
         """Send *message* (newline-separated ``KEY=VALUE`` lines) as one datagram.
+
+        A send waits while systemd's receive queue is full, as libsystemd's
+        does. With ``wait=False`` it drops the message instead (returns
+        False): for the watchdog ping from the capture thread, which must not
+        stall. (No socket timeout: CPython implements one by polling, and an
+        unconnected datagram socket always polls writable, so a full peer
+        queue would make it spin until the deadline.)
 
         Returns
         -------
@@ -231,7 +242,13 @@ class Notifier:
             if self._sock is None:  # closed by another thread meanwhile
                 return False
             try:
-                self._sock.sendto(data, self._address)
+                if wait:
+                    self._sock.sendto(data, self._address)
+                else:
+                    self._sock.sendto(data, socket.MSG_DONTWAIT, self._address)
+            except BlockingIOError:
+                # Only with wait=False: the queue is full, the socket is fine.
+                return False
             except OSError as exc:
                 if not self._sent_ok:
                     raise NotifyError(
