@@ -43,7 +43,7 @@ from numpy.typing import NDArray
 from .errors import WireError
 
 __all__ = ["WireError", "FORMAT", "MAGIC", "VERSION", "HEADER_LEN", "BAND_CODES", "PointsMessage", "encode_points",
-           "decode_points", "encoded_size"]
+           "decode_points", "encoded_size", "encode_attachment", "decode_attachment", "ATTACHMENT_LEN"]
 
 FORMAT = "prismdepth.points/1"
 MAGIC = b"PDPT"
@@ -58,6 +58,9 @@ _BAND_NAMES = {code: name for name, code in BAND_CODES.items()}
 _FIELDS: tuple[tuple[str, str], ...] = (("u", "<f4"), ("v", "<f4"), ("x_mm", "<f4"), ("y_mm", "<f4"),
                                         ("z_mm", "<f4"), ("n_bands", "u1"), ("sigma_mm", "<f4"))
 _U32_MAX = 2**32 - 1
+#: The Zenoh attachment of a points sample: seq u64, t_ns i64, band code u8 (17 bytes, little-endian).
+_ATTACHMENT = struct.Struct("<QqB")
+ATTACHMENT_LEN = _ATTACHMENT.size
 
 
 @dataclass(frozen=True, eq=False)
@@ -215,3 +218,25 @@ def decode_points(payload: bytes | bytearray | memoryview) -> PointsMessage:
         if name == "n_bands":
             offset += _padding(count)
     return PointsMessage(seq=seq, t_ns=t_ns, band=_BAND_NAMES[band_code], **arrays)
+
+
+def encode_attachment(seq: int, t_ns: int, band: str | None) -> bytes:
+    """The 17-byte attachment of a points sample: ``seq`` u64, ``t_ns`` i64, band code u8, little-endian.
+
+    The same three values as the payload's header, so that a router or a
+    recorder can filter or index samples without parsing the payload.
+    """
+    return _ATTACHMENT.pack(seq, t_ns, BAND_CODES[band])
+
+
+def decode_attachment(data: bytes | bytearray | memoryview) -> tuple[int, int, str | None]:
+    """``(seq, t_ns, band)`` from a points sample's attachment; raises WireError if it is not one."""
+    mv = memoryview(data).cast("B") if not isinstance(data, (bytes, bytearray)) else data
+    if len(mv) != ATTACHMENT_LEN:
+        raise WireError(f"{FORMAT} attachment: expected {ATTACHMENT_LEN} bytes (seq u64, t_ns i64, band u8), "
+                        f"found {len(mv)}", expected=ATTACHMENT_LEN, found=len(mv))
+    seq, t_ns, code = _ATTACHMENT.unpack(mv)
+    if code not in _BAND_NAMES:
+        raise WireError(f"{FORMAT} attachment: expected band code 0..3, found {code}", expected=sorted(_BAND_NAMES),
+                        found=code)
+    return seq, t_ns, _BAND_NAMES[code]

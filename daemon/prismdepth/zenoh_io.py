@@ -1,0 +1,676 @@
+"""Zenoh output: the session, the daemon's keys, ``prismdepth echo`` and ``prismdepth snapshot``.
+
+Keys, all under ``<prefix>/<device>/`` (``Keys`` builds them; nothing else
+spells them out):
+
+=================  ==========  ==================================================
+key                kind        what
+=================  ==========  ==================================================
+``points``         publisher   fused points of each R/G/B cycle, ``prismdepth.points/1``
+``points/<band>``  publisher   one band frame's points (only with ``publish_bands``)
+``status``         publisher   periodic JSON (counters, rates, latency, temperature)
+``info``           queryable   JSON: tables metadata, effective config, version, keys
+``alive``          liveliness  present while the daemon runs
+=================  ==========  ==================================================
+
+Points are put with congestion control DROP and ``express`` (no batching):
+a slow or vanished subscriber costs a dropped message, never a stalled
+capture thread. Each points sample carries a 17-byte attachment (seq, t_ns,
+band; ``prismdepth.wire.encode_attachment``). ``Outlet.wants_points`` follows
+the publishers' matching status so the pipeline can skip the work when nobody
+listens.
+
+The session is built like zenoh-python's ``examples/common/common.py``: a
+standard Zenoh JSON5 file (or Zenoh's defaults), then our overrides.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import queue
+import re
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, TextIO
+
+import numpy as np
+import zenoh
+
+from .errors import WireError, ZenohError
+from .wire import FORMAT, PointsMessage, decode_attachment, decode_points, encode_attachment, encode_points
+
+__all__ = ["ZenohSettings", "Keys", "open_session", "zenoh_config", "Outlet", "echo", "snapshot", "draw_points",
+           "BANDS"]
+
+BANDS = ("red", "green", "blue")
+_MODES = ("peer", "client", "router")
+_POINTS_ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(FORMAT)
+_JSON_ENCODING = zenoh.Encoding.APPLICATION_JSON
+
+
+@dataclass(frozen=True, kw_only=True)
+class ZenohSettings:
+    """How to reach the Zenoh network, and what the outlet declares.
+
+    ``connect`` and ``listen``, when not empty, replace the endpoints of
+    ``config_file``; ``mode`` and ``multicast_scouting``, when not None,
+    replace its values. With no file, Zenoh's defaults apply (peer mode,
+    multicast scouting on).
+    """
+
+    config_file: Path | None = None
+    mode: str | None = None
+    connect: list[str] = field(default_factory=list)
+    listen: list[str] = field(default_factory=list)
+    prefix: str = "prismdepth"
+    device: str = "prismdepth"
+    publish_bands: bool = False
+    skip_without_subscribers: bool = True
+    multicast_scouting: bool | None = None
+
+
+def _check_chunks(what: str, text: str, *, wildcard: bool = False) -> None:
+    # Our keys are built by string joining, so reject what would change their meaning.
+    bad = set("*$?#") - ({"*"} if wildcard else set())
+    if not text or text.startswith("/") or text.endswith("/") or "//" in text or bad & set(text):
+        raise ZenohError(f"{what} {text!r}: expected one or more non-empty key chunks separated by '/', without "
+                         f"{', '.join(sorted(bad))}{'' if wildcard else ' or *'}, e.g. 'prismdepth' or 'robot1/cam'")
+    if wildcard and any("*" in c and c not in ("*", "**") for c in text.split("/")):
+        raise ZenohError(f"{what} {text!r}: a wildcard must be a whole chunk ('*' or '**'), e.g. 'bench-*' is not "
+                         "allowed; use '*'")
+
+
+@dataclass(frozen=True)
+class Keys:
+    """The key expressions of one device (or of every device, with ``device="*"``)."""
+
+    prefix: str
+    device: str
+
+    def __post_init__(self) -> None:
+        _check_chunks("zenoh prefix", self.prefix)
+        _check_chunks("device name", self.device, wildcard=True)
+
+    @property
+    def base(self) -> str:
+        return f"{self.prefix}/{self.device}"
+
+    def points(self, band: str | None = None) -> str:
+        """``.../points`` (fused) or ``.../points/<band>``."""
+        if band is None:
+            return f"{self.base}/points"
+        if band not in BANDS:
+            raise ValueError(f"band: expected one of {', '.join(BANDS)} or None (fused), found {band!r}")
+        return f"{self.base}/points/{band}"
+
+    @property
+    def all_points(self) -> str:
+        """Fused and per-band points (``**`` matches zero or more chunks)."""
+        return f"{self.base}/points/**"
+
+    @property
+    def status(self) -> str:
+        return f"{self.base}/status"
+
+    @property
+    def info(self) -> str:
+        return f"{self.base}/info"
+
+    @property
+    def alive(self) -> str:
+        return f"{self.base}/alive"
+
+    def device_of(self, key: str) -> str:
+        """The device chunk(s) of a concrete key under this prefix."""
+        rest = str(key)[len(self.prefix) + 1:]
+        for suffix in ("/points", "/status", "/info", "/alive"):
+            i = rest.find(suffix)
+            if i > 0:
+                return rest[:i]
+        return rest
+
+
+def _clean(exc: BaseException) -> str:
+    """Zenoh's message on one line, without the Rust source location (noise to a user)."""
+    text = re.sub(r"\s+at /\S+\.rs:\d+\.?", "", str(exc)).strip()
+    # The JSON5 parser draws a multi-line caret diagram: keep its position and its message.
+    where, what = re.search(r"-->\s*(\d+):(\d+)", text), re.search(r"^\s*=\s*(.+)$", text, re.M)
+    if where and what:
+        return f"line {where[1]}, column {where[2]}: {what[1].strip()}"
+    return " ".join(text.split())
+
+
+def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
+    """A ``zenoh.Config``: ``settings.config_file`` (or Zenoh's defaults) plus the overrides."""
+    path = settings.config_file
+    if path is not None:
+        path = Path(path)
+        if not path.is_file():
+            raise ZenohError("no such Zenoh config file; expected a standard Zenoh JSON5 config "
+                             "(see DEFAULT_CONFIG.json5 in the zenoh repository) or no --zenoh-config at all",
+                             path=str(path))
+        try:
+            conf = zenoh.Config.from_file(str(path))
+        except zenoh.ZError as exc:
+            raise ZenohError(f"not a valid Zenoh config: {_clean(exc)}; fix the file or compare it with Zenoh's "
+                             "DEFAULT_CONFIG.json5", path=str(path)) from None
+    else:
+        conf = zenoh.Config()
+    if settings.mode is not None and settings.mode not in _MODES:
+        raise ZenohError(f"zenoh mode: expected one of {', '.join(_MODES)}, found {settings.mode!r}")
+    overrides: list[tuple[str, str, Any]] = []
+    if settings.mode is not None:
+        overrides.append(("mode", "mode", settings.mode))
+    for what in ("connect", "listen"):
+        endpoints = list(getattr(settings, what))
+        for ep in endpoints:
+            if not isinstance(ep, str) or not re.fullmatch(r"[a-z0-9+-]+/\S+", ep):
+                raise ZenohError(f"--{what} {ep!r}: expected a Zenoh endpoint <protocol>/<address>, "
+                                 "such as tcp/192.168.1.10:7447 or udp/[::1]:7447")
+        if endpoints:
+            overrides.append((f"{what}/endpoints", f"--{what} {' '.join(endpoints)}", endpoints))
+    if settings.multicast_scouting is not None:
+        overrides.append(("scouting/multicast/enabled", "multicast scouting", bool(settings.multicast_scouting)))
+    for key, what, value in overrides:
+        try:
+            conf.insert_json5(key, json.dumps(value))
+        except zenoh.ZError as exc:
+            raise ZenohError(f"{what}: Zenoh refused it ({_clean(exc)}); expected e.g. tcp/192.168.1.10:7447") from None
+    return conf
+
+
+def open_session(settings: ZenohSettings) -> zenoh.Session:
+    """Open a Zenoh session; ZenohError with the cause and a hint if it cannot be opened."""
+    conf = zenoh_config(settings)
+    zenoh.try_init_log_from_env()  # RUST_LOG=debug shows Zenoh's own log; silent otherwise
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        where = []
+        if settings.listen:
+            where.append(f"listen {', '.join(settings.listen)}")
+        if settings.connect:
+            where.append(f"connect {', '.join(settings.connect)}")
+        src = f" from {settings.config_file}" if settings.config_file else ""
+        raise ZenohError(f"could not open a Zenoh session{src} ({'; '.join(where) or 'default endpoints'}): "
+                         f"{_clean(exc)}; check the endpoints (is the port already in use, the address this "
+                         "host's, the router running?)") from None
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def _finite(obj: Any) -> Any:
+    # Strict JSON has no NaN/Infinity (browsers and jq reject them): unknown values travel as null.
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def to_json(obj: Any) -> str:
+    """Strict JSON (non-finite floats as null, numpy scalars and arrays as numbers and lists)."""
+    return json.dumps(_finite(json.loads(json.dumps(obj, default=_json_default))), allow_nan=False)
+
+
+class Outlet:
+    """What the daemon declares on one session under ``<prefix>/<device>/`` (see the module docstring).
+
+    Thread-safe: the pipeline's threads put points while the main loop puts
+    status and may close. A put after ``close()`` is a no-op returning False;
+    a put that Zenoh refuses is counted (``stats()``), not raised, so that the
+    pipeline keeps running while the network is away.
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        Open session; ``close()`` closes it.
+    settings : ZenohSettings
+        ``prefix``, ``device``, ``publish_bands``, ``skip_without_subscribers``.
+    info : callable returning a dict, optional
+        Called for each query on ``info``; its JSON is the reply (``keys`` added if absent).
+    """
+
+    def __init__(self, session: zenoh.Session, settings: ZenohSettings,
+                 info: Callable[[], dict[str, Any]] | None = None):
+        self.keys = Keys(settings.prefix, settings.device)
+        self.settings = settings
+        self._session = session
+        self._info = info
+        self._lock = threading.Lock()
+        self._closed = False
+        self._declared: list[Any] = []
+        self._pubs: dict[str | None, zenoh.Publisher] = {}
+        self._matching: dict[str | None, bool] = {}
+        self._sent: dict[str | None, int] = {}
+        self.bytes_sent = 0
+        self.status_sent = 0
+        self.put_errors = 0
+        self.info_queries = 0
+        self.last_error: str | None = None
+        try:
+            for band in (None, *(BANDS if settings.publish_bands else ())):
+                self._declare_points(band)
+            self._status_pub = session.declare_publisher(self.keys.status, encoding=_JSON_ENCODING,
+                                                         congestion_control=zenoh.CongestionControl.DROP)
+            self._declared.append(self._status_pub)
+            self._declared.append(session.declare_queryable(self.keys.info, self._on_info))
+            # Declared last, so that "alive" means every other key is in place.
+            self._declared.append(session.liveliness().declare_token(self.keys.alive))
+        except zenoh.ZError as exc:
+            self.close()
+            raise ZenohError(f"could not declare the keys under {self.keys.base}: {_clean(exc)}") from None
+
+    def _declare_points(self, band: str | None) -> None:
+        pub = self._session.declare_publisher(self.keys.points(band), encoding=_POINTS_ENCODING,
+                                              congestion_control=zenoh.CongestionControl.DROP, express=True)
+        self._declared.append(pub)
+        self._pubs[band] = pub
+        self._sent[band] = 0
+
+        def on_matching(status, band=band):
+            self._matching[band] = bool(getattr(status, "matching", status))
+
+        # The listener is declared before the first status is read, so no change falls between the two.
+        self._declared.append(pub.declare_matching_listener(on_matching))
+        st = pub.matching_status  # a MatchingStatus in 1.10 (the stub says bool)
+        self._matching.setdefault(band, bool(getattr(st, "matching", st)))
+
+    def _on_info(self, query: zenoh.Query) -> None:
+        self.info_queries += 1
+        try:
+            info = dict(self._info()) if self._info is not None else {"wire_format": FORMAT}
+            info.setdefault("keys", {"points": self.keys.points(), "status": self.keys.status,
+                                     "info": self.keys.info, "alive": self.keys.alive,
+                                     "bands": [self.keys.points(b) for b in self._pubs if b is not None]})
+            payload = to_json(info)
+        except Exception as exc:  # the reply tells the asker; the daemon must not die of a query
+            query.reply_err(to_json({"error": f"{type(exc).__name__}: {exc}"}), encoding=_JSON_ENCODING)
+            return
+        query.reply(self.keys.info, payload, encoding=_JSON_ENCODING)
+
+    def wants_points(self, band: str | None = None) -> bool:
+        """Whether points for this key are worth computing: someone subscribes, or skipping is off.
+
+        False for a band whose key is not declared (``publish_bands`` off) and after ``close()``.
+        """
+        if self._closed or band not in self._pubs:
+            return False
+        return not self.settings.skip_without_subscribers or self._matching.get(band, False)
+
+    def put_points(self, msg: PointsMessage, band: str | None = None) -> bool:
+        """Publish ``msg`` on ``points`` (``band`` None) or ``points/<band>``; True if it was handed to Zenoh.
+
+        ``band`` must be ``msg.band``: a fused message on a band key (or the
+        reverse) would mislead every subscriber.
+        """
+        if band != msg.band:
+            what = "fused" if msg.band is None else f"of band {msg.band!r}"
+            raise ValueError(f"put_points: band {band!r} but the message is {what}; pass band=msg.band")
+        pub = self._pubs.get(band)
+        if pub is None:
+            raise ValueError(f"put_points: no key for band {band!r}: publish_bands is off for {self.keys.base}")
+        payload = encode_points(msg)
+        attachment = encode_attachment(msg.seq, msg.t_ns, msg.band)
+        with self._lock:
+            if self._closed:
+                return False
+            try:
+                pub.put(payload, attachment=attachment)
+            except zenoh.ZError as exc:
+                self.put_errors += 1
+                self.last_error = _clean(exc)
+                return False
+            self._sent[band] += 1
+            self.bytes_sent += len(payload)
+        return True
+
+    def put_status(self, status: dict[str, Any]) -> bool:
+        """Publish ``status`` as strict JSON on ``status``; True if it was handed to Zenoh."""
+        payload = to_json(status)
+        with self._lock:
+            if self._closed:
+                return False
+            try:
+                self._status_pub.put(payload)
+            except zenoh.ZError as exc:
+                self.put_errors += 1
+                self.last_error = _clean(exc)
+                return False
+            self.status_sent += 1
+        return True
+
+    def stats(self) -> dict[str, Any]:
+        """Counters for the status message."""
+        name = {None: "fused"}
+        return {"points_sent": {name.get(b, b): n for b, n in self._sent.items()},
+                "subscribed": {name.get(b, b): self._matching.get(b, False) for b in self._pubs},
+                "bytes_sent": self.bytes_sent, "status_sent": self.status_sent, "put_errors": self.put_errors,
+                "info_queries": self.info_queries, "last_error": self.last_error}
+
+    def close(self) -> None:
+        """Undeclare everything (the token last goes first) and close the session. Idempotent.
+
+        Undeclaring and closing are local in Zenoh: they do not wait for a peer,
+        so this returns quickly even when the network is gone.
+        """
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        for obj in reversed(self._declared):
+            try:
+                obj.undeclare()
+            except zenoh.ZError:
+                pass  # already gone with the session
+        self._declared.clear()
+        try:
+            self._session.close()
+        except zenoh.ZError:
+            pass
+
+    def __enter__(self) -> Outlet:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# -- prismdepth echo ------------------------------------------------------------------
+
+@dataclass
+class _Stream:
+    """Per-key counters of echo."""
+
+    messages: int = 0
+    points: int = 0
+    last_seq: int | None = None
+    gaps: int = 0  #: sequence numbers skipped (lost, dropped or skipped by the daemon)
+    restarts: int = 0  #: times seq went backwards (the publisher restarted)
+    window_messages: int = 0
+    window_points: int = 0
+    window_gaps: int = 0
+
+
+def _latency_ms(now_ns: int, t_ns: int) -> float | None:
+    # t_ns is the publisher's monotonic clock: comparable only on the same host (both count from its boot).
+    # A value below zero or above an hour means another host; show nothing rather than a wrong number.
+    ms = (now_ns - t_ns) / 1e6
+    return ms if 0.0 <= ms <= 3.6e6 else None
+
+
+def echo(settings: ZenohSettings, *, device: str = "*", duration_s: float | None = None, count: int | None = None,
+         as_json: bool = False, status: bool = True, rate_every_s: float = 2.0, out: TextIO | None = None) -> int:
+    """Subscribe to points (and status) and print a line per message; see ``prismdepth echo --help``.
+
+    Returns 0, or 1 if ``count`` messages were asked for and fewer came before
+    ``duration_s``. Ctrl-C ends it cleanly (0).
+    """
+    out = out or sys.stdout
+    keys = Keys(settings.prefix, device)
+    if count is not None and count < 1:
+        raise ZenohError(f"--count: expected 1 or more, found {count}")
+    if duration_s is not None and duration_s <= 0:
+        raise ZenohError(f"--duration: expected seconds > 0, found {duration_s}")
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+
+    def on_points(sample: zenoh.Sample) -> None:
+        att = sample.attachment
+        inbox.put(("points", str(sample.key_expr), sample.payload.to_bytes(),
+                   att.to_bytes() if att is not None else None, time.monotonic_ns()))
+
+    def on_status(sample: zenoh.Sample) -> None:
+        inbox.put(("status", str(sample.key_expr), sample.payload.to_bytes(), None, time.monotonic_ns()))
+
+    def on_alive(sample: zenoh.Sample) -> None:
+        inbox.put(("alive", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, None, time.monotonic_ns()))
+
+    def emit(text: str, record: dict[str, Any]) -> None:
+        print(to_json(record) if as_json else text, file=out, flush=True)
+
+    streams: dict[str, _Stream] = {}
+    received = bad = 0
+    t_start = time.monotonic()
+    deadline = t_start + duration_s if duration_s is not None else None
+    next_rate = t_start + rate_every_s
+    session = open_session(settings)
+    try:
+        subs = [session.declare_subscriber(keys.all_points, on_points)]
+        if status:
+            subs.append(session.declare_subscriber(keys.status, on_status))
+        subs.append(session.liveliness().declare_subscriber(keys.alive, on_alive, history=True))
+        print(f"# listening on {keys.all_points}{' and ' + keys.status if status else ''}", file=sys.stderr,
+              flush=True)
+        try:
+            while count is None or received < count:
+                now = time.monotonic()
+                if deadline is not None and now >= deadline:
+                    break
+                if now >= next_rate:
+                    window = now - (next_rate - rate_every_s)
+                    for key, s in streams.items():
+                        if s.window_messages or s.window_gaps:
+                            emit(f"rate  {key}  {s.window_messages / window:.1f} msg/s  "
+                                 f"{s.window_points / window:.0f} points/s  gaps {s.window_gaps} "
+                                 f"(total {s.gaps})",
+                                 {"rate": key, "msg_per_s": s.window_messages / window,
+                                  "points_per_s": s.window_points / window, "gaps": s.window_gaps,
+                                  "gaps_total": s.gaps})
+                        s.window_messages = s.window_points = s.window_gaps = 0
+                    next_rate = now + rate_every_s
+                wait = next_rate - now if deadline is None else min(next_rate, deadline) - now
+                try:
+                    kind, key, data, att, recv_ns = inbox.get(timeout=max(0.001, min(wait, 0.25)))
+                except queue.Empty:
+                    continue
+                if kind == "alive":
+                    emit(f"{'alive' if data else 'gone'}  {key}", {"alive": key, "present": data})
+                    continue
+                if kind == "status":
+                    try:
+                        st = json.loads(data)
+                    except ValueError as exc:
+                        bad += 1
+                        emit(f"bad status  {key}: {exc}", {"key": key, "error": f"bad status JSON: {exc}"})
+                        continue
+                    emit(f"status  {key}  {json.dumps(st, separators=(',', ':'))}", {"status": key, "value": st})
+                    continue
+                try:
+                    msg = decode_points(data)
+                    if att is not None:
+                        a_seq, a_t_ns, a_band = decode_attachment(att)
+                        if (a_seq, a_t_ns, a_band) != (msg.seq, msg.t_ns, msg.band):
+                            raise WireError(f"attachment (seq {a_seq}, t_ns {a_t_ns}, band {a_band}) does not "
+                                            f"match the payload (seq {msg.seq}, t_ns {msg.t_ns}, band {msg.band})")
+                except WireError as exc:
+                    bad += 1
+                    emit(f"bad payload  {key}: {exc}", {"key": key, "error": str(exc)})
+                    continue
+                received += 1
+                s = streams.setdefault(key, _Stream())
+                if s.last_seq is not None:
+                    if msg.seq > s.last_seq + 1:
+                        s.gaps += msg.seq - s.last_seq - 1
+                        s.window_gaps += msg.seq - s.last_seq - 1
+                    elif msg.seq <= s.last_seq:
+                        s.restarts += 1
+                s.last_seq = msg.seq
+                s.messages += 1
+                s.window_messages += 1
+                s.points += msg.count
+                s.window_points += msg.count
+                z = msg.z_mm[np.isfinite(msg.z_mm)]
+                z_lo, z_hi = (float(z.min()), float(z.max())) if z.size else (None, None)
+                lat = _latency_ms(recv_ns, msg.t_ns)
+                band = "fused" if msg.band is None else msg.band
+                emit(f"points  {key}  {band:<5}  seq {msg.seq}  n {msg.count}  "
+                     f"z {'-' if z_lo is None else f'{z_lo:.0f}..{z_hi:.0f} mm'}  "
+                     f"latency {'n/a' if lat is None else f'{lat:.1f} ms'}",
+                     {"key": key, "band": band, "seq": msg.seq, "t_ns": msg.t_ns, "count": msg.count,
+                      "z_min_mm": z_lo, "z_max_mm": z_hi, "latency_ms": lat})
+        except KeyboardInterrupt:
+            pass
+        for sub in subs:
+            sub.undeclare()
+    finally:
+        session.close()
+    elapsed = time.monotonic() - t_start
+    gaps = sum(s.gaps for s in streams.values())
+    restarts = sum(s.restarts for s in streams.values())
+    print(f"# received {received} points message(s) in {elapsed:.1f} s on {len(streams)} key(s); "
+          f"{gaps} gap(s) in seq; {restarts} restart(s) (seq went back); {bad} bad payload(s)",
+          file=sys.stderr, flush=True)
+    if count is not None and received < count:
+        print(f"# expected {count} points messages, received {received}: is the daemon running and reachable "
+              f"(--connect/--listen, --device {device})?", file=sys.stderr, flush=True)
+        return 1
+    return 0
+
+
+# -- prismdepth snapshot ---------------------------------------------------------------
+
+def draw_points(msg: PointsMessage, width: int, height: int, z_range_mm: tuple[float, float] | None = None,
+                title: str = "") -> np.ndarray:
+    """The points of ``msg`` over a dark canvas of the left half, coloured by depth, with a colour bar.
+
+    Parameters
+    ----------
+    msg : PointsMessage
+        ``u``, ``v`` in full-frame pixels of the left half.
+    width, height : int
+        The full sensor frame, px (the canvas is ``width // 2`` x ``height``).
+    z_range_mm : (float, float), optional
+        Depth at the two ends of the colour scale; default: the points' range.
+
+    Returns
+    -------
+    (height, width // 2 + legend, 3) uint8
+        BGR image: near is red, far is blue (OpenCV's TURBO map, reversed).
+    """
+    import cv2
+
+    half = width // 2
+    z = np.asarray(msg.z_mm, np.float64)
+    ok = np.isfinite(z) & np.isfinite(msg.u) & np.isfinite(msg.v)
+    if z_range_mm is None:
+        z_range_mm = (float(z[ok].min()), float(z[ok].max())) if ok.any() else (0.0, 1.0)
+    z0, z1 = z_range_mm
+    if not z1 > z0:
+        z1 = z0 + 1.0
+    scale = max(1.0, height / 616)  # text and dots readable at 820x616 and 1640x1232 alike
+    legend = int(round(110 * scale))
+    img = np.full((height, half + legend, 3), 24, np.uint8)
+    img[:, half:] = 40
+
+    def colours(zz: np.ndarray) -> np.ndarray:
+        t = np.clip((z1 - zz) / (z1 - z0), 0.0, 1.0)  # near -> 1 -> the red end of TURBO
+        # TURBO's own ends are dark purple and dark red, hard to see on a dark canvas: use 0.12 .. 0.88.
+        t = 0.12 + 0.76 * t
+        return cv2.applyColorMap((t * 255).astype(np.uint8).reshape(-1, 1), cv2.COLORMAP_TURBO).reshape(-1, 3)
+
+    idx = np.flatnonzero(ok)
+    idx = idx[np.argsort(-z[idx], kind="stable")]  # far first, so near points are drawn on top
+    radius = max(1, int(round(height / 616)))
+    for (u, v), c in zip(np.stack([msg.u[idx], msg.v[idx]], 1).round().astype(int), colours(z[idx])):
+        cv2.circle(img, (int(u), int(v)), radius, tuple(int(x) for x in c), -1, lineType=cv2.LINE_AA)
+    # colour bar: the nearest depth at the top
+    top, bottom = int(40 * scale), height - int(20 * scale)
+    x0, x1 = half + int(12 * scale), half + int(32 * scale)
+    ramp = colours(np.linspace(z0, z1, max(2, bottom - top)))
+    img[top:bottom, x0:x1] = ramp[:, None, :]
+    font, fs, th = cv2.FONT_HERSHEY_SIMPLEX, 0.4 * scale, max(1, int(scale))
+    cv2.putText(img, "z (mm)", (x0, top - int(12 * scale)), font, fs, (230, 230, 230), th, cv2.LINE_AA)
+    for zt in np.linspace(z0, z1, 5):
+        y = int(round(top + (zt - z0) / (z1 - z0) * (bottom - top - 1)))
+        cv2.line(img, (x1, y), (x1 + int(5 * scale), y), (230, 230, 230), th)
+        cv2.putText(img, f"{zt:.0f}", (x1 + int(8 * scale), y + int(4 * scale)), font, fs, (230, 230, 230), th,
+                    cv2.LINE_AA)
+    if title:
+        (tw, tht), base = cv2.getTextSize(title, font, fs, th)
+        org = (int(8 * scale), int(20 * scale))
+        cv2.rectangle(img, (org[0] - 4, org[1] - tht - 4), (org[0] + tw + 4, org[1] + base + 2), (24, 24, 24), -1)
+        cv2.putText(img, title, org, font, fs, (230, 230, 230), th, cv2.LINE_AA)
+    return img
+
+
+def _frame_size_from_info(session: zenoh.Session, key: str, timeout_s: float) -> tuple[tuple[int, int] | None,
+                                                                                    dict[str, Any] | None]:
+    for reply in session.get(key, timeout=timeout_s):
+        if reply.ok is None:
+            continue
+        try:
+            info = json.loads(reply.ok.payload.to_bytes())
+            image = info["tables"]["image"]
+            return (int(image["width"]), int(image["height"])), info
+        except (ValueError, KeyError, TypeError):
+            return None, None
+    return None, None
+
+
+def snapshot(settings: ZenohSettings, out: str | Path, *, device: str = "*", size: tuple[int, int] | None = None,
+             z_range_mm: tuple[float, float] | None = None, timeout_s: float = 5.0) -> dict[str, Any]:
+    """Wait for the next fused points message and draw it to the PNG ``out``; returns what was drawn.
+
+    The frame size comes from ``size`` or else from the device's ``info``
+    (``tables.image``); the colour scale from ``z_range_mm``, else the
+    tables' calibrated distances, else the points' own range.
+    """
+    import cv2
+
+    out = Path(out)
+    if out.suffix.lower() != ".png":
+        raise ZenohError(f"--out {out}: expected a file name ending in .png")
+    keys = Keys(settings.prefix, device)
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    session = open_session(settings)
+    try:
+        sub = session.declare_subscriber(keys.points(), lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes())))
+        try:
+            key, data = inbox.get(timeout=timeout_s)
+        except queue.Empty:
+            raise ZenohError(f"no points message on {keys.points()} within {timeout_s:g} s; is the daemon running "
+                             "and reachable (--connect/--listen, --device), and is it publishing?") from None
+        while True:  # the latest one, if more came meanwhile
+            try:
+                key, data = inbox.get_nowait()
+            except queue.Empty:
+                break
+        sub.undeclare()
+        msg = decode_points(data)
+        dev = keys.device_of(key)
+        info_key = Keys(settings.prefix, dev).info
+        frame, info = _frame_size_from_info(session, info_key, min(timeout_s, 3.0)) if size is None else (size,
+                                                                                                          None)
+    finally:
+        session.close()
+    if frame is None:
+        raise ZenohError(f"the frame size is not known: no usable reply from {info_key} (expected "
+                         "tables.image.width/height); pass --size WIDTHxHEIGHT")
+    if z_range_mm is None and info is not None:
+        z_cal = (info.get("tables") or {}).get("z_mm")
+        if isinstance(z_cal, list) and len(z_cal) >= 2:
+            z_range_mm = (float(min(z_cal)), float(max(z_cal)))
+    title = f"{dev}  seq {msg.seq}  {msg.count} points  {'fused' if msg.fused else msg.band}"
+    img = draw_points(msg, frame[0], frame[1], z_range_mm, title)
+    try:
+        written = cv2.imwrite(str(out), img)
+    except cv2.error:
+        written = False
+    if not written:
+        raise ZenohError(f"{out}: could not write the PNG; does its folder exist and is it writable?")
+    return {"out": str(out), "key": key, "device": dev, "seq": msg.seq, "count": msg.count,
+            "frame": frame, "z_range_mm": z_range_mm}

@@ -1,0 +1,431 @@
+"""Zenoh output on real sessions: two peers on loopback in one process, multicast scouting off.
+
+One session listens on tcp/127.0.0.1:<free port> (the daemon's side), the
+other connects to it (a subscriber's side). Waits poll with a deadline; no
+test sleeps for a fixed time, and no timing is asserted.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import zenoh
+
+from prismdepth.cli import main
+from prismdepth.errors import ZenohError
+from prismdepth.wire import PointsMessage, decode_attachment, decode_points
+from prismdepth.zenoh_io import Keys, Outlet, ZenohSettings, open_session, snapshot
+
+REPO = Path(__file__).resolve().parents[1]
+INFO = {"version": "test", "tables": {"image": {"width": 820, "height": 616}, "z_mm": [600.0, 1200.0]},
+        "config": {"device": {"name": "t"}}}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(predicate, timeout_s: float = 10.0) -> bool:
+    """Poll ``predicate`` until it is true or the deadline passes (generous: the machine is shared)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return bool(predicate())
+
+
+def make_message(seq: int, n: int = 50, band: str | None = None, z_mm=None, rng=None) -> PointsMessage:
+    rng = rng or np.random.default_rng(seq)
+    z = np.full(n, 900.0) if z_mm is None else np.asarray(z_mm, float)
+    return PointsMessage(seq=seq, t_ns=time.monotonic_ns(), band=band, u=rng.uniform(0, 400, n),
+                         v=rng.uniform(0, 600, n), x_mm=rng.normal(0, 30, n), y_mm=rng.normal(0, 30, n),
+                         z_mm=z, n_bands=np.full(n, 1 if band else 3), sigma_mm=np.full(n, 2.5))
+
+
+@pytest.fixture
+def endpoint() -> str:
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+@pytest.fixture
+def device(request) -> str:
+    # One device name per test, so that nothing another test (or engineer) publishes can be mistaken for ours.
+    return f"t{zlib.crc32(request.node.nodeid.encode())}-{os.getpid()}"
+
+
+def daemon_settings(endpoint: str, device: str, **kw) -> ZenohSettings:
+    return ZenohSettings(mode="peer", listen=[endpoint], device=device, multicast_scouting=False, **kw)
+
+
+def client_settings(endpoint: str) -> ZenohSettings:
+    return ZenohSettings(mode="peer", connect=[endpoint], multicast_scouting=False)
+
+
+@pytest.fixture
+def outlet(endpoint, device):
+    s = daemon_settings(endpoint, device, publish_bands=True)
+    o = Outlet(open_session(s), s, info=lambda: INFO)
+    yield o
+    o.close()
+
+
+@pytest.fixture
+def peer(endpoint, outlet):
+    """The subscriber side's session, connected to the outlet's."""
+    session = open_session(client_settings(endpoint))
+    yield session
+    session.close()
+
+
+def query(session: zenoh.Session, key: str, timeout_s: float = 10.0) -> list[zenoh.Reply]:
+    """The replies to a get, retried until there is one (a new queryable takes a moment to reach a peer)."""
+    replies: list = []
+    wait_for(lambda: replies.extend(session.get(key, timeout=1.0)) or replies, timeout_s)
+    return replies
+
+
+class Inbox:
+    def __init__(self):
+        self.samples: list[zenoh.Sample] = []
+        self.lock = threading.Lock()
+
+    def __call__(self, sample):
+        with self.lock:
+            self.samples.append(sample)
+
+    def __len__(self):
+        return len(self.samples)
+
+
+def publish_until(outlet: Outlet, done, seqs=None, band=None, timeout_s: float = 15.0, **kw) -> list[int]:
+    """Put messages every 20 ms until ``done()``; returns the seqs put (publication is lossy: DROP)."""
+    put = []
+    seqs = iter(seqs if seqs is not None else range(10**6))
+    deadline = time.monotonic() + timeout_s
+    while not done() and time.monotonic() < deadline:
+        seq = next(seqs)
+        outlet.put_points(make_message(seq, band=band, **kw), band)
+        put.append(seq)
+        time.sleep(0.02)
+    return put
+
+
+def test_points_arrive_decoded_with_attachment(outlet, peer):
+    inbox = Inbox()
+    sub = peer.declare_subscriber(outlet.keys.all_points, inbox)
+    assert wait_for(lambda: outlet.wants_points(None) and outlet.wants_points("red"))
+    fused, red = make_message(41, n=300), make_message(42, n=7, band="red")
+    assert outlet.put_points(fused) and outlet.put_points(red, "red")
+    assert wait_for(lambda: len(inbox) == 2)
+    by_key = {str(s.key_expr): s for s in inbox.samples}
+    assert set(by_key) == {outlet.keys.points(), outlet.keys.points("red")}
+    for msg, s in ((fused, by_key[outlet.keys.points()]), (red, by_key[outlet.keys.points("red")])):
+        got = decode_points(s.payload.to_bytes())
+        assert (got.seq, got.t_ns, got.band, got.count) == (msg.seq, msg.t_ns, msg.band, msg.count)
+        assert np.array_equal(got.z_mm, msg.z_mm) and np.array_equal(got.u, msg.u)
+        assert decode_attachment(s.attachment.to_bytes()) == (msg.seq, msg.t_ns, msg.band)
+        assert str(s.encoding) == "application/octet-stream;prismdepth.points/1"
+        assert s.express and s.congestion_control == zenoh.CongestionControl.DROP
+    assert outlet.stats()["points_sent"] == {"fused": 1, "red": 1, "green": 0, "blue": 0}
+    sub.undeclare()
+
+
+def test_put_points_refuses_a_band_mismatch(endpoint, device):
+    s = daemon_settings(endpoint, device)  # publish_bands off
+    with Outlet(open_session(s), s) as o:
+        with pytest.raises(ValueError, match="band 'red' but the message is fused; pass band=msg.band"):
+            o.put_points(make_message(1), "red")
+        with pytest.raises(ValueError, match="no key for band 'green': publish_bands is off"):
+            o.put_points(make_message(1, band="green"), "green")
+        assert not o.wants_points("green")
+
+
+def test_status_is_strict_json(outlet, peer):
+    inbox = Inbox()
+    sub = peer.declare_subscriber(outlet.keys.status, inbox)
+    status = {"frames_in": np.int64(31), "latency_ms": {"p50": 12.5, "p99": float("nan")}, "temp_c": np.float32(47)}
+    # the status publisher has no matching listener; put until the subscription has propagated
+    assert wait_for(lambda: outlet.put_status(status) and len(inbox) > 0)
+    s = inbox.samples[0]
+    assert str(s.encoding) == "application/json"
+    text = s.payload.to_bytes().decode()
+    assert "NaN" not in text  # strict JSON: unknown values are null
+    assert json.loads(text) == {"frames_in": 31, "latency_ms": {"p50": 12.5, "p99": None}, "temp_c": 47.0}
+    sub.undeclare()
+
+
+def test_info_queryable(outlet, peer, endpoint, device):
+    replies = query(peer, outlet.keys.info)
+    assert len(replies) == 1 and replies[0].ok is not None
+    info = json.loads(replies[0].ok.payload.to_bytes())
+    assert info["tables"]["image"] == {"width": 820, "height": 616} and info["version"] == "test"
+    assert info["keys"]["points"] == f"prismdepth/{device}/points"
+    assert info["keys"]["bands"] == [f"prismdepth/{device}/points/{b}" for b in ("red", "green", "blue")]
+
+    def broken():
+        raise KeyError("tables")
+
+    # a failing info callable answers with an error reply; the outlet lives on
+    other = Keys("prismdepth", device + "-b")
+    s2 = ZenohSettings(mode="peer", connect=[endpoint], device=other.device, multicast_scouting=False)
+    with Outlet(open_session(s2), s2, info=broken):
+        replies = query(peer, other.info)
+        assert len(replies) == 1 and replies[0].err is not None
+        assert "KeyError" in replies[0].err.payload.to_bytes().decode()
+
+
+def test_liveliness_token_appears_and_disappears(endpoint, device):
+    s = daemon_settings(endpoint, device)
+    keys = Keys("prismdepth", device)
+    watcher = open_session(client_settings(endpoint))
+    try:
+        events = Inbox()
+        sub = watcher.liveliness().declare_subscriber(keys.alive, events, history=True)
+        o = Outlet(open_session(s), s)
+        assert wait_for(lambda: any(e.kind == zenoh.SampleKind.PUT for e in events.samples))
+        assert [str(r.ok.key_expr) for r in watcher.liveliness().get(f"prismdepth/{device}/**", timeout=5)] == \
+            [keys.alive]
+        o.close()
+        assert wait_for(lambda: any(e.kind == zenoh.SampleKind.DELETE for e in events.samples))
+        assert str(events.samples[-1].key_expr) == keys.alive
+        sub.undeclare()
+    finally:
+        watcher.close()
+
+
+def test_wants_points_follows_subscribers(outlet, peer, endpoint, device):
+    assert not outlet.wants_points(None)  # connected, but nobody subscribes
+    sub = peer.declare_subscriber(outlet.keys.points(), lambda s: None)
+    assert wait_for(lambda: outlet.wants_points(None))
+    assert not outlet.wants_points("blue")  # a subscriber of fused points wants no band frames
+    sub.undeclare()
+    assert wait_for(lambda: not outlet.wants_points(None))
+    wide = peer.declare_subscriber(outlet.keys.all_points, lambda s: None)
+    assert wait_for(lambda: all(outlet.wants_points(b) for b in (None, "red", "green", "blue")))
+    wide.undeclare()
+    assert wait_for(lambda: not any(outlet.wants_points(b) for b in (None, "red", "green", "blue")))
+    # skipping off: always wanted
+    s = ZenohSettings(mode="peer", connect=[endpoint], device=device + "-all", multicast_scouting=False,
+                      skip_without_subscribers=False)
+    with Outlet(open_session(s), s) as always:
+        assert always.wants_points(None) and not always.wants_points("red")
+
+
+def test_subscriber_leaves_and_returns(outlet, endpoint):
+    for round_ in range(2):
+        session = open_session(client_settings(endpoint))
+        inbox = Inbox()
+        session.declare_subscriber(outlet.keys.points(), inbox)
+        assert wait_for(lambda: outlet.wants_points(None)), f"round {round_}: subscriber not seen"
+        publish_until(outlet, lambda: len(inbox) >= 3)
+        assert len(inbox) >= 3
+        session.close()  # the whole peer goes away, not just its subscriber
+        assert wait_for(lambda: not outlet.wants_points(None)), f"round {round_}: departure not seen"
+        # nobody there: puts neither block nor fail
+        assert all(outlet.put_points(make_message(1000 + i)) for i in range(20))
+    assert outlet.put_errors == 0
+
+
+def test_close_is_idempotent_and_does_not_wait_for_a_gone_peer(endpoint, device):
+    s = daemon_settings(endpoint, device)
+    o = Outlet(open_session(s), s)
+    peer = open_session(client_settings(endpoint))
+    peer.declare_subscriber(o.keys.points(), lambda s: None)
+    assert wait_for(lambda: o.wants_points(None))
+    peer.close()
+    closer = threading.Thread(target=o.close)
+    closer.start()
+    closer.join(timeout=30)  # a hang fails; how long it takes goes in the report, not in an assert
+    assert not closer.is_alive()
+    o.close()
+    assert not o.put_points(make_message(1)) and not o.put_status({}) and not o.wants_points(None)
+
+
+def _echo(endpoint: str, device: str, *args: str) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": str(REPO / "daemon") + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    return subprocess.Popen([sys.executable, "-m", "prismdepth", "echo", "--connect", endpoint,
+                             "--no-multicast-scouting", "--device", device, *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+
+def test_echo_subprocess_prints_messages_and_gaps(outlet, endpoint, device):
+    proc = _echo(endpoint, device, "--count", "4", "--duration", "60", "--json", "--no-status")
+    try:
+        assert wait_for(lambda: outlet.wants_points(None) or proc.poll() is not None, 30)
+        # seq 2 and 5 never sent: echo must count them as gaps
+        put = publish_until(outlet, lambda: proc.poll() is not None, seqs=[0, 1, 3, 4, 6, 7, 8, 9, 10, 11, 12] +
+                            list(range(13, 10**6)), z_mm=np.linspace(610, 1190, 50), timeout_s=30)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    records = [json.loads(line) for line in out.splitlines()]
+    points = [r for r in records if "seq" in r]
+    assert [r for r in records if "alive" in r] == [{"alive": f"prismdepth/{device}/alive", "present": True}]
+    assert len(points) == 4
+    seqs = [r["seq"] for r in points]
+    assert set(seqs) <= set(put) and seqs == sorted(seqs)
+    for r in points:
+        assert (r["key"], r["band"], r["count"]) == (f"prismdepth/{device}/points", "fused", 50)
+        assert r["z_min_mm"] == pytest.approx(610) and r["z_max_mm"] == pytest.approx(1190)
+        assert r["latency_ms"] is not None and r["latency_ms"] >= 0  # same host: same monotonic clock
+    gaps = sum(b - a - 1 for a, b in zip(seqs, seqs[1:]))
+    assert gaps >= 1 and f"{gaps} gap(s) in seq" in err
+
+
+def test_echo_text_and_status_and_a_count_not_reached(outlet, endpoint, device):
+    proc = _echo(endpoint, device, "--count", "1000", "--duration", "3")
+    try:
+        assert wait_for(lambda: outlet.wants_points("red") or proc.poll() is not None, 30)
+        outlet.put_status({"frames_in": 5})
+        publish_until(outlet, lambda: proc.poll() is not None, band="red", timeout_s=30)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 1  # fewer than --count before --duration
+    assert "expected 1000 points messages, received" in err and "is the daemon running" in err
+    lines = out.splitlines()
+    assert any(line.startswith(f"points  prismdepth/{device}/points/red  red  ") and " n 50 " in line and
+               "z 900..900 mm" in line and "latency " in line for line in lines), out
+    assert any(line.startswith("rate  ") and "msg/s" in line for line in lines), out
+
+
+def _snapshot_cli(endpoint: str, device: str, out: Path, *args: str) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONPATH": str(REPO / "daemon") + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    return subprocess.Popen([sys.executable, "-m", "prismdepth", "snapshot", "--out", str(out), "--connect",
+                             endpoint, "--no-multicast-scouting", "--device", device, "--timeout", "30", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+
+def test_snapshot_draws_points_coloured_by_depth(outlet, endpoint, device, tmp_path):
+    # near points in a block at the top left, far ones at the bottom right of the left half
+    g = np.arange(20, 120, 6, dtype=float)
+    uu, vv = np.meshgrid(g, g)
+    u = np.concatenate([uu.ravel(), uu.ravel() + 250])
+    v = np.concatenate([vv.ravel(), vv.ravel() + 450])
+    z = np.concatenate([np.full(uu.size, 620.0), np.full(uu.size, 1180.0)])
+    n = u.size
+    msg = PointsMessage(seq=77, t_ns=time.monotonic_ns(), band=None, u=u, v=v, x_mm=np.zeros(n), y_mm=np.zeros(n),
+                        z_mm=z, n_bands=np.full(n, 3), sigma_mm=np.ones(n))
+    out = tmp_path / "depth.png"
+    proc = _snapshot_cli(endpoint, device, out)
+    try:
+        assert wait_for(lambda: outlet.wants_points(None) or proc.poll() is not None, 30)
+        deadline = time.monotonic() + 30
+        while proc.poll() is None and time.monotonic() < deadline:
+            outlet.put_points(msg)
+            time.sleep(0.02)
+        stdout, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    assert f"points of seq 77 from prismdepth/{device}/points (frame 820x616, z 600..1200 mm)" in stdout
+    img = cv2.imread(str(out))
+    assert img.shape[0] == 616 and img.shape[1] > 410  # the left half (410 px) and the legend
+    near, far = img[20:114, 20:114].reshape(-1, 3), img[470:564, 270:364].reshape(-1, 3)
+    lit = lambda px: px[px.max(axis=1) > 80]  # noqa: E731 (the drawn dots, not the dark canvas)
+    assert len(lit(near)) > 200 and len(lit(far)) > 200
+    b, _, r = lit(near).mean(axis=0)
+    assert r > b + 60  # near is red
+    b, _, r = lit(far).mean(axis=0)
+    assert b > r + 60  # far is blue
+    assert img[300, 200].max() < 40  # no point there: the dark canvas
+    legend = img[100:500, 410:].reshape(-1, 3)
+    assert len(np.unique(legend, axis=0)) > 50  # a colour bar
+
+
+def test_snapshot_needs_a_frame_size(endpoint, device, tmp_path):
+    s = daemon_settings(endpoint, device)
+    with Outlet(open_session(s), s, info=lambda: {"version": "test"}) as o:  # info without tables
+        result: dict = {}
+
+        def run():
+            try:
+                result["ok"] = snapshot(client_settings(endpoint), tmp_path / "x.png", device=device, timeout_s=30)
+            except ZenohError as exc:
+                result["error"] = exc
+
+        t = threading.Thread(target=run)
+        t.start()
+        assert wait_for(lambda: o.wants_points(None), 30)
+        while t.is_alive():
+            o.put_points(make_message(3))
+            t.join(0.02)
+    assert "pass --size WIDTHxHEIGHT" in str(result["error"])
+    assert f"prismdepth/{device}/info" in str(result["error"])
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_snapshot_times_out_clearly(endpoint, tmp_path):
+    with pytest.raises(ZenohError, match=r"no points message on prismdepth/nobody/points within 0.2 s"):
+        snapshot(ZenohSettings(mode="peer", listen=[endpoint], multicast_scouting=False), tmp_path / "x.png",
+                 device="nobody", timeout_s=0.2)
+
+
+def test_config_file_and_its_errors(tmp_path, endpoint, device):
+    good = tmp_path / "zenoh.json5"
+    good.write_text('{ mode: "peer", listen: { endpoints: ["%s"] }, scouting: { multicast: { enabled: false } } }'
+                    % endpoint)
+    s = ZenohSettings(config_file=good, device=device)
+    with Outlet(open_session(s), s) as o:
+        peer = open_session(client_settings(endpoint))  # reaches the endpoint the file named
+        try:
+            peer.declare_subscriber(o.keys.points(), lambda s: None)
+            assert wait_for(lambda: o.wants_points(None))
+        finally:
+            peer.close()
+
+    with pytest.raises(ZenohError, match=r"missing.json5: no such Zenoh config file; expected a standard"):
+        open_session(ZenohSettings(config_file=tmp_path / "missing.json5"))
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: 'peer', listen: }")
+    with pytest.raises(ZenohError, match=r"bad.json5: not a valid Zenoh config: line 1, column 25: expected array, boolean") as e:
+        open_session(ZenohSettings(config_file=bad))
+    assert ".rs:" not in str(e.value)  # the Rust source location is noise to a user
+    bad.write_text("{ mode: 'pear' }")
+    with pytest.raises(ZenohError, match=r"not a valid Zenoh config: .*unknown variant `pear`"):
+        open_session(ZenohSettings(config_file=bad))
+
+
+def test_bad_endpoints_and_names(endpoint):
+    with pytest.raises(ZenohError, match=r"--connect 'nonsense': expected a Zenoh endpoint <protocol>/<address>"):
+        open_session(ZenohSettings(connect=["nonsense"], multicast_scouting=False))
+    with pytest.raises(ZenohError, match=r"could not open a Zenoh session \(connect foo/bar\): Unicast not "
+                                         r"supported for foo protocol; check the endpoints"):
+        open_session(ZenohSettings(connect=["foo/bar"], multicast_scouting=False))
+    with pytest.raises(ZenohError, match=r"zenoh mode: expected one of peer, client, router, found 'pear'"):
+        open_session(ZenohSettings(mode="pear"))
+    first = open_session(ZenohSettings(listen=[endpoint], multicast_scouting=False))
+    try:
+        with pytest.raises(ZenohError, match=rf"\(listen {endpoint}\): Can not create a new TCP listener.*in use"):
+            open_session(ZenohSettings(listen=[endpoint], multicast_scouting=False))
+    finally:
+        first.close()
+    with pytest.raises(ZenohError, match=r"device name 'cam\*1': a wildcard must be a whole chunk"):
+        Keys("prismdepth", "cam*1")
+    with pytest.raises(ZenohError, match=r"zenoh prefix 'a//b': expected one or more non-empty key chunks"):
+        Keys("a//b", "cam")
+    assert Keys("robot1/prismdepth", "*").all_points == "robot1/prismdepth/*/points/**"
+
+
+def test_cli_reports_zenoh_errors_in_one_line(capsys, tmp_path):
+    assert main(["echo", "--connect", "nonsense", "--count", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("prismdepth echo: error: --connect 'nonsense': expected a Zenoh endpoint")
+    assert "\n" not in err
+    assert main(["snapshot", "--out", str(tmp_path / "x.png"), "--z-range", "9:1", "--no-multicast-scouting"]) == 2
+    assert "--z-range: expected MIN:MAX in mm with MIN < MAX" in capsys.readouterr().err
