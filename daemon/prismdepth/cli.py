@@ -12,6 +12,8 @@ Subcommands::
     prismdepth render   --rig RIG --scene SCENE --band red --out FILE.png   (one frame, for a look)
     prismdepth run      [--config FILE] [--sim] [--connect EP] [--listen EP] [--duration S]   (the daemon)
     prismdepth config   default | check FILE
+    prismdepth echo     [--connect EP] [--listen EP] [--device NAME|*] [--duration S] [--count N] [--json]
+    prismdepth snapshot --out depth.png [--connect EP] [--device NAME] [--size WxH] [--z-range MIN:MAX]
 
 ``RIG`` and ``SCENE`` are files (TOML or JSON) or the names of packaged ones
 (``default``). Errors print one clear line and exit with status 2; set
@@ -137,6 +139,31 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--size", type=_size)
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--out", required=True, help="PNG file to write")
+
+    # echo and snapshot: Zenoh subscribers of a running daemon (prismdepth.zenoh_io)
+    zc = argparse.ArgumentParser(add_help=False)
+    zc.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config file (default: Zenoh's defaults)")
+    zc.add_argument("--mode", choices=("peer", "client", "router"), help="Zenoh mode (default: the file's, or peer)")
+    zc.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                    help="Zenoh endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)")
+    zc.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                    help="Zenoh endpoint to listen on (repeatable)")
+    zc.add_argument("--no-multicast-scouting", action="store_true",
+                    help="find peers only through --connect/--listen (tests, busy networks)")
+    zc.add_argument("--prefix", default="prismdepth", help="key prefix (default: %(default)s)")
+    ec = sub.add_parser("echo", parents=[zc], help="print the points (and status) a daemon publishes")
+    ec.add_argument("--device", default="*", help="device name, or * for every device (default)")
+    ec.add_argument("--duration", type=float, metavar="SECONDS", help="stop after this long")
+    ec.add_argument("--count", type=int, metavar="N", help="stop after N points messages (exit 1 if fewer came)")
+    ec.add_argument("--json", action="store_true", help="one JSON object per line instead of text")
+    ec.add_argument("--no-status", action="store_true", help="points only")
+    sn = sub.add_parser("snapshot", parents=[zc], help="draw the next fused points message to a PNG")
+    sn.add_argument("--out", required=True, help="PNG file to write")
+    sn.add_argument("--device", default="*", help="device name, or * for the first that publishes (default)")
+    sn.add_argument("--size", type=_size, help="full frame size WxH (default: from the daemon's info)")
+    sn.add_argument("--z-range", metavar="MIN:MAX", help="depth of the colour scale's ends, mm "
+                    "(default: the tables' calibrated range)")
+    sn.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for points (default 5)")
     return parser
 
 
@@ -261,12 +288,49 @@ def _cmd_config(args: argparse.Namespace) -> int:
     return 0
 
 
+def _zenoh_settings(args: argparse.Namespace):
+    from pathlib import Path
+
+    from .zenoh_io import ZenohSettings
+
+    return ZenohSettings(config_file=Path(args.zenoh_config) if args.zenoh_config else None, mode=args.mode,
+                         connect=args.connect, listen=args.listen, prefix=args.prefix,
+                         multicast_scouting=False if args.no_multicast_scouting else None)
+
+
+def _cmd_echo(args: argparse.Namespace) -> int:
+    from .zenoh_io import echo
+
+    return echo(_zenoh_settings(args), device=args.device, duration_s=args.duration, count=args.count,
+                as_json=args.json, status=not args.no_status)
+
+
+def _cmd_snapshot(args: argparse.Namespace) -> int:
+    from .zenoh_io import snapshot
+
+    z_range = None
+    if args.z_range:
+        try:
+            z_range = tuple(float(p) for p in args.z_range.split(":"))
+            if len(z_range) != 2 or not z_range[1] > z_range[0]:
+                raise ValueError
+        except ValueError:
+            raise PrismDepthError(f"--z-range: expected MIN:MAX in mm with MIN < MAX, such as 600:1200, "
+                                  f"found {args.z_range!r}") from None
+    r = snapshot(_zenoh_settings(args), args.out, device=args.device, size=args.size, z_range_mm=z_range,
+                 timeout_s=args.timeout)
+    zr = f"z {r['z_range_mm'][0]:.0f}..{r['z_range_mm'][1]:.0f} mm" if r["z_range_mm"] else "z: the points' range"
+    print(f"wrote {r['out']}: {r['count']} points of seq {r['seq']} from {r['key']} "
+          f"(frame {r['frame'][0]}x{r['frame'][1]}, {zr})")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``prismdepth`` command; returns the exit status."""
     args = _parser().parse_args(argv)
     handlers = {"design": _cmd_design, "simulate": _cmd_simulate, "render": _cmd_render,
                 "calibrate": _cmd_calibrate, "depth": _cmd_depth, "score": _cmd_score,
-                "run": _cmd_run, "config": _cmd_config}
+                "run": _cmd_run, "config": _cmd_config, "echo": _cmd_echo, "snapshot": _cmd_snapshot}
     try:
         return handlers[args.command](args)
     except (PrismDepthError, RuntimeError) as exc:
