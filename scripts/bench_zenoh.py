@@ -1,0 +1,108 @@
+#!/usr/bin/env python3
+"""Cost of the Zenoh output: wire encode/decode, put, loopback latency, close.
+
+Two peer sessions on tcp/127.0.0.1 in one process (multicast scouting off),
+as the tests use them. Prints medians (and p99 for latency); ``--json`` for a
+record. Times are wall clock on a shared machine: compare ratios, not digits.
+
+    python scripts/bench_zenoh.py [--points 4500] [--runs 400] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import statistics
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "daemon"))
+from prismdepth.wire import PointsMessage, decode_points, encode_points  # noqa: E402
+from prismdepth.zenoh_io import Outlet, ZenohSettings, open_session  # noqa: E402
+
+
+def _median_us(fn, runs: int) -> float:
+    t = []
+    for _ in range(runs):
+        t0 = time.perf_counter_ns()
+        fn()
+        t.append(time.perf_counter_ns() - t0)
+    return statistics.median(t) / 1e3
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--points", type=int, default=4500, help="points per message (default 4500: a fused cycle)")
+    ap.add_argument("--runs", type=int, default=400)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    n = args.points
+    rng = np.random.default_rng(0)
+    msg = PointsMessage(seq=1, t_ns=time.monotonic_ns(), band=None, u=rng.uniform(0, 260, n),
+                        v=rng.uniform(0, 1232, n), x_mm=rng.normal(0, 50, n), y_mm=rng.normal(0, 50, n),
+                        z_mm=rng.uniform(600, 1200, n), n_bands=np.full(n, 3), sigma_mm=np.ones(n))
+    payload = encode_points(msg)
+    r: dict = {"points": n, "payload_bytes": len(payload)}
+    r["encode_us"] = _median_us(lambda: encode_points(msg), args.runs)
+    r["decode_us"] = _median_us(lambda: decode_points(payload), args.runs)
+    r["decode_and_copy_z_us"] = _median_us(lambda: decode_points(payload).z_mm.copy(), args.runs)
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    daemon = ZenohSettings(mode="peer", listen=[ep], device="bench", multicast_scouting=False)
+    outlet = Outlet(open_session(daemon), daemon, info=lambda: {})
+    peer = open_session(ZenohSettings(mode="peer", connect=[ep], multicast_scouting=False))
+    r["put_no_subscriber_us"] = _median_us(lambda: outlet.put_points(msg), args.runs)
+    latencies: list[int] = []
+    got = threading.Event()
+
+    def on_sample(sample):
+        m = decode_points(sample.payload.to_bytes())
+        latencies.append(time.monotonic_ns() - m.t_ns)
+        got.set()
+
+    sub = peer.declare_subscriber(outlet.keys.points(), on_sample)
+    deadline = time.monotonic() + 10
+    while not outlet.wants_points() and time.monotonic() < deadline:
+        time.sleep(0.005)
+    r["wants_points_us"] = _median_us(outlet.wants_points, args.runs)
+    put_t = []
+    for i in range(args.runs):
+        got.clear()
+        m = PointsMessage(seq=i, t_ns=time.monotonic_ns(), band=None, u=msg.u, v=msg.v, x_mm=msg.x_mm,
+                          y_mm=msg.y_mm, z_mm=msg.z_mm, n_bands=msg.n_bands, sigma_mm=msg.sigma_mm)
+        t0 = time.perf_counter_ns()
+        outlet.put_points(m)
+        put_t.append(time.perf_counter_ns() - t0)
+        got.wait(1.0)  # one at a time: latency, not throughput (10 messages/s is the target rate)
+    lat_ms = np.array(latencies) / 1e6
+    r["put_with_subscriber_us"] = statistics.median(put_t) / 1e3
+    r["received"] = len(latencies)
+    r["latency_put_to_callback_ms"] = {"p50": float(np.percentile(lat_ms, 50)), "p99": float(np.percentile(lat_ms, 99))}
+    sub.undeclare()
+    peer.close()  # the subscriber's host goes away; closing the outlet must not wait for it
+    t0 = time.perf_counter()
+    outlet.close()
+    r["close_after_peer_gone_ms"] = (time.perf_counter() - t0) * 1e3
+    if args.json:
+        print(json.dumps(r, indent=2))
+    else:
+        print(f"{n} points, {len(payload)} bytes per message (medians of {args.runs})")
+        for k in ("encode_us", "decode_us", "decode_and_copy_z_us", "put_no_subscriber_us", "put_with_subscriber_us",
+                  "wants_points_us"):
+            print(f"  {k:<26} {r[k]:9.1f} us")
+        lat = r["latency_put_to_callback_ms"]
+        print(f"  latency put -> callback    p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms "
+              f"({r['received']}/{args.runs} received)")
+        print(f"  close after peer gone      {r['close_after_peer_gone_ms']:.1f} ms")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
