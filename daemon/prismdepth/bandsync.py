@@ -26,6 +26,8 @@ horizontal stripe of the frame, as it does under a single LED.
 from __future__ import annotations
 
 import math
+import os
+import sys
 import threading
 import time
 from collections import deque
@@ -161,6 +163,16 @@ class BandScheduler:
         at the wrong moment on purpose with it; 0 in use).
     history : int
         Recent frames the period is fitted over.
+    switch_interval_s : float or None
+        While running, lower Python's thread switch interval
+        (:func:`sys.setswitchinterval`, 5 ms by default) to this, so the
+        switching thread gets the GIL soon after it wakes; None leaves it.
+        Measured with ``scripts/bench_camera.py`` (README).
+    realtime_priority : int or None
+        SCHED_FIFO priority for the switching thread, if the process may
+        (root, CAP_SYS_NICE, or systemd's ``LimitRTPRIO=``); otherwise, or
+        with None, it runs as a normal thread. It sleeps almost always and
+        runs for microseconds per frame.
 
     Use ``start()`` (lights the first band and starts the switching thread),
     ``process(frame)`` for every frame, ``close()`` at the end (LEDs off).
@@ -168,7 +180,8 @@ class BandScheduler:
 
     def __init__(self, leds: Any = None, *, order: Sequence[str] = BANDS, guard_us: float = 500.0,
                  image_check: bool = True, min_dominance: float = 2.0, phase_error_ns: int = 0,
-                 history: int = 32) -> None:
+                 history: int = 32, switch_interval_s: float | None = 0.0005,
+                 realtime_priority: int | None = 10) -> None:
         order = tuple(order)
         bad = [b for b in order if b not in BANDS]
         if not order or bad:
@@ -197,6 +210,11 @@ class BandScheduler:
         self._thread: threading.Thread | None = None
         self._next = 0
         self._error: BaseException | None = None
+        self.switch_interval_s = switch_interval_s
+        self.realtime_priority = realtime_priority
+        #: whether the switching thread got SCHED_FIFO (set once it runs)
+        self.realtime: bool | None = None
+        self._saved_switch_interval: float | None = None
         #: recent switches: planned vs actual time
         self.switch_history: deque[SwitchRecord] = deque(maxlen=512)
 
@@ -264,14 +282,33 @@ class BandScheduler:
         """Light the first band and start the switching thread (no-op without LEDs)."""
         if self.leds is None or self._thread is not None:
             return
+        if self.switch_interval_s is not None and sys.getswitchinterval() > self.switch_interval_s:
+            # Process-wide: other threads must hand the GIL over quickly enough for the
+            # switching thread to wake within its window (restored by stop()).
+            self._saved_switch_interval = sys.getswitchinterval()
+            sys.setswitchinterval(self.switch_interval_s)
         self._stop.clear()
         self.leds.light(self.order[0])
         self._next = 1
         self._thread = threading.Thread(target=self._run, name="band-scheduler", daemon=True)
         self._thread.start()
 
+    def _make_realtime(self) -> None:
+        """Give this (the switching) thread SCHED_FIFO if allowed: a timer wake-up then preempts
+        other work at once instead of waiting up to a few ms for a time slice."""
+        self.realtime = False
+        if self.realtime_priority is None or not hasattr(os, "sched_setscheduler"):
+            return
+        try:
+            os.sched_setscheduler(threading.get_native_id(), os.SCHED_FIFO,
+                                  os.sched_param(int(self.realtime_priority)))
+            self.realtime = True
+        except (OSError, ValueError):
+            pass  # not permitted (needs CAP_SYS_NICE or an RLIMIT_RTPRIO): run as a normal thread
+
     def _run(self) -> None:
         acted_ns = -(1 << 62)  # the last gap centre acted on (switched or skipped)
+        self._make_realtime()
         try:
             while not self._stop.is_set():
                 timing = self.timing()
@@ -288,12 +325,17 @@ class BandScheduler:
                 lower = max(now - tol, acted_ns + period // 2)
                 j = math.ceil((lower - t_a - centre) / period)
                 target = t_a + j * period + centre
-                wait_ns = target - now
+                # Aim a quarter into the safe window [target - tol, target + tol], not
+                # at its centre: a thread waking from a sleep may wait for the GIL for
+                # up to sys.getswitchinterval() (5 ms by default), and every ns of
+                # slack after the aim is a switch that still lands safely.
+                aim = target - tol // 2
+                wait_ns = aim - now
                 if wait_ns > 0:
                     # Sleep in slices so stop() and new timing are noticed; re-plan after each.
                     if self._stop.wait(min(wait_ns, 50_000_000) / 1e9):
                         break
-                    if time.monotonic_ns() < target - 20_000:
+                    if time.monotonic_ns() < aim - 20_000:
                         continue
                 acted_ns = target
                 if time.monotonic_ns() > target + tol:
@@ -379,6 +421,9 @@ class BandScheduler:
         self._stop.set()
         if thread is not None:
             thread.join(timeout=2.0)
+        if self._saved_switch_interval is not None:
+            sys.setswitchinterval(self._saved_switch_interval)
+            self._saved_switch_interval = None
         if self.leds is not None and not self.leds.closed:
             self.leds.off()
 

@@ -479,7 +479,7 @@ class _PinTimeline:
 
 #: Band renders kept in memory across SimCamera instances (key -> array); small, so a test session renders once.
 _RENDER_MEMORY: OrderedDict[tuple[str, str], NDArray[np.float32]] = OrderedDict()
-_RENDER_MEMORY_MAX = 12
+_RENDER_MEMORY_MAX = 6  # two scenes' three bands; 24 MB each at 1640x1232
 _RENDER_LOCK = threading.Lock()
 
 
@@ -488,6 +488,14 @@ def _render_key(rig: Any, scene: Any, width: int, height: int) -> str:
     doc = {"rig": rig.to_dict(), "scene": {"name": scene.name, **scene.source}, "size": [width, height],
            "generator": f"prismdepth {__version__}", "kind": "mean-dn8"}
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:24]
+
+
+def _save_atomic(path: Path, array: NDArray) -> None:
+    """np.save to a temporary name, then rename: a reader never sees half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}-{threading.get_ident()}.npy")
+    np.save(tmp, array)
+    os.replace(tmp, path)
 
 
 def band_mean_dn(rig: Any, scene: Any, band: str, width: int, height: int,
@@ -502,13 +510,19 @@ def band_mean_dn(rig: Any, scene: Any, band: str, width: int, height: int,
     so the seed is not in the key). With a Bayer sensor the demosaiced
     noise-free image is used instead (its noise is then approximate).
     """
+    if rig.sensor.output_bits != 8:
+        raise CameraError(f"the sim camera gives 8-bit RGB frames but rig {rig.name!r} has "
+                          f"[sensor] output_bits = {rig.sensor.output_bits}; set output_bits = 8")
     key = (_render_key(rig, scene, width, height), band)
-    with _RENDER_LOCK:
-        if key in _RENDER_MEMORY:
-            _RENDER_MEMORY.move_to_end(key)
-            return _RENDER_MEMORY[key]
     path = Path(cache_dir) / f"sim-{key[0]}-{band}.npy" if cache_dir else None
-    mean: NDArray[np.float32] | None = None
+    with _RENDER_LOCK:
+        mean = _RENDER_MEMORY.get(key)
+        if mean is not None:
+            _RENDER_MEMORY.move_to_end(key)
+    if mean is not None:
+        if path is not None and not path.exists():
+            _save_atomic(path, mean)  # a new cache directory gets the render too
+        return mean
     if path is not None and path.exists():
         try:
             loaded = np.load(path)
@@ -521,19 +535,13 @@ def band_mean_dn(rig: Any, scene: Any, band: str, width: int, height: int,
 
         frame = render_band(rig, scene, band, width=width, height=height, noise=False)
         sensor = rig.sensor
-        if sensor.bayer or sensor.output_bits != 8:
-            if sensor.output_bits != 8:
-                raise CameraError(f"the sim camera gives 8-bit RGB frames but rig {rig.name!r} has "
-                                  f"[sensor] output_bits = {sensor.output_bits}; set output_bits = 8")
+        if sensor.bayer:
             mean = frame.image.astype(np.float32)
         else:
             dn_per_e = sensor.analogue_gain * 255.0 / sensor.full_well_e
             mean = np.clip(frame.electrons * dn_per_e, 0.0, 255.0).astype(np.float32)
         if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(f".tmp-{os.getpid()}-{threading.get_ident()}.npy")
-            np.save(tmp, mean)
-            os.replace(tmp, path)
+            _save_atomic(path, mean)
     _read_only(mean)
     with _RENDER_LOCK:
         _RENDER_MEMORY[key] = mean
@@ -616,6 +624,9 @@ class SimCamera:
         if not 0 <= self.readout_ns < self.frame_ns:
             raise CameraError(f"readout_us = {readout_us} must be in [0, frame period = "
                               f"{self.frame_ns / 1000:.0f} us)")
+        if self.rig.sensor.output_bits != 8:
+            raise CameraError(f"the sim camera gives 8-bit RGB frames but rig {self.rig.name!r} has "
+                              f"[sensor] output_bits = {self.rig.sensor.output_bits}; set output_bits = 8")
         missing = [b for b in BANDS if b not in getattr(leds, "devices", {})]
         if missing:
             raise CameraError(f"the sim camera needs an LED for every band; these LEDs have none for "
@@ -644,6 +655,8 @@ class SimCamera:
         #: frames made, lost because the simulation fell behind, dropped from a full queue;
         #: mixed (composed) frames; seconds spent making frames
         self.stats = {"frames": 0, "lost_late": 0, "dropped_full": 0, "composed": 0, "expose_s": 0.0}
+        #: seconds each recent frame took to make (for scripts/bench_camera.py)
+        self.expose_times_s: deque[float] = deque(maxlen=1024)
 
     # -- preparation -----------------------------------------------------
 
@@ -784,7 +797,9 @@ class SimCamera:
                     t_k = t0 + k * self.frame_ns
                 start = time.perf_counter()
                 image = self._expose(t_k, int(rng.integers(self.noise_fields)))
-                self.stats["expose_s"] += time.perf_counter() - start
+                took = time.perf_counter() - start
+                self.stats["expose_s"] += took
+                self.expose_times_s.append(took)
                 frame = CameraFrame(image, seq0 + k, t_k, self.exposure_ns / 1000.0, self.frame_ns / 1000.0,
                                     self.readout_ns)
                 for tl in self._timelines.values():
