@@ -158,3 +158,37 @@ def zncc_along_curve_reference(src, dst, pt_uv, curve_uv, params):
         return (math.nan, math.nan, math.nan, score, False)  # the peak is in the margin
     u, v, t = _curve_point_reference(curve, s_peak)
     return u, v, float(np.clip(t, 0, len(curve) - 1)), score, True
+
+
+def box_sums_reference(img, x_org, y_org, size, shape):
+    """Twin of ``prismdepth.match._box_kernel``: (Hb, Wb, 6) float64 window sums, top-left at (x_org + x, y_org + y).
+
+    The six sums, over the window's pixels q: D, D^2, D(q) D(q+ex), D(q) D(q+ey),
+    D(q) D(q+ex+ey), D(q+ex) D(q+ey); pixels outside the image are 0.
+    """
+    height, width = img.shape
+    hb, wb = shape
+    pad = np.zeros((height + 2 * size + 2, width + 2 * size + 2))
+    o = size  # image pixel (y, x) sits at pad[y + o, x + o]
+    pad[o:o + height, o:o + width] = img
+    out = np.zeros((hb, wb, 6))
+    for y in range(hb):
+        for x in range(wb):
+            ys, xs = y_org + y + o, x_org + x + o
+            d = pad[ys:ys + size, xs:xs + size]
+            dr = pad[ys:ys + size, xs + 1:xs + size + 1]
+            dd = pad[ys + 1:ys + size + 1, xs:xs + size]
+            ddr = pad[ys + 1:ys + size + 1, xs + 1:xs + size + 1]
+            out[y, x] = [d.sum(), (d * d).sum(), (d * dr).sum(), (d * dd).sum(), (d * ddr).sum(), (dr * dd).sum()]
+    return out
+
+
+def corr_rows_reference(dl, dl_off, ldw, a, size, n_rows, width):
+    """Twin of ``prismdepth.match._corr_rows``: (n_rows, width) correlations of the size x size taps ``a``."""
+    out = np.zeros((n_rows, width))
+    taps = np.asarray(a, dtype=np.float64).reshape(size, size)
+    for rr in range(n_rows):
+        for x in range(width):
+            rows = [dl[dl_off + (rr + dy) * ldw + x:dl_off + (rr + dy) * ldw + x + size] for dy in range(size)]
+            out[rr, x] = (taps * np.asarray(rows, dtype=np.float64)).sum()
+    return out

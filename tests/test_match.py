@@ -367,3 +367,50 @@ def test_select_points_edge_cases():
     assert select_points(score, mask, 4, 1e-9).shape == (0, 2)
     with pytest.raises(ValueError, match="same shape"):
         select_points(score, mask[:5], 4, 0.0)
+
+
+# ---------------------------------------------------------------------------
+# The fast path's building blocks against their twins
+
+
+@pytest.mark.parametrize("origin", [(0, 0), (5, 3), (-2, -3), (200, 140)])
+def test_box_sums_match_reference(rng, origin):
+    from prismdepth.match import _box_kernel
+    from reference import box_sums_reference
+
+    img = rng.random((40, 60), dtype=np.float32)
+    img.flags.writeable = False
+    size = 5
+    out = np.empty((17, 23, 6))
+    _box_kernel(img, origin[0], origin[1], size, out)  # windows partly or wholly outside the image count zeros
+    np.testing.assert_allclose(out, box_sums_reference(img, origin[0], origin[1], size, (17, 23)), atol=1e-9)
+
+
+@pytest.mark.parametrize("n_rows, n_vec", [(1, 1), (1, 3), (2, 2), (2, 4)])
+def test_correlation_block_matches_reference(rng, n_rows, n_vec):
+    from prismdepth.match import _corr_rows
+    from reference import corr_rows_reference
+
+    size = 7
+    ldw = 8 * n_vec + size - 1 + 3
+    dl = rng.standard_normal((n_rows + size + 1) * ldw).astype(np.float32)
+    a = rng.standard_normal(size * size).astype(np.float32)
+    out_ld = 8 * n_vec + 5
+    out = np.full(n_rows * out_ld + 16, 99.0, dtype=np.float32)
+    _corr_rows(dl, 2, ldw, a, size, out, 3, out_ld, n_rows, n_vec)
+    got = np.stack([out[3 + rr * out_ld:3 + rr * out_ld + 8 * n_vec] for rr in range(n_rows)])
+    np.testing.assert_allclose(got, corr_rows_reference(dl, 2, ldw, a, size, n_rows, 8 * n_vec), atol=1e-4)
+    assert out[0] == 99.0 and out[3 + (n_rows - 1) * out_ld + 8 * n_vec] == 99.0  # nothing written outside
+
+
+def test_threads_give_the_same_matches(rng, scene):
+    src, dst = scene
+    pts = random_points(rng, 600)
+    curves = curves_through(true_match(pts), rng.uniform(0.2, 3.8, len(pts)))
+    one = match_along_curves(src, dst, pts, curves, MatchParams(), threads=1)
+    two = match_along_curves(src, dst, pts, curves, MatchParams(), threads=2)
+    assert one.ok.sum() > 100
+    np.testing.assert_array_equal(one.reason, two.reason)
+    np.testing.assert_array_equal(one.u_px, two.u_px)
+    with pytest.raises(ValueError, match="threads must be >= 1"):
+        match_along_curves(src, dst, pts, curves, MatchParams(), threads=0)

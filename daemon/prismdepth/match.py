@@ -38,6 +38,7 @@ import cv2
 import numba as _nb
 import numpy as np
 from numba import types as _nt
+from numba.extending import intrinsic as _intrinsic
 from numpy.typing import NDArray
 
 __all__ = [
@@ -405,24 +406,398 @@ def _zncc_at(flat, width, x, y, r, a_hat, offsets):  # pragma: no cover - compil
     return float(sab) / math.sqrt(ssd)
 
 
+# ---------------------------------------------------------------------------
+# Fast path: the bilinear ZNCC from integer-position correlations and box sums
+#
+# Bilinear sampling is linear, so for a dst patch at (x0 + fx, y0 + fy), with
+# corner weights w00 = (1-fx)(1-fy), w01 = fx(1-fy), w10 = (1-fx)fy, w11 = fx fy:
+#
+#   sum a_hat b = w00 C(x0, y0) + w01 C(x0+1, y0) + w10 C(x0, y0+1) + w11 C(x0+1, y0+1)
+#
+# with C(x, y) = sum a_hat[dy, dx] D[y + dy, x + dx] the correlation at an
+# *integer* centre, and sum b, sum b^2 follow from six box sums of D, D^2 and
+# the products of D with its right, lower and diagonal neighbours (which one
+# frame-wide pass gives, _box_kernel). Candidates 1 px apart along a curve
+# that drifts < 1.5 px in v share their corners: a point needs C on a block of
+# about 2-3 rows x 20 columns instead of 4 x 169 bilinear taps per candidate.
+# The profile is the same as the direct one (_zncc_at) to rounding (~1e-6).
+
+_VW = 8  #: float32 lanes of one AVX2 vector
+
+
+def _make_corr_block(n_rows: int, n_vec: int):
+    """An intrinsic computing ``n_rows`` x ``8 n_vec`` integer-position correlations.
+
+    ``corr(dl, dl_off, ldw, a, size, out, out_off, out_ld)`` does, readably::
+
+        for rr in range(n_rows):
+            for x in range(8 * n_vec):
+                out[out_off + rr * out_ld + x] = sum(a[dy * size + dx] * dl[dl_off + (rr + dy) * ldw + dx + x]
+                                                     for dy in range(size) for dx in range(size))
+
+    (float32, FMA). Why an intrinsic: that loop nest is what numba generates
+    well only with the 8 n_vec x n_rows sums held in vector registers across
+    all the taps, and numba's loop vectoriser cannot keep them there (its
+    inner loop of ~20 columns reloads and stores them per tap: 4x slower in a
+    micro-benchmark) and its SLP vectoriser is off. Up to 8 accumulators, so
+    the FMA latency (4 cycles) is hidden. Callers must keep every read inside
+    ``dl`` and every write inside ``out``: nothing is bounds-checked.
+    """
+
+    @_intrinsic
+    def corr(typingctx, dl, dl_off, ldw, a, size, out, out_off, out_ld):
+        sig = _nt.void(dl, dl_off, ldw, a, size, out, out_off, out_ld)
+
+        def codegen(context, builder, signature, args):
+            from llvmlite import ir
+            from numba.core import cgutils
+
+            st = signature.args
+            i64 = ir.IntType(64)
+            vec = ir.VectorType(ir.FloatType(), _VW)
+
+            def as_i64(k):
+                return context.cast(builder, args[k], st[k], _nt.int64)
+
+            dl_data = context.make_array(st[0])(context, builder, args[0]).data
+            a_data = context.make_array(st[3])(context, builder, args[3]).data
+            out_data = context.make_array(st[5])(context, builder, args[5]).data
+            dl_off, ldw, size, out_off, out_ld = as_i64(1), as_i64(2), as_i64(4), as_i64(6), as_i64(7)
+            fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [vec, vec, vec]),
+                                                 "llvm.fma.v8f32")
+            undef = ir.Constant(vec, ir.Undefined)
+            splat = ir.Constant(ir.VectorType(ir.IntType(32), _VW), [0] * _VW)
+            acc = [[cgutils.alloca_once_value(builder, ir.Constant(vec, [0.0] * _VW)) for _ in range(n_vec)]
+                   for _ in range(n_rows)]
+            with cgutils.for_range(builder, size) as loop_dy:
+                dy = loop_dy.index
+                row = builder.add(dl_off, builder.mul(dy, ldw))
+                a_row = builder.mul(dy, size)
+                with cgutils.for_range(builder, size) as loop_dx:
+                    dx = loop_dx.index
+                    w = builder.load(builder.gep(a_data, [builder.add(a_row, dx)]))
+                    wv = builder.shuffle_vector(builder.insert_element(undef, w, ir.Constant(ir.IntType(32), 0)),
+                                                undef, splat)
+                    base = builder.add(row, dx)
+                    for rr in range(n_rows):
+                        rbase = builder.add(base, builder.mul(ir.Constant(i64, rr), ldw))
+                        for v in range(n_vec):
+                            p = builder.gep(dl_data, [builder.add(rbase, ir.Constant(i64, _VW * v))])
+                            x = builder.load(builder.bitcast(p, vec.as_pointer()), align=4, typ=vec)
+                            builder.store(builder.call(fma, [wv, x, builder.load(acc[rr][v], typ=vec)]), acc[rr][v])
+            for rr in range(n_rows):
+                for v in range(n_vec):
+                    o = builder.add(builder.add(out_off, builder.mul(ir.Constant(i64, rr), out_ld)),
+                                    ir.Constant(i64, _VW * v))
+                    p = builder.gep(out_data, [o])
+                    builder.store(builder.load(acc[rr][v], typ=vec), builder.bitcast(p, vec.as_pointer()), align=4)
+            return context.get_dummy_value()
+
+        return sig, codegen
+
+    return corr
+
+
+_corr_1x1, _corr_1x2, _corr_1x3, _corr_1x4 = (_make_corr_block(1, n) for n in (1, 2, 3, 4))
+_corr_2x1, _corr_2x2, _corr_2x3, _corr_2x4 = (_make_corr_block(2, n) for n in (1, 2, 3, 4))
+#: With NUMBA_DISABLE_JIT=1 (coverage runs) there is no LLVM to emit the intrinsic: plain loops instead.
+_PLAIN_CORR = bool(_nb.config.DISABLE_JIT)
+
+
+_F4_1D = _nt.float32[::1]
+
+
+@_nb.njit(_nt.void(_F4_1D, _nt.int64, _nt.int64, _F4_1D, _nt.int64, _F4_1D, _nt.int64, _nt.int64, _nt.int64,
+                   _nt.int64), cache=True, nogil=True)
+def _corr_rows(dl, dl_off, ldw, a, size, out, out_off, out_ld, n_rows, n_vec):  # pragma: no cover - compiled
+    """``n_rows`` (1 or 2) x ``8 n_vec`` (n_vec 1..4) correlations; see _make_corr_block."""
+    if _PLAIN_CORR:
+        for rr in range(n_rows):
+            for x in range(_VW * n_vec):
+                s = np.float32(0.0)
+                for dy in range(size):
+                    for dx in range(size):
+                        s += a[dy * size + dx] * dl[dl_off + (rr + dy) * ldw + dx + x]
+                out[out_off + rr * out_ld + x] = s
+    elif n_rows == 2:
+        if n_vec == 4:
+            _corr_2x4(dl, dl_off, ldw, a, size, out, out_off, out_ld)
+        elif n_vec == 3:
+            _corr_2x3(dl, dl_off, ldw, a, size, out, out_off, out_ld)
+        elif n_vec == 2:
+            _corr_2x2(dl, dl_off, ldw, a, size, out, out_off, out_ld)
+        else:
+            _corr_2x1(dl, dl_off, ldw, a, size, out, out_off, out_ld)
+    else:
+        if n_vec == 4:
+            _corr_1x4(dl, dl_off, ldw, a, size, out, out_off, out_ld)
+        elif n_vec == 3:
+            _corr_1x3(dl, dl_off, ldw, a, size, out, out_off, out_ld)
+        elif n_vec == 2:
+            _corr_1x2(dl, dl_off, ldw, a, size, out, out_off, out_ld)
+        else:
+            _corr_1x1(dl, dl_off, ldw, a, size, out, out_off, out_ld)
+
+
+#: The six box sums per window, last axis of _box_kernel's output.
+BOX_D, BOX_DD, BOX_H, BOX_V, BOX_DIAG, BOX_ANTI = range(6)
+
+
+@_nb.njit(cache=True, nogil=True)
+def _box_row(img, yy, x_org, sign, col):  # pragma: no cover - compiled
+    """Add (sign +1) or remove (-1) image row ``yy``'s six products to the column sums ``col`` (wc, 6)."""
+    height, width = img.shape
+    if yy < 0 or yy >= height:
+        return
+    below = yy + 1 < height
+    for j in range(col.shape[0]):
+        xx = x_org + j
+        if xx < 0 or xx >= width:
+            continue
+        right = xx + 1 < width
+        d = np.float64(img[yy, xx])
+        dr = np.float64(img[yy, xx + 1]) if right else 0.0
+        dd = np.float64(img[yy + 1, xx]) if below else 0.0
+        ddr = np.float64(img[yy + 1, xx + 1]) if below and right else 0.0
+        col[j, 0] += sign * d
+        col[j, 1] += sign * d * d
+        col[j, 2] += sign * d * dr
+        col[j, 3] += sign * d * dd
+        col[j, 4] += sign * d * ddr
+        col[j, 5] += sign * dr * dd
+
+
+@_nb.njit(
+    _nt.void(_nt.Array(_nt.float32, 2, "C", readonly=True), _nt.int64, _nt.int64, _nt.int64,
+             _nt.float64[:, :, ::1]),
+    cache=True, nogil=True,
+)
+def _box_kernel(img, x_org, y_org, size, out):  # pragma: no cover - compiled
+    """Six sums over every ``size`` x ``size`` window of ``img``, float64.
+
+    ``out[y, x]`` (shape (Hb, Wb, 6)) is for the window whose top-left pixel
+    is ``(x_org + x, y_org + y)``, with ``q`` over the window and ``ex``,
+    ``ey`` the unit steps: sum D(q), sum D(q)^2, sum D(q) D(q+ex),
+    sum D(q) D(q+ey), sum D(q) D(q+ex+ey), sum D(q+ex) D(q+ey) (the BOX_*
+    order); pixels outside ``img`` count as 0. Running sums down the columns,
+    then along the rows: O(1) per window and quantity, float64 so that
+    ``sum b^2 - (sum b)^2 / n`` keeps its digits on bright patches.
+    """
+    hb, wb = out.shape[0], out.shape[1]
+    col = np.zeros((wb + size - 1, 6))
+    for yy in range(y_org, y_org + size - 1):
+        _box_row(img, yy, x_org, 1.0, col)
+    for y in range(hb):
+        _box_row(img, y_org + y + size - 1, x_org, 1.0, col)
+        # Six independent running sums side by side (one chain each would wait on its adds).
+        s0 = s1 = s2 = s3 = s4 = s5 = 0.0
+        for j in range(size):
+            s0 += col[j, 0]
+            s1 += col[j, 1]
+            s2 += col[j, 2]
+            s3 += col[j, 3]
+            s4 += col[j, 4]
+            s5 += col[j, 5]
+        for x in range(wb):
+            if x > 0:
+                a = x + size - 1
+                b = x - 1
+                s0 += col[a, 0] - col[b, 0]
+                s1 += col[a, 1] - col[b, 1]
+                s2 += col[a, 2] - col[b, 2]
+                s3 += col[a, 3] - col[b, 3]
+                s4 += col[a, 4] - col[b, 4]
+                s5 += col[a, 5] - col[b, 5]
+            out[y, x, 0] = s0
+            out[y, x, 1] = s1
+            out[y, x, 2] = s2
+            out[y, x, 3] = s3
+            out[y, x, 4] = s4
+            out[y, x, 5] = s5
+        _box_row(img, y_org + y, x_org, -1.0, col)
+
+
+@_nb.njit(cache=True, nogil=True, inline="always")
+def _zncc_fast(x, y, r, n_pix, cw, nxp, xmin, ymin, nx, nyr, boxes, bx_org, by_org, shift, sum_a,
+               d_width, d_height):  # pragma: no cover - compiled
+    """The bilinear ZNCC at (x, y) from the correlation block ``cw`` and the box sums; NaN if they do not cover it.
+
+    ``cw[yy * nxp + xx]`` is C at the integer centre (xmin + xx, ymin + yy),
+    computed on ``D - shift``; ``sum_a`` is ``sum a_hat`` (float64: a_hat's
+    mean is zero only to float32 rounding). Same tap convention and flat test
+    as _zncc_at.
+    """
+    x0 = int(math.floor(x))
+    y0 = int(math.floor(y))
+    if x0 + r >= d_width - 1:
+        x0 -= 1
+    if y0 + r >= d_height - 1:
+        y0 -= 1
+    xx = x0 - xmin
+    yy = y0 - ymin
+    bx = x0 - r - bx_org
+    by = y0 - r - by_org
+    if not (xx >= 0 and xx + 1 < nx and yy >= 0 and yy + 1 < nyr and bx >= 0 and by >= 0
+            and bx + 1 < boxes.shape[1] and by + 1 < boxes.shape[0]):
+        return np.nan
+    fx = x - x0
+    fy = y - y0
+    w00 = (1.0 - fx) * (1.0 - fy)
+    w01 = fx * (1.0 - fy)
+    w10 = (1.0 - fx) * fy
+    w11 = fx * fy
+    # Scalar reads, not row views: a view of ``boxes`` costs a reference count update.
+    sb = (w00 * boxes[by, bx, 0] + w01 * boxes[by, bx + 1, 0] + w10 * boxes[by + 1, bx, 0]
+          + w11 * boxes[by + 1, bx + 1, 0])
+    sbb = (w00 * w00 * boxes[by, bx, 1] + w01 * w01 * boxes[by, bx + 1, 1] + w10 * w10 * boxes[by + 1, bx, 1]
+           + w11 * w11 * boxes[by + 1, bx + 1, 1]
+           + 2.0 * (w00 * w01 * boxes[by, bx, 2] + w10 * w11 * boxes[by + 1, bx, 2] + w00 * w10 * boxes[by, bx, 3]
+                    + w01 * w11 * boxes[by, bx + 1, 3] + w00 * w11 * boxes[by, bx, 4] + w01 * w10 * boxes[by, bx, 5]))
+    ssd = sbb - sb * sb / n_pix
+    mean = sb / n_pix
+    thr = FLAT_REL_STD * abs(mean) + FLAT_ABS_STD
+    if ssd <= thr * thr * n_pix:
+        return 0.0  # flat candidate, as in _zncc_at
+    q = yy * nxp + xx
+    sab = (w00 * cw[q] + w01 * cw[q + 1] + w10 * cw[q + nxp] + w11 * cw[q + nxp + 1]
+           + (shift - mean) * sum_a)
+    return sab / math.sqrt(ssd)
+
+
 _F4_2D_RO = _nt.Array(_nt.float32, 2, "C", readonly=True)
 _F8_1D_RO = _nt.Array(_nt.float64, 1, "C", readonly=True)
 _F8_2D_RO = _nt.Array(_nt.float64, 2, "C", readonly=True)
 _F8_3D_RO = _nt.Array(_nt.float64, 3, "C", readonly=True)
+_I8_1D_RO = _nt.Array(_nt.int64, 1, "C", readonly=True)
+
+@_nb.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
+def _source_patch(src, pu, pv, aff, r, a_hat):  # pragma: no cover - compiled
+    """Sample the source patch at (pu, pv) into ``a_hat`` and normalise it: zero mean, unit norm.
+
+    ``aff`` (4,) maps a dst patch offset (dx, dy) to the src offset
+    (a0 dx + a1 dy, a2 dx + a3 dy); (1, 0, 0, 1) samples a plain square
+    patch. Returns ``(status, mean, sum a_hat)``: status 0, or
+    MATCH_SRC_OUTSIDE / MATCH_FLAT (then ``a_hat`` is not normalised).
+    A function of its own, with its sums reassociated: inside the long
+    match kernel the three 169-long reductions ran as serial float64 chains
+    (about 3x slower).
+    """
+    s_height, s_width = src.shape
+    size = 2 * r + 1
+    n_pix = size * size
+    a0, a1, a2, a3 = aff[0], aff[1], aff[2], aff[3]
+    plain = a0 == 1.0 and a1 == 0.0 and a2 == 0.0 and a3 == 1.0
+    if plain:
+        if not _patch_inside(pu, pv, r, s_width, s_height):
+            return 2, 0.0, 0.0  # MATCH_SRC_OUTSIDE
+        x0 = int(math.floor(pu))
+        y0 = int(math.floor(pv))
+        if x0 + r >= s_width - 1:
+            x0 -= 1
+        if y0 + r >= s_height - 1:
+            y0 -= 1
+        fx = pu - x0
+        fy = pv - y0
+        for dy in range(size):
+            yy = y0 - r + dy
+            for dx in range(size):
+                xx = x0 - r + dx
+                a_hat[dy * size + dx] = ((1.0 - fy) * ((1.0 - fx) * src[yy, xx] + fx * src[yy, xx + 1])
+                                         + fy * ((1.0 - fx) * src[yy + 1, xx] + fx * src[yy + 1, xx + 1]))
+    else:
+        # The warped patch is a parallelogram: its corners bound it.
+        ext_u = r * (abs(a0) + abs(a1))
+        ext_v = r * (abs(a2) + abs(a3))
+        if not (pu - ext_u >= 0.0 and pv - ext_v >= 0.0 and pu + ext_u < s_width - 1.0
+                and pv + ext_v < s_height - 1.0):
+            return 2, 0.0, 0.0  # MATCH_SRC_OUTSIDE
+        # Sample src where the dst patch's pixels map back to: the two
+        # halves see a surface with different scale and shear, and a
+        # square patch in each would not show the same texture.
+        # Readable form: a_hat[dy, dx] = bilinear(src, pu + a0 ox + a1 oy, pv + a2 ox + a3 oy) with
+        # (ox, oy) = (dx - r, dy - r). Written on the raveled image with unsigned indices so that LLVM
+        # vectorises the row with gathers (no negative-index wraparound): 2x faster than src[yy, xx].
+        flat = src.reshape(-1)
+        w = _nb.uint64(s_width)
+        for dy in range(size):
+            oy = dy - r
+            bu = pu + a1 * oy - a0 * r
+            bv = pv + a3 * oy - a2 * r
+            for dx in range(size):
+                su = bu + a0 * dx
+                sv = bv + a2 * dx
+                xf = math.floor(su)
+                yf = math.floor(sv)
+                fx = su - xf
+                fy = sv - yf
+                k = _nb.uint64(yf) * w + _nb.uint64(xf)
+                top = (1.0 - fx) * flat[k] + fx * flat[k + _nb.uint64(1)]
+                bot = (1.0 - fx) * flat[k + w] + fx * flat[k + w + _nb.uint64(1)]
+                a_hat[dy * size + dx] = (1.0 - fy) * top + fy * bot
+    total_a = 0.0
+    for q in range(n_pix):
+        total_a += a_hat[q]
+    mean_a = total_a / n_pix
+    ssd_a = 0.0
+    for q in range(n_pix):
+        d = a_hat[q] - mean_a
+        ssd_a += d * d
+    thr = FLAT_REL_STD * abs(mean_a) + FLAT_ABS_STD
+    if ssd_a <= thr * thr * n_pix:
+        return 3, mean_a, 0.0  # MATCH_FLAT
+    inv_norm = 1.0 / math.sqrt(ssd_a)
+    sum_a = 0.0
+    for q in range(n_pix):
+        a_hat[q] = (a_hat[q] - mean_a) * inv_norm
+        sum_a += a_hat[q]
+    return 0, mean_a, sum_a
+
+
+@_nb.njit(cache=True, nogil=True)
+def _fill_block(dst, x_org, y_org, rows, cols, shift, dl):  # pragma: no cover - compiled
+    """``dl[rr * cols + cc] = dst[y_org + rr, x_org + cc] - shift``, 0 outside ``dst``."""
+    height, width = dst.shape
+    if x_org >= 0 and y_org >= 0 and x_org + cols <= width and y_org + rows <= height:
+        for rr in range(rows):
+            base = rr * cols
+            for cc in range(cols):
+                dl[base + cc] = dst[y_org + rr, x_org + cc] - shift
+        return
+    for rr in range(rows):
+        yy = y_org + rr
+        for cc in range(cols):
+            xx = x_org + cc
+            if yy >= 0 and yy < height and xx >= 0 and xx < width:
+                dl[rr * cols + cc] = dst[yy, xx] - shift
+            else:
+                dl[rr * cols + cc] = 0.0
+
+
+#: Largest correlation block per point (columns x rows) the fast path takes;
+#: bigger ones (a curve far from horizontal) use the direct ZNCC per candidate.
+_BLOCK_MAX_COLS = 128
+_BLOCK_MAX_ROWS = 16
 
 
 @_nb.njit(
-    _nt.void(_F4_2D_RO, _F4_2D_RO, _F8_2D_RO, _F8_3D_RO, _F8_2D_RO, _F8_1D_RO,
+    _nt.void(_F4_2D_RO, _F4_2D_RO, _F8_2D_RO, _F8_3D_RO, _F8_2D_RO, _F8_1D_RO, _F8_3D_RO, _I8_1D_RO,
              _nt.float64[:, ::1], _nt.float32[::1], _nt.int8[::1]),
     cache=True, nogil=True,
 )
-def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, out_uvt, out_score, out_reason):  # pragma: no cover
+def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, boxes, box_org, out_uvt, out_score,
+                  out_reason):  # pragma: no cover - compiled
     """ZNCC search along the curves for a chunk of points; see match_along_curves.
 
     ``src_affine`` (N, 4) maps a dst patch offset (dx, dy) to the src offset
     (a0 dx + a1 dy, a2 dx + a3 dy); all rows (1, 0, 0, 1) for a plain patch.
     ``prm`` = (radius_px, step_px, margin_px, min_zncc, uniqueness, refine_px);
-    ``out_uvt`` (N, 3) gets (u, v, t), ``out_score`` (N,) and ``out_reason`` (N,) the rest.
+    ``boxes`` (Hb, Wb, 6) are dst's box sums (_box_kernel) for windows with
+    top-left ``box_org`` + (x, y); ``out_uvt`` (N, 3) gets (u, v, t),
+    ``out_score`` (N,) and ``out_reason`` (N,) the rest.
+
+    Each candidate's ZNCC comes from _zncc_fast (a block of integer-position
+    correlations per point, _corr_rows, and the box sums); where those do not
+    cover it, from _zncc_at directly: same value to rounding.
     """
     r = int(prm[0])
     step = prm[1]
@@ -432,8 +807,9 @@ def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, out_uvt, out_sco
     fine = prm[5]
     size = 2 * r + 1
     n_pix = size * size
-    s_height, s_width = src.shape
     d_height, d_width = dst.shape
+    bx_org = box_org[0]
+    by_org = box_org[1]
     flat = dst.reshape(-1)
     offsets = np.empty(n_pix, dtype=np.int64)
     for dy in range(size):
@@ -445,6 +821,12 @@ def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, out_uvt, out_sco
     cum = np.empty(n_vert)
     prof = np.empty(64)
     valid = np.empty(64, dtype=np.bool_)
+    cand_u = np.empty(64)
+    cand_v = np.empty(64)
+    # The dst pixels a point's candidates read, minus a constant, and their correlations with a_hat.
+    ldw_max = _BLOCK_MAX_COLS + _VW + 2 * r
+    dl = np.zeros((_BLOCK_MAX_ROWS + 2 * r + 1) * ldw_max, dtype=np.float32)
+    cw = np.zeros(_BLOCK_MAX_ROWS * (_BLOCK_MAX_COLS + _VW), dtype=np.float32)
     for i in range(n_pts):
         out_uvt[i, 0] = np.nan
         out_uvt[i, 1] = np.nan
@@ -472,88 +854,69 @@ def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, out_uvt, out_sco
         while cum[last_seg + 1] - cum[last_seg] <= 0.0:
             last_seg -= 1
         # --- the source patch, normalised once: a_hat = (a - mean) / ||a - mean||
-        a0, a1, a2, a3 = src_affine[i, 0], src_affine[i, 1], src_affine[i, 2], src_affine[i, 3]
-        plain = a0 == 1.0 and a1 == 0.0 and a2 == 0.0 and a3 == 1.0
-        if plain:
-            if not _patch_inside(pu, pv, r, s_width, s_height):
-                out_reason[i] = 2  # MATCH_SRC_OUTSIDE
-                continue
-        else:
-            # The warped patch is a parallelogram: its corners bound it.
-            ext_u = r * (abs(a0) + abs(a1))
-            ext_v = r * (abs(a2) + abs(a3))
-            if not (pu - ext_u >= 0.0 and pv - ext_v >= 0.0 and pu + ext_u < s_width - 1.0
-                    and pv + ext_v < s_height - 1.0):
-                out_reason[i] = 2  # MATCH_SRC_OUTSIDE
-                continue
-        total_a = 0.0
-        if plain:
-            x0 = int(math.floor(pu))
-            y0 = int(math.floor(pv))
-            if x0 + r >= s_width - 1:
-                x0 -= 1
-            if y0 + r >= s_height - 1:
-                y0 -= 1
-            fx = pu - x0
-            fy = pv - y0
-            for dy in range(size):
-                yy = y0 - r + dy
-                for dx in range(size):
-                    xx = x0 - r + dx
-                    val = ((1.0 - fy) * ((1.0 - fx) * src[yy, xx] + fx * src[yy, xx + 1])
-                           + fy * ((1.0 - fx) * src[yy + 1, xx] + fx * src[yy + 1, xx + 1]))
-                    a_hat[dy * size + dx] = val
-                    total_a += val
-        else:
-            # Sample src where the dst patch's pixels map back to: the two
-            # halves see a surface with different scale and shear, and a
-            # square patch in each would not show the same texture.
-            for dy in range(size):
-                oy = dy - r
-                for dx in range(size):
-                    ox = dx - r
-                    su = pu + a0 * ox + a1 * oy
-                    sv = pv + a2 * ox + a3 * oy
-                    xx = int(math.floor(su))
-                    yy = int(math.floor(sv))
-                    fx = su - xx
-                    fy = sv - yy
-                    val = ((1.0 - fy) * ((1.0 - fx) * src[yy, xx] + fx * src[yy, xx + 1])
-                           + fy * ((1.0 - fx) * src[yy + 1, xx] + fx * src[yy + 1, xx + 1]))
-                    a_hat[dy * size + dx] = val
-                    total_a += val
-        mean_a = total_a / n_pix
-        ssd_a = 0.0
-        for q in range(n_pix):
-            d = a_hat[q] - mean_a
-            ssd_a += d * d
-        thr = FLAT_REL_STD * abs(mean_a) + FLAT_ABS_STD
-        if ssd_a <= thr * thr * n_pix:
-            out_reason[i] = 3  # MATCH_FLAT
+        status, mean_a, sum_a = _source_patch(src, pu, pv, src_affine[i], r, a_hat)
+        if status != 0:
+            out_reason[i] = status  # MATCH_SRC_OUTSIDE or MATCH_FLAT
             continue
-        inv_norm = 1.0 / math.sqrt(ssd_a)
-        for q in range(n_pix):
-            a_hat[q] = (a_hat[q] - mean_a) * inv_norm
-        # --- the profile: candidates every `step` of arc length over [-margin, total + margin], centred
+        # --- the candidates: every `step` of arc length over [-margin, total + margin], centred
         n_cand = int(math.floor((total + 2.0 * margin) / step + 1e-9)) + 1
         if n_cand > prof.shape[0]:
             prof = np.empty(2 * n_cand)
             valid = np.empty(2 * n_cand, dtype=np.bool_)
+            cand_u = np.empty(2 * n_cand)
+            cand_v = np.empty(2 * n_cand)
         s_first = 0.5 * (total - (n_cand - 1) * step)
-        best = -np.inf
-        j_best = -1
         seg = 0
+        xmin = ymin = 1 << 40
+        xmax = ymax = -(1 << 40)
         for j in range(n_cand):
             cu, cv, _t, seg = _curve_at(curve, cum, first_seg, last_seg, s_first + j * step, seg)
-            if _patch_inside(cu, cv, r, d_width, d_height):
-                valid[j] = True
-                z = _zncc_at(flat, d_width, cu, cv, r, a_hat, offsets)
+            cand_u[j] = cu
+            cand_v[j] = cv
+            valid[j] = _patch_inside(cu, cv, r, d_width, d_height)
+            if valid[j]:
+                x0 = int(math.floor(cu))
+                y0 = int(math.floor(cv))
+                if x0 + r >= d_width - 1:
+                    x0 -= 1
+                if y0 + r >= d_height - 1:
+                    y0 -= 1
+                xmin = min(xmin, x0)
+                xmax = max(xmax, x0 + 1)
+                ymin = min(ymin, y0)
+                ymax = max(ymax, y0 + 1)
+        # --- the correlation block: C at integer centres [xmin, xmax] x [ymin, ymax], on D - mean_a
+        nx = xmax - xmin + 1
+        nyr = ymax - ymin + 1
+        if nx < 1 or nx > _BLOCK_MAX_COLS or nyr > _BLOCK_MAX_ROWS:
+            nx = nyr = 0  # no block: every candidate goes the direct way
+        n_vec = (nx + _VW - 1) // _VW
+        nxp = _VW * n_vec
+        ldw = nxp + 2 * r
+        shift = np.float32(mean_a)
+        if nx > 0:
+            _fill_block(dst, xmin - r, ymin - r, nyr + 2 * r, ldw, shift, dl)
+            for c0 in range(0, nxp, 4 * _VW):
+                nv = min(4, (nxp - c0) // _VW)
+                rr = 0
+                while rr < nyr:
+                    nr = 2 if rr + 1 < nyr else 1
+                    _corr_rows(dl, rr * ldw + c0, ldw, a_hat, size, cw, rr * nxp + c0, nxp, nr, nv)
+                    rr += nr
+        # --- the profile
+        best = -np.inf
+        j_best = -1
+        for j in range(n_cand):
+            if valid[j]:
+                z = _zncc_fast(cand_u[j], cand_v[j], r, n_pix, cw, nxp, xmin, ymin, nx, nyr, boxes, bx_org, by_org,
+                               shift, sum_a, d_width, d_height)
+                if math.isnan(z):
+                    z = _zncc_at(flat, d_width, cand_u[j], cand_v[j], r, a_hat, offsets)
                 prof[j] = z
                 if z > best:
                     best = z
                     j_best = j
             else:
-                valid[j] = False
                 prof[j] = np.nan
         if j_best < 0:
             out_reason[i] = 4  # MATCH_DST_OUTSIDE
@@ -592,16 +955,26 @@ def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, out_uvt, out_sco
         s_peak = s_first + (j_best + delta) * step
         # ... then a second one, `fine` px either side of the first vertex
         if fine > 0.0:
-            cu, cv, _t, _k = _curve_at(curve, cum, first_seg, last_seg, s_peak - fine, 0)
-            cu2, cv2, _t, _k = _curve_at(curve, cum, first_seg, last_seg, s_peak, 0)
-            cu3, cv3, _t, _k = _curve_at(curve, cum, first_seg, last_seg, s_peak + fine, 0)
-            if not (_patch_inside(cu, cv, r, d_width, d_height) and _patch_inside(cu2, cv2, r, d_width, d_height)
-                    and _patch_inside(cu3, cv3, r, d_width, d_height)):
+            g_m = g_0 = g_p = 0.0
+            inside = True
+            for h in range(3):
+                cu, cv, _t, _k = _curve_at(curve, cum, first_seg, last_seg, s_peak + (h - 1) * fine, 0)
+                if not _patch_inside(cu, cv, r, d_width, d_height):
+                    inside = False
+                    break
+                z = _zncc_fast(cu, cv, r, n_pix, cw, nxp, xmin, ymin, nx, nyr, boxes, bx_org, by_org, shift,
+                               sum_a, d_width, d_height)
+                if math.isnan(z):
+                    z = _zncc_at(flat, d_width, cu, cv, r, a_hat, offsets)
+                if h == 0:
+                    g_m = z
+                elif h == 1:
+                    g_0 = z
+                else:
+                    g_p = z
+            if not inside:
                 out_reason[i] = 4  # MATCH_DST_OUTSIDE (only where the curve bends sharply at the edge)
                 continue
-            g_m = _zncc_at(flat, d_width, cu, cv, r, a_hat, offsets)
-            g_0 = _zncc_at(flat, d_width, cu2, cv2, r, a_hat, offsets)
-            g_p = _zncc_at(flat, d_width, cu3, cv3, r, a_hat, offsets)
             curv = g_m - 2.0 * g_0 + g_p
             delta = 0.5 * (g_m - g_p) / curv if curv < 0.0 else 0.0
             s_peak += min(max(delta, -1.0), 1.0) * fine
@@ -616,15 +989,15 @@ def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, out_uvt, out_sco
         out_reason[i] = 0
 
 
-def _n_workers() -> int:
-    return min(4, os.cpu_count() or 1)
-
-
+#: Threads ``match_along_curves`` uses when not told: 1, no internal pool. The
+#: daemon matches band frames in parallel on its own workers, and a pool inside
+#: each call would put 4 busy threads on 2 cores. Offline callers may pass more.
+DEFAULT_THREADS = 1
 #: Fewer points than this per chunk are not worth a thread.
 _MIN_CHUNK = 256
 # One pool for the process, created on first use: starting threads costs about
-# as much as matching a few hundred points, and this runs every frame. Calls
-# from several daemon threads share it; each call only waits for its own chunks.
+# as much as matching a few hundred points. Calls from several threads share
+# it; each call only waits for its own chunks.
 _POOL: ThreadPoolExecutor | None = None
 _POOL_LOCK = threading.Lock()
 
@@ -633,8 +1006,38 @@ def _pool() -> ThreadPoolExecutor:
     global _POOL
     with _POOL_LOCK:
         if _POOL is None:
-            _POOL = ThreadPoolExecutor(max_workers=_n_workers(), thread_name_prefix="prismdepth-match")
+            _POOL = ThreadPoolExecutor(max_workers=max(2, os.cpu_count() or 1), thread_name_prefix="prismdepth-match")
         return _POOL
+
+
+def dst_box_sums(dst: NDArray[np.float32], curves_uv: NDArray[np.float64], radius_px: int,
+                 margin_px: float) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Box sums of ``dst`` (see _box_kernel) over the windows the curves' candidates can use.
+
+    Returns ``(boxes, origin)``: ``boxes`` (Hb, Wb, 6) float64 for the windows
+    whose top-left pixel is ``origin + (x, y)``, covering the bounding box of
+    the finite curve vertices widened by ``margin_px`` (the search's
+    extension past the ends) and one pixel; empty if there is none.
+    """
+    size = 2 * radius_px + 1
+    height, width = dst.shape
+    u = curves_uv[..., 0]
+    v = curves_uv[..., 1]
+    fin = np.isfinite(u) & np.isfinite(v)
+    origin = np.zeros(2, dtype=np.int64)
+    if not fin.any():
+        return np.zeros((0, 0, 6)), origin
+    pad = margin_px + 2.0
+    x0 = max(0, int(math.floor(u[fin].min() - pad)) - radius_px)
+    y0 = max(0, int(math.floor(v[fin].min() - pad)) - radius_px)
+    x1 = min(width - size, int(math.ceil(u[fin].max() + pad)) - radius_px)
+    y1 = min(height - size, int(math.ceil(v[fin].max() + pad)) - radius_px)
+    if x1 < x0 or y1 < y0:
+        return np.zeros((0, 0, 6)), origin
+    boxes = np.empty((y1 - y0 + 1, x1 - x0 + 1, 6))
+    _box_kernel(dst, x0, y0, size, boxes)
+    origin[:] = (x0, y0)
+    return boxes, origin
 
 
 def _as_c(a, dtype):
@@ -644,7 +1047,7 @@ def _as_c(a, dtype):
 
 def match_along_curves(src: NDArray[np.float32], dst: NDArray[np.float32], pts_uv: NDArray[np.float64],
                        curves_uv: NDArray[np.float64], params: MatchParams = MatchParams(),
-                       src_affine: NDArray[np.float64] | None = None) -> Matches:
+                       src_affine: NDArray[np.float64] | None = None, threads: int | None = None) -> Matches:
     """Find each point's match along its curve by ZNCC, to sub-pixel precision.
 
     For point ``i``, the ``(2r+1)^2`` patch of ``src`` centred on
@@ -702,6 +1105,10 @@ def match_along_curves(src: NDArray[np.float32], dst: NDArray[np.float32], pts_u
         sampled on that parallelogram so that both patches show the same piece
         of surface (the prism's halves image it with different scale and
         shear). Default: plain square patches.
+    threads : int, optional
+        Chunks of points matched in parallel on a shared thread pool (the
+        kernel releases the GIL); default :data:`DEFAULT_THREADS` (1: the
+        calling thread only).
 
     Returns
     -------
@@ -709,10 +1116,16 @@ def match_along_curves(src: NDArray[np.float32], dst: NDArray[np.float32], pts_u
 
     Notes
     -----
-    The search is one serial numba kernel per chunk of points, the chunks on
-    a thread pool (the kernel releases the GIL). Not ``parallel=True``: the
-    daemon calls this from its own worker threads and numba's default
-    workqueue threading layer must not be entered concurrently.
+    Each candidate's ZNCC is computed without sampling its patch: bilinear
+    sampling is linear, so the numerator is the bilinear blend of four
+    correlations at integer positions, which neighbouring candidates share
+    (one small block per point, in SIMD registers), and the patch's sum and
+    sum of squares are blends of six box sums of ``dst`` computed once per
+    call over the curves' bounding box. Same ZNCC as sampling the patch, to
+    float rounding (~1e-6), about 10x fewer operations. Not
+    ``parallel=True``: the daemon calls this from its own worker threads and
+    numba's default workqueue threading layer must not be entered
+    concurrently.
     """
     src = _as_c(src, np.float32)
     dst = _as_c(dst, np.float32)
@@ -735,15 +1148,22 @@ def match_along_curves(src: NDArray[np.float32], dst: NDArray[np.float32], pts_u
         raise ValueError(f"src_affine must be (N, 4) with N = {n_pts}, got shape {src_affine.shape}")
     prm = np.array([params.radius_px, params.step_px, params.margin_px, params.min_zncc, params.uniqueness,
                     params.refine_px], dtype=np.float64)
+    threads = DEFAULT_THREADS if threads is None else int(threads)
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
     uvt = np.empty((n_pts, 3))
     score = np.empty(n_pts, dtype=np.float32)
     reason = np.empty(n_pts, dtype=np.int8)
-    n_chunks = max(1, min(_n_workers(), n_pts // _MIN_CHUNK))
+    if n_pts == 0:
+        return Matches(u_px=uvt[:, 0].copy(), v_px=uvt[:, 1].copy(), t=uvt[:, 2].copy(), score=score,
+                       ok=reason == MATCH_OK, reason=reason)
+    boxes, origin = dst_box_sums(dst, curves_uv, params.radius_px, params.margin_px)
+    n_chunks = max(1, min(threads, n_pts // _MIN_CHUNK))
     bounds = np.linspace(0, n_pts, n_chunks + 1).astype(np.int64)
 
     def run(lo, hi):
-        _match_kernel(src, dst, pts_uv[lo:hi], curves_uv[lo:hi], src_affine[lo:hi], prm, uvt[lo:hi], score[lo:hi],
-                      reason[lo:hi])
+        _match_kernel(src, dst, pts_uv[lo:hi], curves_uv[lo:hi], src_affine[lo:hi], prm, boxes, origin, uvt[lo:hi],
+                      score[lo:hi], reason[lo:hi])
 
     if n_chunks == 1:
         run(0, n_pts)
