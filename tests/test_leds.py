@@ -67,10 +67,11 @@ def test_light_turns_the_others_off_first_and_logs_each_switch(mock_factory):
 
 def test_relighting_the_same_band_keeps_it_lit(mock_factory):
     with BandLeds(PINS, pin_factory=mock_factory) as leds:
-        leds.light("green")
+        t1 = leds.light("green")
         leds.light("green")
         assert [s.state for s in leds.devices["green"].pin.states] == [False, True]
         assert leds.lit == "green"
+        assert leds.band_alone_between(t1, time.monotonic_ns()) == "green"
 
 
 def test_bands_lit_between_follows_the_log(mock_factory):
@@ -93,6 +94,13 @@ def test_bands_lit_between_follows_the_log(mock_factory):
         assert leds.bands_lit_between(t_off + 1, t_off + 100) == {}
         # An instant.
         assert leds.bands_lit_between(t_green + 10, t_green + 10) == {"green": 1.0}
+        # Certainly lit alone: only between a switch's end and the next one's start.
+        red_sw, green_sw = leds.switch_log[1], leds.switch_log[2]
+        assert leds.band_alone_between(t_red, green_sw.begin_ns - 1) == "red"
+        assert leds.band_alone_between(red_sw.begin_ns, t_red) is None  # red may not be on yet
+        assert leds.band_alone_between(t_red, t_green) is None
+        assert leds.band_alone_between(t_green, leds.switch_log[3].begin_ns - 1) == "green"
+        assert leds.band_alone_between(t_off, t_off + 100) is None
         with pytest.raises(LedError, match="before the oldest logged switch"):
             leds.bands_lit_between(leds.switch_log[0].begin_ns - 10, t_red)
         with pytest.raises(LedError, match="ends before it starts"):
@@ -188,3 +196,49 @@ def test_a_real_pin_factory_off_a_pi_says_what_it_needs():
     else:  # pragma: no cover - only on a real Pi
         factory.close()
         pytest.skip("running on a Raspberry Pi: the native factory loads")
+
+
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(sequence=st.lists(st.sampled_from(["red", "green", "blue", None]), min_size=1, max_size=8),
+       picks=st.lists(st.tuples(st.integers(0, 200), st.integers(0, 200), st.integers(-3000, 3000),
+                                st.integers(-3000, 3000)), min_size=1, max_size=10))
+def test_a_band_reported_alone_was_the_only_pin_lit_throughout(mock_factory, sequence, picks):
+    """Safety of the log, checked against the pins' own history: whenever band_alone_between names a
+    band, no other pin was high and that band's pin never dropped in the interval."""
+    with BandLeds(PINS, pin_factory=mock_factory) as leds:
+        for band in sequence:
+            leds.light(band)
+        log = leds.switch_log
+        times = sorted({t for sw in log for t in (sw.begin_ns, sw.t_ns)} | {time.monotonic_ns()})
+        changes = {b: [(round(t * 1e9), s) for t, s in _absolute_changes(leds.devices[b].pin)] for b in PINS}
+
+        def pin_high(band, t_ns):
+            state = False
+            for t, s in changes[band]:
+                if t <= t_ns:
+                    state = s
+            return state
+
+        for i, j, di, dj in picks:
+            a = times[i % len(times)] + di
+            b = times[j % len(times)] + dj
+            t0, t1 = min(a, b), max(a, b)
+            if t0 < log[0].begin_ns:
+                continue
+            band = leds.band_alone_between(t0, t1)
+            lit = leds.bands_lit_between(t0, t1)
+            if band is not None:
+                assert lit == {band: 1.0}
+                # Check at the interval's ends and at every pin change inside it.
+                probes = {t0, t1} | {t for ch in changes.values() for t, _ in ch if t0 <= t <= t1}
+                for t in probes:
+                    assert pin_high(band, t), (band, t)
+                    assert not any(pin_high(o, t) for o in PINS if o != band), (band, t)
+            # And "may have been lit" misses nothing: every pin high in the interval is reported.
+            probes = {t0, t1} | {t for ch in changes.values() for t, _ in ch if t0 <= t <= t1}
+            assert {o for o in PINS for t in probes if pin_high(o, t)} <= set(lit)
+        mock_factory.reset()

@@ -368,16 +368,13 @@ class BandScheduler:
         t0 = frame.t_ns - self.guard_ns
         t1 = frame.exposure_end_ns + self.guard_ns
         try:
+            band = self.leds.band_alone_between(t0, t1)
+            if band is not None:
+                return Assignment(band, "lit")
             lit = self.leds.bands_lit_between(t0, t1)
         except LedError:
             return Assignment(None, "unknown")
-        if not lit:
-            return Assignment(None, "dark")
-        if len(lit) == 1:
-            ((band, fraction),) = lit.items()
-            if fraction >= 1.0:
-                return Assignment(band, "lit")
-        return Assignment(None, "mixed")
+        return Assignment(None, "mixed" if lit else "dark")
 
     def check_image(self, image: NDArray, band: str) -> bool:
         """:func:`check_image` with this scheduler's threshold."""

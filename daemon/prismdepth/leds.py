@@ -251,13 +251,14 @@ class BandLeds:
             return list(self._log)
 
     def bands_lit_between(self, t0_ns: int, t1_ns: int) -> dict[str, float]:
-        """Fraction of ``[t0_ns, t1_ns]`` during which each band may have been lit.
+        """Fraction of ``[t0_ns, t1_ns]`` during which each band *may* have been lit.
 
         A switch in progress (``begin_ns`` to ``t_ns``) counts for both the old
-        and the new band, so the fractions may add up to a little over 1 and a
-        band whose fraction is 1 with all others 0 certainly lit the whole
-        interval alone. Bands that were never lit in the interval are left out;
-        an empty dict means dark.
+        and the new band, so the fractions may add up to a little over 1. Bands
+        never lit in the interval are left out; an empty dict means certainly
+        dark. For "certainly lit by one band alone throughout" use
+        :meth:`band_alone_between` (during a switch the new band may also not
+        be on yet).
 
         Raises
         ------
@@ -267,10 +268,7 @@ class BandLeds:
         """
         if t1_ns < t0_ns:
             raise LedError(f"interval ends before it starts: [{t0_ns}, {t1_ns}] ns")
-        log = self.switch_log
-        if t0_ns < log[0].begin_ns:
-            raise LedError(f"[{t0_ns}, {t1_ns}] ns starts {(log[0].begin_ns - t0_ns) / 1e6:.1f} ms before the "
-                           f"oldest logged switch; ask about recent frames only (the log keeps {len(log)} switches)")
+        log = self._switches_since(t0_ns, t1_ns)
         # Band i may be lit from the start of its switch until the end of the
         # next one; clip those intervals to the query and merge them per band
         # (the same band lit twice in a row must not count twice).
@@ -301,6 +299,50 @@ class BandLeds:
             covered += cur_hi - cur_lo
             out[band] = min(1.0, covered / total)
         return out
+
+    def _switches_since(self, t0_ns: int, t1_ns: int) -> list[Switch]:
+        """The switches from the last one completed by ``t0_ns`` on, oldest first.
+
+        Earlier ones are over by then; walking back from the newest keeps a
+        frame's query to a few entries, not the whole log.
+        """
+        with self._lock:
+            log: list[Switch] = []
+            for sw in reversed(self._log):
+                log.append(sw)
+                if sw.t_ns <= t0_ns:
+                    break
+            oldest, size = self._log[0], len(self._log)
+        if t0_ns < oldest.begin_ns:
+            raise LedError(f"[{t0_ns}, {t1_ns}] ns starts {(oldest.begin_ns - t0_ns) / 1e6:.1f} ms before the "
+                           f"oldest logged switch; ask about recent frames only (the log keeps {size} switches)")
+        log.reverse()
+        return log
+
+    def band_alone_between(self, t0_ns: int, t1_ns: int) -> str | None:
+        """The band that certainly lit all of ``[t0_ns, t1_ns]`` alone, else None.
+
+        True when the last switch completed by ``t0_ns`` lit that band and no
+        switch to anything else began before ``t1_ns`` (relighting the same
+        band changes no pin).
+
+        Raises
+        ------
+        LedError
+            As :meth:`bands_lit_between`.
+        """
+        if t1_ns < t0_ns:
+            raise LedError(f"interval ends before it starts: [{t0_ns}, {t1_ns}] ns")
+        log = self._switches_since(t0_ns, t1_ns)
+        first = log[0]
+        if first.t_ns > t0_ns or first.band is None:
+            return None
+        for sw in log[1:]:
+            if sw.begin_ns > t1_ns:
+                break
+            if sw.band != first.band:
+                return None
+        return first.band
 
     # -- lifetime --------------------------------------------------------
 
