@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
@@ -26,13 +27,62 @@ from .render import render_band
 from .rig import Rig
 from .scene import Scene, calibration_scene
 
-__all__ = ["DEFAULT_TARGET", "parse_z_list", "simulate_calibration", "simulate_scene"]
+__all__ = ["DEFAULT_TARGET", "BoardPose", "STANDARD_POSES", "parse_poses", "parse_z_list", "simulate_calibration",
+           "simulate_scene"]
 
 #: The board of FORMATS.md's example: 31 x 21 dots of 10 mm at a 20 mm pitch.
 DEFAULT_TARGET = Target(rows=31, cols=21, pitch_mm=20.0, dot_diameter_mm=10.0, ref_row=15, ref_col=10,
                         inner_diameter_mm=5.0)
 
 Progress = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class BoardPose:
+    """Where the dot board is for one posed calibration frame (conventional, Zhang-style calibration).
+
+    ``z_mm`` is the reference dot's distance (the frame's ``z_mm``; give each
+    pose its own), ``offset_mm`` its (X, Y), ``tilt_deg`` the board's rotation
+    about its vertical and then its horizontal axis (see :class:`~prismdepth.scene.DotBoard`).
+    """
+
+    z_mm: float
+    offset_mm: tuple[float, float] = (0.0, 0.0)
+    tilt_deg: tuple[float, float] = (0.0, 0.0)
+
+    def to_json(self) -> dict:
+        return {"z_mm": float(self.z_mm), "offset_mm": [float(v) for v in self.offset_mm],
+                "tilt_deg": [float(v) for v in self.tilt_deg]}
+
+
+#: Twelve tilted and shifted poses over 640..1180 mm: tilts up to 30 degrees about
+#: either axis (OpenCV's calibrateCamera needs the board at several orientations),
+#: shifts small enough that the reference dot stays in both halves' view.
+STANDARD_POSES = tuple(BoardPose(z, (ox, oy), (ty, tx)) for z, ox, oy, ty, tx in (
+    (640, -20, 30, 20, 0), (700, 25, -40, -20, 10), (720, 10, 10, 30, 0), (760, 0, 60, 0, -20),
+    (820, -30, -60, 15, 15), (880, 20, 0, -25, -10), (940, 0, -30, 10, 25), (1000, -25, 40, 25, -15),
+    (1040, -10, -10, -30, 0), (1060, 30, 20, -15, 20), (1120, 0, -70, 20, 10), (1180, -20, 0, -10, -25)))
+
+
+def parse_poses(text: str) -> list[BoardPose]:
+    """Board poses from ``standard`` or a JSON file listing ``{"z_mm", "offset_mm", "tilt_deg"}`` objects."""
+    if text == "standard":
+        return list(STANDARD_POSES)
+    try:
+        items = json.loads(Path(text).read_text())
+        poses = [BoardPose(float(o["z_mm"]), tuple(float(v) for v in o.get("offset_mm", (0, 0))),
+                           tuple(float(v) for v in o.get("tilt_deg", (0, 0)))) for o in items]
+        if not poses or any(p.z_mm <= 0 or len(p.offset_mm) != 2 or len(p.tilt_deg) != 2 for p in poses):
+            raise ValueError
+    except (OSError, ValueError, TypeError, KeyError, AttributeError) as exc:
+        raise ValueError(f"expected 'standard' or a JSON file holding a list of poses like "
+                         f'{{"z_mm": 800, "offset_mm": [0, 20], "tilt_deg": [15, 0]}}; '
+                         f"found {text!r} ({type(exc).__name__}: {exc})") from None
+    zs = [p.z_mm for p in poses]
+    if len(set(zs)) != len(zs):
+        raise ValueError(f"{text}: two poses share a z_mm ({sorted(zs)}); give each pose its own distance, "
+                         f"since a capture set groups calibration frames by z_mm")
+    return poses
 
 
 def _stderr(message: str) -> None:
@@ -74,14 +124,24 @@ def simulate_calibration(rig: Rig, z_mm: Sequence[float], out: str | Path, *, fr
                          target: Target = DEFAULT_TARGET, bands: Iterable[str] = BANDS,
                          width: int | None = None, height: int | None = None, seed: int = 0,
                          truth: bool = False, overwrite: bool = False, reuse: bool = False,
-                         progress: Progress | None = _stderr) -> CaptureSet:
+                         progress: Progress | None = _stderr,
+                         poses: Sequence[BoardPose] | None = None) -> CaptureSet:
     """Render the dot board at each distance under each LED, ``frames`` times, into a capture set.
 
     Each frame gets its own noise (seeded from ``seed``, the frame's z, band and
     index), so averaging frames behaves as on the real rig. With ``reuse``, a
     set already at ``out`` that was simulated with the same rig, request and
-    seed is kept instead of rendered again.
+    seed is kept instead of rendered again. With ``poses``, the board is
+    rendered at each pose (tilted, shifted) instead of fronto-parallel at
+    ``z_mm`` (which is then ignored); the poses are recorded in
+    ``simulation.request.poses``. Such a set is for conventional calibration
+    (:mod:`prismdepth.virtual_stereo`), not for the model-free tables, which
+    assume a fronto-parallel board.
     """
+    if poses:
+        z_mm = [p.z_mm for p in poses]
+        if len(set(z_mm)) != len(z_mm):
+            raise ValueError(f"poses: two share a z_mm ({sorted(z_mm)}); give each pose its own distance")
     w, h = _size(rig, width, height)
     bands = tuple(bands)
     truth_files: dict[str, str] = {}
@@ -89,12 +149,20 @@ def simulate_calibration(rig: Rig, z_mm: Sequence[float], out: str | Path, *, fr
                             "rig": rig.to_dict(), "seed": seed, "truth": truth_files,
                             "request": {"z_mm": [float(z) for z in z_mm], "frames": frames, "bands": list(bands),
                                         "target": target.to_json(), "truth": truth}}}
+    if poses:
+        extra["simulation"]["request"]["poses"] = [p.to_json() for p in poses]
+    pose_of = {p.z_mm: p for p in poses or ()}
     existing = _reusable(out, extra, w, h) if reuse else None
     if existing is not None:
         if progress:
             progress(f"  {out}: already holds this calibration set (same rig, distances, seed); kept")
         return existing
-    jobs = [(calibration_scene(target, float(z)), band, _frame_seed(seed, int(round(z * 10)), k), {"z_mm": float(z)})
+    def board(z: float):
+        p = pose_of.get(z)
+        return calibration_scene(target, float(z)) if p is None else calibration_scene(
+            target, float(z), offset_mm=tuple(p.offset_mm), tilt_deg=tuple(p.tilt_deg))
+
+    jobs = [(board(z), band, _frame_seed(seed, int(round(z * 10)), k), {"z_mm": float(z)})
             for z in z_mm for band in bands for k in range(frames)]
     with CaptureWriter(out, width=w, height=h, target=target, extra=extra, overwrite=overwrite) as writer:
         _render_into(writer, rig, jobs, w, h, truth_files if truth else None, progress)
