@@ -14,7 +14,15 @@ second run only recomputes depth. Prints a table, or with ``--json`` a list of
 rows with ``rig``, ``scene``, ``band`` (or ``fused``), ``lookup``, ``points``,
 ``median_rel``, ``rms_rel``, ``outlier_frac`` (|dZ|/Z > 5 %).
 
-    python scripts/bench_accuracy.py [--rigs bench-a,bench-b] [--size 1640x1232] [--json]
+With ``--methods`` (default all) it also runs every method of
+:mod:`prismdepth.methods` -- virtual-stereo SGBM (with pre-filter, WLS when
+opencv-contrib is there), angle-per-pixel linear and circular, model-free
+dense and paper lookup -- raw and with paper 001's error model, on the same
+renders; those rows carry ``method``, ``section`` = ``methods`` and
+``cycle_ms``. Existing rows carry ``method`` too (``model-free-dense`` or
+``model-free-paper``).
+
+    python scripts/bench_accuracy.py [--rigs bench-a,bench-b] [--size 1640x1232] [--methods all|none|M,...] [--json]
 """
 
 from __future__ import annotations
@@ -68,7 +76,7 @@ def _score(rel: np.ndarray) -> dict:
             "outlier_frac": float(np.mean(rel > 0.05))}
 
 
-def run(rig_name: str, work: Path, size: tuple[int, int] | None, log) -> list[dict]:
+def run(rig_name: str, work: Path, size: tuple[int, int] | None, log, baselines: list[str] | None = None) -> list[dict]:
     rig = load_rig(rig_name)
     w, h = size or (None, None)
     root = work / rig_name
@@ -102,47 +110,194 @@ def run(rig_name: str, work: Path, size: tuple[int, int] | None, log) -> list[di
                 zt = truth[band][r.v_px.astype(int), r.u_px.astype(int), 2]
                 rel = np.abs(r.xyz_mm[:, 2] - zt) / zt if kind == "inside" else np.full(len(r.u_px), np.inf)
                 rows.append({"rig": rig_name, "scene": name, "kind": kind, "band": band, "lookup": lookup,
-                             **_score(rel[np.isfinite(zt)] if kind == "inside" else rel)})
+                             "method": f"model-free-{lookup}", **_score(rel[np.isfinite(zt)] if kind == "inside" else rel)})
             zt = np.full(len(fused), np.nan)
             for i, band in enumerate(order):
                 sel = fused.source == i
                 zt[sel] = truth[band][fused.v_px[sel].astype(int), fused.u_px[sel].astype(int), 2]
             rel = np.abs(fused.xyz_mm[:, 2] - zt) / zt
             row = {"rig": rig_name, "scene": name, "kind": kind, "band": "fused", "lookup": lookup,
-                   **_score(rel[np.isfinite(rel)] if kind == "inside" else np.full(len(fused), np.inf)),
+                   "method": f"model-free-{lookup}", **_score(rel[np.isfinite(rel)] if kind == "inside" else np.full(len(fused), np.inf)),
                    "cycle_ms": ms}
             if len(fused):
                 row["n_bands_mean"] = float(np.mean(fused.n_bands))
             rows.append(row)
+    if baselines:
+        rows += run_baselines(rig_name, rig, root, tables, size, baselines, log)
+    return rows
+
+
+def _cycles(cs) -> dict:
+    """{z: {band: image}} of a fronto-parallel calibration set (first frame of each (z, band))."""
+    return {z: {e.band: cs.load_image(e) for e in cs.calibration_frames(z_mm=z)} for z in cs.distances_mm()}
+
+
+def _method_score(pts, truth: dict, kind: str) -> dict:
+    if kind != "inside":
+        return _score(np.full(len(pts), np.inf))
+    zt = np.full(len(pts), np.nan)
+    for band in np.unique(pts.band) if len(pts) else ():
+        sel = pts.band == band
+        zt[sel] = truth[band][np.rint(pts.v_px[sel]).astype(int), np.rint(pts.u_px[sel]).astype(int), 2]
+    rel = np.abs(pts.xyz_mm[:, 2] - zt) / zt
+    return _score(rel[np.isfinite(rel)])
+
+
+def run_baselines(rig_name: str, rig, root: Path, tables, size, methods: list[str], log) -> list[dict]:
+    """Every method of prismdepth.methods on the same renders, raw and with paper 001's error model.
+
+    Rows carry ``method`` (``+corrected`` when the error model was applied),
+    ``band`` (``fused`` or the one band a method uses) and ``cycle_ms``. The
+    error model of each method is fitted on the fronto-parallel calibration
+    set (the model-free tables' own input), its order chosen by leave one
+    distance out; its evidence goes into rows with ``scene`` = ``error-model``.
+    """
+    from dataclasses import replace
+
+    from prismdepth.errormodel import ErrorModelError
+    from prismdepth.methods import depth_method, fit_method_error_model
+    from prismdepth.simulate import STANDARD_POSES
+    from prismdepth.virtual_stereo import load_calibration, run_virtual_stereo_calibration, wls_available
+
+    w, h = size or (None, None)
+    cal = read_capture_set(root / "calibration")
+    cycles = _cycles(cal)
+    calibs = {}
+    rows = []
+    if any(m.startswith("virtual-stereo") for m in methods):
+        posed = root / "posed"
+        if not (posed / "capture.json").exists():
+            log(f"[{rig_name}] rendering the posed calibration set (green, {len(STANDARD_POSES)} poses) ...")
+            simulate_calibration(rig, [], posed, bands=("green",), width=w, height=h, seed=303, overwrite=True,
+                                 progress=None, poses=STANDARD_POSES)
+        vs_dir = root / "virtual-stereo"
+        if not (vs_dir / "virtual_stereo.json").exists() or (vs_dir / "virtual_stereo.json").stat().st_mtime < max(
+                (posed / "capture.json").stat().st_mtime, (root / "calibration" / "capture.json").stat().st_mtime):
+            log(f"[{rig_name}] virtual-stereo calibration ...")
+            run_virtual_stereo_calibration(root / "calibration", posed, vs_dir)
+        vs = load_calibration(vs_dir)
+        r = vs.report
+        rows.append({"rig": rig_name, "scene": "calibration", "kind": "report", "band": vs.band,
+                     "method": "virtual-stereo-sgbm", "overall_mean_error_px": r["overall_mean_error_px"],
+                     "rms_left_px": r["rms_left_px"], "rms_right_px": r["rms_right_px"],
+                     "rms_stereo_px": r["rms_stereo_px"], "extrinsics_from": r.get("extrinsics_from"),
+                     "baseline_mm": r["baseline_mm"], "views": len(r["views"]),
+                     "mean_error_per_view_left_px": r["mean_error_per_view_left_px"],
+                     "mean_error_per_view_right_px": r["mean_error_per_view_right_px"]})
+    for m in methods:
+        if "+wls" in m and not wls_available():
+            rows.append({"rig": rig_name, "scene": "*", "kind": "skipped", "band": "green", "method": m,
+                         "skipped": "opencv-contrib (cv2.ximgproc) is not installed"})
+            continue
+        calibs[m] = vs if m.startswith("virtual-stereo") else tables
+    models = {}
+    for m, calib in calibs.items():
+        cache: dict = {}
+        try:
+            em = fit_method_error_model(m, calib, cycles, cache)
+        except ErrorModelError as exc:
+            log(f"[{rig_name}] {m}: no error model ({exc})")
+            continue
+        models[m] = (em, cache)
+        rows.append({"rig": rig_name, "scene": "error-model", "kind": "report", "band": "-", "method": m,
+                     "order": em.order, "cv_rms_rel": em.cv_rms_rel, "loo": em.loo})
+    for name, (scene, kind) in scenes().items():
+        cs = read_capture_set(root / "scenes" / name)
+        truth_files = cs.extra["simulation"]["truth"]
+        frames = cs.scene_cycles()[0]
+        images = {b: cs.load_image(e[0]) for b, e in frames.items()}
+        truth = {b: np.load(cs.root / truth_files[e[0].file])["xyz_mm"] for b, e in frames.items()}
+        for m, calib in calibs.items():
+            cache = models[m][1] if m in models else {}
+            depth_method(m, calib, images, cache)  # warm: JIT, maps, fitted angle models
+            t0 = time.perf_counter()
+            pts = depth_method(m, calib, images, cache)
+            ms = 1000 * (time.perf_counter() - t0)
+            band = "fused" if not m.startswith("virtual-stereo") else calib.band
+            rows.append({"rig": rig_name, "scene": name, "kind": kind, "band": band, "method": m,
+                         "section": "methods", **_method_score(pts, truth, kind), "cycle_ms": ms})
+            if m in models and models[m][0].order > 0:
+                fixed = replace(pts, xyz_mm=models[m][0].correct_points(pts.xyz_mm))
+                rows.append({"rig": rig_name, "scene": name, "kind": kind, "band": band, "method": m + "+corrected",
+                             "section": "methods", "order": models[m][0].order, **_method_score(fixed, truth, kind), "cycle_ms": ms})
     return rows
 
 
 def main(argv=None) -> int:
+    from prismdepth.methods import METHODS
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rigs", default="bench-a,bench-b")
     parser.add_argument("--size", default=None, help="render size WxH (default: the rigs' 1640x1232)")
     parser.add_argument("--work", default="out/bench", help="cache of renders and tables (default out/bench)")
+    parser.add_argument("--methods", default="all",
+                        help=f"comma-separated methods to compare (default all: {', '.join(METHODS)}); "
+                             f"'none' gives the model-free rows only")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     warnings.simplefilter("ignore", RuntimeWarning)
     size = tuple(int(x) for x in args.size.split("x")) if args.size else None
+    methods = [] if args.methods == "none" else list(METHODS) if args.methods == "all" else args.methods.split(",")
+    bad = [m for m in methods if m not in METHODS]
+    if bad:
+        parser.error(f"--methods: unknown {bad}; expected any of {', '.join(METHODS)}, 'all' or 'none'")
     log = (lambda m: print(m, file=sys.stderr, flush=True))
     rows = []
     for rig in args.rigs.split(","):
-        rows += run(rig, Path(args.work), size, log)
+        rows += run(rig, Path(args.work), size, log, methods)
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
     print(f"{'rig':8s} {'scene':22s} {'band':6s} {'lookup':6s} {'points':>6s} {'median':>8s} {'RMS':>8s} {'>5%':>7s}")
     for r in rows:
+        if "lookup" not in r:
+            continue
         if r["kind"] == "outside":
             print(f"{r['rig']:8s} {r['scene']:22s} {r['band']:6s} {r['lookup']:6s} {r['points']:6d}"
                   f"   (outside the calibrated range: every point is an error)")
             continue
         print(f"{r['rig']:8s} {r['scene']:22s} {r['band']:6s} {r['lookup']:6s} {r['points']:6d} "
               f"{100 * r['median_rel']:7.3f}% {100 * r['rms_rel']:7.3f}% {100 * r['outlier_frac']:6.2f}%")
+    if methods:
+        print()
+        print(format_methods(rows))
     return 0
+
+
+def format_methods(rows: list[dict]) -> str:
+    """The comparison table: every method per rig and scene, then the reports behind it."""
+    lines = [f"{'rig':8s} {'scene':20s} {'method':40s} {'band':6s} {'points':>6s} {'median':>8s} {'RMS':>8s} "
+             f"{'>5%':>7s} {'ms/cycle':>9s}"]
+    for r in rows:
+        if r.get("section") != "methods":
+            continue
+        head = f"{r['rig']:8s} {r['scene']:20s} {r['method']:40s} {r['band']:6s} {r['points']:6d}"
+        if r["kind"] == "outside":
+            lines.append(f"{head}   (outside the calibrated range: every point is an error) {r['cycle_ms']:9.0f}")
+        elif r["points"]:
+            lines.append(f"{head} {100 * r['median_rel']:7.3f}% {100 * r['rms_rel']:7.3f}% "
+                         f"{100 * r['outlier_frac']:6.2f}% {r['cycle_ms']:9.0f}")
+        else:
+            lines.append(f"{head} {'':27s} {r['cycle_ms']:9.0f}")
+    for r in rows:
+        if r.get("kind") == "skipped":
+            lines.append(f"{r['rig']}: {r['method']} skipped: {r['skipped']}")
+        elif r.get("scene") == "calibration":
+            lines.append(f"{r['rig']}: virtual stereo ({r['views']} views, {r['band']}): mean reprojection error "
+                         f"{r['overall_mean_error_px']:.3f} px (per view, left "
+                         f"{min(r['mean_error_per_view_left_px']):.2f}..{max(r['mean_error_per_view_left_px']):.2f}, "
+                         f"right {min(r['mean_error_per_view_right_px']):.2f}.."
+                         f"{max(r['mean_error_per_view_right_px']):.2f}); RMS left {r['rms_left_px']:.3f}, right "
+                         f"{r['rms_right_px']:.3f}, stereo {r['rms_stereo_px']:.3f} px; extrinsics from "
+                         f"{r['extrinsics_from']}; baseline {r['baseline_mm']:.2f} mm")
+        elif r.get("scene") == "error-model":
+            cv = ", ".join(f"{k}: {100 * v:.3f}%" for k, v in r["cv_rms_rel"].items())
+            loo = ", ".join(f"{x['z_mm']:.0f}: {100 * x['rms_rel_before']:.2f}->{100 * x['rms_rel_after']:.2f}%"
+                            for x in r["loo"])
+            lines.append(f"{r['rig']}: error model {r['method']}: order {r['order']} (held-out RMS by order {cv}); "
+                         f"per held-out distance {loo}")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

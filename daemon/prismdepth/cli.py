@@ -78,7 +78,10 @@ def _parser() -> argparse.ArgumentParser:
     common.add_argument("--reuse", action="store_true",
                         help="keep a set at --out simulated from the same rig, request and seed (else render it)")
     sc = ssub.add_parser("calibration", parents=[common], help="the dot board at known distances, each band")
-    sc.add_argument("--z", type=_z_list, required=True, help="distances, mm: START:STOP:STEP or Z1,Z2,...")
+    sc.add_argument("--z", type=_z_list, help="distances, mm: START:STOP:STEP or Z1,Z2,... (unless --poses)")
+    sc.add_argument("--poses", help="tilted/shifted board poses instead of --z, for virtual-stereo calibration: "
+                    "'standard' (12 poses) or a JSON list of {z_mm, offset_mm, tilt_deg}")
+    sc.add_argument("--bands", default="red,green,blue", help="bands to render (default red,green,blue)")
     sc.add_argument("--frames", type=int, default=1, help="frames per (distance, band) (default 1)")
     sc.add_argument("--truth", action="store_true", help="also save per-pixel ground truth (large)")
     ss = ssub.add_parser("scene", parents=[common], help="R/G/B cycles of a scene")
@@ -102,6 +105,12 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--grid-step", type=float, default=4.0, help="pixel grid step of the dense tables (default 4)")
     c.add_argument("--disp-step", type=float, default=0.1, help="disparity step of the depth table, px (default 0.1)")
     c.add_argument("--no-plots", action="store_true", help="write report.json only")
+    c.add_argument("--method", default="model-free",
+                   help="model-free (default; also the tables angle-per-pixel uses) or virtual-stereo, or the "
+                        "exact method --correct fits for (see prismdepth.methods.METHODS)")
+    c.add_argument("--posed", help="virtual-stereo: a capture set of the board at tilted poses (simulate --poses)")
+    c.add_argument("--correct", metavar="MODEL.json",
+                   help="also fit paper 001's error model of --method on these calibration frames and write it")
 
     dp = sub.add_parser("depth", help="3-D points from the R/G/B cycles of a scene capture set")
     dp.add_argument("--tables", required=True, help="table directory written by prismdepth calibrate")
@@ -109,6 +118,11 @@ def _parser() -> argparse.ArgumentParser:
     dp.add_argument("--out", required=True, help="output .npz (format in FORMATS.md)")
     dp.add_argument("--lookup", choices=("dense", "paper"), default="dense",
                     help="dense table (default) or the paper's 8-sample lookup in C_P")
+    dp.add_argument("--method", help="depth method (default model-free-LOOKUP): virtual-stereo-sgbm[+prefilter]"
+                    "[+wls], angle-per-pixel[-circular], model-free-dense, model-free-paper")
+    dp.add_argument("--correct", metavar="MODEL.json", help="apply an error model fitted by calibrate --correct")
+    dp.add_argument("--nearest", action="store_true",
+                    help="also print the nearest object of each cycle (centroid, extent, points) as JSON")
 
     sc = sub.add_parser("score", help="compare a depth file with a simulated scene's ground truth")
     sc.add_argument("--depth", required=True, help="depth .npz written by prismdepth depth")
@@ -194,8 +208,17 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.what == "calibration":
         if args.frames < 1:
             raise PrismDepthError(f"--frames: expected 1 or more, found {args.frames}")
-        cs = simulate_calibration(rig, args.z, args.out, frames=args.frames, width=w, height=h, seed=args.seed,
-                                  truth=args.truth, overwrite=args.overwrite or args.reuse, reuse=args.reuse)
+        from .simulate import parse_poses
+
+        try:
+            poses = parse_poses(args.poses) if args.poses else None
+        except ValueError as exc:
+            raise PrismDepthError(f"--poses: {exc}") from None
+        if not poses and not args.z:
+            raise PrismDepthError("simulate calibration needs --z START:STOP:STEP (or --poses standard)")
+        cs = simulate_calibration(rig, args.z or [], args.out, frames=args.frames, width=w, height=h, seed=args.seed,
+                                  truth=args.truth, overwrite=args.overwrite or args.reuse, reuse=args.reuse,
+                                  poses=poses, bands=[b for b in args.bands.split(",") if b])
     else:
         if args.cycles < 1:
             raise PrismDepthError(f"--cycles: expected 1 or more, found {args.cycles}")
@@ -215,21 +238,44 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         return run_live(args)
     if not args.captures or not args.out:
         raise PrismDepthError("calibrate needs --captures DIR and --out DIR (or --live to capture the board now)")
+    if args.method != "model-free":
+        from .methods import calibrate_method
+
+        print(calibrate_method(args.method, args.captures, args.out, posed=args.posed, correct=args.correct,
+                               grid_step_px=args.grid_step, disp_step_px=args.disp_step))
+        return 0
     tables, report = run_calibration(args.captures, args.out, grid_step_px=args.grid_step,
                                      disp_step_px=args.disp_step, plots=not args.no_plots)
     print(format_loo(report["leave_one_distance_out"]))
     print(f"wrote tables {args.out} (id {tables.table_id}, bands {', '.join(tables.bands)}) "
           f"and report.json{' with ' + ', '.join(report['plots']) if report['plots'] else ''} "
           f"in {report['elapsed_s']:.0f} s")
+    if args.correct:
+        from .methods import fit_and_save_correction
+
+        print(fit_and_save_correction("model-free-dense", tables, args.captures, args.correct))
     return 0
 
 
 def _cmd_depth(args: argparse.Namespace) -> int:
     from .depthfile import depth_capture_set
 
-    summary = depth_capture_set(args.tables, args.captures, args.out, lookup=args.lookup)
-    print(f"wrote {summary['points']} points from {summary['cycles']} cycle(s) to {args.out} "
-          f"({summary['per_band']})")
+    if args.method or args.correct:
+        from .methods import depth_capture_set_method
+
+        summary = depth_capture_set_method(args.method or f"model-free-{args.lookup}", args.tables, args.captures,
+                                           args.out, correct=args.correct)
+        print(f"wrote {summary['points']} points from {summary['cycles']} cycle(s) to {args.out} "
+              f"({summary['method']}{', corrected' if summary['corrected'] else ''})")
+    else:
+        summary = depth_capture_set(args.tables, args.captures, args.out, lookup=args.lookup)
+        print(f"wrote {summary['points']} points from {summary['cycles']} cycle(s) to {args.out} "
+              f"({summary['per_band']})")
+    if args.nearest:
+        from .methods import nearest_per_cycle
+
+        for row in nearest_per_cycle(args.out):
+            print(json.dumps(row))
     return 0
 
 
