@@ -9,6 +9,9 @@ plane at 980 mm, times in this one process, JIT warm, medians over
 * ``prismdepth``: a whole band frame -- texture score, point selection,
   matching along the calibrated curves, the reverse (left-right) check and
   the dense lookup (``depth.depth_band``), and the match + lookup part alone;
+  each with one thread (the default) and with ``threads=2``; then two
+  worker threads running band frames at once (as the daemon does: wall time
+  per band frame), and ``fuse_results`` on one cycle;
 * ``opencv_bm`` / ``opencv_sgbm``: StereoBM and StereoSGBM (3-way) on the
   same two half-images: the left half's calibrated columns and the right
   half's columns that hold their matches, cropped so that the disparity
@@ -32,6 +35,7 @@ import statistics
 import sys
 import time
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -42,7 +46,8 @@ import bench_accuracy  # noqa: E402  (same renders, same tables)
 
 from prismdepth.calib import band_channel  # noqa: E402
 from prismdepth.capture import read_capture_set  # noqa: E402
-from prismdepth.depth import DepthParams, _affines, _curves, _inverse2, depth_band, select_candidates  # noqa: E402
+from prismdepth.depth import (DepthParams, _affines, _band_cache, _inverse2, _sample, depth_band,  # noqa: E402
+                              fuse_results, select_candidates)
 from prismdepth.lookup import lookup_dense  # noqa: E402
 from prismdepth.match import match_along_curves  # noqa: E402
 from prismdepth.tables import load_tables  # noqa: E402
@@ -87,16 +92,18 @@ def main(argv=None) -> int:
         t = tables.bands[band]
         channel = band_channel(image, band)
         frame_ms = _median_ms(lambda: depth_band(tables, band, image, params, cache), args.repeat)
+        frame2_ms = _median_ms(lambda: depth_band(tables, band, image, params, cache, threads=2), args.repeat)
         pts = select_candidates(t, channel, params, cache)
-        _mask, jac, _roi = cache[band]
-        curves = _curves(t.epi, t.grid, pts)
-        aff = _inverse2(_affines(jac, t.grid, pts))
+        c = _band_cache(t, channel.shape, params, cache)
+        curves = _sample(c.epi, t.grid, pts)
+        aff = _inverse2(_affines(c.jac, t.grid, pts))
 
-        def match_lookup():
-            m = match_along_curves(channel, channel, pts, curves, params.match, src_affine=aff)
+        def match_lookup(threads=1):
+            m = match_along_curves(channel, channel, pts, curves, params.match, src_affine=aff, threads=threads)
             lookup_dense(t, pts[m.ok, 0], pts[m.ok, 1], m.u_px[m.ok] - pts[m.ok, 0])
 
         match_ms = _median_ms(match_lookup, args.repeat)
+        match2_ms = _median_ms(lambda: match_lookup(2), args.repeat)
         points = len(depth_band(tables, band, image, params, cache).u_px)
         # The same two half-images for OpenCV: left calibrated columns, and the
         # right columns holding their matches, offset so disparity >= 0.
@@ -120,8 +127,21 @@ def main(argv=None) -> int:
         bm_ms = _median_ms(lambda: bm.compute(right, left), args.repeat)
         sgbm_ms = _median_ms(lambda: sgbm.compute(right, left), args.repeat)
         result["bands"][band] = {"prismdepth_frame_ms": frame_ms, "prismdepth_match_lookup_ms": match_ms,
+                                 "prismdepth_frame_2threads_ms": frame2_ms,
+                                 "prismdepth_match_lookup_2threads_ms": match2_ms,
                                  "opencv_bm_ms": bm_ms, "opencv_sgbm_ms": sgbm_ms, "points": points,
                                  "candidates": int(pts.shape[0]), "opencv_image": f"{right.shape[1]}x{right.shape[0]}"}
+    # Two daemon-style workers: two band frames at once, one thread each (depth_band releases the GIL).
+    images = {band: cs.load_image(entries[0]) for band, entries in frames.items()}
+    jobs = [b for b in ("red", "green", "blue") if b in images] * 2
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        def two_workers():
+            list(pool.map(lambda b: depth_band(tables, b, images[b], params, cache), jobs))
+        pair_ms = _median_ms(two_workers, max(3, args.repeat // 3))
+    result["pool2_band_frame_ms"] = pair_ms / len(jobs)  # wall time per band frame with 2 workers
+    per_band = {b: depth_band(tables, b, images[b], params, cache) for b in images}
+    result["fuse_ms"] = _median_ms(lambda: fuse_results(per_band, params), args.repeat)
+    result["fuse_points_in"] = int(sum(len(r.u_px) for r in per_band.values()))
     b = result["bands"].values()
     result["prismdepth_ms"] = statistics.median(x["prismdepth_frame_ms"] for x in b)
     result["prismdepth_match_lookup_ms"] = statistics.median(x["prismdepth_match_lookup_ms"] for x in b)
@@ -130,6 +150,9 @@ def main(argv=None) -> int:
     result["ratio_bm"] = result["prismdepth_ms"] / result["opencv_bm_ms"]
     result["ratio_sgbm"] = result["prismdepth_ms"] / result["opencv_sgbm_ms"]
     result["ratio_bm_match_lookup"] = result["prismdepth_match_lookup_ms"] / result["opencv_bm_ms"]
+    result["prismdepth_2threads_ms"] = statistics.median(x["prismdepth_frame_2threads_ms"] for x in b)
+    result["prismdepth_match_lookup_2threads_ms"] = statistics.median(x["prismdepth_match_lookup_2threads_ms"] for x in b)
+    result["ratio_bm_match_lookup_2threads"] = result["prismdepth_match_lookup_2threads_ms"] / result["opencv_bm_ms"]
     result["points_per_frame"] = statistics.median(x["points"] for x in b)
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     if args.json:
@@ -138,7 +161,12 @@ def main(argv=None) -> int:
         print(f"{result['image']} frames of {args.rig}/{args.scene} on {result['machine']}; medians of {args.repeat}")
         print(f"  prismdepth, whole band frame     {result['prismdepth_ms']:8.2f} ms "
               f"({result['points_per_frame']:.0f} points)")
-        print(f"  prismdepth, match + lookup       {result['prismdepth_match_lookup_ms']:8.2f} ms")
+        print(f"  prismdepth, match + lookup       {result['prismdepth_match_lookup_ms']:8.2f} ms   "
+              f"ratio to BM {result['ratio_bm_match_lookup']:.2f}")
+        print(f"  the same, threads=2              {result['prismdepth_2threads_ms']:8.2f} ms frame, "
+              f"{result['prismdepth_match_lookup_2threads_ms']:.2f} ms match + lookup")
+        print(f"  two workers, per band frame      {result['pool2_band_frame_ms']:8.2f} ms (wall)")
+        print(f"  fuse_results, one cycle          {result['fuse_ms']:8.2f} ms ({result['fuse_points_in']} points in)")
         print(f"  OpenCV StereoBM                  {result['opencv_bm_ms']:8.2f} ms   ratio {result['ratio_bm']:.2f}")
         print(f"  OpenCV StereoSGBM (3-way)        {result['opencv_sgbm_ms']:8.2f} ms   ratio {result['ratio_sgbm']:.2f}")
         print(f"  table load (SHA-256 + mmap)      {load_ms:8.1f} ms; peak RSS {result['peak_rss_mb']:.0f} MB")

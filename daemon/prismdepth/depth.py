@@ -12,15 +12,18 @@ fused (:func:`prismdepth.fuse.fuse_bands`).
 
 from __future__ import annotations
 
+import math
+import threading
 from dataclasses import dataclass, field
 
+import numba as _nb
 import numpy as np
+from numba import types as _nt
 from numpy.typing import NDArray
 
 from .calib import BandTables, band_channel, paper_lookup
 from .fuse import BandPoints, FusedPoints, fuse_bands
-from .lattice import bilinear
-from .lookup import lookup_dense
+from .lookup import lookup_dense_slope
 from .match import Matches, MatchParams, left_right_check, match_along_curves, select_points, texture_score
 from .tables import Tables
 
@@ -77,14 +80,47 @@ def _cell_mask(t: BandTables, shape: tuple[int, int]) -> NDArray[np.bool_]:
     return mask
 
 
-def _curves(epi: NDArray[np.float32], grid, uv: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(N, K, 2) calibrated curve of each point, bilinear in the table grid."""
-    fu = (uv[:, 0] - grid.u0) / grid.step
-    fv = (uv[:, 1] - grid.v0) / grid.step
-    out = np.empty((uv.shape[0], epi.shape[0], 2))
-    for k in range(epi.shape[0]):
-        out[:, k] = bilinear(np.asarray(epi[k], dtype=np.float64), fv, fu)
+@_nb.njit(
+    _nt.void(_nt.Array(_nt.float64, 4, "C", readonly=True), _nt.Array(_nt.float64, 1, "C", readonly=True),
+             _nt.Array(_nt.float64, 2, "C", readonly=True), _nt.float64[:, :, ::1]),
+    cache=True, nogil=True,
+)
+def _bilinear_kernel(table, grid, uv, out):  # pragma: no cover - compiled
+    """``out[n, l] = table[l]`` read bilinearly at point ``uv[n]``; NaN outside the grid or beside a NaN node.
+
+    ``table`` (L, nv, nu, D) on the grid ``grid = (u0, v0, step)``; the
+    numpy twin is ``prismdepth.lattice.bilinear`` per layer.
+    """
+    n_layers, nv, nu, n_dim = table.shape
+    for n in range(uv.shape[0]):
+        fu = (uv[n, 0] - grid[0]) / grid[2]
+        fv = (uv[n, 1] - grid[1]) / grid[2]
+        if not (fu >= 0.0 and fv >= 0.0 and fu <= nu - 1 and fv <= nv - 1):
+            for l in range(n_layers):
+                for c in range(n_dim):
+                    out[n, l, c] = math.nan
+            continue
+        i = min(int(math.floor(fv)), nv - 2)
+        j = min(int(math.floor(fu)), nu - 2)
+        wv = fv - i
+        wu = fu - j
+        for l in range(n_layers):
+            for c in range(n_dim):
+                out[n, l, c] = ((table[l, i, j, c] * (1 - wu) + table[l, i, j + 1, c] * wu) * (1 - wv)
+                                + (table[l, i + 1, j, c] * (1 - wu) + table[l, i + 1, j + 1, c] * wu) * wv)
+
+
+def _sample(table: NDArray[np.float64], grid, uv: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(N, L, D) of a cached (L, nv, nu, D) float64 table at the points (N, 2)."""
+    uv = np.ascontiguousarray(uv, dtype=np.float64)
+    out = np.empty((uv.shape[0], table.shape[0], table.shape[3]))
+    _bilinear_kernel(table, np.array([grid.u0, grid.v0, grid.step]), uv, out)
     return out
+
+
+def _curves(epi: NDArray, grid, uv: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(N, K, 2) calibrated curve of each point, bilinear in the table grid."""
+    return _sample(np.ascontiguousarray(epi, dtype=np.float64), grid, uv)
 
 
 def _jacobian_table(t: BandTables) -> NDArray[np.float64]:
@@ -103,9 +139,7 @@ def _jacobian_table(t: BandTables) -> NDArray[np.float64]:
 
 def _affines(jac: NDArray[np.float64], grid, uv: NDArray[np.float64]) -> NDArray[np.float64]:
     """Per point Jacobian (N, 4) = (du_R/du_L, du_R/dv_L, dv_R/du_L, dv_R/dv_L), identity where unknown."""
-    fu = (uv[:, 0] - grid.u0) / grid.step
-    fv = (uv[:, 1] - grid.v0) / grid.step
-    a = bilinear(jac, fv, fu)
+    a = _sample(jac.reshape((1,) + jac.shape), grid, uv)[:, 0]
     bad = ~np.all(np.isfinite(a), axis=1)
     a[bad] = (1.0, 0.0, 0.0, 1.0)
     return a
@@ -116,50 +150,90 @@ def _inverse2(a: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.column_stack([a[:, 3], -a[:, 1], -a[:, 2], a[:, 0]]) / det[:, None]
 
 
+@dataclass(frozen=True)
+class _BandCache:
+    """What depth_band needs per band that depends on the tables only; built once, then only read."""
+
+    mask: NDArray[np.bool_]  #: (H, W) pixels whose four grid nodes are calibrated
+    roi: tuple[slice, slice]  #: bounding box of ``mask``, padded by the patch radius
+    jac: NDArray[np.float64]  #: (nv, nu, 4) Jacobian table (_jacobian_table)
+    epi: NDArray[np.float64]  #: (K, nv, nu, 2) the forward curves, float64 C-contiguous
+    epi_back: NDArray[np.float64]  #: (K, nv', nu', 2) the reverse curves
+
+
+# Serialises building a band's cache entry: two daemon workers that meet a new
+# band at once build it once; afterwards the dict is only read (a dict lookup
+# needs no lock).
+_CACHE_LOCK = threading.Lock()
+
+
+def _band_cache(t: BandTables, shape: tuple[int, int], params: DepthParams,
+                cache: dict) -> _BandCache:
+    key = (t.band, shape, params.match.radius_px)
+    entry = cache.get(key)
+    if entry is not None:
+        return entry
+    with _CACHE_LOCK:
+        entry = cache.get(key)
+        if entry is None:
+            mask = _cell_mask(t, shape)
+            rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+            pad = params.match.radius_px + 2
+            roi = ((slice(max(0, rows[0] - pad), rows[-1] + pad + 1), slice(max(0, cols[0] - pad), cols[-1] + pad + 1))
+                   if rows.size else (slice(0, 0), slice(0, 0)))
+            entry = _BandCache(mask, roi, np.ascontiguousarray(_jacobian_table(t)),
+                               np.ascontiguousarray(t.epi, dtype=np.float64),
+                               np.ascontiguousarray(t.epi_back, dtype=np.float64))
+            for a in (entry.mask, entry.jac, entry.epi, entry.epi_back):
+                a.flags.writeable = False  # shared between threads: read-only by construction
+            cache[key] = entry
+    return entry
+
+
 def select_candidates(t: BandTables, channel: NDArray[np.float32], params: DepthParams,
                       cache: dict) -> NDArray[np.float64]:
     """Recognisable points (N, 2) of the left half's calibrated region, one per cell at most.
 
     Texture is scored only over the calibrated region's bounding box (about a
     sixth of the frame): nothing outside it could be looked up. ``cache``
-    keeps, per band, what depends on the tables only: the calibrated mask,
-    the Jacobian table and that box.
+    keeps, per band, what depends on the tables only (see _BandCache).
     """
-    if t.band not in cache:
-        mask = _cell_mask(t, channel.shape)
-        rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-        pad = params.match.radius_px + 2
-        roi = ((slice(max(0, rows[0] - pad), rows[-1] + pad + 1), slice(max(0, cols[0] - pad), cols[-1] + pad + 1))
-               if rows.size else (slice(0, 0), slice(0, 0)))
-        cache[t.band] = (mask, _jacobian_table(t), roi)
-    mask, _jac, roi = cache[t.band]
-    score = texture_score(channel[roi], params.match.radius_px)
-    pts = select_points(score, mask[roi], params.cell_px, params.min_score).astype(np.float64)
-    return pts + (roi[1].start, roi[0].start)
+    c = _band_cache(t, channel.shape, params, cache)
+    score = texture_score(channel[c.roi], params.match.radius_px)
+    pts = select_points(score, c.mask[c.roi], params.cell_px, params.min_score).astype(np.float64)
+    return pts + (c.roi[1].start, c.roi[0].start)
 
 
 def depth_band(tables: Tables, band: str, image: NDArray, params: DepthParams = DepthParams(),
-               cache: dict | None = None) -> BandResult:
+               cache: dict | None = None, threads: int | None = None) -> BandResult:
     """Depth points of one band frame (an RGB image lit by ``band``'s LED).
 
-    ``cache`` (a dict kept by the caller) holds per-band work that depends on
-    the tables only (see :func:`select_candidates`).
+    ``cache`` (a dict kept by the caller, one per table set) holds per-band
+    work that depends on the tables only (see :class:`_BandCache`): filled on
+    a band's first frame under a lock, then only read, so one dict may be
+    shared by threads calling this at once. ``threads`` is passed to
+    :func:`prismdepth.match.match_along_curves` (default
+    ``match.DEFAULT_THREADS`` = 1: no internal pool, for a caller that runs
+    band frames in parallel itself). The kernels release the GIL; what holds
+    it is a few numpy calls (about a tenth of the time).
     """
     t = tables.bands[band]
     channel = band_channel(image, band)
     cache = {} if cache is None else cache
     pts = select_candidates(t, channel, params, cache)
-    _mask, jac, _roi = cache[band]
+    c = _band_cache(t, channel.shape, params, cache)
     n_cand = pts.shape[0]
-    curves = _curves(t.epi, t.grid, pts)
-    jac_pts = _affines(jac, t.grid, pts)
-    m = match_along_curves(channel, channel, pts, curves, params.match, src_affine=_inverse2(jac_pts))
+    curves = _sample(c.epi, t.grid, pts)
+    jac_pts = _affines(c.jac, t.grid, pts)
+    m = match_along_curves(channel, channel, pts, curves, params.match, src_affine=_inverse2(jac_pts),
+                           threads=threads)
     ok = m.ok.copy()
     if params.lr_check and ok.any():
         right = np.column_stack([m.u_px, m.v_px])
         idx = np.flatnonzero(ok)
-        back_curves = _curves(t.epi_back, t.back_grid, right[idx])
-        back = match_along_curves(channel, channel, right[idx], back_curves, params.match, src_affine=jac_pts[idx])
+        back_curves = _sample(c.epi_back, t.back_grid, right[idx])
+        back = match_along_curves(channel, channel, right[idx], back_curves, params.match, src_affine=jac_pts[idx],
+                                  threads=threads)
         full_back_u = np.full(pts.shape[0], np.nan)
         full_back_v = np.full(pts.shape[0], np.nan)
         full_back_ok = np.zeros(pts.shape[0], dtype=bool)
@@ -170,16 +244,15 @@ def depth_band(tables: Tables, band: str, image: NDArray, params: DepthParams = 
     u, v = pts[ok, 0], pts[ok, 1]
     d = m.u_px[ok] - u
     if params.lookup == "dense":
-        xyz = lookup_dense(t, u, v, d)
-        # Sensitivity of Z to disparity at each point, for its sigma.
-        xyz2 = lookup_dense(t, u, v, d + 0.1 * t.disp_sign)
+        # One lookup: dZ/dd, for the points' sigma, from the same trilinear cell.
+        xyz, dz_dd = lookup_dense_slope(t, u, v, d)
     elif params.lookup == "paper":
         s = tables.samples[band]
         xyz = paper_lookup(s, u, v, d, tables.target)
         xyz2 = paper_lookup(s, u, v, d + 0.1 * t.disp_sign, tables.target)
+        dz_dd = np.abs(xyz2[:, 2] - xyz[:, 2]) / 0.1
     else:
         raise ValueError(f"lookup must be 'dense' or 'paper', not {params.lookup!r}")
-    dz_dd = np.abs(xyz2[:, 2] - xyz[:, 2]) / 0.1
     calib_rel = _calibration_sigma_rel(tables, band)
     sigma = np.hypot(dz_dd * MATCH_SIGMA_PX, calib_rel * xyz[:, 2])
     good = np.all(np.isfinite(xyz), axis=1)

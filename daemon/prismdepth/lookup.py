@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from .calib import END_TOLERANCE_PX, BandTables
 
-__all__ = ["lookup_dense"]
+__all__ = ["lookup_dense", "lookup_dense_slope"]
 
 _ro4 = types.Array(types.float32, 4, "C", readonly=True)
 _ro2 = types.Array(types.float32, 2, "C", readonly=True)
@@ -26,12 +26,15 @@ _f8 = types.Array(types.float64, 1, "C")
 _out = types.Array(types.float64, 2, "C")
 
 
-@nb.njit(types.void(_ro4, _ro2, _ro2, _f8, _f8, _f8, _f8, _out), cache=True, nogil=True)
-def _lookup_kernel(xyz, disp0, off_max, grid, u, v, d, out):  # pragma: no cover - compiled
+@nb.njit(types.void(_ro4, _ro2, _ro2, _f8, _f8, _f8, _f8, _out, _f8), cache=True, nogil=True)
+def _lookup_kernel(xyz, disp0, off_max, grid, u, v, d, out, dz_dd):  # pragma: no cover - compiled
     # grid = (u0, v0, step, disp_step, disp_sign, end_tolerance_px)
+    # dz_dd (N,) gets |dZ/d disparity| (mm/px) of the trilinear cell used: the
+    # difference of its two disparity layers over disp_step (NaN with out).
     J, nv, nu = xyz.shape[0], xyz.shape[1], xyz.shape[2]
     for n in range(u.size):
         out[n, 0] = out[n, 1] = out[n, 2] = math.nan
+        dz_dd[n] = math.nan
         fu = (u[n] - grid[0]) / grid[2]
         fv = (v[n] - grid[1]) / grid[2]
         if not (fu >= 0.0 and fv >= 0.0 and fu <= nu - 1 and fv <= nv - 1):
@@ -62,6 +65,8 @@ def _lookup_kernel(xyz, disp0, off_max, grid, u, v, d, out):  # pragma: no cover
             b = ((xyz[k + 1, i, j, c] * (1 - wu) + xyz[k + 1, i, j + 1, c] * wu) * (1 - wv)
                  + (xyz[k + 1, i + 1, j, c] * (1 - wu) + xyz[k + 1, i + 1, j + 1, c] * wu) * wv)
             out[n, c] = a * (1 - wk) + b * wk  # NaN if any corner is outside the calibration
+            if c == 2:
+                dz_dd[n] = abs(b - a) / grid[3]
 
 
 def _readonly(a: np.ndarray, dtype) -> np.ndarray:
@@ -79,11 +84,23 @@ def lookup_dense(t: BandTables, u_px: NDArray[np.float64], v_px: NDArray[np.floa
     NaN rows lie outside the calibrated volume (outside the tables' grid, the
     dots' quads or the calibrated distances).
     """
+    return lookup_dense_slope(t, u_px, v_px, disparity_px)[0]
+
+
+def lookup_dense_slope(t: BandTables, u_px: NDArray[np.float64], v_px: NDArray[np.float64],
+                       disparity_px: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """:func:`lookup_dense` and ``|dZ/d disparity|`` (N,), mm/px, from the same lookup.
+
+    The slope is that of the trilinear cell the point falls in (Z is linear
+    in disparity within it), so no second lookup at a nearby disparity is
+    needed; NaN where the point is not looked up.
+    """
     u = np.ascontiguousarray(u_px, dtype=np.float64).ravel()
     v = np.ascontiguousarray(v_px, dtype=np.float64).ravel()
     d = np.ascontiguousarray(disparity_px, dtype=np.float64).ravel()
     out = np.empty((u.size, 3))
+    dz_dd = np.empty(u.size)
     grid = np.array([t.grid.u0, t.grid.v0, t.grid.step, t.disp_step, t.disp_sign, END_TOLERANCE_PX])
     _lookup_kernel(_readonly(t.xyz, np.float32), _readonly(t.disp0, np.float32), _readonly(t.off_max, np.float32),
-                   grid, u, v, d, out)
-    return out
+                   grid, u, v, d, out, dz_dd)
+    return out, dz_dd
