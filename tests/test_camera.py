@@ -451,3 +451,32 @@ def test_no_camera_attached(monkeypatch):
     monkeypatch.setitem(sys.modules, "picamera2", SimpleNamespace(Picamera2=OneCamera))
     with pytest.raises(CameraError, match="camera_num = 1 but libcamera lists 1 camera\\(s\\) \\(imx219\\)"):
         Picamera2Camera(camera_num=1)
+
+
+def test_compose_rows_kernel_matches_its_numpy_twin(rng):
+    h, w = 20, 30
+    means = [_read_only_f32(rng.uniform(0, 300, (h, w, 3))) for _ in range(3)]
+    z = np.clip(np.rint(rng.standard_normal((h, w, 3)) * camera_mod.Z_SCALE), -127, 127).astype(np.int8)
+    z.flags.writeable = False
+    rows = np.array([0, 3, 4, 11, 19], dtype=np.int64)
+    weights = rng.uniform(0, 1, (rows.size, 3)).astype(np.float32)
+    weights[1] = (0.0, 0.0, 0.0)  # a dark row
+    dn_per_e, read_dn2 = np.float32(0.0567), np.float32(0.02)
+    for noise in (False, True):
+        out = np.full((h, w, 3), 7, np.uint8)
+        camera_mod._compose_rows(out, rows, weights, *means, z, dn_per_e, read_dn2, noise)
+        mean = sum(means[b][rows] * weights[:, b][:, None, None] for b in range(3))
+        if noise:
+            zf = z[rows].astype(np.float32) / np.float32(camera_mod.Z_SCALE)
+            mean = mean + np.sqrt(np.maximum(mean, 0) * dn_per_e + read_dn2) * zf
+        expected = np.clip(np.rint(mean), 0, 255).astype(np.uint8)
+        assert np.abs(out[rows].astype(int) - expected).max() <= 1  # float32 rounding at .5 only
+        assert (out[rows] != expected).mean() < 0.01
+        untouched = np.setdiff1d(np.arange(h), rows)
+        assert np.all(out[untouched] == 7)
+
+
+def _read_only_f32(a):
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    a.flags.writeable = False
+    return a

@@ -94,7 +94,7 @@ class SwitchRecord(NamedTuple):
     late: bool
 
 
-def channel_dominance(image: NDArray, band: str, *, stripes: int = 4, step: int = 4,
+def channel_dominance(image: NDArray, band: str, *, stripes: int = 4, step: int = 6,
                       min_level_dn: float = 6.0, min_lit_fraction: float = 0.02) -> list[float]:
     """Per horizontal stripe: the band's channel sum over the largest other channel's sum.
 
@@ -113,18 +113,26 @@ def channel_dominance(image: NDArray, band: str, *, stripes: int = 4, step: int 
     list of float, one per stripe, top to bottom.
     """
     c = BANDS.index(band)
-    sub = np.asarray(image)[::step, ::step]
-    scale = 256.0 if sub.dtype == np.uint16 else 1.0
+    # One contiguous copy of the samples, then per-channel planes: reductions over a
+    # strided 3-wide last axis cost ~25 ms at 1640x1232, this ~1 ms.
+    sub = np.ascontiguousarray(np.asarray(image)[::step, ::step])
+    if sub.dtype == np.uint16:
+        sub = (sub >> 8).astype(np.uint8)
+    planes = [sub[..., j] for j in range(3)]
+    lit = np.maximum(np.maximum(planes[0], planes[1]), planes[2]) >= min_level_dn
     out = []
-    for part in np.array_split(sub, stripes, axis=0):
-        px = part.reshape(-1, 3).astype(np.float32) / scale
-        lit = px[px.max(axis=1) >= min_level_dn]
-        if px.shape[0] == 0 or lit.shape[0] < min_lit_fraction * px.shape[0]:
+    for rows in np.array_split(np.arange(sub.shape[0]), stripes):
+        if rows.size == 0:
             out.append(0.0)
             continue
-        sums = lit.sum(axis=0)
-        others = max(float(sums[j]) for j in range(3) if j != c)
-        out.append(float(sums[c]) / max(others, 1e-6))
+        mask = lit[rows[0]:rows[-1] + 1]
+        n = int(mask.sum())
+        if n < min_lit_fraction * mask.size or n == 0:
+            out.append(0.0)
+            continue
+        sums = [int(p[rows[0]:rows[-1] + 1][mask].sum(dtype=np.int64)) for p in planes]
+        others = max(sums[j] for j in range(3) if j != c)
+        out.append(sums[c] / max(others, 1))
     return out
 
 
@@ -132,12 +140,14 @@ def check_image(image: NDArray, band: str, *, min_dominance: float = 2.0, stripe
     """True if ``band``'s channel dominates every stripe of the image as under that LED alone.
 
     Calibrated on 328x246 renders of the rigs ``default``, ``bench-a`` and
-    ``bench-b`` (scenes ``default``, ``plane-900``, ``slanted``): the band's
-    channel over the largest other is 10.0-10.2 under red, 4.1-4.5 under
-    green and 3.5 under blue (the sensor's channel response to each LED).
-    Two bands half and half give 1.0-1.2, so a threshold of 2 passes every
-    single-LED frame with margin and fails a wrong label, a dark frame, and
-    (stripe by stripe) a frame whose rows switched band part-way.
+    ``bench-b`` (scenes ``default``, ``plane-900``, ``slanted``; every
+    stripe): the band's channel over the largest other is 9.97-10.47 under
+    red, 4.09-4.26 under green and 3.47-3.59 under blue (the sensor's channel
+    response to each LED); a frame checked against a wrong band gives at
+    most 0.29. Two bands half and half give at most 1.24 in their weakest
+    stripe (1.90 in the strongest: the LEDs light the scene unevenly). A
+    threshold of 2 passes every single-LED frame with margin and fails a
+    wrong label, a dark frame and a frame whose rows switched band part-way.
     """
     return min(channel_dominance(image, band, stripes=stripes)) >= min_dominance
 

@@ -50,7 +50,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
+import numba as nb
 import numpy as np
+from numba import types
 from numpy.typing import NDArray
 
 from . import __version__
@@ -550,6 +552,37 @@ def band_mean_dn(rig: Any, scene: Any, band: str, width: int, height: int,
     return mean
 
 
+#: Noise fields are stored as int8 in units of 1/Z_SCALE sigma (+-4 sigma): a quarter of float32's memory.
+Z_SCALE = 32.0
+
+_ro_f3 = types.Array(types.float32, 3, "C", readonly=True)
+_ro_i3 = types.Array(types.int8, 3, "C", readonly=True)
+
+
+@nb.njit(types.void(types.Array(types.uint8, 3, "C"), types.Array(types.int64, 1, "C"),
+                    types.Array(types.float32, 2, "C"), _ro_f3, _ro_f3, _ro_f3, _ro_i3, types.float32,
+                    types.float32, types.boolean), cache=True, nogil=True)
+def _compose_rows(out, rows, weights, m0, m1, m2, z, dn_per_e, read_dn2, noise):  # pragma: no cover - jitted
+    """Rows of a mixed frame: the bands' mean images weighted per row, plus noise, to 8 bits.
+
+    out (H, W, 3) uint8 is written at ``rows`` only; ``weights`` (len(rows), 3)
+    are each band's share of each row's exposure; m0..m2 (H, W, 3) the band
+    means (DN); z the noise field (int8, 1/Z_SCALE sigma). Twin:
+    ``SimCamera._noisy`` on the weighted mean (tests/test_camera.py compares them).
+    """
+    inv = np.float32(1.0 / Z_SCALE)
+    for k in range(rows.shape[0]):
+        r = rows[k]
+        w0, w1, w2 = weights[k, 0], weights[k, 1], weights[k, 2]
+        for x in range(out.shape[1]):
+            for c in range(3):
+                m = w0 * m0[r, x, c] + w1 * m1[r, x, c] + w2 * m2[r, x, c]
+                if noise:
+                    m += np.sqrt(max(m, np.float32(0.0)) * dn_per_e + read_dn2) * (np.float32(z[r, x, c]) * inv)
+                v = np.rint(m)
+                out[r, x, c] = 0 if v < 0 else (255 if v > 255 else np.uint8(v))
+
+
 class SimCamera:
     """A real-time simulated IMX219 behind the prism, lit by the LED pins as they are.
 
@@ -642,7 +675,7 @@ class SimCamera:
         self._read_dn = sensor.read_noise_e * self._dn_per_e
         self._line_ns = self.readout_ns / (self.height - 1) if self.height > 1 else 0.0
         self._mean: dict[str, NDArray[np.float32]] = {}
-        self._z: list[NDArray[np.float16]] = []
+        self._z: list[NDArray[np.int8]] = []
         self._pure: OrderedDict[tuple, list[NDArray[np.uint8]]] = OrderedDict()
         self._timelines: dict[str, _PinTimeline] = {}
         self._queue: deque[CameraFrame] = deque()
@@ -668,7 +701,8 @@ class SimCamera:
         if not self._z:
             rng = np.random.default_rng([self.seed, 7])
             shape = (self.height, self.width, 3)
-            self._z = [rng.standard_normal(shape, dtype=np.float32).astype(np.float16)
+            self._z = [_read_only(np.clip(np.rint(rng.standard_normal(shape, dtype=np.float32) * Z_SCALE),
+                                          -127, 127).astype(np.int8))
                        for _ in range(self.noise_fields)]
         for band in BANDS:
             self._pure_images((band, round(self.leds.brightness.get(band, 1.0), 6)))
@@ -678,8 +712,8 @@ class SimCamera:
         """Mean DN plus shot and read noise from field ``i``, rounded and clipped to 8 bits."""
         if not self.noise:
             return np.clip(np.rint(mean), 0, 255).astype(np.uint8)
-        z = self._z[i] if rows is None else self._z[i][rows]
-        sigma = np.sqrt(np.maximum(mean, 0.0) * self._dn_per_e + self._read_dn ** 2)
+        z = (self._z[i] if rows is None else self._z[i][rows]).astype(np.float32) * np.float32(1.0 / Z_SCALE)
+        sigma = np.sqrt(np.maximum(mean, 0.0) * np.float32(self._dn_per_e) + np.float32(self._read_dn ** 2))
         return np.clip(np.rint(mean + sigma * z), 0, 255).astype(np.uint8)
 
     def _pure_images(self, key: tuple) -> list[NDArray[np.uint8]]:
@@ -750,14 +784,13 @@ class SimCamera:
         for key, rows in groups.items():
             idx = np.asarray(rows)
             out[idx] = self._pure_images(key)[i][idx]
-        mixed = np.flatnonzero(~pure_rows)
+        mixed = np.flatnonzero(~pure_rows).astype(np.int64)
         if mixed.size:
-            mean = np.zeros((mixed.size, self.width, 3), np.float32)
-            for b, band in enumerate(BANDS):
-                w = weights[mixed, b]
-                if np.any(w > 0):
-                    mean += self._mean[band][mixed] * w.astype(np.float32)[:, None, None]
-            out[mixed] = self._noisy(mean, i, mixed)
+            # The numba kernel: at 1640x1232 a switch mid-frame touches ~550 rows, which
+            # numpy temporaries made cost ~170 ms a frame on this machine (README).
+            _compose_rows(out, mixed, np.ascontiguousarray(weights[mixed], dtype=np.float32),
+                          *(self._mean[b] for b in BANDS), self._z[i], np.float32(self._dn_per_e),
+                          np.float32(self._read_dn ** 2), self.noise)
         return _read_only(out)
 
     # -- streaming -------------------------------------------------------
