@@ -87,3 +87,33 @@ def tables_copy(small_calibration, tmp_path):
     for p in [dest, *dest.iterdir()]:
         p.chmod(0o755 if p.is_dir() else 0o644)
     return dest
+
+
+@pytest.fixture(scope="session")
+def small_scene(tmp_path_factory, rig):
+    """The default scene at half size, one R/G/B cycle with ground truth, made read-only.
+
+    Its green frame's truth is also the truth of the sim camera's frames of the
+    same rig, scene and size (same geometry), so daemon tests score against it.
+    """
+    from types import SimpleNamespace
+
+    from prismdepth.capture import read_capture_set
+    from prismdepth.scene import load_scene
+    from prismdepth.simulate import simulate_scene
+
+    root = tmp_path_factory.mktemp("small-scene")
+    cs = simulate_scene(rig, load_scene("default"), root / "scene", width=HALF[0], height=HALF[1], seed=5,
+                        progress=None)
+    cs = read_capture_set(root / "scene")
+    green = next(iter(cs.scene_cycles().values()))["green"][0]
+    truth = np.load(cs.root / cs.extra["simulation"]["truth"][green.file])["xyz_mm"]
+    _read_only(root)
+    return SimpleNamespace(captures=root / "scene", truth_xyz_mm=truth)
+
+
+def z_errors(u, v, z_mm, truth_xyz_mm):
+    """|dZ|/Z of points against a per-pixel truth (NaN truth skipped)."""
+    zt = truth_xyz_mm[np.rint(v).astype(int), np.rint(u).astype(int), 2]
+    ok = np.isfinite(zt)
+    return np.abs(np.asarray(z_mm)[ok] - zt[ok]) / zt[ok]

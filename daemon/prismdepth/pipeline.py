@@ -1,0 +1,327 @@
+"""The real-time pipeline: capture -> band sync -> per-band depth -> fuse -> publish.
+
+One capture thread reads the camera, lets the band scheduler learn the frame
+timing, assigns each frame its band (or rejects it as mixed or dark) and
+checks its colour, then hands it to a bounded queue. A small pool of workers
+runs :func:`prismdepth.depth.depth_band` on each band frame (numba kernels
+without the GIL, so two workers use two cores). Each result goes to the
+fuser, which fuses the newest frame of every band as soon as it holds one per
+band within ``max_cycle_ns`` of each other, and publishes.
+
+Back-pressure never reaches the camera: when the workers fall behind, the
+queue drops its *oldest* frame (the freshest depth is the one worth having)
+and counts it; memory stays bounded by ``queue_frames``.
+
+The pipeline knows nothing of Zenoh or systemd: it talks to an *outlet*
+(``wants_points(band)``, ``put_points(message, band)``) and a heartbeat
+callable, so tests can hand it a recording fake and the daemon the real ones.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from .depth import BandResult, DepthParams, depth_band, fuse_results
+from .fuse import FusedPoints
+from .tables import Tables
+from .wire import PointsMessage
+
+__all__ = ["Pipeline", "PipelineStats", "Outlet", "band_message", "fused_message", "warm_up"]
+
+log = logging.getLogger(__name__)
+
+
+class Outlet(Protocol):
+    def wants_points(self, band: str | None = None) -> bool: ...
+
+    def put_points(self, message: PointsMessage, band: str | None = None) -> None: ...
+
+
+class _DropOldestQueue:
+    """A bounded FIFO whose ``put`` never blocks: a full queue drops its oldest item."""
+
+    def __init__(self, maxlen: int):
+        self._items: collections.deque = collections.deque()
+        self._maxlen = maxlen
+        self._cond = threading.Condition()
+        self.dropped = 0
+
+    def put(self, item) -> None:
+        with self._cond:
+            if len(self._items) >= self._maxlen:
+                self._items.popleft()
+                self.dropped += 1
+            self._items.append(item)
+            self._cond.notify()
+
+    def get(self, timeout_s: float):
+        with self._cond:
+            if not self._items:
+                self._cond.wait(timeout_s)
+            return self._items.popleft() if self._items else None
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
+class _Percentiles:
+    """p50/p99 over the last ``n`` samples (a ring, so memory stays flat)."""
+
+    def __init__(self, n: int = 1000):
+        self._ring = np.full(n, np.nan)
+        self._i = 0
+        self._lock = threading.Lock()
+
+    def add(self, value: float) -> None:
+        with self._lock:
+            self._ring[self._i % self._ring.size] = value
+            self._i += 1
+
+    def summary(self) -> dict[str, float | None]:
+        with self._lock:
+            vals = self._ring[np.isfinite(self._ring)]
+        if vals.size == 0:
+            return {"p50": None, "p99": None, "n": 0}
+        p50, p99 = np.percentile(vals, [50, 99])
+        return {"p50": round(float(p50), 2), "p99": round(float(p99), 2), "n": int(vals.size)}
+
+
+@dataclass
+class PipelineStats:
+    """Counters of one pipeline run (the daemon's status message carries them)."""
+
+    frames_in: int = 0
+    camera_timeouts: int = 0
+    skipped_no_subscriber: int = 0
+    band_frames_in: dict[str, int] = field(default_factory=dict)
+    band_frames_done: dict[str, int] = field(default_factory=dict)
+    band_points: dict[str, int] = field(default_factory=dict)
+    stale_band_results: int = 0
+    worker_errors: int = 0
+    fused_out: int = 0
+    points_out: int = 0
+    last_error: str | None = None
+
+
+def band_message(seq: int, t_ns: int, band: str, r: BandResult) -> PointsMessage:
+    """One band frame's points as a wire message (``n_bands`` 1)."""
+    n = r.u_px.size
+    return PointsMessage(seq=seq, t_ns=t_ns, band=band, u=r.u_px.astype(np.float32), v=r.v_px.astype(np.float32),
+                         x_mm=r.xyz_mm[:, 0].astype(np.float32), y_mm=r.xyz_mm[:, 1].astype(np.float32),
+                         z_mm=r.xyz_mm[:, 2].astype(np.float32), n_bands=np.ones(n, np.uint8),
+                         sigma_mm=r.sigma_mm.astype(np.float32))
+
+
+def fused_message(seq: int, t_ns: int, f: FusedPoints) -> PointsMessage:
+    """Fused points as a wire message (``band`` None: fused)."""
+    return PointsMessage(seq=seq, t_ns=t_ns, band=None, u=f.u_px.astype(np.float32), v=f.v_px.astype(np.float32),
+                         x_mm=f.xyz_mm[:, 0].astype(np.float32), y_mm=f.xyz_mm[:, 1].astype(np.float32),
+                         z_mm=f.xyz_mm[:, 2].astype(np.float32), n_bands=f.n_bands.astype(np.uint8),
+                         sigma_mm=f.sigma_mm.astype(np.float32))
+
+
+def warm_up(tables: Tables, params: DepthParams, cache: dict, seed: int = 0) -> float:
+    """Compile (or load from numba's cache) every kernel and fill the per-band cache; seconds taken.
+
+    Runs each band once on a textured synthetic frame, so candidates exist and
+    every kernel of matching, checking and lookup is exercised before the
+    first real frame (and before READY). The per-band cache is filled here,
+    while one thread runs, so the workers only ever read it.
+    """
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    image = rng.integers(0, 256, size=(tables.height, tables.width, 3), dtype=np.uint8)
+    for band in tables.bands:
+        r = depth_band(tables, band, image, params, cache)
+        fuse_results({band: r}, DepthParams(min_bands=1))
+    return time.perf_counter() - t0
+
+
+class Pipeline:
+    """Threads from camera to outlet; see the module docstring.
+
+    ``camera`` and ``scheduler`` follow :mod:`prismdepth.camera` and
+    :mod:`prismdepth.bandsync`; ``heartbeat`` is called from the frame loop
+    once per frame read (the systemd watchdog), ``clock`` gives ns on the
+    sensor timestamps' clock (``time.monotonic_ns``).
+    """
+
+    def __init__(self, *, camera, scheduler, tables: Tables, outlet: Outlet, params: DepthParams = DepthParams(),
+                 bands: tuple[str, ...] = ("red", "green", "blue"), workers: int = 2, queue_frames: int = 6,
+                 max_cycle_ns: int = 200_000_000, publish_bands: bool = False,
+                 heartbeat: Callable[[], None] | None = None, clock: Callable[[], int] = time.monotonic_ns,
+                 cache: dict | None = None):
+        missing = [b for b in bands if b not in tables.bands]
+        if missing:
+            raise ValueError(f"the tables hold no {', '.join(missing)} band; the band order needs {list(bands)}")
+        self.camera, self.scheduler, self.tables, self.outlet = camera, scheduler, tables, outlet
+        self.params, self.bands = params, tuple(bands)
+        self.max_cycle_ns, self.publish_bands = max_cycle_ns, publish_bands
+        self.heartbeat = heartbeat or (lambda: None)
+        self.clock = clock
+        self.cache = {} if cache is None else cache
+        self.stats = PipelineStats(band_frames_in={b: 0 for b in bands}, band_frames_done={b: 0 for b in bands},
+                                   band_points={b: 0 for b in bands})
+        self.latency_put_ms = _Percentiles()
+        self.band_ms = _Percentiles()
+        self._queue = _DropOldestQueue(queue_frames)
+        self._n_workers = workers
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._fuse_lock = threading.Lock()
+        self._newest: dict[str, tuple[int, BandResult]] = {}  # band -> (t_ns, result) not yet fused
+        self._fused_t_ns: dict[str, int] = {}  # band -> t_ns of its frame in the last fused message
+        self._seq = 0
+        self._first_frame = threading.Event()
+        self._first_points = threading.Event()
+
+    # -- life cycle ----------------------------------------------------------------
+
+    def start(self) -> None:
+        self.camera.start()
+        self._threads = [threading.Thread(target=self._capture_loop, name="prismdepth-capture", daemon=True)]
+        self._threads += [threading.Thread(target=self._worker_loop, name=f"prismdepth-worker-{i}", daemon=True)
+                          for i in range(self._n_workers)]
+        for t in self._threads:
+            t.start()
+
+    def wait_first_frame(self, timeout_s: float) -> bool:
+        """True once the camera delivered a frame (the daemon's READY waits for it)."""
+        return self._first_frame.wait(timeout_s)
+
+    def wait_first_points(self, timeout_s: float) -> bool:
+        """True once fused points were published."""
+        return self._first_points.wait(timeout_s)
+
+    @property
+    def published(self) -> bool:
+        return self._first_points.is_set()
+
+    def stop(self, timeout_s: float = 1.5) -> None:
+        """Stop the threads (each finishes at most the band frame it is on) and the camera."""
+        self._stop.set()
+        deadline = time.monotonic() + timeout_s
+        for t in self._threads:
+            t.join(max(0.0, deadline - time.monotonic()))
+        stuck = [t.name for t in self._threads if t.is_alive()]
+        if stuck:
+            log.warning("threads still running after %.1f s: %s", timeout_s, ", ".join(stuck))
+        self.camera.stop()
+
+    @property
+    def dropped(self) -> int:
+        return self._queue.dropped
+
+    # -- threads -------------------------------------------------------------------
+
+    def _capture_loop(self) -> None:
+        from .camera import CameraError
+
+        st = self.stats
+        while not self._stop.is_set():
+            try:
+                frame = self.camera.read(timeout_s=0.5)
+            except CameraError as exc:
+                if self._stop.is_set():
+                    break
+                # No heartbeat: if the camera stays silent, the watchdog restarts us.
+                st.camera_timeouts += 1
+                st.last_error = f"camera: {exc}"
+                log.warning("camera: %s", exc)
+                continue
+            self.heartbeat()
+            self._first_frame.set()
+            st.frames_in += 1
+            # observe (timing), assign (LED log: lit / mixed / dark) and the image check, counted there.
+            band = self.scheduler.process(frame).band
+            if band is None or band not in st.band_frames_in:
+                continue
+            st.band_frames_in[band] += 1
+            if not (self.outlet.wants_points(None) or (self.publish_bands and self.outlet.wants_points(band))):
+                st.skipped_no_subscriber += 1
+                continue
+            self._queue.put((frame, band))
+
+    def _worker_loop(self) -> None:
+        st = self.stats
+        while not self._stop.is_set():
+            item = self._queue.get(timeout_s=0.2)
+            if item is None:
+                continue
+            frame, band = item
+            t0 = time.perf_counter()
+            try:
+                result = depth_band(self.tables, band, frame.image, self.params, self.cache)
+            except Exception as exc:  # noqa: BLE001  (one bad frame must not stop the daemon)
+                st.worker_errors += 1
+                st.last_error = f"depth {band}: {exc!r}"
+                log.exception("depth of a %s frame failed", band)
+                continue
+            self.band_ms.add(1000 * (time.perf_counter() - t0))
+            st.band_frames_done[band] += 1
+            st.band_points[band] += int(result.u_px.size)
+            if self.publish_bands and self.outlet.wants_points(band):
+                self.outlet.put_points(band_message(frame.seq, frame.t_ns, band, result), band)
+            self._offer(band, frame.t_ns, result)
+
+    def _offer(self, band: str, t_ns: int, result: BandResult) -> None:
+        """Keep the newest result per band; fuse once every band has one inside ``max_cycle_ns``."""
+        with self._fuse_lock:
+            prev = self._newest.get(band)
+            if prev is not None and prev[0] > t_ns:
+                self.stats.stale_band_results += 1  # a slower worker finished an older frame
+                return
+            self._newest[band] = (t_ns, result)
+            if len(self._newest) < len(self.bands):
+                return
+            times = [self._newest[b][0] for b in self.bands]
+            if max(times) - min(times) > self.max_cycle_ns:
+                # Drop the bands too old to pair with the newest: they wait for their next frame.
+                newest = max(times)
+                for b in self.bands:
+                    if newest - self._newest[b][0] > self.max_cycle_ns:
+                        del self._newest[b]
+                return
+            group = {b: self._newest.pop(b)[1] for b in self.bands}
+            t_latest = max(times)
+            self._seq += 1
+            seq = self._seq
+        fused = fuse_results(group, self.params)
+        message = fused_message(seq, t_latest, fused)
+        if self.outlet.wants_points(None):
+            self.outlet.put_points(message, None)
+            self.latency_put_ms.add((self.clock() - t_latest) / 1e6)
+            self.stats.fused_out += 1
+            self.stats.points_out += int(fused.u_px.size)
+            self._first_points.set()
+
+    # -- status --------------------------------------------------------------------
+
+    def status(self) -> dict[str, Any]:
+        st = self.stats
+        sched = getattr(self.scheduler, "counters", None)
+        return {
+            "frames_in": st.frames_in,
+            "band_frames_in": dict(st.band_frames_in),
+            "band_frames_done": dict(st.band_frames_done),
+            "band_points": dict(st.band_points),
+            "fused_out": st.fused_out,
+            "points_out": st.points_out,
+            "dropped_queue": self._queue.dropped,
+            "queued": len(self._queue),
+            "skipped_no_subscriber": st.skipped_no_subscriber,
+            "stale_band_results": st.stale_band_results,
+            "camera_timeouts": st.camera_timeouts,
+            "worker_errors": st.worker_errors,
+            "last_error": st.last_error,
+            "sync": sched.as_dict() if sched is not None else None,
+            "latency_put_ms": self.latency_put_ms.summary(),
+            "band_frame_ms": self.band_ms.summary(),
+        }
