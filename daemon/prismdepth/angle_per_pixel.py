@@ -91,6 +91,8 @@ class AngleModel:
     params: tuple[float, ...]
     row: tuple[float, float]
     fit_rms_rel: float  #: RMS |dZ|/Z over the calibration dots it was fitted to
+    #: RMS of each view's own angle fit (left, right), degrees: against the ~0.5 degree parallax
+    view_misfit_deg: tuple[float, float] = (float("nan"), float("nan"))
 
     @property
     def method(self) -> str:
@@ -99,7 +101,7 @@ class AngleModel:
     def to_json(self) -> dict:
         return {"band": self.band, "variant": self.variant, "span_left": list(self.span_left),
                 "span_right": list(self.span_right), "params": list(self.params), "row": list(self.row),
-                "fit_rms_rel": self.fit_rms_rel}
+                "fit_rms_rel": self.fit_rms_rel, "view_misfit_deg": list(self.view_misfit_deg)}
 
 
 def _z_and_x(params, u_l, u_r, span_l, span_r, variant):
@@ -139,29 +141,46 @@ def fit_angle_model(samples: BandSamples, target: Target, split_cols: tuple[int,
     _r, _c, z, x, y, u_l, v_l, u_r, _v_r = s.T
     span_l = (0.0, float(split_cols[0] - 1))
     span_r = (float(split_cols[1] + 1), float(width - 1))
-    # Start: each view's ray angle to the X axis as seen from the origin (the
-    # virtual centres are within millimetres of it), linear in the column.
-    th = np.arctan2(z, x)
-    fl = (u_l - span_l[0]) / (span_l[1] - span_l[0])
-    fr = (u_r - span_r[0]) / (span_r[1] - span_r[0])
-    va_l, e_l = np.polyfit(fl, th, 1)
-    va_r, e_r = np.polyfit(fr, th, 1)
-    p0 = np.array([e_l, va_l, e_r, va_r, 0.0, 0.0])
-    # With C = 0 every Z is 0: take C from the data at the starting angles.
-    zz, _ = _z_and_x((*p0[:4], 1.0, 0.0), u_l, u_r, span_l, span_r, variant)
-    p0[4] = float(np.median(z / zz))
+    # Start: fit each view on its own, in angle -- (e, VA, x_c) so that the
+    # view's ray at column u points at the dot from a centre at (x_c, 0, 0) --
+    # which is well conditioned; then C = x_cR - x_cL. (Fitting Z directly
+    # from a rough start diverges: the rays meet at ~0.5 degree, so Z is
+    # ~100x as sensitive to the angles as the angles are to the parameters.)
+    def view_fit(u, span):
+        def r(q):
+            return q[0] + view_angle(u, span, q[1], variant) - np.arctan2(z, x - q[2])
+        f = (u - span[0]) / (span[1] - span[0])
+        va, e = np.polyfit(f, np.arctan2(z, x), 1)
+        return least_squares(r, np.array([e, va, 0.0]), method="lm", x_scale="jac").x
+
+    ql = view_fit(u_l, span_l)
+    qr = view_fit(u_r, span_r)
+    # The centres x_c are barely determined (moving one by 8 mm turns its rays
+    # by ~0.5 degree, less than each view's misfit), so C is not taken from
+    # them: with the angles fixed, Z = C g, and the C that minimises the
+    # relative error is sum(g/z) / sum(g^2/z^2) -- the best baseline a tape
+    # measure could have given.
+    g, _ = _z_and_x((ql[0], ql[1], qr[0], qr[1], 1.0, 0.0), u_l, u_r, span_l, span_r, variant)
+    ok = np.isfinite(g)
+    c_best = float(np.sum(g[ok] / z[ok]) / np.sum(g[ok] ** 2 / z[ok] ** 2))
+    p0 = np.array([ql[0], ql[1], qr[0], qr[1], c_best])
 
     def resid(p):
-        zp, xp = _z_and_x(p, u_l, u_r, span_l, span_r, variant)
+        zp, _ = _z_and_x(np.concatenate([p, [0.0]]), u_l, u_r, span_l, span_r, variant)
         r = (zp - z) / z
         return np.where(np.isfinite(r), r, 10.0)
 
-    fit = least_squares(lambda p: resid(np.concatenate([p, [0.0]])), p0[:5], method="lm", x_scale="jac")
-    p = np.concatenate([fit.x, [0.0]])
-    zp, xp = _z_and_x(p, u_l, u_r, span_l, span_r, variant)
+    # Then all five jointly in |dZ|/Z, kept only if that is better.
+    fit = least_squares(resid, p0, method="lm", x_scale="jac")
+    best = fit.x if np.sum(resid(fit.x) ** 2) < np.sum(resid(p0) ** 2) else p0
+    p = np.concatenate([best, [0.0]])
+    misfit_deg = [float(np.degrees(np.sqrt(np.mean((q[0] + view_angle(u, sp, q[1], variant)
+                                                     - np.arctan2(z, x - q[2])) ** 2))))
+                  for q, u, sp in ((ql, u_l, span_l), (qr, u_r, span_r))]
+    zp, xp = _z_and_x(np.concatenate([best, [0.0]]), u_l, u_r, span_l, span_r, variant)
     p[5] = float(np.median(x - xp))
+    rms = float(np.sqrt(np.mean(resid(best) ** 2)))
     # Rows: Y / Z = (v - v0) / f_v, a straight-line fit.
     a, b = np.polyfit(v_l, y / z, 1)
-    rms = float(np.sqrt(np.mean(resid(p) ** 2)))
     return AngleModel(samples.band, variant, span_l, span_r, tuple(float(q) for q in p), (float(-b / a), float(1 / a)),
-                      rms)
+                      rms, tuple(misfit_deg))
