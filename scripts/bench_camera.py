@@ -4,7 +4,9 @@
 Runs the sim camera (default rig and scene, mock pins) in real time with the
 band scheduler for ``--seconds``, twice: with correct timing (every frame
 lit by one band: the pre-noised fast path) and with a half-period phase
-error (every frame mixed: rows composed from the bands' renders). Prints,
+error (every frame mixed: rows composed from the bands' renders), then correct
+timing again with the switching thread at normal priority and Python's
+default GIL switch interval (how often it wakes too late). Prints,
 per run, the median and p90 time to make one frame, frames delivered per
 second, frames lost because the simulation fell behind, and the scheduler's
 counters; also the medians of ``BandScheduler.process`` (LED-log lookup +
@@ -33,14 +35,15 @@ from prismdepth.camera import SimCamera  # noqa: E402
 from prismdepth.leds import BandLeds  # noqa: E402
 
 
-def run(size: tuple[int, int], seconds: float, phase_error_ns: int, cache: Path) -> dict:
+def run(size: tuple[int, int], seconds: float, phase_error_ns: int, cache: Path, realtime: bool = True) -> dict:
     factory = MockFactory()
     leds = BandLeds({"red": 17, "green": 27, "blue": 22}, pin_factory=factory)
     cam = SimCamera("default", "default", leds=leds, width=size[0], height=size[1], cache_dir=cache)
     t = time.perf_counter()
     cam.prepare()
     prepare_s = time.perf_counter() - t
-    sched = BandScheduler(leds, phase_error_ns=phase_error_ns)
+    sched = BandScheduler(leds, phase_error_ns=phase_error_ns, realtime_priority=10 if realtime else None,
+                          switch_interval_s=0.0005 if realtime else None)
     process_s = []
     frames = 0
     with cam, sched:
@@ -60,6 +63,7 @@ def run(size: tuple[int, int], seconds: float, phase_error_ns: int, cache: Path)
     return {
         "size": f"{size[0]}x{size[1]}",
         "phase_error_ns": phase_error_ns,
+        "realtime": bool(sched.realtime),
         "prepare_s": round(prepare_s, 2),
         "frame_ms_median": round(1e3 * statistics.median(made), 3),
         "frame_ms_p90": round(1e3 * made[int(0.9 * (len(made) - 1))], 3),
@@ -81,12 +85,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     size = tuple(int(v) for v in args.size.lower().split("x"))
     period_ns = round(1e9 / 30)
-    rows = [run(size, args.seconds, 0, args.cache), run(size, args.seconds, period_ns // 2, args.cache)]
+    rows = [run(size, args.seconds, 0, args.cache), run(size, args.seconds, period_ns // 2, args.cache),
+            run(size, args.seconds, 0, args.cache, realtime=False)]
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0
     for r in rows:
         what = "correct timing" if r["phase_error_ns"] == 0 else "phase error 1/2 period (all mixed)"
+        what += ", switching thread SCHED_FIFO" if r["realtime"] else ", switching thread normal priority"
         c = r["counters"]
         print(f"{r['size']} {what}: frame {r['frame_ms_median']} ms median, {r['frame_ms_p90']} ms p90; "
               f"{r['frames_per_s']} frames/s delivered; lost (sim late) {r['lost_late']}, dropped {r['dropped_full']}, "
