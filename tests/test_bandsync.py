@@ -211,3 +211,15 @@ def test_bad_orders_and_stopping(leds):
     sched.stop()
     assert not thread.is_alive() and leds.lit is None
     sched.close()  # twice is fine
+
+
+def test_leds_closed_before_the_scheduler_is_an_orderly_shutdown(leds):
+    sched = BandScheduler(leds)
+    sched.start()
+    now = time.monotonic_ns()
+    frame = CameraFrame(np.zeros((8, 8, 3), np.uint8), 0, now, 8000.0, 33333.0, 18_000_000)
+    sched.observe(frame)
+    leds.close()
+    time.sleep(0.1)  # the thread's next switch finds the LEDs closed and ends
+    assert sched.process(CameraFrame(frame.image, 1, now + 33_333_333, 8000.0, 33333.0, 18_000_000)).band is None
+    sched.close()

@@ -413,6 +413,20 @@ def test_picamera2_raises_after_many_mismatched_frames_and_on_timeout():
     assert len(fake.jobs) == jobs_before + 1 and cam.stats["timeouts"] == 1
 
 
+def test_picamera2_failures_become_camera_errors_and_the_request_is_still_released():
+    class BrokenRequest(FakeRequest):
+        def make_array(self, name):
+            raise RuntimeError("dmabuf mapping failed")
+
+    fake = FakePicamera2([_md(10**9)])
+    fake.wait = lambda job, timeout: fake.requests.append(BrokenRequest(fake, _md(10**9))) or fake.requests[-1]
+    cam = _picam(fake)
+    cam.start()
+    with pytest.raises(CameraError, match="picamera2 failed to deliver a frame: RuntimeError: dmabuf mapping"):
+        cam.read(1.0)
+    assert fake.requests[-1].released
+
+
 def test_picamera2_errors_on_a_size_it_did_not_get_and_on_bad_metadata():
     cam = _picam(FakePicamera2([], configured_size=(64, 46)))
     with pytest.raises(CameraError, match="asked the camera for 64x48 but it configured 64x46"):

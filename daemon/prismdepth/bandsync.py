@@ -360,8 +360,9 @@ class BandScheduler:
                     self._counters.switches += 1
                     self._counters.switches_late += int(late)
                     self.switch_history.append(SwitchRecord(target, t_ns, band, late))
-        except BaseException as exc:  # LEDs closed under us, a pin error: surfaced by process()
-            self._error = exc
+        except BaseException as exc:  # a pin error: surfaced by process()
+            if not (self.leds.closed and isinstance(exc, LedError)):
+                self._error = exc  # (LEDs closed before the scheduler is an orderly shutdown, not a failure)
 
     # -- labelling -------------------------------------------------------
 

@@ -299,20 +299,25 @@ class Picamera2Camera:
             remaining = deadline - time.monotonic()
             # Keep an unfinished job: a new capture_request would leave the old
             # one to complete later with a request nobody releases.
-            job = self._pending if self._pending is not None else self._cam.capture_request(wait=False)
             try:
-                request = self._cam.wait(job, timeout=max(0.0, remaining))
-            except TimeoutError:
-                self._pending = job
-                self.stats["timeouts"] += 1
-                raise CameraError(f"no frame from the camera within {timeout_s:.3f} s; is it streaming "
-                                  f"(frame_duration_us = {self.frame_duration_us})?") from None
-            self._pending = None
-            try:
-                image = request.make_array("main")
-                metadata = dict(request.get_metadata())
-            finally:
-                request.release()
+                job = self._pending if self._pending is not None else self._cam.capture_request(wait=False)
+                try:
+                    request = self._cam.wait(job, timeout=max(0.0, remaining))
+                except TimeoutError:
+                    self._pending = job
+                    self.stats["timeouts"] += 1
+                    raise CameraError(f"no frame from the camera within {timeout_s:.3f} s; is it streaming "
+                                      f"(frame_duration_us = {self.frame_duration_us})?") from None
+                self._pending = None
+                try:
+                    image = request.make_array("main")
+                    metadata = dict(request.get_metadata())
+                finally:
+                    request.release()
+            except CameraError:
+                raise
+            except Exception as exc:  # libcamera/picamera2 errors: one kind of error for the daemon
+                raise CameraError(f"picamera2 failed to deliver a frame: {type(exc).__name__}: {exc}") from exc
             frame = self._frame(image, metadata)
             if frame is not None:
                 self.stats["frames"] += 1
