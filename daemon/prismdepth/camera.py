@@ -770,7 +770,9 @@ class SimCamera:
     def _expose(self, t_ns: int, i: int) -> NDArray[np.uint8]:
         """The image of the frame starting at ``t_ns``, with noise field ``i``."""
         weights, level, steady = self.row_weights(t_ns)
-        # Steady rows: the key (band, level) of the one lit band, () if dark, None if several.
+        # Steady rows lit by at most one band come from the pre-noised images, keyed
+        # (band, level), () if dark; the rest (a switch inside the window, or two
+        # bands on at once) are composed.
         lit = level > 0.0
         n_lit = lit.sum(axis=1)
         which = np.argmax(lit, axis=1)

@@ -32,7 +32,8 @@ PIN_FACTORIES: tuple[str, ...] = ("default", "mock", "lgpio", "rpigpio", "pigpio
 
 #: Module and class of each real pin factory, and what to install when it is missing.
 _FACTORY_CLASSES = {
-    "lgpio": ("gpiozero.pins.lgpio", "LGPIOFactory", "the lgpio module (apt install python3-lgpio, or pip install lgpio)"),
+    "lgpio": ("gpiozero.pins.lgpio", "LGPIOFactory",
+              "the lgpio module (apt install python3-lgpio, or pip install lgpio)"),
     "rpigpio": ("gpiozero.pins.rpigpio", "RPiGPIOFactory", "RPi.GPIO (apt install python3-rpi.gpio)"),
     "pigpio": ("gpiozero.pins.pigpio", "PiGPIOFactory", "the pigpio module and a running pigpiod daemon"),
     "native": ("gpiozero.pins.native", "NativeFactory", "a Raspberry Pi (/dev/gpiomem)"),
