@@ -10,15 +10,15 @@ and anywhere else it lights the rows on either side of it differently: a
 mixed frame. :class:`BandScheduler` predicts the gaps from the frames'
 sensor timestamps (a least-squares fit of ``t`` against ``seq`` over recent
 frames, so Python's delivery jitter never enters) and a thread of its own
-sleeps until the centre of each gap and switches there, once per frame. A
-wake-up too late to switch at least ``guard`` inside the gap skips that gap
-(the next frame repeats a band; it is not mixed).
+sleeps until a quarter of the way into each gap's safe part (the gap less
+``guard`` at both ends: the rest is slack for a late wake-up) and switches
+there, once per frame. A wake-up too late to switch inside the safe part
+skips that gap (the next frame repeats a band; it is not mixed).
 
 Labelling does not trust the schedule: :meth:`BandScheduler.assign` asks the
-LEDs' switch log which bands may have been lit at any moment of the frame's
-exposure window (widened by the guard), and a frame gets a band only if that
-band lit every row's whole window alone. Otherwise it is rejected as
-"mixed" or "dark". :meth:`BandScheduler.check_image` then checks the image
+LEDs' switch log whether one band was certainly lit alone for the frame's
+whole exposure window (widened by the guard), and only then does the frame
+get that band. Otherwise it is rejected as "mixed" or "dark". :meth:`BandScheduler.check_image` then checks the image
 itself: the band's colour channel must dominate the others, in every
 horizontal stripe of the frame, as it does under a single LED.
 """
