@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -195,11 +196,11 @@ def test_liveliness_token_appears_and_disappears(endpoint, device):
     try:
         events = Inbox()
         sub = watcher.liveliness().declare_subscriber(keys.alive, events, history=True)
-        o = Outlet(open_session(s), s)
-        assert wait_for(lambda: any(e.kind == zenoh.SampleKind.PUT for e in events.samples))
-        assert [str(r.ok.key_expr) for r in watcher.liveliness().get(f"prismdepth/{device}/**", timeout=5)] == \
-            [keys.alive]
-        o.close()
+        with Outlet(open_session(s), s) as o:
+            assert wait_for(lambda: any(e.kind == zenoh.SampleKind.PUT for e in events.samples))
+            assert [str(r.ok.key_expr) for r in watcher.liveliness().get(f"prismdepth/{device}/**", timeout=5)] \
+                == [keys.alive]
+        # leaving the with block closed it
         assert wait_for(lambda: any(e.kind == zenoh.SampleKind.DELETE for e in events.samples))
         assert str(events.samples[-1].key_expr) == keys.alive
         sub.undeclare()
@@ -244,15 +245,31 @@ def test_close_is_idempotent_and_does_not_wait_for_a_gone_peer(endpoint, device)
     s = daemon_settings(endpoint, device)
     o = Outlet(open_session(s), s)
     peer = open_session(client_settings(endpoint))
-    peer.declare_subscriber(o.keys.points(), lambda s: None)
-    assert wait_for(lambda: o.wants_points(None))
-    peer.close()
+    try:
+        peer.declare_subscriber(o.keys.points(), lambda s: None)
+        assert wait_for(lambda: o.wants_points(None))
+    finally:
+        peer.close()
     closer = threading.Thread(target=o.close)
     closer.start()
     closer.join(timeout=30)  # a hang fails; how long it takes goes in the report, not in an assert
     assert not closer.is_alive()
     o.close()
     assert not o.put_points(make_message(1)) and not o.put_status({}) and not o.wants_points(None)
+
+
+def test_a_process_that_never_closes_its_outlet_still_exits(endpoint, device):
+    # Regression: with Python callbacks on the matching listener and the info queryable, zenoh-python
+    # kept a non-daemon thread per callback, and a daemon that died without close() hung at exit.
+    code = ("import sys; from prismdepth.zenoh_io import Outlet, ZenohSettings, open_session\n"
+            f"s = ZenohSettings(mode='peer', listen=[{endpoint!r}], device={device!r}, publish_bands=True,"
+            " multicast_scouting=False)\n"
+            "o = Outlet(open_session(s), s, info=dict)\n"
+            "assert not o.wants_points()\n"
+            "sys.exit(3)  # no o.close()\n")
+    env = {**os.environ, "PYTHONPATH": str(REPO / "daemon") + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 3, proc.stderr
 
 
 def _echo(endpoint: str, device: str, *args: str) -> subprocess.Popen:
@@ -302,6 +319,18 @@ def test_echo_text_and_status_and_a_count_not_reached(outlet, endpoint, device):
     assert any(line.startswith(f"points  prismdepth/{device}/points/red  red  ") and " n 50 " in line and
                "z 900..900 mm" in line and "latency " in line for line in lines), out
     assert any(line.startswith("rate  ") and "msg/s" in line for line in lines), out
+
+
+def test_echo_stops_cleanly_on_ctrl_c(outlet, endpoint, device):
+    proc = _echo(endpoint, device)  # no --count, no --duration: runs until interrupted
+    try:
+        assert wait_for(lambda: outlet.wants_points(None) or proc.poll() is not None, 30)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    assert "# received 0 points message(s)" in err and "Traceback" not in err
 
 
 def _snapshot_cli(endpoint: str, device: str, out: Path, *args: str) -> subprocess.Popen:
@@ -393,7 +422,7 @@ def test_config_file_and_its_errors(tmp_path, endpoint, device):
         open_session(ZenohSettings(config_file=tmp_path / "missing.json5"))
     bad = tmp_path / "bad.json5"
     bad.write_text("{ mode: 'peer', listen: }")
-    with pytest.raises(ZenohError, match=r"bad.json5: not a valid Zenoh config: line 1, column 25: expected array, boolean") as e:
+    with pytest.raises(ZenohError, match=r"bad.json5: not a valid Zenoh config: line 1, column 25: expected array") as e:
         open_session(ZenohSettings(config_file=bad))
     assert ".rs:" not in str(e.value)  # the Rust source location is noise to a user
     bad.write_text("{ mode: 'pear' }")

@@ -256,6 +256,8 @@ class Outlet:
         self._declared: list[Any] = []
         self._pubs: dict[str | None, zenoh.Publisher] = {}
         self._matching: dict[str | None, bool] = {}
+        self._matching_listeners: dict[str | None, Any] = {}
+        self._matching_lock = threading.Lock()
         self._sent: dict[str | None, int] = {}
         self.bytes_sent = 0
         self.status_sent = 0
@@ -268,12 +270,15 @@ class Outlet:
             self._status_pub = session.declare_publisher(self.keys.status, encoding=_JSON_ENCODING,
                                                          congestion_control=zenoh.CongestionControl.DROP)
             self._declared.append(self._status_pub)
-            self._declared.append(session.declare_queryable(self.keys.info, self._on_info))
+            self._queryable = session.declare_queryable(self.keys.info, zenoh.handlers.RingChannel(16))
+            self._declared.append(self._queryable)
             # Declared last, so that "alive" means every other key is in place.
             self._declared.append(session.liveliness().declare_token(self.keys.alive))
         except zenoh.ZError as exc:
             self.close()
             raise ZenohError(f"could not declare the keys under {self.keys.base}: {_clean(exc)}") from None
+        self._info_thread = threading.Thread(target=self._serve_info, name="prismdepth-info", daemon=True)
+        self._info_thread.start()
 
     def _declare_points(self, band: str | None) -> None:
         pub = self._session.declare_publisher(self.keys.points(band), encoding=_POINTS_ENCODING,
@@ -281,14 +286,40 @@ class Outlet:
         self._declared.append(pub)
         self._pubs[band] = pub
         self._sent[band] = 0
-
-        def on_matching(status, band=band):
-            self._matching[band] = bool(getattr(status, "matching", status))
-
+        # No Python callbacks here (nor for the queryable): zenoh-python runs each callback on a
+        # non-daemon thread that keeps the interpreter from exiting until the session is closed, so
+        # a daemon that dies without close() would hang instead of exiting. A ring channel keeps the
+        # latest changes, drained by wants_points (0.1 us; reading matching_status costs ~20 us).
         # The listener is declared before the first status is read, so no change falls between the two.
-        self._declared.append(pub.declare_matching_listener(on_matching))
+        listener = pub.declare_matching_listener(zenoh.handlers.RingChannel(4))
+        self._declared.append(listener)
+        self._matching_listeners[band] = listener
         st = pub.matching_status  # a MatchingStatus in 1.10 (the stub says bool)
-        self._matching.setdefault(band, bool(getattr(st, "matching", st)))
+        self._matching[band] = bool(getattr(st, "matching", st))
+
+    def _refresh_matching(self, band: str | None) -> bool:
+        with self._matching_lock:  # drained by several pipeline threads: keep the order of changes
+            listener = self._matching_listeners[band]
+            try:
+                while (st := listener.try_recv()) is not None:
+                    self._matching[band] = bool(st.matching)
+            except zenoh.ZError:
+                pass  # undeclared by close()
+            return self._matching[band]
+
+    def _serve_info(self) -> None:
+        # Polls rather than blocks: a daemon thread blocked inside zenoh's recv() aborts the
+        # interpreter at exit; one that sleeps in Python does not. 20 ms is nothing to a query.
+        while not self._closed:
+            try:
+                query = self._queryable.try_recv()
+            except zenoh.ZError:
+                return  # undeclared: the outlet is closing
+            if query is None:
+                time.sleep(0.02)
+                continue
+            self._on_info(query)
+            del query  # dropping the query finalises the reply at the asker
 
     def _on_info(self, query: zenoh.Query) -> None:
         self.info_queries += 1
@@ -310,7 +341,7 @@ class Outlet:
         """
         if self._closed or band not in self._pubs:
             return False
-        return not self.settings.skip_without_subscribers or self._matching.get(band, False)
+        return not self.settings.skip_without_subscribers or self._refresh_matching(band)
 
     def put_points(self, msg: PointsMessage, band: str | None = None) -> bool:
         """Publish ``msg`` on ``points`` (``band`` None) or ``points/<band>``; True if it was handed to Zenoh.
@@ -357,6 +388,9 @@ class Outlet:
     def stats(self) -> dict[str, Any]:
         """Counters for the status message."""
         name = {None: "fused"}
+        if not self._closed:
+            for b in self._pubs:
+                self._refresh_matching(b)
         return {"points_sent": {name.get(b, b): n for b, n in self._sent.items()},
                 "subscribed": {name.get(b, b): self._matching.get(b, False) for b in self._pubs},
                 "bytes_sent": self.bytes_sent, "status_sent": self.status_sent, "put_errors": self.put_errors,
@@ -382,6 +416,9 @@ class Outlet:
             self._session.close()
         except zenoh.ZError:
             pass
+        thread = getattr(self, "_info_thread", None)
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout=1.0)  # it sees the undeclared queryable within one poll
 
     def __enter__(self) -> Outlet:
         return self
