@@ -494,3 +494,48 @@ def _read_only_f32(a):
     a = np.ascontiguousarray(a, dtype=np.float32)
     a.flags.writeable = False
     return a
+
+
+# ----------------------------------------------------------------------
+# One contract for every backend that can load here (gpiozero's test_real_pins.py shape)
+
+
+@pytest.fixture(params=["sim", "replay", "picamera2-fake", "picamera2"])
+def any_camera(request, rig, scene, leds, sim_cache, means, replay_set):
+    kind = request.param
+    if kind == "sim":
+        leds.light("red")
+        cam = open_camera("sim", rig=rig, scene=scene, leds=leds, width=W, height=H, cache_dir=sim_cache)
+    elif kind == "replay":
+        cam = open_camera("replay", capture_dir=replay_set[0], fps=60.0)
+    elif kind == "picamera2-fake":
+        ts = [10**10 + k * 33_333_000 for k in range(8)]
+        cam = Picamera2Camera(width=64, height=48, picamera2_factory=lambda n: FakePicamera2([_md(t) for t in ts]))
+    else:
+        try:
+            cam = open_camera("picamera2")
+        except CameraError as exc:
+            pytest.skip(f"no real camera here: {exc}")
+    yield cam
+    cam.close()
+
+
+def test_every_backend_keeps_the_camera_contract(any_camera):
+    from prismdepth.camera import Camera
+
+    cam = any_camera
+    assert isinstance(cam, Camera) and cam.name in ("sim", "replay", "picamera2") and cam.width > 0
+    with pytest.raises(CameraError, match="before start"):
+        cam.read(0.1)
+    cam.start()
+    frames = [cam.read(2.0) for _ in range(3)]
+    for f in frames:
+        assert f.image.shape == (cam.height, cam.width, 3) and f.image.dtype == np.uint8
+        assert not f.image.flags.writeable
+        assert isinstance(f.seq, int) and isinstance(f.t_ns, int) and f.readout_ns >= 0
+        assert f.exposure_end_ns >= f.t_ns
+    assert [f.seq for f in frames] == sorted({f.seq for f in frames})
+    assert all(b.t_ns > a.t_ns for a, b in zip(frames, frames[1:]))
+    cam.stop()
+    cam.close()
+    cam.close()
