@@ -192,3 +192,80 @@ def corr_rows_reference(dl, dl_off, ldw, a, size, n_rows, width):
             rows = [dl[dl_off + (rr + dy) * ldw + x:dl_off + (rr + dy) * ldw + x + size] for dy in range(size)]
             out[rr, x] = (taps * np.asarray(rows, dtype=np.float64)).sum()
     return out
+
+
+# ---------------------------------------------------------------------------
+# prismdepth.fuse: the neighbour searches (the Python loops the kernels replaced)
+
+
+def _grid_index_reference(xy, cell):
+    buckets: dict[tuple[int, int], list[int]] = {}
+    for i, (a, b) in enumerate(np.floor(xy / cell).astype(np.int64)):
+        buckets.setdefault((int(a), int(b)), []).append(i)
+    return buckets
+
+
+def _neighbours_reference(buckets, xy_all, p, radius):
+    a, b = (int(x) for x in np.floor(p / radius))
+    cand = [j for da in (-1, 0, 1) for db in (-1, 0, 1) for j in buckets.get((a + da, b + db), ())]
+    if not cand:
+        return np.zeros(0, dtype=np.int64)
+    cand = np.asarray(cand)
+    d = np.hypot(*(xy_all[cand] - p).T)
+    return cand[d <= radius]
+
+
+def depth_at_reference(band, xy, radius):
+    """Depth of ``band``'s surface at each (X, Y): a local plane fit, NaN where it has no point near."""
+    out = np.full(xy.shape[0], np.nan)
+    used = np.zeros(len(band), dtype=bool)
+    if len(band) == 0:
+        return out, used
+    pxy = band.xyz_mm[:, :2]
+    pz = band.xyz_mm[:, 2]
+    buckets = _grid_index_reference(pxy, radius)
+    for i, p in enumerate(xy):
+        nb = _neighbours_reference(buckets, pxy, p, radius)
+        if nb.size == 0:
+            continue
+        used[nb] = True
+        if nb.size >= 3:
+            a = np.column_stack([np.ones(nb.size), pxy[nb] - p])
+            coef, _, rank, _ = np.linalg.lstsq(a, pz[nb], rcond=None)
+            if rank == 3:
+                # A robust guard: the plane must not leave the neighbours' range (edges, outliers).
+                if pz[nb].min() - 1e-6 <= coef[0] <= pz[nb].max() + 1e-6:
+                    out[i] = coef[0]
+                    continue
+        out[i] = pz[nb[np.argmin(np.hypot(*(pxy[nb] - p).T))]]
+    return out, used
+
+
+def near_any_reference(xy, ref, radius):
+    near = np.zeros(xy.shape[0], dtype=bool)
+    if ref.shape[0] == 0:
+        return near
+    buckets = _grid_index_reference(ref, radius)
+    for i, p in enumerate(xy):
+        near[i] = _neighbours_reference(buckets, ref, p, radius).size > 0
+    return near
+
+
+def median_spacing_reference(xy):
+    """Median distance from each point to its nearest neighbour (0 for fewer than 2 points)."""
+    if xy.shape[0] < 2:
+        return 0.0
+    span = np.ptp(xy, axis=0)
+    cell = max(float(np.sqrt(span[0] * span[1] / xy.shape[0])), 1e-3) if np.all(span > 0) else 1.0
+    buckets = _grid_index_reference(xy, cell)
+    nearest = np.full(xy.shape[0], np.inf)
+    for i, p in enumerate(xy):
+        a, b = (int(x) for x in np.floor(p / cell))
+        for ring in (1, 2, 3):
+            cand = [j for da in range(-ring, ring + 1) for db in range(-ring, ring + 1)
+                    for j in buckets.get((a + da, b + db), ()) if j != i]
+            if cand:
+                nearest[i] = float(np.min(np.hypot(*(xy[cand] - p).T)))
+                break
+    finite = nearest[np.isfinite(nearest)]
+    return float(np.median(finite)) if finite.size else 0.0

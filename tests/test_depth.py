@@ -134,3 +134,74 @@ def test_fusion_keeps_points_only_other_bands_see():
     assert fused.n_bands.tolist() == [2, 1]
     assert fused.source.tolist() == [0, 1]
     assert fused.xyz_mm[1, 2] == pytest.approx(950.0)
+
+
+# ---------------------------------------------------------------------------
+# Kernels of depth, lookup and fuse against their numpy twins
+
+
+def _cloud(rng, n, spacing_mm=4.0):
+    """A bumpy surface sampled at jittered grid points, with a few coincident and collinear points."""
+    side = int(np.ceil(np.sqrt(n)))
+    g = np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2)[:n] * spacing_mm
+    xy = g + rng.normal(0, 0.8, g.shape) - 60.0
+    xy[:5] = xy[5]  # coincident points
+    xy[10:14, 1] = xy[10, 1]  # a short collinear run
+    z = 900 + 0.05 * xy[:, 0] + 10 * np.sin(xy[:, 1] / 30) + rng.normal(0, 0.5, n)
+    return np.column_stack([xy, z])
+
+
+@pytest.mark.parametrize("radius_mm", [3.0, 6.0, 15.0])
+def test_fusion_searches_match_reference(rng, radius_mm):
+    from prismdepth.fuse import BandPoints, _depth_at, _median_spacing, _near_any
+    from reference import depth_at_reference, median_spacing_reference, near_any_reference
+
+    band = BandPoints("red", np.zeros(900), np.zeros(900), _cloud(rng, 900), 0.004)
+    query = _cloud(rng, 700)[:, :2] + rng.uniform(-2, 2, (700, 2))
+    query[:3] = (1e4, -1e4)  # far from every point: NaN
+    z, used = _depth_at(band, query, radius_mm)
+    z_ref, used_ref = depth_at_reference(band, query, radius_mm)
+    np.testing.assert_array_equal(used, used_ref)
+    np.testing.assert_array_equal(np.isnan(z), np.isnan(z_ref))
+    np.testing.assert_allclose(z, z_ref, atol=1e-6)
+    assert np.isnan(z[:3]).all() and np.isfinite(z).sum() > 600
+    np.testing.assert_array_equal(_near_any(query, band.xyz_mm[:, :2], radius_mm),
+                                  near_any_reference(query, band.xyz_mm[:, :2], radius_mm))
+    assert _median_spacing(band.xyz_mm[:, :2]) == pytest.approx(median_spacing_reference(band.xyz_mm[:, :2]))
+
+
+def test_curve_kernel_matches_lattice_bilinear(rng):
+    from prismdepth.depth import _bilinear_kernel
+    from prismdepth.lattice import bilinear
+
+    table = rng.normal(size=(3, 9, 12, 2))
+    table[1, 4, 5] = np.nan  # a missing node: NaN beside it
+    table.flags.writeable = False
+    grid = np.array([10.0, 20.0, 4.0])
+    uv = np.column_stack([rng.uniform(0, 70, 300), rng.uniform(10, 70, 300)])
+    uv[:4] = [(10.0, 20.0), (54.0, 52.0), (54.0001, 52.0), (9.99, 30.0)]  # corners, just outside
+    uv.flags.writeable = False
+    out = np.empty((300, 3, 2))
+    _bilinear_kernel(table, grid, uv, out)
+    for k in range(3):
+        ref = bilinear(table[k], (uv[:, 1] - 20.0) / 4.0, (uv[:, 0] - 10.0) / 4.0)
+        np.testing.assert_allclose(out[:, k], ref, atol=1e-12, equal_nan=True)
+
+
+def test_lookup_slope_is_the_cell_slope(small_calibration):
+    from prismdepth.lookup import lookup_dense, lookup_dense_slope
+
+    t = small_calibration.tables.bands["green"]
+    g = t.grid
+    fin = np.argwhere(np.isfinite(np.asarray(t.disp0)))[::97]
+    u = g.u0 + g.step * fin[:, 1] + 1.3
+    v = g.v0 + g.step * fin[:, 0] + 0.7
+    d0 = np.asarray(t.disp0)[fin[:, 0], fin[:, 1]]
+    d = d0 + t.disp_sign * 0.37  # inside a cell, 3.7 disparity steps above z_min
+    xyz, slope = lookup_dense_slope(t, u, v, d)
+    np.testing.assert_array_equal(xyz, lookup_dense(t, u, v, d))
+    h = 0.01  # Z is linear in disparity within a cell (disp_step 0.1 px): a finite difference inside it is the slope
+    z2 = lookup_dense(t, u, v, d + t.disp_sign * h)[:, 2]
+    ok = np.isfinite(xyz[:, 2]) & np.isfinite(z2)
+    assert ok.sum() > 5
+    np.testing.assert_allclose(slope[ok], np.abs(z2[ok] - xyz[ok, 2]) / h, rtol=5e-3)

@@ -8,14 +8,18 @@ the same (X, Y). A band whose Z is further than ``reject_sigma`` of its
 expected error from the median of the bands is rejected as an outlier, and
 the rest are averaged with inverse-variance weights. Paper section 4.1: "depth
 maps derived from each band can be reliably averaged to increase depth
-accuracy". Pure numpy.
+accuracy". The neighbour searches are numba kernels (GIL released); their
+numpy twins are in tests/reference.py.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numba as _nb
 import numpy as np
+from numba import types as _nt
 from numpy.typing import NDArray
 
 __all__ = ["BandPoints", "FusedPoints", "fuse_bands"]
@@ -134,56 +138,191 @@ def fuse_bands(points: list[BandPoints], radius_mm: float | None = None, reject_
                        np.concatenate(out_sigma).astype(np.float32)[keep_all], np.concatenate(out_src)[keep_all])
 
 
-def _grid_index(xy: NDArray[np.float64], cell: float) -> dict[tuple[int, int], list[int]]:
-    buckets: dict[tuple[int, int], list[int]] = {}
-    for i, (a, b) in enumerate(np.floor(xy / cell).astype(np.int64)):
-        buckets.setdefault((int(a), int(b)), []).append(i)
-    return buckets
+# ---------------------------------------------------------------------------
+# Neighbour searches on a grid of cells (numba); numpy twins in tests/reference.py
+
+_F8_1D_RO = _nt.Array(_nt.float64, 1, "C", readonly=True)
+_F8_2D_RO = _nt.Array(_nt.float64, 2, "C", readonly=True)
+_I8_1D_RO = _nt.Array(_nt.int64, 1, "C", readonly=True)
 
 
-def _neighbours(buckets, xy_all, p, radius):
-    a, b = (int(x) for x in np.floor(p / radius))
-    cand = [j for da in (-1, 0, 1) for db in (-1, 0, 1) for j in buckets.get((a + da, b + db), ())]
-    if not cand:
-        return np.zeros(0, dtype=np.int64)
-    cand = np.asarray(cand)
-    d = np.hypot(*(xy_all[cand] - p).T)
-    return cand[d <= radius]
+def _cells(xy: NDArray[np.float64], cell: float) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+    """Bucket the points (N, 2) in square cells of side ``cell``: (order, start, geo).
+
+    The points of cell ``k`` are ``order[start[k]:start[k + 1]]`` (ascending
+    index); ``geo`` = (cell, ix0, iy0, nx, ny), with a ring of empty cells
+    around the occupied ones so that a 3 x 3 (or 7 x 7) look-up never leaves
+    the grid; cells outside it are treated as empty by the kernels.
+    """
+    ij = np.floor(xy / cell).astype(np.int64)
+    ix0, iy0 = ij.min(axis=0) - 3
+    nx, ny = ij.max(axis=0) - (ix0, iy0) + 4
+    key = (ij[:, 1] - iy0) * nx + (ij[:, 0] - ix0)
+    order = np.argsort(key, kind="stable")
+    start = np.searchsorted(key[order], np.arange(nx * ny + 1)).astype(np.int64)
+    return order.astype(np.int64), start, np.array([cell, ix0, iy0, nx, ny], dtype=np.float64)
+
+
+@_nb.njit(cache=True, nogil=True, inline="always")
+def _cell_of(x, y, geo):  # pragma: no cover - compiled
+    return int(math.floor(x / geo[0])) - int(geo[1]), int(math.floor(y / geo[0])) - int(geo[2])
+
+
+@_nb.njit(
+    _nt.void(_F8_2D_RO, _F8_1D_RO, _I8_1D_RO, _I8_1D_RO, _F8_1D_RO, _F8_2D_RO, _nt.float64, _nt.float64[::1],
+             _nt.bool_[::1]),
+    cache=True, nogil=True,
+)
+def _depth_at_kernel(pxy, pz, order, start, geo, qxy, radius, out, used):  # pragma: no cover - compiled
+    """Per query (X, Y): the local plane through the points within ``radius``; see _depth_at."""
+    nx, ny = int(geo[3]), int(geo[4])
+    nb = np.empty(64, dtype=np.int64)
+    for i in range(qxy.shape[0]):
+        out[i] = np.nan
+        px, py = qxy[i, 0], qxy[i, 1]
+        a, b = _cell_of(px, py, geo)
+        n = 0
+        for da in range(-1, 2):
+            for db in range(-1, 2):
+                ca, cb = a + da, b + db
+                if ca < 0 or cb < 0 or ca >= nx or cb >= ny:
+                    continue
+                k = cb * nx + ca
+                for s in range(start[k], start[k + 1]):
+                    j = order[s]
+                    if math.hypot(pxy[j, 0] - px, pxy[j, 1] - py) <= radius:
+                        if n == nb.shape[0]:
+                            grown = np.empty(2 * n, dtype=np.int64)
+                            grown[:n] = nb
+                            nb = grown
+                        nb[n] = j
+                        n += 1
+        if n == 0:
+            continue
+        zmin = np.inf
+        zmax = -np.inf
+        for m in range(n):
+            used[nb[m]] = True
+            zmin = min(zmin, pz[nb[m]])
+            zmax = max(zmax, pz[nb[m]])
+        if n >= 3:
+            # Least squares z = c0 + c1 dx + c2 dy by the normal equations (3 x 3, Cramer).
+            s1 = sx = sy = sxx = sxy = syy = sz = sxz = syz = 0.0
+            for m in range(n):
+                j = nb[m]
+                dx = pxy[j, 0] - px
+                dy = pxy[j, 1] - py
+                z = pz[j]
+                s1 += 1.0
+                sx += dx
+                sy += dy
+                sxx += dx * dx
+                sxy += dx * dy
+                syy += dy * dy
+                sz += z
+                sxz += dx * z
+                syz += dy * z
+            det = s1 * (sxx * syy - sxy * sxy) - sx * (sx * syy - sxy * sy) + sy * (sx * sxy - sxx * sy)
+            scale = (s1 + sxx + syy) ** 3
+            if det > 1e-12 * scale:  # full rank (lstsq's rank == 3 but for near-collinear points)
+                c0 = (sz * (sxx * syy - sxy * sxy) - sx * (sxz * syy - sxy * syz) + sy * (sxz * sxy - sxx * syz)) / det
+                # A robust guard: the plane must not leave the neighbours' range (edges, outliers).
+                if zmin - 1e-6 <= c0 <= zmax + 1e-6:
+                    out[i] = c0
+                    continue
+        best = np.inf
+        for m in range(n):
+            j = nb[m]
+            d = math.hypot(pxy[j, 0] - px, pxy[j, 1] - py)
+            if d < best:
+                best = d
+                out[i] = pz[j]
+
+
+@_nb.njit(_nt.void(_F8_2D_RO, _I8_1D_RO, _I8_1D_RO, _F8_1D_RO, _F8_2D_RO, _nt.float64, _nt.bool_[::1]),
+          cache=True, nogil=True)
+def _near_any_kernel(rxy, order, start, geo, qxy, radius, out):  # pragma: no cover - compiled
+    """Per query: is any reference point within ``radius``?"""
+    nx, ny = int(geo[3]), int(geo[4])
+    for i in range(qxy.shape[0]):
+        out[i] = False
+        px, py = qxy[i, 0], qxy[i, 1]
+        a, b = _cell_of(px, py, geo)
+        for da in range(-1, 2):
+            for db in range(-1, 2):
+                ca, cb = a + da, b + db
+                if out[i] or ca < 0 or cb < 0 or ca >= nx or cb >= ny:
+                    continue
+                k = cb * nx + ca
+                for s in range(start[k], start[k + 1]):
+                    j = order[s]
+                    if math.hypot(rxy[j, 0] - px, rxy[j, 1] - py) <= radius:
+                        out[i] = True
+                        break
+
+
+@_nb.njit(_nt.void(_F8_2D_RO, _I8_1D_RO, _I8_1D_RO, _F8_1D_RO, _nt.float64[::1]), cache=True, nogil=True)
+def _nearest_kernel(xy, order, start, geo, out):  # pragma: no cover - compiled
+    """Per point: distance to the nearest other point in the first ring of cells (1..3) that has one, else inf."""
+    nx, ny = int(geo[3]), int(geo[4])
+    for i in range(xy.shape[0]):
+        out[i] = np.inf
+        px, py = xy[i, 0], xy[i, 1]
+        a, b = _cell_of(px, py, geo)
+        for ring in range(1, 4):
+            best = np.inf
+            for da in range(-ring, ring + 1):
+                for db in range(-ring, ring + 1):
+                    ca, cb = a + da, b + db
+                    if ca < 0 or cb < 0 or ca >= nx or cb >= ny:
+                        continue
+                    k = cb * nx + ca
+                    for s in range(start[k], start[k + 1]):
+                        j = order[s]
+                        if j != i:
+                            best = min(best, math.hypot(xy[j, 0] - px, xy[j, 1] - py))
+            if best < np.inf:
+                out[i] = best
+                break
+
+
+def _ro(a: NDArray, dtype) -> NDArray:
+    a = np.ascontiguousarray(a, dtype=dtype)
+    if a.flags.writeable:
+        a = a.view()
+        a.flags.writeable = False
+    return a
 
 
 def _depth_at(band: BandPoints, xy: NDArray[np.float64], radius: float) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-    """Depth of ``band``'s surface at each (X, Y): a local plane fit, NaN where it has no point near."""
+    """Depth of ``band``'s surface at each (X, Y): a local plane fit, NaN where it has no point near.
+
+    The plane is the least-squares ``z = c0 + c1 dX + c2 dY`` through the
+    band's points within ``radius`` (at least three, not collinear); where it
+    leaves those points' Z range, or there are fewer, the nearest point's Z.
+    Also returns which of the band's points were used.
+    """
     out = np.full(xy.shape[0], np.nan)
     used = np.zeros(len(band), dtype=bool)
-    if len(band) == 0:
+    if len(band) == 0 or xy.shape[0] == 0:
         return out, used
-    pxy = band.xyz_mm[:, :2]
-    pz = band.xyz_mm[:, 2]
-    buckets = _grid_index(pxy, radius)
-    for i, p in enumerate(xy):
-        nb = _neighbours(buckets, pxy, p, radius)
-        if nb.size == 0:
-            continue
-        used[nb] = True
-        if nb.size >= 3:
-            a = np.column_stack([np.ones(nb.size), pxy[nb] - p])
-            coef, _, rank, _ = np.linalg.lstsq(a, pz[nb], rcond=None)
-            if rank == 3:
-                # A robust guard: the plane must not leave the neighbours' range (edges, outliers).
-                if pz[nb].min() - 1e-6 <= coef[0] <= pz[nb].max() + 1e-6:
-                    out[i] = coef[0]
-                    continue
-        out[i] = pz[nb[np.argmin(np.hypot(*(pxy[nb] - p).T))]]
+    pxy = _ro(band.xyz_mm[:, :2], np.float64)
+    # Cells at least the radius (a 3 x 3 look-up then sees every neighbour), and
+    # no more than ~2000 across, so that a tiny radius cannot ask for a huge grid.
+    order, start, geo = _cells(pxy, max(radius, float(np.ptp(pxy, axis=0).max()) / 2000.0))
+    _depth_at_kernel(pxy, _ro(band.xyz_mm[:, 2], np.float64), _ro(order, np.int64), _ro(start, np.int64),
+                     _ro(geo, np.float64), _ro(xy, np.float64), float(radius), out, used)
     return out, used
 
 
 def _near_any(xy: NDArray[np.float64], ref: NDArray[np.float64], radius: float) -> NDArray[np.bool_]:
     near = np.zeros(xy.shape[0], dtype=bool)
-    if ref.shape[0] == 0:
+    if ref.shape[0] == 0 or xy.shape[0] == 0:
         return near
-    buckets = _grid_index(ref, radius)
-    for i, p in enumerate(xy):
-        near[i] = _neighbours(buckets, ref, p, radius).size > 0
+    ref = _ro(ref, np.float64)
+    order, start, geo = _cells(ref, max(radius, float(np.ptp(ref, axis=0).max()) / 2000.0))
+    _near_any_kernel(ref, _ro(order, np.int64), _ro(start, np.int64), _ro(geo, np.float64), _ro(xy, np.float64),
+                     float(radius), near)
     return near
 
 
@@ -193,15 +332,9 @@ def _median_spacing(xy: NDArray[np.float64]) -> float:
         return 0.0
     span = np.ptp(xy, axis=0)
     cell = max(float(np.sqrt(span[0] * span[1] / xy.shape[0])), 1e-3) if np.all(span > 0) else 1.0
-    buckets = _grid_index(xy, cell)
-    nearest = np.full(xy.shape[0], np.inf)
-    for i, p in enumerate(xy):
-        a, b = (int(x) for x in np.floor(p / cell))
-        for ring in (1, 2, 3):
-            cand = [j for da in range(-ring, ring + 1) for db in range(-ring, ring + 1)
-                    for j in buckets.get((a + da, b + db), ()) if j != i]
-            if cand:
-                nearest[i] = float(np.min(np.hypot(*(xy[cand] - p).T)))
-                break
+    xy = _ro(xy, np.float64)
+    order, start, geo = _cells(xy, cell)
+    nearest = np.empty(xy.shape[0])
+    _nearest_kernel(xy, _ro(order, np.int64), _ro(start, np.int64), _ro(geo, np.float64), nearest)
     finite = nearest[np.isfinite(nearest)]
     return float(np.median(finite)) if finite.size else 0.0
