@@ -117,3 +117,9 @@ def z_errors(u, v, z_mm, truth_xyz_mm):
     zt = truth_xyz_mm[np.rint(v).astype(int), np.rint(u).astype(int), 2]
     ok = np.isfinite(zt)
     return np.abs(np.asarray(z_mm)[ok] - zt[ok]) / zt[ok]
+
+
+@pytest.fixture(scope="session")
+def sim_cache(tmp_path_factory):
+    """Where sim cameras of every test keep their band renders (rendered once per session)."""
+    return tmp_path_factory.mktemp("sim-renders")

@@ -116,11 +116,6 @@ def test_nobody_subscribed_means_no_matching(small_calibration, small_scene, war
     assert pipe.status()["band_frames_done"]["green"] >= 1
 
 
-@pytest.fixture(scope="module")
-def sim_cache(tmp_path_factory):
-    return tmp_path_factory.mktemp("sim-renders")
-
-
 @pytest.mark.parametrize("phase_error_us", [0, 20000])
 def test_sim_camera_frames_reach_the_matcher_only_when_one_band_lit_them(
         small_calibration, small_scene, warm_cache, sim_cache, phase_error_us):

@@ -1,0 +1,397 @@
+"""``prismdepth run``: the long-running depth service, from config to Zenoh.
+
+Start-up order matters because systemd's READY=1 is a promise: the tables are
+mapped and validated first (a bad set exits non-zero with the loader's
+message, before anything touches hardware), the numba kernels are compiled or
+loaded from the cache and the per-band caches filled, the LEDs and the camera
+are opened, Zenoh is opened, the pipeline starts, and only when the camera
+has delivered its first frame is READY=1 sent. The systemd watchdog is fed
+from the frame loop (no frames, no WATCHDOG=1), STOPPING=1 precedes shutdown.
+
+Signals: SIGTERM and SIGINT stop within about 2 s (LEDs off, Zenoh closed,
+exit 0). SIGHUP re-reads the config file: a new config that does not parse,
+or whose tables do not load, is logged and the running one kept; a good one
+replaces the running pipeline (RELOADING=1 ... READY=1).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from . import __version__
+from .config import DaemonConfig, apply_overrides, config_to_dict, load_config
+from .depth import DepthParams
+from .errors import PrismDepthError
+from .tables import Tables, load_tables
+
+__all__ = ["Daemon", "run", "open_daemon_camera", "sim_tables_dir", "read_cpu_temperature_c", "read_throttled"]
+
+log = logging.getLogger("prismdepth")
+
+#: Seconds a first frame may take after the camera starts before start-up fails.
+FIRST_FRAME_TIMEOUT_S = 10.0
+
+
+def sim_tables_dir() -> Path:
+    """The shipped sim tables (``calib_tables/sim-default`` of the checkout, or $PRISMDEPTH_SIM_TABLES)."""
+    env = os.environ.get("PRISMDEPTH_SIM_TABLES")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[2] / "calib_tables" / "sim-default"
+
+
+def read_cpu_temperature_c(path: str = "/sys/class/thermal/thermal_zone0/temp") -> float | None:
+    """SoC temperature in degC where the kernel exposes it (a Pi does; this machine may not)."""
+    try:
+        return int(Path(path).read_text().strip()) / 1000.0
+    except (OSError, ValueError):
+        return None
+
+
+def read_throttled(path: str = "/sys/devices/platform/soc/soc:firmware/get_throttled") -> int | None:
+    """The Pi firmware's throttling bits (as ``vcgencmd get_throttled``), None off a Pi."""
+    try:
+        return int(Path(path).read_text().strip(), 16)
+    except (OSError, ValueError):
+        return None
+
+
+def _state_dir() -> Path:
+    env = os.environ.get("STATE_DIRECTORY")  # set by systemd's StateDirectory=
+    if env:
+        return Path(env.split(":")[0])
+    return Path(os.environ.get("XDG_STATE_HOME", Path.home() / ".local" / "state")) / "prismdepth"
+
+
+def _cache_dir() -> Path:
+    env = os.environ.get("CACHE_DIRECTORY")  # systemd's CacheDirectory=
+    if env:
+        return Path(env.split(":")[0])
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "prismdepth"
+
+
+def _count_start() -> int:
+    """Restarts of the service since boot: a start counter kept in the state directory, per boot id."""
+    try:
+        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    except OSError:
+        boot = "unknown"
+    path = _state_dir() / "starts.json"
+    try:
+        data = json.loads(path.read_text())
+        starts = data["starts"] + 1 if data.get("boot_id") == boot else 1
+    except (OSError, ValueError, KeyError, TypeError):
+        starts = 1
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"boot_id": boot, "starts": starts}))
+        tmp.replace(path)
+    except OSError as exc:
+        log.warning("cannot record the start count in %s: %s", path, exc)
+    return starts - 1
+
+
+def depth_params(cfg: DaemonConfig) -> DepthParams:
+    d = cfg.depth
+    return DepthParams(cell_px=d.cell_px, min_score=d.min_score, min_bands=d.min_bands, lr_check=d.lr_check)
+
+
+def tables_info(tables: Tables) -> dict[str, Any]:
+    """What the ``info`` queryable and the status say about the table set."""
+    meta = tables.meta
+    return {
+        "id": tables.table_id,
+        "dir": str(tables.root),
+        "tables_json_sha256": _sha256_file(tables.root / "tables.json"),
+        "format": meta.get("format"),
+        "created": meta.get("created"),
+        "image": meta.get("image"),
+        "bands": meta.get("bands"),
+        "z_mm": meta.get("z_mm"),
+        "source": meta.get("source"),
+    }
+
+
+def _sha256_file(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def open_daemon_camera(cfg: DaemonConfig, leds, scene=None):
+    """The camera ``[camera] backend`` names, set up from the config (``scene`` overrides [sim] scene)."""
+    from .camera import open_camera
+
+    cam = cfg.camera
+    if cam.backend == "sim":
+        from .rig import load_rig
+        from .scene import load_scene
+
+        s = cfg.sim
+        return open_camera("sim", rig=load_rig(s.rig), scene=scene if scene is not None else load_scene(s.scene),
+                           leds=leds, width=cam.width, height=cam.height, frame_duration_us=cam.frame_duration_us,
+                           exposure_us=cam.exposure_us, readout_us=cam.readout_us, seed=s.seed, noise=s.noise,
+                           buffer_count=cam.buffer_count,
+                           cache_dir=Path(s.cache_dir) if s.cache_dir else _cache_dir() / "sim")
+    if cam.backend == "replay":
+        r = cfg.replay
+        return open_camera("replay", capture_dir=Path(r.captures), fps=r.fps or None, loop=r.loop)
+    return open_camera("picamera2", width=cam.width, height=cam.height, exposure_us=cam.exposure_us,
+                       analogue_gain=cam.analogue_gain, colour_gains=tuple(cam.colour_gains),
+                       frame_duration_us=cam.frame_duration_us, readout_us=cam.readout_us,
+                       camera_num=cam.camera_num, buffer_count=cam.buffer_count)
+
+
+class StartupInterrupted(Exception):
+    """SIGTERM or SIGINT arrived before the daemon was ready."""
+
+
+@dataclass
+class _Parts:
+    """Everything one configuration opened, closed in reverse order."""
+
+    cfg: DaemonConfig
+    tables: Tables
+    leds: Any = None
+    camera: Any = None
+    scheduler: Any = None
+    session: Any = None
+    outlet: Any = None
+    pipeline: Any = None
+    closers: list[Callable[[], None]] = field(default_factory=list)
+
+    def close(self) -> None:
+        for close in reversed(self.closers):
+            try:
+                close()
+            except Exception:  # noqa: BLE001  (shutdown goes on; each part reports its own failure)
+                log.exception("while shutting down")
+        self.closers.clear()
+
+
+class Daemon:
+    """The service: see the module docstring. ``run()`` returns the exit status."""
+
+    def __init__(self, cfg: DaemonConfig, *, config_path: str | None = None, overrides: dict | None = None,
+                 duration_s: float | None = None, notifier=None):
+        from .sdnotify import Notifier
+
+        self.cfg = cfg
+        self.config_path = config_path
+        self.overrides = overrides or {}
+        self.duration_s = duration_s
+        self.notifier = notifier or Notifier.from_environment()
+        self._stop = threading.Event()
+        self._reload = threading.Event()
+        self._parts: _Parts | None = None
+        self._t_start = time.monotonic()
+        self.restarts = 0
+        self.reloads = 0
+        self.first_points_s: float | None = None
+        self._last_watchdog = 0.0
+        self._ready = False
+        self._cpu0 = (time.monotonic(), os.times())
+        self._rate0: tuple[float, int, int] | None = None
+
+    # -- building and tearing down one configuration ---------------------------------
+
+    def _open(self, cfg: DaemonConfig, tables: Tables) -> _Parts:
+        from .bandsync import BandScheduler
+        from .leds import BandLeds, make_pin_factory
+        from .pipeline import Pipeline, warm_up
+        from .zenoh_io import Outlet, ZenohSettings, open_session
+
+        parts = _Parts(cfg, tables)
+        try:
+            cam = cfg.camera
+            tables.check_frame_size(cam.width, cam.height, "the camera's configured frame")
+            params = depth_params(cfg)
+            cache: dict = {}
+            self.notifier.status("compiling kernels and filling caches")
+            log.info("warm-up (numba JIT or its cache) took %.2f s", warm_up(tables, params, cache))
+            bands = tuple(cfg.sync.order)
+            if cam.backend != "replay":
+                parts.leds = BandLeds(cfg.leds.pins, brightness=cfg.leds.brightness, pwm=cfg.leds.pwm,
+                                      active_high=cfg.leds.active_high,
+                                      pin_factory=make_pin_factory(cfg.leds.pin_factory, pwm=cfg.leds.pwm))
+                parts.closers.append(parts.leds.close)
+            parts.camera = open_daemon_camera(cfg, parts.leds)
+            parts.closers.append(parts.camera.close)
+            parts.scheduler = BandScheduler(parts.leds, order=bands, guard_us=cfg.sync.guard_us,
+                                            image_check=cfg.sync.image_check)
+            parts.closers.append(parts.scheduler.close)
+            z = cfg.zenoh
+            settings = ZenohSettings(config_file=Path(z.config_file) if z.config_file else None, mode=z.mode,
+                                     connect=list(z.connect), listen=list(z.listen), prefix=z.prefix,
+                                     device=cfg.device.name, publish_bands=cfg.pipeline.publish_bands,
+                                     skip_without_subscribers=cfg.pipeline.skip_without_subscribers,
+                                     multicast_scouting=z.multicast_scouting)
+            parts.session = open_session(settings)
+            # The outlet owns the session from here on (its close() closes it; so does a failed init).
+            parts.outlet = Outlet(parts.session, settings, info=self.info)
+            parts.closers.append(parts.outlet.close)
+            parts.pipeline = Pipeline(camera=parts.camera, scheduler=parts.scheduler, tables=tables,
+                                      outlet=parts.outlet, params=params, bands=bands,
+                                      workers=cfg.pipeline.workers, queue_frames=cfg.pipeline.queue_frames,
+                                      max_cycle_ns=int(cfg.pipeline.max_cycle_ms * 1e6),
+                                      publish_bands=cfg.pipeline.publish_bands,
+                                      heartbeat=self._heartbeat, cache=cache)
+            if parts.leds is not None:
+                parts.scheduler.start()  # lights the first band; switches once frames show the timing
+            parts.pipeline.start()
+            parts.closers.append(parts.pipeline.stop)
+            if not parts.pipeline.wait_first_frame(FIRST_FRAME_TIMEOUT_S):
+                raise PrismDepthError(f"the {cam.backend} camera started but delivered no frame within "
+                                      f"{FIRST_FRAME_TIMEOUT_S:.0f} s; check the camera cable and "
+                                      "`rpicam-hello --list-cameras`")
+        except BaseException:
+            parts.close()
+            raise
+        return parts
+
+    def _heartbeat(self) -> None:
+        """Called by the capture thread once per frame: feeds systemd's watchdog (rate-limited)."""
+        now = time.monotonic()
+        if now - self._last_watchdog >= 0.5:
+            self._last_watchdog = now
+            self.notifier.watchdog()
+
+    # -- what the outside sees -------------------------------------------------------
+
+    def info(self) -> dict[str, Any]:
+        parts = self._parts
+        return {"version": __version__, "device": self.cfg.device.name, "wire_format": "prismdepth.points/1",
+                "tables": tables_info(parts.tables) if parts else None,
+                "config": config_to_dict(self.cfg), "config_file": self.config_path}
+
+    def status(self) -> dict[str, Any]:
+        parts = self._parts
+        now = time.monotonic()
+        t0, times0 = self._cpu0
+        times1 = os.times()
+        cpu = 100.0 * ((times1.user - times0.user) + (times1.system - times0.system)) / max(1e-9, now - t0)
+        self._cpu0 = (now, times1)
+        pipe = parts.pipeline.status() if parts and parts.pipeline else {}
+        frames, fused = pipe.get("frames_in", 0), pipe.get("fused_out", 0)
+        rates = {"frames_per_s": None, "fused_per_s": None}
+        if self._rate0 is not None and now > self._rate0[0]:
+            dt = now - self._rate0[0]
+            rates = {"frames_per_s": round((frames - self._rate0[1]) / dt, 2),
+                     "fused_per_s": round((fused - self._rate0[2]) / dt, 2)}
+        self._rate0 = (now, frames, fused)
+        return {
+            "version": __version__, "device": self.cfg.device.name, "uptime_s": round(now - self._t_start, 3),
+            "restarts": self.restarts, "reloads": self.reloads, **rates, **pipe,
+            "cpu_percent": round(cpu, 1), "rss_mb": round(_rss_mb(), 1),
+            "cpu_temperature_c": read_cpu_temperature_c(), "throttled": read_throttled(),
+            "tables": {"id": parts.tables.table_id, "tables_json_sha256": tables_info(parts.tables)["tables_json_sha256"]}
+            if parts else None,
+            "first_points_s": self.first_points_s,
+        }
+
+    # -- the service -----------------------------------------------------------------
+
+    def request_stop(self, *_args) -> None:
+        self._stop.set()
+        if not self._ready and _args:
+            # A signal during start-up (tables, JIT, a first sim render can take a minute): abort it
+            # now rather than after READY; _open closes what it had opened.
+            raise StartupInterrupted("stopped by a signal during start-up")
+
+    def request_reload(self, *_args) -> None:
+        self._reload.set()
+
+    def run(self) -> int:
+        self.restarts = _count_start()
+        tables = load_tables(self.cfg.tables.dir)  # TablesError: caller exits 2 before READY
+        self._parts = self._open(self.cfg, tables)
+        self._ready = True
+        if self._stop.is_set():
+            self._parts.close()
+            return 0
+        self.notifier.ready(status=f"publishing on {self.cfg.zenoh.prefix}/{self.cfg.device.name}/points")
+        log.info("ready after %.2f s: tables %s, camera %s", time.monotonic() - self._t_start,
+                 tables.table_id, self.cfg.camera.backend)
+        deadline = None if self.duration_s is None else time.monotonic() + self.duration_s
+        next_status = time.monotonic()
+        try:
+            while not self._stop.is_set():
+                now = time.monotonic()
+                if deadline is not None and now >= deadline:
+                    break
+                if self.first_points_s is None and self._parts.pipeline.published:
+                    self.first_points_s = round(now - self._t_start, 3)
+                    log.info("first points published %.2f s after start", self.first_points_s)
+                if now >= next_status:
+                    self._parts.outlet.put_status(self.status())
+                    next_status = now + self.cfg.status.interval_s
+                if self._reload.is_set():
+                    self._reload.clear()
+                    self._do_reload()
+                wake = min(next_status, deadline if deadline is not None else next_status)
+                self._stop.wait(max(0.0, min(0.1, wake - time.monotonic())))
+        finally:
+            self.notifier.stopping()
+            t0 = time.monotonic()
+            if self._parts is not None:
+                self._parts.close()
+            log.info("stopped in %.2f s", time.monotonic() - t0)
+        return 0
+
+    def _do_reload(self) -> None:
+        if self.config_path is None:
+            log.warning("SIGHUP: no config file to reload (started without --config)")
+            return
+        try:
+            cfg = apply_overrides(load_config(self.config_path), **self.overrides)
+            tables = load_tables(cfg.tables.dir)
+        except PrismDepthError as exc:
+            log.error("SIGHUP: keeping the running config; the new one is refused: %s", exc)
+            return
+        self.notifier.reloading()
+        log.info("SIGHUP: reloading %s", self.config_path)
+        self._parts.close()
+        self._parts = None
+        self.cfg = cfg
+        self._parts = self._open(cfg, tables)  # a failure here ends the run: systemd restarts us
+        self.reloads += 1
+        self.notifier.ready(status="reloaded")
+
+
+def _rss_mb() -> float:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+def run(config_path: str | None, *, overrides: dict | None = None, duration_s: float | None = None,
+        sim: bool = False) -> int:
+    """Load the config, install signal handlers and run the daemon; returns the exit status."""
+    from .config import sim_overrides
+
+    overrides = dict(overrides or {})
+    if sim:
+        overrides = {**sim_overrides(str(sim_tables_dir())), **{k: v for k, v in overrides.items() if v is not None}}
+    cfg = apply_overrides(load_config(config_path), **overrides)
+    daemon = Daemon(cfg, config_path=config_path, overrides=overrides, duration_s=duration_s)
+    signal.signal(signal.SIGTERM, daemon.request_stop)
+    signal.signal(signal.SIGINT, daemon.request_stop)
+    signal.signal(signal.SIGHUP, daemon.request_reload)
+    try:
+        return daemon.run()
+    except StartupInterrupted:
+        log.info("stopped during start-up; nothing was left running")
+        return 0
