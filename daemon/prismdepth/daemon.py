@@ -244,6 +244,8 @@ class Daemon:
                                       workers=cfg.pipeline.workers, queue_frames=cfg.pipeline.queue_frames,
                                       max_cycle_ns=int(cfg.pipeline.max_cycle_ms * 1e6),
                                       publish_bands=cfg.pipeline.publish_bands,
+                                      paced=cam.backend == "replay" and not cfg.replay.fps,
+                                      frame_threads=cfg.pipeline.frame_threads,
                                       heartbeat=self._heartbeat, cache=cache)
             if parts.leds is not None:
                 parts.scheduler.start()  # lights the first band; switches once frames show the timing

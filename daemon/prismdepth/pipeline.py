@@ -8,9 +8,11 @@ without the GIL, so two workers use two cores). Each result goes to the
 fuser, which fuses the newest frame of every band as soon as it holds one per
 band within ``max_cycle_ns`` of each other, and publishes.
 
-Back-pressure never reaches the camera: when the workers fall behind, the
-queue drops its *oldest* frame (the freshest depth is the one worth having)
-and counts it; memory stays bounded by ``queue_frames``.
+Back-pressure never reaches the camera: when the workers fall behind, a
+band frame waiting in the queue is replaced by the next frame of the same
+band, and a full queue drops its oldest frame (the freshest depth is the one
+worth having, and every band stays represented for the fuser); drops are
+counted and memory stays bounded by ``queue_frames``.
 
 The pipeline knows nothing of Zenoh or systemd: it talks to an *outlet*
 (``wants_points(band)``, ``put_points(message, band)``) and a heartbeat
@@ -45,27 +47,45 @@ class Outlet(Protocol):
 
 
 class _DropOldestQueue:
-    """A bounded FIFO whose ``put`` never blocks: a full queue drops its oldest item."""
+    """A bounded FIFO whose ``put`` never blocks; it drops the *stale* item instead.
+
+    An item of the same key (band) already waiting is dropped first: a newer
+    frame of a band supersedes an older one, so when the workers fall behind,
+    every band stays represented and each fused message still gets all three.
+    Beyond that, a full queue drops its oldest item.
+    """
 
     def __init__(self, maxlen: int):
-        self._items: collections.deque = collections.deque()
+        self._items: collections.OrderedDict = collections.OrderedDict()
         self._maxlen = maxlen
         self._cond = threading.Condition()
+        self._n = 0
         self.dropped = 0
 
-    def put(self, item) -> None:
+    def put(self, item, key=None) -> None:
         with self._cond:
-            if len(self._items) >= self._maxlen:
-                self._items.popleft()
+            for k in [k for k in self._items if k[0] == key and key is not None]:
+                del self._items[k]
                 self.dropped += 1
-            self._items.append(item)
+            if len(self._items) >= self._maxlen:
+                self._items.popitem(last=False)
+                self.dropped += 1
+            self._n += 1
+            self._items[(key, self._n)] = item
             self._cond.notify()
 
     def get(self, timeout_s: float):
         with self._cond:
             if not self._items:
                 self._cond.wait(timeout_s)
-            return self._items.popleft() if self._items else None
+            item = self._items.popitem(last=False)[1] if self._items else None
+            self._cond.notify_all()
+            return item
+
+    def wait_for_room(self, timeout_s: float) -> bool:
+        """Block until the queue has room (replay as fast as possible: paced by the workers)."""
+        with self._cond:
+            return self._cond.wait_for(lambda: len(self._items) < self._maxlen, timeout_s)
 
     def __len__(self) -> int:
         return len(self._items)
@@ -155,7 +175,8 @@ class Pipeline:
 
     def __init__(self, *, camera, scheduler, tables: Tables, outlet: Outlet, params: DepthParams = DepthParams(),
                  bands: tuple[str, ...] = ("red", "green", "blue"), workers: int = 2, queue_frames: int = 6,
-                 max_cycle_ns: int = 200_000_000, publish_bands: bool = False,
+                 max_cycle_ns: int = 200_000_000, publish_bands: bool = False, paced: bool = False,
+                 frame_threads: int = 1,
                  heartbeat: Callable[[], None] | None = None, clock: Callable[[], int] = time.monotonic_ns,
                  cache: dict | None = None):
         missing = [b for b in bands if b not in tables.bands]
@@ -164,6 +185,10 @@ class Pipeline:
         self.camera, self.scheduler, self.tables, self.outlet = camera, scheduler, tables, outlet
         self.params, self.bands = params, tuple(bands)
         self.max_cycle_ns, self.publish_bands = max_cycle_ns, publish_bands
+        #: read the next frame only when the queue has room: for a replay "as fast as possible",
+        #: whose frames would otherwise be read (and dropped) hundreds of times a second
+        self.paced = paced
+        self.frame_threads = frame_threads
         self.heartbeat = heartbeat or (lambda: None)
         self.clock = clock
         self.cache = {} if cache is None else cache
@@ -226,6 +251,8 @@ class Pipeline:
 
         st = self.stats
         while not self._stop.is_set():
+            if self.paced and not self._queue.wait_for_room(0.5):
+                continue
             try:
                 frame = self.camera.read(timeout_s=0.5)
             except CameraError as exc:
@@ -247,7 +274,7 @@ class Pipeline:
             if not (self.outlet.wants_points(None) or (self.publish_bands and self.outlet.wants_points(band))):
                 st.skipped_no_subscriber += 1
                 continue
-            self._queue.put((frame, band))
+            self._queue.put((frame, band), key=band)
 
     def _worker_loop(self) -> None:
         st = self.stats
@@ -258,7 +285,8 @@ class Pipeline:
             frame, band = item
             t0 = time.perf_counter()
             try:
-                result = depth_band(self.tables, band, frame.image, self.params, self.cache)
+                result = depth_band(self.tables, band, frame.image, self.params, self.cache,
+                                    threads=self.frame_threads)
             except Exception as exc:  # noqa: BLE001  (one bad frame must not stop the daemon)
                 st.worker_errors += 1
                 st.last_error = f"depth {band}: {exc!r}"
