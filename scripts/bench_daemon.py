@@ -1,0 +1,225 @@
+#!/usr/bin/env python3
+"""The daemon end to end: replayed 1640x1232 band frames in, fused points out over Zenoh.
+
+Starts ``prismdepth run`` as a real subprocess with the replay camera (a
+scene capture set of scripts/bench_accuracy.py, looped) and its tables, and a
+Zenoh subscriber in this process connected to the daemon's loopback
+endpoint. Runs, per mode:
+
+* ``30fps``: replay paced at 30 band frames/s (the camera's rate);
+* ``max``: replay as fast as the pipeline takes frames (drops counted);
+
+and, for start-up, a cold numba cache (an empty NUMBA_CACHE_DIR) and a warm
+one. Reports sustained band frames/s and fused messages/s (from the
+daemon's status), latency p50/p99 from sensor timestamp to ``put`` (the
+daemon's own measurement) and to receipt here (same host, same monotonic
+clock), CPU % and RSS of the daemon, drops, and the time from process start
+to the first points received.
+
+``--json`` prints one object per mode plus ``startup``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from prismdepth.wire import decode_points  # noqa: E402
+from prismdepth.zenoh_io import ZenohSettings, open_session  # noqa: E402
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class _Receiver:
+    """Subscribes to the daemon's points and status; records receipt latency and the first arrival."""
+
+    def __init__(self, endpoint: str, device: str):
+        self.session = open_session(ZenohSettings(config_file=None, mode="peer", connect=[endpoint], listen=[],
+                                                  prefix="prismdepth", device=device, publish_bands=False,
+                                                  multicast_scouting=False))
+        self.lock = threading.Lock()
+        self.latency_ms: list[float] = []
+        self.points: list[int] = []
+        self.seqs: list[int] = []
+        self.first_t: float | None = None
+        self.status: dict | None = None
+        self._subs = [
+            self.session.declare_subscriber(f"prismdepth/{device}/points", self._on_points),
+            self.session.declare_subscriber(f"prismdepth/{device}/status", self._on_status),
+        ]
+
+    def _on_points(self, sample) -> None:
+        now = time.monotonic_ns()
+        msg = decode_points(sample.payload.to_bytes())
+        with self.lock:
+            if self.first_t is None:
+                self.first_t = time.monotonic()
+            self.latency_ms.append((now - msg.t_ns) / 1e6)
+            self.points.append(len(msg.u))
+            self.seqs.append(msg.seq)
+
+    def _on_status(self, sample) -> None:
+        self.status = json.loads(sample.payload.to_bytes())
+
+    def reset(self) -> None:
+        with self.lock:
+            self.latency_ms.clear()
+            self.points.clear()
+            self.seqs.clear()
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self.session.close()
+
+
+def _config(path: Path, *, captures: Path, tables: Path, fps: float, endpoint: str, device: str,
+            workers: int = 2, frame_threads: int = 1) -> None:
+    path.write_text(f"""
+[device]
+name = "{device}"
+[camera]
+backend = "replay"
+width = 1640
+height = 1232
+[replay]
+captures = "{captures}"
+fps = {fps}
+loop = true
+[tables]
+dir = "{tables}"
+[zenoh]
+listen = ["{endpoint}"]
+multicast_scouting = false
+[pipeline]
+workers = {workers}
+frame_threads = {frame_threads}
+[status]
+interval_s = 1.0
+""")
+
+
+def _run_mode(args, name: str, fps: float, numba_cache: Path, seconds: float, warmup_s: float,
+              workers: int = 2, frame_threads: int = 1) -> dict:
+    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    device = f"bench{port}"
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = Path(tmp) / "daemon.toml"
+        _config(cfg, captures=args.captures, tables=args.tables, fps=fps, endpoint=endpoint, device=device,
+                workers=workers, frame_threads=frame_threads)
+        env = {**os.environ, "NUMBA_CACHE_DIR": str(numba_cache), "XDG_STATE_HOME": tmp}
+        t_spawn = time.monotonic()
+        proc = subprocess.Popen([sys.executable, "-m", "prismdepth.cli", "run", "--config", str(cfg),
+                                 "--duration", str(warmup_s + seconds + 30), "--log-level", "WARNING"],
+                                env=env, stderr=subprocess.PIPE, text=True)
+        rx = None
+        try:
+            deadline = time.monotonic() + 120
+            while rx is None and time.monotonic() < deadline:
+                try:
+                    rx = _Receiver(endpoint, device)
+                except Exception:  # noqa: BLE001  (the daemon is not listening yet)
+                    time.sleep(0.05)
+                if proc.poll() is not None:
+                    raise RuntimeError(f"the daemon exited with {proc.returncode}: {proc.stderr.read()}")
+            while rx.first_t is None and time.monotonic() < deadline:
+                if proc.poll() is not None:
+                    raise RuntimeError(f"the daemon exited with {proc.returncode}: {proc.stderr.read()}")
+                time.sleep(0.01)
+            first_points_s = rx.first_t - t_spawn if rx.first_t else None
+            time.sleep(warmup_s)
+            rx.reset()
+            s0 = rx.status
+            t0 = time.monotonic()
+            time.sleep(seconds)
+            s1 = rx.status
+            dt = time.monotonic() - t0
+            with rx.lock:
+                lat = np.array(rx.latency_ms)
+                pts = np.array(rx.points)
+                seqs = np.array(rx.seqs)
+        finally:
+            if rx is not None:
+                rx.close()
+            proc.terminate()
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+    done0 = sum(s0["band_frames_done"].values())
+    done1 = sum(s1["band_frames_done"].values())
+    return {
+        "mode": name, "replay_fps": fps or None, "workers": workers, "frame_threads": frame_threads,
+        "seconds": round(dt, 1),
+        "band_frames_per_s": round((done1 - done0) / dt, 2),
+        "frames_in_per_s": round((s1["frames_in"] - s0["frames_in"]) / dt, 2),
+        "fused_per_s": round(lat.size / dt, 2),
+        "dropped_queue": s1["dropped_queue"] - s0["dropped_queue"],
+        "seq_gaps": int(np.sum(np.diff(seqs) - 1)) if seqs.size > 1 else 0,
+        "points_per_message": float(np.median(pts)) if pts.size else 0,
+        "latency_put_ms": s1["latency_put_ms"],
+        "latency_receipt_ms": {"p50": round(float(np.percentile(lat, 50)), 2),
+                               "p99": round(float(np.percentile(lat, 99)), 2)} if lat.size else None,
+        "band_frame_ms": s1["band_frame_ms"],
+        "cpu_percent": s1["cpu_percent"], "rss_mb": s1["rss_mb"],
+        "first_points_s": round(first_points_s, 2) if first_points_s else None,
+    }
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--rig", default="bench-a")
+    parser.add_argument("--work", default="out/bench")
+    parser.add_argument("--scene", default="sphere-box-wall")
+    parser.add_argument("--seconds", type=float, default=20.0, help="measured seconds per mode")
+    parser.add_argument("--warmup", type=float, default=5.0, help="seconds after the first points before measuring")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    root = Path(args.work) / args.rig
+    args.captures = (root / "scenes" / args.scene).resolve()
+    args.tables = (root / "tables").resolve()
+    if not (args.captures / "capture.json").exists() or not (args.tables / "tables.json").exists():
+        import bench_accuracy
+
+        print("making renders and tables first (scripts/bench_accuracy.py) ...", file=sys.stderr)
+        bench_accuracy.run(args.rig, Path(args.work), None, lambda m: print(m, file=sys.stderr))
+    rows = []
+    with tempfile.TemporaryDirectory() as cold:
+        cold_row = _run_mode(args, "startup-cold-cache", 30.0, Path(cold), 3.0, 1.0)
+        warm_row = _run_mode(args, "startup-warm-cache", 30.0, Path(cold), 3.0, 1.0)
+        rows.append({"mode": "startup", "first_points_cold_s": cold_row["first_points_s"],
+                     "first_points_warm_s": warm_row["first_points_s"]})
+        for workers, threads in ((2, 1), (1, 2)):
+            rows.append(_run_mode(args, "30fps", 30.0, Path(cold), args.seconds, args.warmup, workers, threads))
+            rows.append(_run_mode(args, "max", 0.0, Path(cold), args.seconds, args.warmup, workers, threads))
+    machine = {"machine": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version(),
+               "image": "1640x1232", "rig": args.rig, "scene": args.scene}
+    if args.json:
+        print(json.dumps({"machine": machine, "rows": rows}, indent=2))
+    else:
+        print(f"prismdepth daemon on {machine}")
+        for r in rows:
+            print(json.dumps(r))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
