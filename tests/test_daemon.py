@@ -195,7 +195,7 @@ def test_subprocess_publishes_right_points_and_stops_cleanly_on_sigterm(small_ca
 def test_in_process_peer_leaves_and_returns_and_leds_end_off(small_calibration, sim_cache, tmp_path):
     port = _free_port()
     cfg = load_config(write_config(tmp_path / "d.toml", tables=small_calibration.tables_dir, sim_cache=sim_cache,
-                                   port=port))
+                                   port=port, extra="[pipeline]\npublish_nearest = true\n"))
     daemon = Daemon(cfg, duration_s=None)
     runner = threading.Thread(target=daemon.run, daemon=True)
     runner.start()
@@ -204,8 +204,16 @@ def test_in_process_peer_leaves_and_returns_and_leds_end_off(small_calibration, 
                      and daemon._parts.pipeline.stats.frames_in > 0, 240)
         leds = daemon._parts.leds
         sub = Subscriber(port)
-        assert _wait(lambda: len(sub.points) >= 2, 60)
+        nearest = []
+        sub.subs.append(sub.session.declare_subscriber("prismdepth/testbot/nearest",
+                                                       lambda s: nearest.append(json.loads(s.payload.to_bytes()))))
+        assert _wait(lambda: len(sub.points) >= 2 and nearest, 60)
         sub.close()
+        # The default scene's nearest object is the box (X = +20, Y = -110 mm, front face at 650 mm).
+        box = nearest[-1]
+        assert box["found"] and box["points"] >= 20
+        assert abs(box["centroid_mm"][0] - 20) < 30 and abs(box["centroid_mm"][1] + 110) < 30, box
+        assert 600 < box["near_mm"] < 700, box
         # Nobody listens: capture goes on, matching pauses.
         frames = daemon._parts.pipeline.stats.frames_in
         skipped = daemon._parts.pipeline.stats.skipped_no_subscriber

@@ -112,6 +112,8 @@ class PipelineSection:
     queue_frames: int = _key(3, min=1, max=256)
     max_cycle_ms: float = _key(200.0, min=1.0, max=10_000.0)
     publish_bands: bool = _key(False)
+    publish_nearest: bool = _key(False)
+    nearest_band_mm: float = _key(150.0, min=1.0, max=10_000.0)
     skip_without_subscribers: bool = _key(True)
 
 

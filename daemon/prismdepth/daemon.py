@@ -234,7 +234,8 @@ class Daemon:
                                      connect=list(z.connect), listen=list(z.listen), prefix=z.prefix,
                                      device=cfg.device.name, publish_bands=cfg.pipeline.publish_bands,
                                      skip_without_subscribers=cfg.pipeline.skip_without_subscribers,
-                                     multicast_scouting=z.multicast_scouting)
+                                     multicast_scouting=z.multicast_scouting,
+                                     publish_nearest=cfg.pipeline.publish_nearest)
             parts.session = open_session(settings)
             # The outlet owns the session from here on (its close() closes it; so does a failed init).
             parts.outlet = Outlet(parts.session, settings, info=self.info)
@@ -246,6 +247,8 @@ class Daemon:
                                       publish_bands=cfg.pipeline.publish_bands,
                                       paced=cam.backend == "replay" and not cfg.replay.fps,
                                       frame_threads=cfg.pipeline.frame_threads,
+                                      nearest_band_mm=cfg.pipeline.nearest_band_mm if cfg.pipeline.publish_nearest
+                                      else None,
                                       heartbeat=self._heartbeat, cache=cache)
             if parts.leds is not None:
                 parts.scheduler.start()  # lights the first band; switches once frames show the timing

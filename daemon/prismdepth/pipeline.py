@@ -176,7 +176,7 @@ class Pipeline:
     def __init__(self, *, camera, scheduler, tables: Tables, outlet: Outlet, params: DepthParams = DepthParams(),
                  bands: tuple[str, ...] = ("red", "green", "blue"), workers: int = 2, queue_frames: int = 6,
                  max_cycle_ns: int = 200_000_000, publish_bands: bool = False, paced: bool = False,
-                 frame_threads: int = 1,
+                 frame_threads: int = 1, nearest_band_mm: float | None = None,
                  heartbeat: Callable[[], None] | None = None, clock: Callable[[], int] = time.monotonic_ns,
                  cache: dict | None = None):
         missing = [b for b in bands if b not in tables.bands]
@@ -189,6 +189,8 @@ class Pipeline:
         #: whose frames would otherwise be read (and dropped) hundreds of times a second
         self.paced = paced
         self.frame_threads = frame_threads
+        #: publish the nearest object of every fused message (None: off)
+        self.nearest_band_mm = nearest_band_mm
         self.heartbeat = heartbeat or (lambda: None)
         self.clock = clock
         self.cache = {} if cache is None else cache
@@ -329,6 +331,13 @@ class Pipeline:
             self.stats.fused_out += 1
             self.stats.points_out += int(fused.u_px.size)
             self._first_points.set()
+        if self.nearest_band_mm is not None:
+            from .nearest import nearest_object
+
+            z = self.tables.meta.get("z_mm", {})
+            obj = nearest_object(fused.xyz_mm[:, 0], fused.xyz_mm[:, 1], fused.xyz_mm[:, 2],
+                                 z_min_mm=z.get("min"), z_max_mm=z.get("max"), band_mm=self.nearest_band_mm)
+            self.outlet.put_nearest({"seq": seq, "t_ns": t_latest, **obj.to_dict()})
 
     # -- status --------------------------------------------------------------------
 

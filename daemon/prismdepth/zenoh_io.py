@@ -71,6 +71,7 @@ class ZenohSettings:
     publish_bands: bool = False
     skip_without_subscribers: bool = True
     multicast_scouting: bool | None = None
+    publish_nearest: bool = False
 
 
 def _check_chunks(what: str, text: str, *, wildcard: bool = False) -> None:
@@ -124,10 +125,14 @@ class Keys:
     def alive(self) -> str:
         return f"{self.base}/alive"
 
+    @property
+    def nearest(self) -> str:
+        return f"{self.base}/nearest"
+
     def device_of(self, key: str) -> str:
         """The device chunk(s) of a concrete key under this prefix."""
         rest = str(key)[len(self.prefix) + 1:]
-        for suffix in ("/points", "/status", "/info", "/alive"):
+        for suffix in ("/points", "/status", "/info", "/alive", "/nearest"):
             i = rest.find(suffix)
             if i > 0:
                 return rest[:i]
@@ -270,6 +275,11 @@ class Outlet:
             self._status_pub = session.declare_publisher(self.keys.status, encoding=_JSON_ENCODING,
                                                          congestion_control=zenoh.CongestionControl.DROP)
             self._declared.append(self._status_pub)
+            self._nearest_pub = None
+            if settings.publish_nearest:
+                self._nearest_pub = session.declare_publisher(self.keys.nearest, encoding=_JSON_ENCODING,
+                                                              congestion_control=zenoh.CongestionControl.DROP)
+                self._declared.append(self._nearest_pub)
             self._queryable = session.declare_queryable(self.keys.info, zenoh.handlers.RingChannel(16))
             self._declared.append(self._queryable)
             # Declared last, so that "alive" means every other key is in place.
@@ -385,6 +395,22 @@ class Outlet:
             self.status_sent += 1
         return True
 
+    def put_nearest(self, nearest: dict[str, Any]) -> bool:
+        """Publish the nearest object of a fused message as JSON on ``nearest`` (with ``publish_nearest``)."""
+        if self._nearest_pub is None:
+            return False
+        payload = to_json(nearest)
+        with self._lock:
+            if self._closed:
+                return False
+            try:
+                self._nearest_pub.put(payload)
+            except zenoh.ZError as exc:
+                self.put_errors += 1
+                self.last_error = _clean(exc)
+                return False
+        return True
+
     def stats(self) -> dict[str, Any]:
         """Counters for the status message."""
         name = {None: "fused"}
@@ -485,14 +511,17 @@ def echo(settings: ZenohSettings, *, device: str = "*", duration_s: float | None
     deadline = t_start + duration_s if duration_s is not None else None
     next_rate = t_start + rate_every_s
     session = open_session(settings)
+    subs: list = []
     try:
-        subs = [session.declare_subscriber(keys.all_points, on_points)]
-        if status:
-            subs.append(session.declare_subscriber(keys.status, on_status))
-        subs.append(session.liveliness().declare_subscriber(keys.alive, on_alive, history=True))
-        print(f"# listening on {keys.all_points}{' and ' + keys.status if status else ''}", file=sys.stderr,
-              flush=True)
+        # Ctrl-C may come as soon as the first subscriber is declared (a test sends it then):
+        # the declarations sit inside the handler that turns it into a clean exit.
         try:
+            subs.append(session.declare_subscriber(keys.all_points, on_points))
+            if status:
+                subs.append(session.declare_subscriber(keys.status, on_status))
+            subs.append(session.liveliness().declare_subscriber(keys.alive, on_alive, history=True))
+            print(f"# listening on {keys.all_points}{' and ' + keys.status if status else ''}", file=sys.stderr,
+                  flush=True)
             while count is None or received < count:
                 now = time.monotonic()
                 if deadline is not None and now >= deadline:
