@@ -57,6 +57,32 @@ def _bilinear_patch_reference(img, u, v, r):
             + fy * ((1 - fx) * img[rows + 1, cols] + fx * img[rows + 1, cols + 1]))
 
 
+def warped_patch_reference(img, u, v, r, affine):
+    """The (2r+1, 2r+1) patch of ``img`` sampled bilinearly at (u, v) + A (dx, dy), float64; None if it leaves ``img``.
+
+    Twin of the warped branch of ``prismdepth.match._source_patch`` (before
+    normalisation): ``A = [[a0, a1], [a2, a3]]`` maps the patch offsets
+    (dx, dy) in [-r, r]^2 to ``img``; the parallelogram's corners must lie
+    at least ``_SRC_EDGE_PX`` inside the image's last column and row.
+    """
+    from prismdepth.match import _SRC_EDGE_PX
+
+    a0, a1, a2, a3 = (float(x) for x in affine)
+    height, width = img.shape
+    ext_u, ext_v = r * (abs(a0) + abs(a1)), r * (abs(a2) + abs(a3))
+    if not (u - ext_u >= _SRC_EDGE_PX and v - ext_v >= _SRC_EDGE_PX and u + ext_u < width - 1 - _SRC_EDGE_PX
+            and v + ext_v < height - 1 - _SRC_EDGE_PX):
+        return None
+    oy, ox = np.mgrid[-r:r + 1, -r:r + 1].astype(np.float64)
+    su = u + a0 * ox + a1 * oy
+    sv = v + a2 * ox + a3 * oy
+    x0, y0 = np.floor(su).astype(int), np.floor(sv).astype(int)
+    fx, fy = su - x0, sv - y0
+    img = img.astype(np.float64)
+    return ((1 - fy) * ((1 - fx) * img[y0, x0] + fx * img[y0, x0 + 1])
+            + fy * ((1 - fx) * img[y0 + 1, x0] + fx * img[y0 + 1, x0 + 1]))
+
+
 def _is_flat_reference(patch):
     from prismdepth.match import FLAT_ABS_STD, FLAT_REL_STD
 
@@ -86,11 +112,12 @@ def _curve_point_reference(curve, s):
     return (*(curve[k] + f * (curve[k + 1] - curve[k])), k + f)
 
 
-def zncc_along_curve_reference(src, dst, pt_uv, curve_uv, params):
+def zncc_along_curve_reference(src, dst, pt_uv, curve_uv, params, affine=None):
     """Twin of :func:`prismdepth.match.match_along_curves` for ONE point.
 
-    Returns ``(u, v, t, score, ok)`` as the kernel fills them (NaN where the
-    kernel leaves NaN).
+    ``affine`` (4,) is the point's row of ``src_affine`` (None: a square
+    patch). Returns ``(u, v, t, score, ok)`` as the kernel fills them (NaN
+    where the kernel leaves NaN).
     """
     r = params.radius_px
     nan = (math.nan, math.nan, math.nan, math.nan, False)
@@ -101,9 +128,14 @@ def zncc_along_curve_reference(src, dst, pt_uv, curve_uv, params):
     total = float(np.hypot(*np.diff(curve, axis=0).T).sum())
     if not total > 0:
         return nan
-    if not _patch_inside_reference(src, *pt_uv, r):
-        return nan
-    a = _bilinear_patch_reference(src, *pt_uv, r)
+    if affine is not None and tuple(affine) != (1.0, 0.0, 0.0, 1.0):
+        a = warped_patch_reference(src, *pt_uv, r, affine)
+        if a is None:
+            return nan
+    else:
+        if not _patch_inside_reference(src, *pt_uv, r):
+            return nan
+        a = _bilinear_patch_reference(src, *pt_uv, r)
     if _is_flat_reference(a):
         return nan
 

@@ -21,7 +21,7 @@ from prismdepth.match import (
     select_points,
     texture_score,
 )
-from reference import select_points_reference, zncc_along_curve_reference
+from reference import select_points_reference, warped_patch_reference, zncc_along_curve_reference
 
 #: Where a point's match sits at the K calibrated distances, relative to the
 #: nearest one: shifts along u (px) as a real curve has them, closer together
@@ -85,9 +85,10 @@ def random_points(rng, n, integer=False):
     return np.round(pts) if integer else pts
 
 
-def assert_agrees_with_reference(src, dst, pts, curves, params, m):
+def assert_agrees_with_reference(src, dst, pts, curves, params, m, affine=None):
     for i in range(len(pts)):
-        u, v, t, score, ok = zncc_along_curve_reference(src, dst, pts[i], curves[i], params)
+        u, v, t, score, ok = zncc_along_curve_reference(src, dst, pts[i], curves[i], params,
+                                                        None if affine is None else affine[i])
         assert m.ok[i] == ok, f"point {i}: kernel ok={m.ok[i]} (reason {m.reason[i]}), twin ok={ok}"
         np.testing.assert_allclose(m.score[i], score, atol=1e-4, err_msg=f"point {i}")
         np.testing.assert_allclose([m.u_px[i], m.v_px[i], m.t[i]], [u, v, t], atol=2e-3, err_msg=f"point {i}")
@@ -115,6 +116,48 @@ def test_kernel_matches_reference_on_random_scenes(rng, scene, params):
     m = match_along_curves(src, dst, pts, curves, params)
     assert m.ok.sum() > n // 3 and (~m.ok).sum() > 5  # both branches exercised
     assert_agrees_with_reference(src, dst, pts, curves, params, m)
+
+
+def test_warped_source_patches_agree_with_reference(rng, scene):
+    # The prism's halves image a surface with ~11 % different scale and
+    # opposite shear, so depth_band samples the source patch on a
+    # parallelogram (src_affine); bench-a's maps are about [[1.34, 0.47], [0.26, 1.10]].
+    src, dst = scene
+    n = 80
+    pts = random_points(rng, n)
+    pts[:10, 0] = rng.uniform(0, 12, 10)  # near the left and right edges: some leave src
+    pts[10:20, 0] = rng.uniform(src.shape[1] - 14, src.shape[1] - 1, 10)
+    affine = np.column_stack([rng.uniform(0.8, 1.4, n), rng.uniform(-0.5, 0.5, n), rng.uniform(-0.3, 0.3, n),
+                              rng.uniform(0.9, 1.2, n)])
+    affine[20:25] = (1.0, 0.0, 0.0, 1.0)  # the plain branch among them
+    curves = curves_through(true_match(pts), rng.uniform(0.2, 3.8, n))
+    params = MatchParams()
+    m = match_along_curves(src, dst, pts, curves, params, src_affine=affine)
+    assert (m.reason == MATCH_SRC_OUTSIDE).sum() >= 3 and m.ok.sum() > n // 4  # both branches exercised
+    assert_agrees_with_reference(src, dst, pts, curves, params, m, affine)
+
+
+def test_warped_patch_sampling_matches_reference(rng):
+    from prismdepth.match import _source_patch
+
+    src = smooth_texture(rng)
+    src.flags.writeable = False
+    r, size = 6, 13
+    tap_y, tap_x = (a.ravel().astype(np.float32) for a in np.mgrid[-r:r + 1, -r:r + 1])
+    scratch = (np.empty(size * size, np.float32), np.empty(size * size, np.float32), np.empty(size * size, np.uint32))
+    for _ in range(200):
+        aff = np.array([rng.uniform(0.7, 1.5), rng.uniform(-0.6, 0.6), rng.uniform(-0.4, 0.4), rng.uniform(0.8, 1.3)])
+        u, v = rng.uniform(-2, src.shape[1] + 2), rng.uniform(-2, src.shape[0] + 2)
+        a_hat = np.empty(size * size, np.float32)
+        status, mean, _sum = _source_patch(src, u, v, aff, r, tap_x, tap_y, a_hat, *scratch)
+        want = warped_patch_reference(src, u, v, r, aff)
+        if want is None:
+            assert status == MATCH_SRC_OUTSIDE
+            continue
+        assert status == MATCH_OK
+        want = (want - want.mean()) / np.sqrt(((want - want.mean()) ** 2).sum())
+        np.testing.assert_allclose(mean, warped_patch_reference(src, u, v, r, aff).mean(), rtol=1e-6)
+        np.testing.assert_allclose(a_hat, want.ravel(), atol=2e-5)
 
 
 def test_edge_cases_agree_with_reference_and_report_why(rng):

@@ -669,14 +669,19 @@ _F8_1D_RO = _nt.Array(_nt.float64, 1, "C", readonly=True)
 _F8_2D_RO = _nt.Array(_nt.float64, 2, "C", readonly=True)
 _F8_3D_RO = _nt.Array(_nt.float64, 3, "C", readonly=True)
 _I8_1D_RO = _nt.Array(_nt.int64, 1, "C", readonly=True)
+#: How far inside the image's far edges a warped source patch must stay, px (see _source_patch).
+_SRC_EDGE_PX = 1e-3
+
 
 @_nb.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
-def _source_patch(src, pu, pv, aff, r, a_hat):  # pragma: no cover - compiled
+def _source_patch(src, pu, pv, aff, r, tap_x, tap_y, a_hat, tap_fx, tap_fy, tap_k):  # pragma: no cover - compiled
     """Sample the source patch at (pu, pv) into ``a_hat`` and normalise it: zero mean, unit norm.
 
     ``aff`` (4,) maps a dst patch offset (dx, dy) to the src offset
     (a0 dx + a1 dy, a2 dx + a3 dy); (1, 0, 0, 1) samples a plain square
-    patch. Returns ``(status, mean, sum a_hat)``: status 0, or
+    patch; ``tap_x``, ``tap_y`` (n,) float32 are the taps' offsets
+    ``(dx - r, dy - r)`` in raster order, ``tap_fx``, ``tap_fy`` (n,)
+    float32 and ``tap_k`` (n,) uint32 scratch. Returns ``(status, mean, sum a_hat)``: status 0, or
     MATCH_SRC_OUTSIDE / MATCH_FLAT (then ``a_hat`` is not normalised).
     A function of its own, with its sums reassociated: inside the long
     match kernel the three 169-long reductions ran as serial float64 chains
@@ -705,35 +710,51 @@ def _source_patch(src, pu, pv, aff, r, a_hat):  # pragma: no cover - compiled
                 a_hat[dy * size + dx] = ((1.0 - fy) * ((1.0 - fx) * src[yy, xx] + fx * src[yy, xx + 1])
                                          + fy * ((1.0 - fx) * src[yy + 1, xx] + fx * src[yy + 1, xx + 1]))
     else:
-        # The warped patch is a parallelogram: its corners bound it.
+        # The warped patch is a parallelogram: its corners bound it. The
+        # 1e-3 px inside the far edges keeps every tap in the image although
+        # the taps' positions are float32 (rounding ~1e-6 px).
         ext_u = r * (abs(a0) + abs(a1))
         ext_v = r * (abs(a2) + abs(a3))
-        if not (pu - ext_u >= 0.0 and pv - ext_v >= 0.0 and pu + ext_u < s_width - 1.0
-                and pv + ext_v < s_height - 1.0):
+        if not (pu - ext_u >= _SRC_EDGE_PX and pv - ext_v >= _SRC_EDGE_PX
+                and pu + ext_u < s_width - 1.0 - _SRC_EDGE_PX and pv + ext_v < s_height - 1.0 - _SRC_EDGE_PX):
             return 2, 0.0, 0.0  # MATCH_SRC_OUTSIDE
         # Sample src where the dst patch's pixels map back to: the two
         # halves see a surface with different scale and shear, and a
         # square patch in each would not show the same texture.
-        # Readable form: a_hat[dy, dx] = bilinear(src, pu + a0 ox + a1 oy, pv + a2 ox + a3 oy) with
-        # (ox, oy) = (dx - r, dy - r). Written on the raveled image with unsigned indices so that LLVM
-        # vectorises the row with gathers (no negative-index wraparound): 2x faster than src[yy, xx].
-        flat = src.reshape(-1)
-        w = _nb.uint64(s_width)
-        for dy in range(size):
-            oy = dy - r
-            bu = pu + a1 * oy - a0 * r
-            bv = pv + a3 * oy - a2 * r
-            for dx in range(size):
-                su = bu + a0 * dx
-                sv = bv + a2 * dx
-                xf = math.floor(su)
-                yf = math.floor(sv)
-                fx = su - xf
-                fy = sv - yf
-                k = _nb.uint64(yf) * w + _nb.uint64(xf)
-                top = (1.0 - fx) * flat[k] + fx * flat[k + _nb.uint64(1)]
-                bot = (1.0 - fx) * flat[k + w] + fx * flat[k + w + _nb.uint64(1)]
-                a_hat[dy * size + dx] = (1.0 - fy) * top + fy * bot
+        # Readable form (left for reference; the float64 row loop it was, 2x slower)::
+        #
+        #     a_hat[dy, dx] = bilinear(src, pu + a0 ox + a1 oy, pv + a2 ox + a3 oy), (ox, oy) = (dx - r, dy - r)
+        #
+        # Flat loops over the taps (rows of 13 are too short for the
+        # vectoriser), in float32 relative to the pixel (xb, yb) at the
+        # parallelogram's top-left corner: positions stay small, exact to
+        # ~1e-6 px, and no offset is negative. 2.1x faster than the float64
+        # row loop (bench-a, 6,200 points: 1,170 -> 550 ns a patch).
+        xb = int(math.floor(pu - ext_u))
+        yb = int(math.floor(pv - ext_v))
+        flat = src.reshape(-1)[yb * s_width + xb:]
+        fu = np.float32(pu - xb)
+        fv = np.float32(pv - yb)
+        f0, f1, f2, f3 = np.float32(a0), np.float32(a1), np.float32(a2), np.float32(a3)
+        w32 = _nb.uint32(s_width)
+        zero = np.float32(0.0)
+        # Two loops: the taps' positions and weights (vectorised: pure arithmetic), then
+        # the reads (scalar: LLVM emits no gathers for this CPU, whose gathers are slow).
+        for q in range(n_pix):
+            # max: the corner tap is at >= 0 exactly, but float32 rounding may put it at -1e-7.
+            su = max(fu + f0 * tap_x[q] + f1 * tap_y[q], zero)
+            sv = max(fv + f2 * tap_x[q] + f3 * tap_y[q], zero)
+            xf = np.floor(su)  # float32 (math.floor would give an int, and float64 arithmetic after it)
+            yf = np.floor(sv)
+            tap_fx[q] = su - xf
+            tap_fy[q] = sv - yf
+            tap_k[q] = _nb.uint32(yf) * w32 + _nb.uint32(xf)
+        for q in range(n_pix):
+            k = tap_k[q]
+            fx = tap_fx[q]
+            top = flat[k] + fx * (flat[k + _nb.uint32(1)] - flat[k])
+            bot = flat[k + w32] + fx * (flat[k + w32 + _nb.uint32(1)] - flat[k + w32])
+            a_hat[q] = top + tap_fy[q] * (bot - top)
     total_a = 0.0
     for q in range(n_pix):
         total_a += a_hat[q]
@@ -815,6 +836,15 @@ def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, boxes, box_org, 
     for dy in range(size):
         for dx in range(size):
             offsets[dy * size + dx] = dy * d_width + dx
+    tap_x = np.empty(n_pix, dtype=np.float32)
+    tap_y = np.empty(n_pix, dtype=np.float32)
+    tap_fx = np.empty(n_pix, dtype=np.float32)  # scratch of _source_patch
+    tap_fy = np.empty(n_pix, dtype=np.float32)
+    tap_k = np.empty(n_pix, dtype=np.uint32)
+    for dy in range(size):
+        for dx in range(size):
+            tap_x[dy * size + dx] = dx - r
+            tap_y[dy * size + dx] = dy - r
     n_pts = pts_uv.shape[0]
     n_vert = curves_uv.shape[1]
     a_hat = np.empty(n_pix, dtype=np.float32)
@@ -854,7 +884,8 @@ def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, boxes, box_org, 
         while cum[last_seg + 1] - cum[last_seg] <= 0.0:
             last_seg -= 1
         # --- the source patch, normalised once: a_hat = (a - mean) / ||a - mean||
-        status, mean_a, sum_a = _source_patch(src, pu, pv, src_affine[i], r, a_hat)
+        status, mean_a, sum_a = _source_patch(src, pu, pv, src_affine[i], r, tap_x, tap_y, a_hat, tap_fx, tap_fy,
+                                              tap_k)
         if status != 0:
             out_reason[i] = status  # MATCH_SRC_OUTSIDE or MATCH_FLAT
             continue
