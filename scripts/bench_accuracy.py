@@ -105,6 +105,7 @@ def run(rig_name: str, work: Path, size: tuple[int, int] | None, log, baselines:
             t0 = time.perf_counter()
             fused, per_band = depth_cycle(tables, images, DepthParams(lookup=lookup), cache)
             ms = 1000 * (time.perf_counter() - t0)
+            log(f"[{rig_name}] {name} model-free {lookup}: {len(fused)} points, {ms:.0f} ms")
             order = list(per_band)
             for band, r in per_band.items():
                 zt = truth[band][r.v_px.astype(int), r.u_px.astype(int), 2]
@@ -193,11 +194,13 @@ def run_baselines(rig_name: str, rig, root: Path, tables, size, methods: list[st
     models = {}
     for m, calib in calibs.items():
         cache: dict = {}
+        t0 = time.perf_counter()
         try:
             em = fit_method_error_model(m, calib, cycles, cache)
         except ErrorModelError as exc:
             log(f"[{rig_name}] {m}: no error model ({exc})")
             continue
+        log(f"[{rig_name}] {m}: error model order {em.order} ({time.perf_counter() - t0:.0f} s)")
         models[m] = (em, cache)
         rows.append({"rig": rig_name, "scene": "error-model", "kind": "report", "band": "-", "method": m,
                      "order": em.order, "cv_rms_rel": em.cv_rms_rel, "loo": em.loo})
@@ -213,6 +216,7 @@ def run_baselines(rig_name: str, rig, root: Path, tables, size, methods: list[st
             t0 = time.perf_counter()
             pts = depth_method(m, calib, images, cache)
             ms = 1000 * (time.perf_counter() - t0)
+            log(f"[{rig_name}] {name} {m}: {len(pts)} points, {ms:.0f} ms")
             band = "fused" if not m.startswith("virtual-stereo") else calib.band
             rows.append({"rig": rig_name, "scene": name, "kind": kind, "band": band, "method": m,
                          "section": "methods", **_method_score(pts, truth, kind), "cycle_ms": ms})
