@@ -20,10 +20,12 @@ angle ``phi`` from the view's edge ray:
 The ray's angle to the baseline is the external angle plus ``phi``,
 :math:`\\theta = e + \\phi`, and with both rays
 :math:`Z = C / (\\cot\\theta_L - \\cot\\theta_R)`, :math:`X = x_L + Z \\cot\\theta_L`.
-The paper measures ``e`` with a protractor and takes ``VA`` from the lens; here
-the five numbers ``(e_L, VA_L, e_R, VA_R, C)`` per band are fitted (least
-squares in |dZ|/Z) to the calibration dots (the C_P samples of the model-free
-tables), the fairest stand-in for the protractor. ``Y`` uses a pinhole row
+The paper measures ``e`` with a protractor, takes ``VA`` from the lens and
+measures ``C``; here each view's ``(e, VA)`` and centre are fitted in angle to
+the calibration dots (the C_P samples of the model-free tables), the fairest
+stand-in for the protractor, and ``C`` is the distance between the two
+centres. Nothing is fitted to Z (a joint fit in Z collapses; see
+:func:`fit_angle_model`). ``Y`` uses a pinhole row
 model, ``Y = Z (v - v_0) / f_v``, fitted likewise.
 
 Assumptions, and where they break for a prism:
@@ -155,31 +157,22 @@ def fit_angle_model(samples: BandSamples, target: Target, split_cols: tuple[int,
 
     ql = view_fit(u_l, span_l)
     qr = view_fit(u_r, span_r)
-    # The centres x_c are barely determined (moving one by 8 mm turns its rays
-    # by ~0.5 degree, less than each view's misfit), so C is not taken from
-    # them: with the angles fixed, Z = C g, and the C that minimises the
-    # relative error is sum(g/z) / sum(g^2/z^2) -- the best baseline a tape
-    # measure could have given.
-    g, _ = _z_and_x((ql[0], ql[1], qr[0], qr[1], 1.0, 0.0), u_l, u_r, span_l, span_r, variant)
-    ok = np.isfinite(g)
-    c_best = float(np.sum(g[ok] / z[ok]) / np.sum(g[ok] ** 2 / z[ok] ** 2))
-    p0 = np.array([ql[0], ql[1], qr[0], qr[1], c_best])
-
-    def resid(p):
-        zp, _ = _z_and_x(np.concatenate([p, [0.0]]), u_l, u_r, span_l, span_r, variant)
-        r = (zp - z) / z
-        return np.where(np.isfinite(r), r, 10.0)
-
-    # Then all five jointly in |dZ|/Z, kept only if that is better.
-    fit = least_squares(resid, p0, method="lm", x_scale="jac")
-    best = fit.x if np.sum(resid(fit.x) ** 2) < np.sum(resid(p0) ** 2) else p0
-    p = np.concatenate([best, [0.0]])
+    # The paper's procedure: each view's angles measured on its own (the
+    # protractor and the lens's view angle; here each view's fit above), and
+    # the baseline between the two views' centres (the tape measure; here the
+    # fits' centres x_c). Nothing is fitted to Z. A joint least-squares refit
+    # of all five in |dZ|/Z collapsed: when the model cannot predict the
+    # parallax, C -> 0 (every Z ~ 2 mm, error ~100 % per point) is the cheapest
+    # solution (measured on bench-a: C = -0.009 mm); refitted in parallax it
+    # collapsed the other way, to VA ~ 0 and one Z for every pixel (the mean
+    # calibration distance). Neither is a triangulation any more.
+    p = np.array([ql[0], ql[1], qr[0], qr[1], qr[2] - ql[2], ql[2]])
     misfit_deg = [float(np.degrees(np.sqrt(np.mean((q[0] + view_angle(u, sp, q[1], variant)
                                                      - np.arctan2(z, x - q[2])) ** 2))))
                   for q, u, sp in ((ql, u_l, span_l), (qr, u_r, span_r))]
-    zp, xp = _z_and_x(np.concatenate([best, [0.0]]), u_l, u_r, span_l, span_r, variant)
-    p[5] = float(np.median(x - xp))
-    rms = float(np.sqrt(np.mean(resid(best) ** 2)))
+    zp, _ = _z_and_x(p, u_l, u_r, span_l, span_r, variant)
+    rel = (zp - z) / z
+    rms = float(np.sqrt(np.mean(np.where(np.isfinite(rel), rel, 10.0) ** 2)))
     # Rows: Y / Z = (v - v0) / f_v, a straight-line fit.
     a, b = np.polyfit(v_l, y / z, 1)
     return AngleModel(samples.band, variant, span_l, span_r, tuple(float(q) for q in p), (float(-b / a), float(1 / a)),
