@@ -174,7 +174,7 @@ class Pipeline:
     """
 
     def __init__(self, *, camera, scheduler, tables: Tables, outlet: Outlet, params: DepthParams = DepthParams(),
-                 bands: tuple[str, ...] = ("red", "green", "blue"), workers: int = 2, queue_frames: int = 6,
+                 bands: tuple[str, ...] = ("red", "green", "blue"), workers: int = 2, queue_frames: int = 3,
                  max_cycle_ns: int = 200_000_000, publish_bands: bool = False, paced: bool = False,
                  frame_threads: int = 1, nearest_band_mm: float | None = None,
                  heartbeat: Callable[[], None] | None = None, clock: Callable[[], int] = time.monotonic_ns,
@@ -203,6 +203,7 @@ class Pipeline:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._fuse_lock = threading.Lock()
+        self._publish_lock = threading.Lock()
         self._newest: dict[str, tuple[int, BandResult]] = {}  # band -> (t_ns, result) not yet fused
         self._fused_t_ns: dict[str, int] = {}  # band -> t_ns of its frame in the last fused message
         self._seq = 0
@@ -290,13 +291,15 @@ class Pipeline:
                 result = depth_band(self.tables, band, frame.image, self.params, self.cache,
                                     threads=self.frame_threads)
             except Exception as exc:  # noqa: BLE001  (one bad frame must not stop the daemon)
-                st.worker_errors += 1
+                with self._fuse_lock:
+                    st.worker_errors += 1
                 st.last_error = f"depth {band}: {exc!r}"
                 log.exception("depth of a %s frame failed", band)
                 continue
             self.band_ms.add(1000 * (time.perf_counter() - t0))
-            st.band_frames_done[band] += 1
-            st.band_points[band] += int(result.u_px.size)
+            with self._fuse_lock:  # two workers count at once: += on a dict entry is not atomic
+                st.band_frames_done[band] += 1
+                st.band_points[band] += int(result.u_px.size)
             if self.publish_bands and self.outlet.wants_points(band):
                 self.outlet.put_points(band_message(frame.seq, frame.t_ns, band, result), band)
             self._offer(band, frame.t_ns, result)
@@ -321,16 +324,19 @@ class Pipeline:
                 return
             group = {b: self._newest.pop(b)[1] for b in self.bands}
             t_latest = max(times)
+        fused = fuse_results(group, self.params)
+        # seq is taken where the message is put, so subscribers see it increase by one per message
+        # even when two workers fuse at once.
+        with self._publish_lock:
             self._seq += 1
             seq = self._seq
-        fused = fuse_results(group, self.params)
-        message = fused_message(seq, t_latest, fused)
-        if self.outlet.wants_points(None):
-            self.outlet.put_points(message, None)
-            self.latency_put_ms.add((self.clock() - t_latest) / 1e6)
-            self.stats.fused_out += 1
-            self.stats.points_out += int(fused.u_px.size)
-            self._first_points.set()
+            message = fused_message(seq, t_latest, fused)
+            if self.outlet.wants_points(None):
+                self.outlet.put_points(message, None)
+                self.latency_put_ms.add((self.clock() - t_latest) / 1e6)
+                self.stats.fused_out += 1
+                self.stats.points_out += int(fused.u_px.size)
+                self._first_points.set()
         if self.nearest_band_mm is not None:
             from .nearest import nearest_object
 
