@@ -1,0 +1,75 @@
+"""One-shot live calibration against the sim rig: board captures, refusals, atomic install."""
+
+from __future__ import annotations
+
+import hashlib
+import subprocess
+import sys
+
+import pytest
+
+from conftest import HALF, SMALL
+from prismdepth.camera import SimCamera
+from prismdepth.errors import CalibrationError
+from prismdepth.leds import BandLeds, make_pin_factory
+from prismdepth.livecalib import LiveCalibration
+from prismdepth.scene import plane_scene
+from prismdepth.simulate import DEFAULT_TARGET
+from prismdepth.tables import load_tables
+
+
+def test_live_calibration_end_to_end_with_the_sim_rig(tmp_path, sim_cache):
+    config = tmp_path / "c.toml"
+    config.write_text(f'[camera]\nbackend = "sim"\nwidth = {HALF[0]}\nheight = {HALF[1]}\n'
+                      f'[sim]\ncache_dir = "{sim_cache}"\n[leds]\npin_factory = "mock"\n')
+    out = tmp_path / "tables"
+    run = subprocess.run([sys.executable, "-m", "prismdepth.cli", "calibrate", "--live", "--sim", "--yes",
+                          "--config", str(config), "--z", "600:1200:300", "--frames", "1", "--out", str(out),
+                          "--captures", str(tmp_path / "captures")], capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stderr
+    tables = load_tables(out)
+    assert sorted(tables.bands) == ["blue", "green", "red"] and (tables.width, tables.height) == HALF
+    # Every distance and band was captured, with the dots of both halves counted as they came in.
+    for z in (600, 900, 1200):
+        for band in ("red", "green", "blue"):
+            assert f"z = {z} mm {band}:" in run.stderr
+    assert (tmp_path / "captures" / "capture.json").exists()
+    # The leave-one-distance-out report of the interior distance is printed, and small.
+    loo = [r for r in tables.meta["quality"]["leave_one_distance_out"] if r.get("points")]
+    assert loo and all(r["z_mm"] == 900.0 and r["median_rel"] < 0.01 for r in loo)
+    assert "leave-one-distance-out" in run.stderr and "tables installed" in run.stderr
+
+
+def _sha(path):
+    return hashlib.sha256((path / "tables.json").read_bytes()).hexdigest()
+
+
+def test_a_capture_without_the_reference_dot_is_refused_and_good_tables_are_kept(tmp_path, tables_copy,
+                                                                                sim_cache):
+    before = _sha(tables_copy)
+    leds = BandLeds({"red": 17, "green": 27, "blue": 22}, pin_factory=make_pin_factory("mock"))
+    # The "board" is a plain textured wall: no dots, so no reference dot in either half.
+    camera = SimCamera("default", plane_scene(900.0), leds=leds, width=SMALL[0], height=SMALL[1],
+                       frame_duration_us=50000, cache_dir=sim_cache)
+    said = []
+    session = LiveCalibration(camera=camera, leds=leds, target=DEFAULT_TARGET, z_mm=[600.0, 900.0, 1200.0],
+                              out=tables_copy, captures=tmp_path / "captures", frames=1,
+                              place_board=lambda z: camera, max_attempts=2, say=said.append)
+    try:
+        with pytest.raises(CalibrationError, match="2 captures refused"):
+            session.run()
+    finally:
+        camera.close()
+        leds.close()
+    assert any("capture refused" in m for m in said)
+    assert sum("attempt 1 of 2" in m for m in said) == 1
+    # Nothing was installed and nothing half-written was left: the old set loads as before.
+    assert _sha(tables_copy) == before
+    load_tables(tables_copy)
+    assert not (tmp_path / "captures").exists()
+
+
+def test_live_calibration_refuses_too_few_distances(tmp_path):
+    with pytest.raises(Exception, match="3 or more distances"):
+        LiveCalibration(camera=None, leds=None, target=DEFAULT_TARGET, z_mm=[600.0, 1200.0], out=tmp_path / "t",
+                        captures=tmp_path / "c")
