@@ -350,7 +350,12 @@ def run_virtual_stereo_calibration(captures: str | Path, posed: str | Path, out:
 class SgbmParams:
     """StereoSGBM and its filters (paper 002's pipeline)."""
 
-    block_px: int = 11  #: measured on bench-a planes: 11 beat 5 and 7 (RMS 8.7-9.8 % vs 10.7-11.2 %)
+    #: Measured on bench-a and bench-b (planes at 820 and 1130 mm, the slanted
+    #: plane, sphere-box-wall; 1640x1232): RMS |dZ|/Z falls from block 7 to 21-23
+    #: (bench-a plane-820: 10.7 % at 7, 9.8 % at 11, 8.0 % at 21) and breaks down
+    #: from 25-27 (points halve, RMS 11-17 %). The rectified columns are ~2.3x
+    #: the native ones (rows' focal length), so 21 spans ~9 native columns.
+    block_px: int = 21
     prefilter: tuple[str, ...] = ()  #: any of PREFILTERS, applied in order to both images
     wls: bool = False  #: WLS disparity filtering (needs opencv-contrib's ximgproc)
     wls_lambda: float = 8000.0
