@@ -205,3 +205,35 @@ def test_lookup_slope_is_the_cell_slope(small_calibration):
     ok = np.isfinite(xyz[:, 2]) & np.isfinite(z2)
     assert ok.sum() > 5
     np.testing.assert_allclose(slope[ok], np.abs(z2[ok] - xyz[ok, 2]) / h, rtol=5e-3)
+
+
+def test_channel_converted_where_read_gives_the_same_points(small_calibration, plane_sets):
+    # depth_band converts the band's channel only around the ROI and the
+    # curves; a rectangle too small would show as different matches here.
+    from prismdepth.depth import _depth_band
+
+    images, _ = _cycle(plane_sets[820.0])
+    for band in ("green", "blue"):
+        lazy = _depth_band(small_calibration.tables, band, images[band], DepthParams(), {}, None)
+        full = _depth_band(small_calibration.tables, band, images[band], DepthParams(), {}, None, full_channel=True)
+        assert len(lazy.u_px) > 100
+        for name in ("u_px", "v_px", "disparity_px", "xyz_mm", "sigma_mm"):
+            np.testing.assert_array_equal(getattr(lazy, name), getattr(full, name), err_msg=f"{band} {name}")
+
+
+def test_channel_kernel_matches_band_channel(rng):
+    from prismdepth.calib import band_channel
+    from prismdepth.depth import _Channel
+
+    for dtype, top in ((np.uint8, 255), (np.uint16, 65535)):
+        image = rng.integers(0, top + 1, (40, 60, 3)).astype(dtype)
+        ch = _Channel(image, "blue")
+        ch.need(-5, 20, 3, 17)  # clipped at the left edge
+        ch.need(10, 30, 10, 25)  # overlaps the first: only the rest is converted
+        ch.need(12, 14, 12, 14)  # inside both
+        want = np.zeros((40, 60), np.float32)
+        want[3:18, 0:21] = band_channel(image, "blue")[3:18, 0:21]
+        want[10:26, 10:31] = band_channel(image, "blue")[10:26, 10:31]
+        np.testing.assert_array_equal(ch.data, want)
+    with pytest.raises(ValueError, match="uint8 or uint16 RGB image"):
+        _Channel(np.zeros((4, 4), np.float32), "red")

@@ -457,3 +457,17 @@ def test_threads_give_the_same_matches(rng, scene):
     np.testing.assert_array_equal(one.u_px, two.u_px)
     with pytest.raises(ValueError, match="threads must be >= 1"):
         match_along_curves(src, dst, pts, curves, MatchParams(), threads=0)
+
+
+def test_finite_bbox_matches_numpy(rng):
+    from prismdepth.match import finite_bbox
+
+    uv = rng.uniform(-50, 900, (300, 7, 2))
+    uv[rng.random((300, 7)) < 0.2, 0] = np.nan
+    uv[rng.random((300, 7)) < 0.1, 1] = np.inf
+    flat = uv.reshape(-1, 2)
+    fin = flat[np.isfinite(flat).all(axis=1)]
+    want = (fin[:, 0].min(), fin[:, 0].max(), fin[:, 1].min(), fin[:, 1].max())
+    assert finite_bbox(uv) == want
+    assert finite_bbox(np.full((3, 2), np.nan)) is None
+    assert finite_bbox(np.zeros((0, 2))) is None

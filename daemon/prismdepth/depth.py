@@ -21,10 +21,11 @@ import numpy as np
 from numba import types as _nt
 from numpy.typing import NDArray
 
-from .calib import BandTables, band_channel, paper_lookup
+from .calib import CHANNEL, BandTables, band_channel, paper_lookup
 from .fuse import BandPoints, FusedPoints, fuse_bands
 from .lookup import lookup_dense_slope
-from .match import Matches, MatchParams, left_right_check, match_along_curves, select_points, texture_score
+from .match import (Matches, MatchParams, finite_bbox, left_right_check, match_along_curves, select_points,
+                    texture_score)
 from .tables import Tables
 
 __all__ = ["DepthParams", "BandResult", "depth_band", "depth_cycle", "fuse_results", "MATCH_SIGMA_PX"]
@@ -150,6 +151,103 @@ def _inverse2(a: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.column_stack([a[:, 3], -a[:, 1], -a[:, 2], a[:, 0]]) / det[:, None]
 
 
+_U8_3D_RO = _nt.Array(_nt.uint8, 3, "C", readonly=True)
+_U16_3D_RO = _nt.Array(_nt.uint16, 3, "C", readonly=True)
+
+
+@_nb.njit([_nt.void(img, _nt.int64, _nt.float32, _nt.int64, _nt.int64, _nt.int64, _nt.int64, _nt.float32[:, ::1])
+           for img in (_U8_3D_RO, _U16_3D_RO)], cache=True, nogil=True)
+def _channel_kernel(image, c, scale, v0, v1, u0, u1, out):  # pragma: no cover - compiled
+    """``out[v, u] = float32(image[v, u, c]) * scale`` for v in [v0, v1), u in [u0, u1).
+
+    The numpy twin is :func:`prismdepth.calib.band_channel` on the same rectangle.
+    """
+    for v in range(v0, v1):
+        for u in range(u0, u1):
+            out[v, u] = np.float32(image[v, u, c]) * scale
+
+
+class _Channel:
+    """The band's channel as float32 in [0, 1], converted only where it is read.
+
+    The stages read about a quarter of the frame (the calibrated region of
+    the left half, where the curves run in the right half, and around them),
+    and converting all of it cost about 2 ms of a 1640x1232 frame. ``need``
+    converts a rectangle (again if it overlaps one already done: same
+    values); the rest of ``data`` stays 0 (``np.zeros`` maps its pages
+    lazily, so untouched rows cost nothing).
+    """
+
+    def __init__(self, image: NDArray, band: str, full: bool = False):
+        if image.ndim != 3 or image.shape[2] < 3 or image.dtype not in (np.uint8, np.uint16):
+            raise ValueError(f"depth_band expects an (H, W, 3) uint8 or uint16 RGB image, got shape {image.shape} "
+                             f"and dtype {image.dtype}")
+        if full:
+            self.data = band_channel(image, band)
+            self._image = None
+            return
+        image = np.ascontiguousarray(image)
+        if image.flags.writeable:
+            image = image.view()
+            image.flags.writeable = False  # the kernel's signature takes read-only arrays
+        self._image = image
+        self._c = CHANNEL[band]
+        self._scale = np.float32(1.0 / (65535.0 if image.dtype == np.uint16 else 255.0))
+        self.data = np.zeros(image.shape[:2], dtype=np.float32)
+        self._done: list[tuple[int, int, int, int]] = []  # (v0, v1, u0, u1) converted so far
+
+    def need(self, u_lo: float, u_hi: float, v_lo: float, v_hi: float) -> None:
+        """Convert (at least) the pixels with u_lo <= u <= u_hi and v_lo <= v <= v_hi, clipped to the frame."""
+        if self._image is None:
+            return
+        h, w = self.data.shape
+        u0, u1 = max(0, int(math.floor(u_lo))), min(w, int(math.ceil(u_hi)) + 1)
+        v0, v1 = max(0, int(math.floor(v_lo))), min(h, int(math.ceil(v_hi)) + 1)
+        pieces = [(v0, v1, u0, u1)] if u1 > u0 and v1 > v0 else []
+        # The stages' rectangles overlap much (each half is asked for twice):
+        # convert only what no earlier rectangle did.
+        for done in self._done:
+            pieces = [p for piece in pieces for p in _rect_minus(piece, done)]
+        for v0, v1, u0, u1 in pieces:
+            _channel_kernel(self._image, self._c, self._scale, v0, v1, u0, u1, self.data)
+            self._done.append((v0, v1, u0, u1))
+
+    def need_around(self, uv: NDArray[np.float64], pad_px: float) -> None:
+        """Convert the bounding box of the finite points ``uv`` (..., 2), widened by ``pad_px``."""
+        if self._image is None:
+            return
+        box = finite_bbox(uv)
+        if box is not None:
+            self.need(box[0] - pad_px, box[1] + pad_px, box[2] - pad_px, box[3] + pad_px)
+
+
+def _rect_minus(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> list[tuple[int, int, int, int]]:
+    """The half-open rectangle ``a`` = (v0, v1, u0, u1) minus ``b``, as up to four disjoint rectangles."""
+    av0, av1, au0, au1 = a
+    bv0, bv1, bu0, bu1 = b
+    if bv0 >= av1 or bv1 <= av0 or bu0 >= au1 or bu1 <= au0:
+        return [a]
+    out = []
+    if av0 < bv0:
+        out.append((av0, bv0, au0, au1))
+    if bv1 < av1:
+        out.append((bv1, av1, au0, au1))
+    mv0, mv1 = max(av0, bv0), min(av1, bv1)
+    if au0 < bu0:
+        out.append((mv0, mv1, au0, bu0))
+    if bu1 < au1:
+        out.append((mv0, mv1, bu1, au1))
+    return out
+
+
+def _patch_reach_px(affine: NDArray[np.float64], radius_px: int) -> float:
+    """How far from its centre a (warped) patch reads, px: its parallelogram's extent plus the bilinear tap."""
+    if affine.size == 0:
+        return radius_px + 2.0
+    a = np.abs(affine)
+    return float(radius_px * max(np.max(a[:, 0] + a[:, 1]), np.max(a[:, 2] + a[:, 3]))) + 2.0
+
+
 @dataclass(frozen=True)
 class _BandCache:
     """What depth_band needs per band that depends on the tables only; built once, then only read."""
@@ -217,21 +315,39 @@ def depth_band(tables: Tables, band: str, image: NDArray, params: DepthParams = 
     band frames in parallel itself). The kernels release the GIL; what holds
     it is a few numpy calls (about a tenth of the time).
     """
+    return _depth_band(tables, band, image, params, cache, threads)
+
+
+def _depth_band(tables: Tables, band: str, image: NDArray, params: DepthParams, cache: dict | None,
+                threads: int | None, full_channel: bool = False) -> BandResult:
+    """:func:`depth_band`; ``full_channel`` converts the whole channel first (the tests compare both ways)."""
     t = tables.bands[band]
-    channel = band_channel(image, band)
+    ch = _Channel(image, band, full_channel)
+    channel = ch.data
     cache = {} if cache is None else cache
-    pts = select_candidates(t, channel, params, cache)
     c = _band_cache(t, channel.shape, params, cache)
+    r = params.match.radius_px
+    # What each stage reads (see match_along_curves): the texture window over
+    # the ROI; each source patch's parallelogram; the dst patches and their
+    # bilinear taps within margin_px of the curves (one more pixel for the box
+    # sums' neighbour products).
+    dst_pad = params.match.margin_px + r + 3.0
+    ch.need(c.roi[1].start, c.roi[1].stop - 1, c.roi[0].start, c.roi[0].stop - 1)
+    pts = select_candidates(t, channel, params, cache)
     n_cand = pts.shape[0]
     curves = _sample(c.epi, t.grid, pts)
     jac_pts = _affines(c.jac, t.grid, pts)
-    m = match_along_curves(channel, channel, pts, curves, params.match, src_affine=_inverse2(jac_pts),
-                           threads=threads)
+    src_affine = _inverse2(jac_pts)
+    ch.need_around(pts, _patch_reach_px(src_affine, r))
+    ch.need_around(curves, dst_pad)
+    m = match_along_curves(channel, channel, pts, curves, params.match, src_affine=src_affine, threads=threads)
     ok = m.ok.copy()
     if params.lr_check and ok.any():
         right = np.column_stack([m.u_px, m.v_px])
         idx = np.flatnonzero(ok)
         back_curves = _sample(c.epi_back, t.back_grid, right[idx])
+        ch.need_around(right[idx], _patch_reach_px(jac_pts[idx], r))
+        ch.need_around(back_curves, dst_pad)
         back = match_along_curves(channel, channel, right[idx], back_curves, params.match, src_affine=jac_pts[idx],
                                   threads=threads)
         full_back_u = np.full(pts.shape[0], np.nan)

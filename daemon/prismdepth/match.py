@@ -1041,6 +1041,34 @@ def _pool() -> ThreadPoolExecutor:
         return _POOL
 
 
+@_nb.njit(_nt.UniTuple(_nt.float64, 4)(_F8_2D_RO), cache=True, nogil=True)
+def _finite_bbox_kernel(uv):  # pragma: no cover - compiled
+    """(u_min, u_max, v_min, v_max) over the rows of ``uv`` (M, 2) with both finite; (inf, -inf, inf, -inf) if none."""
+    u_min = v_min = np.inf
+    u_max = v_max = -np.inf
+    for i in range(uv.shape[0]):
+        u = uv[i, 0]
+        v = uv[i, 1]
+        if math.isfinite(u) and math.isfinite(v):
+            u_min = min(u_min, u)
+            u_max = max(u_max, u)
+            v_min = min(v_min, v)
+            v_max = max(v_max, v)
+    return u_min, u_max, v_min, v_max
+
+
+def finite_bbox(uv: NDArray[np.float64]) -> tuple[float, float, float, float] | None:
+    """``(u_min, u_max, v_min, v_max)`` of the points ``uv`` (..., 2) whose u and v are finite; None if none are.
+
+    A kernel because numpy's reductions over an (M, 2) array's first axis
+    are slow (~2 ms for the 45,000 curve vertices of a frame, against ~0.05).
+    """
+    flat = np.ascontiguousarray(uv, dtype=np.float64).reshape(-1, 2).view()
+    flat.flags.writeable = False  # the kernel takes read-only arrays (memory maps, shared caches)
+    box = _finite_bbox_kernel(flat)
+    return None if box[0] > box[1] else box
+
+
 def dst_box_sums(dst: NDArray[np.float32], curves_uv: NDArray[np.float64], radius_px: int,
                  margin_px: float) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Box sums of ``dst`` (see _box_kernel) over the windows the curves' candidates can use.
@@ -1052,17 +1080,16 @@ def dst_box_sums(dst: NDArray[np.float32], curves_uv: NDArray[np.float64], radiu
     """
     size = 2 * radius_px + 1
     height, width = dst.shape
-    u = curves_uv[..., 0]
-    v = curves_uv[..., 1]
-    fin = np.isfinite(u) & np.isfinite(v)
+    box = finite_bbox(curves_uv)
     origin = np.zeros(2, dtype=np.int64)
-    if not fin.any():
+    if box is None:
         return np.zeros((0, 0, 6)), origin
+    u_min, u_max, v_min, v_max = box
     pad = margin_px + 2.0
-    x0 = max(0, int(math.floor(u[fin].min() - pad)) - radius_px)
-    y0 = max(0, int(math.floor(v[fin].min() - pad)) - radius_px)
-    x1 = min(width - size, int(math.ceil(u[fin].max() + pad)) - radius_px)
-    y1 = min(height - size, int(math.ceil(v[fin].max() + pad)) - radius_px)
+    x0 = max(0, int(math.floor(u_min - pad)) - radius_px)
+    y0 = max(0, int(math.floor(v_min - pad)) - radius_px)
+    x1 = min(width - size, int(math.ceil(u_max + pad)) - radius_px)
+    y1 = min(height - size, int(math.ceil(v_max + pad)) - radius_px)
     if x1 < x0 or y1 < y0:
         return np.zeros((0, 0, 6)), origin
     boxes = np.empty((y1 - y0 + 1, x1 - x0 + 1, 6))
