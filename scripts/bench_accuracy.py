@@ -22,7 +22,12 @@ renders; those rows carry ``method``, ``section`` = ``methods`` and
 ``cycle_ms``. Existing rows carry ``method`` too (``model-free-dense`` or
 ``model-free-paper``).
 
-    python scripts/bench_accuracy.py [--rigs bench-a,bench-b] [--size 1640x1232] [--methods all|none|M,...] [--json]
+``--markdown`` prints the README's comparison tables instead; ``--from-json
+A.json,B.json --markdown`` renders them from saved ``--json`` output (one run
+per rig, or WLS rows from a venv with opencv-contrib) without recomputing.
+
+    python scripts/bench_accuracy.py [--rigs bench-a,bench-b] [--size 1640x1232] [--methods all|none|M,...] [--json|--markdown]
+    python scripts/bench_accuracy.py --from-json out/a.json,out/b.json --markdown
 """
 
 from __future__ import annotations
@@ -238,7 +243,15 @@ def main(argv=None) -> int:
                         help=f"comma-separated methods to compare (default all: {', '.join(METHODS)}); "
                              f"'none' gives the model-free rows only")
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--markdown", action="store_true",
+                        help="print the README's comparison tables (markdown) instead of the text table")
+    parser.add_argument("--from-json", default=None, metavar="FILE[,FILE...]",
+                        help="render rows saved by --json (e.g. one file per rig) instead of running")
     args = parser.parse_args(argv)
+    if args.from_json:
+        rows = [r for f in args.from_json.split(",") for r in json.loads(Path(f).read_text())]
+        print(format_markdown(rows) if args.markdown else format_methods(rows))
+        return 0
     warnings.simplefilter("ignore", RuntimeWarning)
     size = tuple(int(x) for x in args.size.split("x")) if args.size else None
     methods = [] if args.methods == "none" else list(METHODS) if args.methods == "all" else args.methods.split(",")
@@ -251,6 +264,9 @@ def main(argv=None) -> int:
         rows += run(rig, Path(args.work), size, log, methods)
     if args.json:
         print(json.dumps(rows, indent=1))
+        return 0
+    if args.markdown:
+        print(format_markdown(rows))
         return 0
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}")
     print(f"{'rig':8s} {'scene':22s} {'band':6s} {'lookup':6s} {'points':>6s} {'median':>8s} {'RMS':>8s} {'>5%':>7s}")
@@ -302,6 +318,58 @@ def format_methods(rows: list[dict]) -> str:
             lines.append(f"{r['rig']}: error model {r['method']}: order {r['order']} (held-out RMS by order {cv}); "
                          f"per held-out distance {loo}")
     return "\n".join(lines)
+
+
+def _pct(x: float, digits: int = 2) -> str:
+    return "-" if x is None or not math.isfinite(x) else f"{100 * x:.{digits}f} %"
+
+
+CONVENTIONAL = ("virtual-stereo", "angle-per-pixel")
+
+
+def format_markdown(rows: list[dict]) -> str:
+    """The README's tables: every method per rig and in-range scene (raw and with the error model), the
+    target per rig and scene, the out-of-range scenes, and what was skipped."""
+    meth = [r for r in rows if r.get("section") == "methods"]
+    raw = [r for r in meth if not r["method"].endswith("+corrected")]
+    fixed = {(r["rig"], r["scene"], r["method"].removesuffix("+corrected")): r
+             for r in meth if r["method"].endswith("+corrected")}
+    green = {(r["rig"], r["scene"]): r for r in rows
+             if r.get("section") is None and r.get("band") == "green" and r.get("lookup") == "dense"}
+    em = {(r["rig"], r["method"]): r["order"] for r in rows if r.get("scene") == "error-model"}
+    out = ["| rig | scene | method | band | points | median | RMS | > 5 % | ms/cycle | corrected: order | median | RMS "
+           "| > 5 % |", "| --- | --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for r in raw:
+        if r["kind"] != "inside":
+            continue
+        c = fixed.get((r["rig"], r["scene"], r["method"]))
+        tail = (f"{c['order']} | {_pct(c['median_rel'])} | {_pct(c['rms_rel'])} | {_pct(c['outlier_frac'], 1)}"
+                if c else "0 (= raw) | | | " if em.get((r["rig"], r["method"])) == 0 else "no fit | | | ")
+        out.append(f"| {r['rig']} | {r['scene']} | {r['method']} | {r['band']} | {r['points']:,} | "
+                   f"{_pct(r['median_rel'])} | {_pct(r['rms_rel'])} | {_pct(r['outlier_frac'], 1)} | "
+                   f"{r['cycle_ms']:.0f} | {tail} |")
+    out += ["", "| rig | scene | model-free-dense RMS (green only) | best conventional RMS (method) | ratio | target "
+            "(>= 2x) |", "| --- | --- | ---: | ---: | ---: | --- |"]
+    for rig, scene in dict.fromkeys((r["rig"], r["scene"]) for r in raw if r["kind"] == "inside"):
+        mf = next(r for r in raw if (r["rig"], r["scene"], r["method"]) == (rig, scene, "model-free-dense"))
+        conv = [r for r in meth if (r["rig"], r["scene"]) == (rig, scene) and r["method"].startswith(CONVENTIONAL)
+                and r["points"] and math.isfinite(r["rms_rel"])]
+        best = min(conv, key=lambda r: r["rms_rel"])
+        ratio = best["rms_rel"] / mf["rms_rel"]
+        g = green.get((rig, scene))
+        out.append(f"| {rig} | {scene} | {_pct(mf['rms_rel'])} ({_pct(g['rms_rel']) if g else '-'}) | "
+                   f"{_pct(best['rms_rel'])} ({best['method']}) | {ratio:.1f}x | "
+                   f"{'met' if ratio >= 2 else '**not met**'} |")
+    outside = [r for r in raw if r["kind"] == "outside"]
+    if outside:
+        names = list(dict.fromkeys(r["method"] for r in outside))
+        out += ["", "Outside the calibrated range every reported point is an error (points reported):", "",
+                "| rig | scene | " + " | ".join(names) + " |", "| --- | --- |" + " ---: |" * len(names)]
+        for rig, scene in dict.fromkeys((r["rig"], r["scene"]) for r in outside):
+            n = {r["method"]: r["points"] for r in outside if (r["rig"], r["scene"]) == (rig, scene)}
+            out.append(f"| {rig} | {scene} | " + " | ".join(f"{n.get(m, '-')}" for m in names) + " |")
+    notes = [f"- {r['rig']}: {r['method']} skipped: {r['skipped']}" for r in rows if r.get("kind") == "skipped"]
+    return "\n".join(out + ([""] + notes if notes else []))
 
 
 if __name__ == "__main__":
