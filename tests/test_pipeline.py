@@ -152,3 +152,27 @@ def test_sim_camera_frames_reach_the_matcher_only_when_one_band_lit_them(
         # Only the frames before the first switch (the first band alone, rightly used) are assigned.
         assert sum(sync["assigned"].values()) <= 2 and sync["rejected_mixed"] >= st["frames_in"] - 3, sync
         assert sum(st["band_frames_done"].values()) <= 2 and not [m for b, m in outlet.messages if b is None]
+
+
+def test_a_hung_worker_is_reported_so_the_watchdog_goes_unfed(small_calibration, small_scene, warm_cache,
+                                                              monkeypatch):
+    import prismdepth.pipeline as pipeline_module
+
+    release = threading.Event()
+
+    def hung_depth_band(*args, **kwargs):
+        release.wait(30)  # a kernel that never returns, until the test lets it go
+        raise RuntimeError("released")
+
+    monkeypatch.setattr(pipeline_module, "depth_band", hung_depth_band)
+    camera = ReplayCamera(small_scene.captures, fps=100.0, loop=True)
+    pipe = Pipeline(camera=camera, scheduler=BandScheduler(None), tables=small_calibration.tables,
+                    outlet=RecordingOutlet(), workers=1, cache=warm_cache)
+    pipe.start()
+    try:
+        assert pipe.stalled(after_s=60.0) is None
+        assert _wait(lambda: pipe.stalled(after_s=0.5) is not None, 10)
+        assert "no worker finished one" in pipe.stalled(after_s=0.5)
+    finally:
+        release.set()
+        pipe.stop()

@@ -318,6 +318,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     from .daemon import run
 
+    import faulthandler
+
+    # When systemd's watchdog kills a hung daemon (SIGABRT), every thread's stack goes to the journal.
+    faulthandler.enable()
     logging.basicConfig(level=args.log_level, format="%(levelname)s %(name)s: %(message)s")
     overrides = {"zenoh__config_file": args.zenoh_config, "zenoh__connect": args.connect,
                  "zenoh__listen": args.listen, "device__name": args.device, "tables__dir": args.tables}

@@ -199,6 +199,7 @@ class Daemon:
         self.first_points_s: float | None = None
         self._last_watchdog = 0.0
         self._ready = False
+        self._stall_logged = False
         self._cpu0 = (time.monotonic(), os.times())
         self._rate0: tuple[float, int, int] | None = None
 
@@ -264,11 +265,22 @@ class Daemon:
         return parts
 
     def _heartbeat(self) -> None:
-        """Called by the capture thread once per frame: feeds systemd's watchdog (rate-limited)."""
+        """Called by the capture thread once per frame: feeds systemd's watchdog (rate-limited).
+
+        Frames arriving is not enough: while the workers look hung (frames waiting,
+        none finished for 10 s) the watchdog goes unfed, so systemd restarts us.
+        """
         now = time.monotonic()
-        if now - self._last_watchdog >= 0.5:
-            self._last_watchdog = now
+        if now - self._last_watchdog < 0.5:
+            return
+        self._last_watchdog = now
+        parts = self._parts
+        stall = parts.pipeline.stalled() if parts is not None and parts.pipeline is not None else None
+        if stall is None:
             self.notifier.watchdog()
+        elif not self._stall_logged:
+            self._stall_logged = True
+            log.error("not feeding the watchdog: %s", stall)
 
     # -- what the outside sees -------------------------------------------------------
 

@@ -208,6 +208,7 @@ class Pipeline:
         self._fused_t_ns: dict[str, int] = {}  # band -> t_ns of its frame in the last fused message
         self._seq = 0
         self._first_frame = threading.Event()
+        self._last_done = time.monotonic()
         self._first_points = threading.Event()
 
     # -- life cycle ----------------------------------------------------------------
@@ -246,6 +247,19 @@ class Pipeline:
     @property
     def dropped(self) -> int:
         return self._queue.dropped
+
+    def stalled(self, after_s: float = 10.0) -> str | None:
+        """Why the workers look hung (frames waiting, none finished for ``after_s``), or None.
+
+        The capture thread feeds the systemd watchdog only while this is None,
+        so a matcher stuck in a kernel gets the service restarted too.
+        """
+        if len(self._queue) == 0:
+            return None
+        idle_s = time.monotonic() - self._last_done
+        if idle_s > after_s:
+            return f"{len(self._queue)} band frame(s) waiting and no worker finished one for {idle_s:.0f} s"
+        return None
 
     # -- threads -------------------------------------------------------------------
 
@@ -297,6 +311,7 @@ class Pipeline:
                 log.exception("depth of a %s frame failed", band)
                 continue
             self.band_ms.add(1000 * (time.perf_counter() - t0))
+            self._last_done = time.monotonic()
             with self._fuse_lock:  # two workers count at once: += on a dict entry is not atomic
                 st.band_frames_done[band] += 1
                 st.band_points[band] += int(result.u_px.size)
