@@ -401,7 +401,12 @@ def run(config_path: str | None, *, overrides: dict | None = None, duration_s: f
 
     overrides = dict(overrides or {})
     if sim:
-        overrides = {**sim_overrides(str(sim_tables_dir())), **{k: v for k, v in overrides.items() if v is not None}}
+        tables = sim_tables_dir()
+        if not (tables / "tables.json").exists():
+            raise PrismDepthError(f"--sim needs the shipped sim tables, expected at {tables}; run from a checkout "
+                                  "of prismdepth, set PRISMDEPTH_SIM_TABLES to a copy of calib_tables/sim-default, "
+                                  "or rebuild them with scripts/make-sim-tables")
+        overrides = {**sim_overrides(str(tables)), **{k: v for k, v in overrides.items() if v is not None}}
     cfg = apply_overrides(load_config(config_path), **overrides)
     daemon = Daemon(cfg, config_path=config_path, overrides=overrides, duration_s=duration_s)
     signal.signal(signal.SIGTERM, daemon.request_stop)
