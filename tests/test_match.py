@@ -446,15 +446,24 @@ def test_correlation_block_matches_reference(rng, n_rows, n_vec):
     assert out[0] == 99.0 and out[3 + (n_rows - 1) * out_ld + 8 * n_vec] == 99.0  # nothing written outside
 
 
-def test_threads_give_the_same_matches(rng, scene):
+def test_threads_give_the_same_matches(rng, scene, monkeypatch):
+    import prismdepth.match
+
+    monkeypatch.setattr(prismdepth.match, "_CHUNK_PTS", 64)  # 10 chunks, each with its own box sums
     src, dst = scene
     pts = random_points(rng, 600)
     curves = curves_through(true_match(pts), rng.uniform(0.2, 3.8, len(pts)))
     one = match_along_curves(src, dst, pts, curves, MatchParams(), threads=1)
-    two = match_along_curves(src, dst, pts, curves, MatchParams(), threads=2)
+    for threads in (2, 3):
+        more = match_along_curves(src, dst, pts, curves, MatchParams(), threads=threads)
+        np.testing.assert_array_equal(one.reason, more.reason)
+        np.testing.assert_array_equal(one.u_px, more.u_px)
     assert one.ok.sum() > 100
-    np.testing.assert_array_equal(one.reason, two.reason)
-    np.testing.assert_array_equal(one.u_px, two.u_px)
+    # Chunks agree with one pass to rounding (the box sums start elsewhere).
+    monkeypatch.setattr(prismdepth.match, "_CHUNK_PTS", 10_000)
+    whole = match_along_curves(src, dst, pts, curves, MatchParams())
+    np.testing.assert_array_equal(one.reason, whole.reason)
+    np.testing.assert_allclose(one.u_px, whole.u_px, atol=1e-9)
     with pytest.raises(ValueError, match="threads must be >= 1"):
         match_along_curves(src, dst, pts, curves, MatchParams(), threads=0)
 

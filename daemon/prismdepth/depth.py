@@ -24,8 +24,8 @@ from numpy.typing import NDArray
 from .calib import CHANNEL, BandTables, band_channel, paper_lookup
 from .fuse import BandPoints, FusedPoints, fuse_bands
 from .lookup import lookup_dense_slope
-from .match import (Matches, MatchParams, finite_bbox, left_right_check, match_along_curves, select_points,
-                    texture_score)
+from .match import (Matches, MatchParams, _share, finite_bbox, left_right_check, match_along_curves,
+                    select_points, texture_score)
 from .tables import Tables
 
 __all__ = ["DepthParams", "BandResult", "depth_band", "depth_cycle", "fuse_results", "MATCH_SIGMA_PX"]
@@ -288,16 +288,35 @@ def _band_cache(t: BandTables, shape: tuple[int, int], params: DepthParams,
     return entry
 
 
+#: The texture score is computed in this many bands of rows (each with a
+#: halo of the window's reach), whatever the threads, so that the points do
+#: not depend on them.
+_SCORE_BANDS = 2
+
+
 def select_candidates(t: BandTables, channel: NDArray[np.float32], params: DepthParams,
-                      cache: dict) -> NDArray[np.float64]:
+                      cache: dict, threads: int | None = None) -> NDArray[np.float64]:
     """Recognisable points (N, 2) of the left half's calibrated region, one per cell at most.
 
     Texture is scored only over the calibrated region's bounding box (about a
     sixth of the frame): nothing outside it could be looked up. ``cache``
     keeps, per band, what depends on the tables only (see _BandCache).
+    ``threads`` share the bands of rows of the score (OpenCV and numpy
+    release the GIL); default 1.
     """
     c = _band_cache(t, channel.shape, params, cache)
-    score = texture_score(channel[c.roi], params.match.radius_px)
+    r = params.match.radius_px
+    region = channel[c.roi]
+    score = np.empty(region.shape, dtype=np.float32)
+    cuts = np.linspace(0, region.shape[0], _SCORE_BANDS + 1).astype(int)
+    halo = r + 2  # the Sobel's row and the window's r rows, and one to spare
+
+    def run(k):
+        lo, hi = cuts[k], cuts[k + 1]
+        a, b = max(0, lo - halo), min(region.shape[0], hi + halo)
+        score[lo:hi] = texture_score(region[a:b], r)[lo - a:hi - a]
+
+    _share(run, _SCORE_BANDS, 1 if threads is None else int(threads))
     pts = select_points(score, c.mask[c.roi], params.cell_px, params.min_score).astype(np.float64)
     return pts + (c.roi[1].start, c.roi[0].start)
 
@@ -333,7 +352,7 @@ def _depth_band(tables: Tables, band: str, image: NDArray, params: DepthParams, 
     # sums' neighbour products).
     dst_pad = params.match.margin_px + r + 3.0
     ch.need(c.roi[1].start, c.roi[1].stop - 1, c.roi[0].start, c.roi[0].stop - 1)
-    pts = select_candidates(t, channel, params, cache)
+    pts = select_candidates(t, channel, params, cache, threads)
     n_cand = pts.shape[0]
     curves = _sample(c.epi, t.grid, pts)
     jac_pts = _affines(c.jac, t.grid, pts)

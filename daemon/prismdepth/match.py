@@ -28,6 +28,7 @@ Model Free Approach".
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import threading
@@ -1024,8 +1025,11 @@ def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, boxes, box_org, 
 #: daemon matches band frames in parallel on its own workers, and a pool inside
 #: each call would put 4 busy threads on 2 cores. Offline callers may pass more.
 DEFAULT_THREADS = 1
-#: Fewer points than this per chunk are not worth a thread.
-_MIN_CHUNK = 256
+#: Points per chunk: each chunk (rows of points in raster order) takes the
+#: box sums of its own curves' bounding box, so chunks split that work too;
+#: the chunks depend on N only, never on ``threads``, so the results do not
+#: either (the box sums' float64 rounding depends on where they start).
+_CHUNK_PTS = 1536
 # One pool for the process, created on first use: starting threads costs about
 # as much as matching a few hundred points. Calls from several threads share
 # it; each call only waits for its own chunks.
@@ -1067,6 +1071,38 @@ def finite_bbox(uv: NDArray[np.float64]) -> tuple[float, float, float, float] | 
     flat.flags.writeable = False  # the kernel takes read-only arrays (memory maps, shared caches)
     box = _finite_bbox_kernel(flat)
     return None if box[0] > box[1] else box
+
+
+def _share(run, n_tasks: int, threads: int) -> None:
+    """``run(k)`` for k in range(n_tasks), on the calling thread and ``threads - 1`` pool threads.
+
+    Each thread takes the next task when it is done with one, so uneven
+    chunks balance themselves, and the caller works too instead of waiting:
+    with the pool busy (another caller's tasks), it still finishes alone.
+    """
+    if threads <= 1 or n_tasks <= 1:
+        for k in range(n_tasks):
+            run(k)
+        return
+    tasks = itertools.count()  # next() is atomic under the GIL
+    errors = []
+
+    def worker():
+        for k in tasks:
+            if k >= n_tasks:
+                return
+            try:
+                run(k)
+            except BaseException as exc:  # re-raised in the caller
+                errors.append(exc)
+                return
+
+    futures = [_pool().submit(worker) for _ in range(min(threads, n_tasks) - 1)]
+    worker()
+    for fut in futures:
+        fut.result()
+    if errors:
+        raise errors[0]
 
 
 def dst_box_sums(dst: NDArray[np.float32], curves_uv: NDArray[np.float64], radius_px: int,
@@ -1164,9 +1200,10 @@ def match_along_curves(src: NDArray[np.float32], dst: NDArray[np.float32], pts_u
         of surface (the prism's halves image it with different scale and
         shear). Default: plain square patches.
     threads : int, optional
-        Chunks of points matched in parallel on a shared thread pool (the
-        kernel releases the GIL); default :data:`DEFAULT_THREADS` (1: the
-        calling thread only).
+        Threads that match the chunks of points (``_CHUNK_PTS`` each, with
+        their box sums): the calling thread and ``threads - 1`` of a shared
+        pool (the kernels release the GIL); default :data:`DEFAULT_THREADS`
+        (1: the calling thread only). The result does not depend on it.
 
     Returns
     -------
@@ -1215,20 +1252,16 @@ def match_along_curves(src: NDArray[np.float32], dst: NDArray[np.float32], pts_u
     if n_pts == 0:
         return Matches(u_px=uvt[:, 0].copy(), v_px=uvt[:, 1].copy(), t=uvt[:, 2].copy(), score=score,
                        ok=reason == MATCH_OK, reason=reason)
-    boxes, origin = dst_box_sums(dst, curves_uv, params.radius_px, params.margin_px)
-    n_chunks = max(1, min(threads, n_pts // _MIN_CHUNK))
+    n_chunks = -(-n_pts // _CHUNK_PTS)
     bounds = np.linspace(0, n_pts, n_chunks + 1).astype(np.int64)
 
-    def run(lo, hi):
+    def run(k):
+        lo, hi = bounds[k], bounds[k + 1]
+        boxes, origin = dst_box_sums(dst, curves_uv[lo:hi], params.radius_px, params.margin_px)
         _match_kernel(src, dst, pts_uv[lo:hi], curves_uv[lo:hi], src_affine[lo:hi], prm, boxes, origin, uvt[lo:hi],
                       score[lo:hi], reason[lo:hi])
 
-    if n_chunks == 1:
-        run(0, n_pts)
-    else:
-        futures = [_pool().submit(run, lo, hi) for lo, hi in zip(bounds[:-1], bounds[1:])]
-        for fut in futures:
-            fut.result()
+    _share(run, n_chunks, threads)
     return Matches(u_px=uvt[:, 0].copy(), v_px=uvt[:, 1].copy(), t=uvt[:, 2].copy(), score=score,
                    ok=reason == MATCH_OK, reason=reason)
 
