@@ -71,6 +71,11 @@ def test_fit_on_the_rig_calibration(small_calibration):
         # analytic triangulation cannot resolve depth on this rig (README).
         assert min(m.view_misfit_deg) > 0.1, (v, m.view_misfit_deg)
         assert rms > 0.05, (v, rms)
+        # The baseline is the distance between the two views' centres, not a
+        # fit to Z: a least-squares fit in |dZ|/Z collapsed to C ~ 0 (every Z
+        # ~ 2 mm). The virtual views are millimetres apart, not microns.
+        assert abs(m.params[4]) > 1.0, (v, m.params)
+        assert np.median(z[np.isfinite(z)]) > 100.0, (v, np.median(z))
 
 
 def test_too_few_dots(small_calibration):
