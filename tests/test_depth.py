@@ -210,6 +210,8 @@ def test_lookup_slope_is_the_cell_slope(small_calibration):
 def test_channel_converted_where_read_gives_the_same_points(small_calibration, plane_sets):
     # depth_band converts the band's channel only around the ROI and the
     # curves; a rectangle too small would show as different matches here.
+    # Blue comes second: its buffer still holds green's frame outside its own
+    # rectangles (the buffer is reused per thread), which must not matter.
     from prismdepth.depth import _depth_band
 
     images, _ = _cycle(plane_sets[820.0])

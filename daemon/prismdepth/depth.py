@@ -167,15 +167,23 @@ def _channel_kernel(image, c, scale, v0, v1, u0, u1, out):  # pragma: no cover -
             out[v, u] = np.float32(image[v, u, c]) * scale
 
 
+_SCRATCH = threading.local()  # per thread: the channel buffer _Channel reuses
+
+
 class _Channel:
     """The band's channel as float32 in [0, 1], converted only where it is read.
 
     The stages read about a quarter of the frame (the calibrated region of
     the left half, where the curves run in the right half, and around them),
     and converting all of it cost about 2 ms of a 1640x1232 frame. ``need``
-    converts a rectangle (again if it overlaps one already done: same
-    values); the rest of ``data`` stays 0 (``np.zeros`` maps its pages
-    lazily, so untouched rows cost nothing).
+    converts what of a rectangle no earlier one did. ``data`` is this
+    thread's buffer, reused from frame to frame: outside the rectangles it
+    holds an earlier frame, which no stage reads (the tests compare with the
+    whole channel converted). Why reused: a fresh 8 MB array per frame is
+    mapped, faulted in and unmapped each time, and two threads doing that at
+    once serialise on the process's memory map (the same for the box sums'
+    buffers, see prismdepth.match._SCRATCH: reusing those took a frame on
+    two threads from ~45 to ~32 ms, bench-a).
     """
 
     def __init__(self, image: NDArray, band: str, full: bool = False):
@@ -193,7 +201,10 @@ class _Channel:
         self._image = image
         self._c = CHANNEL[band]
         self._scale = np.float32(1.0 / (65535.0 if image.dtype == np.uint16 else 255.0))
-        self.data = np.zeros(image.shape[:2], dtype=np.float32)
+        buf = getattr(_SCRATCH, "channel", None)
+        if buf is None or buf.shape != image.shape[:2]:
+            buf = _SCRATCH.channel = np.zeros(image.shape[:2], dtype=np.float32)
+        self.data = buf
         self._done: list[tuple[int, int, int, int]] = []  # (v0, v1, u0, u1) converted so far
 
     def need(self, u_lo: float, u_hi: float, v_lo: float, v_hi: float) -> None:

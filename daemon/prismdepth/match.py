@@ -1105,14 +1105,31 @@ def _share(run, n_tasks: int, threads: int) -> None:
         raise errors[0]
 
 
+# Per thread, the buffer the box sums of its chunks go to: a chunk's (~2 MB)
+# then stays in the core's L2 cache between _box_kernel and _match_kernel,
+# and no thread maps, faults in and unmaps fresh pages per call (two threads
+# doing that at once serialise on the process's memory map and shoot down
+# each other's TLB).
+_SCRATCH = threading.local()
+
+
+def _scratch_f8(n: int) -> NDArray[np.float64]:
+    buf = getattr(_SCRATCH, "f8", None)
+    if buf is None or buf.size < n:
+        buf = _SCRATCH.f8 = np.empty(n)
+    return buf[:n]
+
+
 def dst_box_sums(dst: NDArray[np.float32], curves_uv: NDArray[np.float64], radius_px: int,
-                 margin_px: float) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+                 margin_px: float, scratch: bool = False) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
     """Box sums of ``dst`` (see _box_kernel) over the windows the curves' candidates can use.
 
     Returns ``(boxes, origin)``: ``boxes`` (Hb, Wb, 6) float64 for the windows
     whose top-left pixel is ``origin + (x, y)``, covering the bounding box of
     the finite curve vertices widened by ``margin_px`` (the search's
-    extension past the ends) and one pixel; empty if there is none.
+    extension past the ends) and one pixel; empty if there is none. With
+    ``scratch``, ``boxes`` is a view of this thread's scratch buffer, valid
+    until the thread's next call with ``scratch``.
     """
     size = 2 * radius_px + 1
     height, width = dst.shape
@@ -1128,7 +1145,8 @@ def dst_box_sums(dst: NDArray[np.float32], curves_uv: NDArray[np.float64], radiu
     y1 = min(height - size, int(math.ceil(v_max + pad)) - radius_px)
     if x1 < x0 or y1 < y0:
         return np.zeros((0, 0, 6)), origin
-    boxes = np.empty((y1 - y0 + 1, x1 - x0 + 1, 6))
+    shape = (y1 - y0 + 1, x1 - x0 + 1, 6)
+    boxes = _scratch_f8(shape[0] * shape[1] * 6).reshape(shape) if scratch else np.empty(shape)
     _box_kernel(dst, x0, y0, size, boxes)
     origin[:] = (x0, y0)
     return boxes, origin
@@ -1257,7 +1275,7 @@ def match_along_curves(src: NDArray[np.float32], dst: NDArray[np.float32], pts_u
 
     def run(k):
         lo, hi = bounds[k], bounds[k + 1]
-        boxes, origin = dst_box_sums(dst, curves_uv[lo:hi], params.radius_px, params.margin_px)
+        boxes, origin = dst_box_sums(dst, curves_uv[lo:hi], params.radius_px, params.margin_px, scratch=True)
         _match_kernel(src, dst, pts_uv[lo:hi], curves_uv[lo:hi], src_affine[lo:hi], prm, boxes, origin, uvt[lo:hi],
                       score[lo:hi], reason[lo:hi])
 
