@@ -18,8 +18,9 @@ plane at 980 mm, times in this one process, JIT warm, medians over
   range covers the calibrated 600..1200 mm (numDisparities 16) with the
   same patch size.
 
-Also the table set's load time (SHA-256 checked, memory-mapped) and the peak
-RSS. ``--json`` prints one object with at least ``prismdepth_ms``,
+Also the fastest CPU time of each (``*_cpu_ms``: the process's, all threads,
+so OpenCV's own threads count), the table set's load time (SHA-256 checked,
+memory-mapped) and the peak RSS. ``--json`` prints one object with at least ``prismdepth_ms``,
 ``opencv_bm_ms``, ``opencv_sgbm_ms``, ``ratio_bm``, ``ratio_sgbm``,
 ``points_per_frame``, ``image``.
 """
@@ -28,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import resource
@@ -61,6 +63,22 @@ def _median_ms(fn, repeat: int) -> float:
         fn()
         times.append(1000 * (time.perf_counter() - t0))
     return statistics.median(times)
+
+
+def _cpu_ms(fn, repeat: int) -> float:
+    """Fastest CPU time of the whole process (every thread, OpenCV's too) over ``repeat`` runs, ms.
+
+    The machine is shared: wall-clock medians include waiting for a core,
+    CPU time mostly does not (it still grows when another process shares
+    the core's caches), and the fastest run is the least disturbed.
+    """
+    fn()
+    best = math.inf
+    for _ in range(repeat):
+        t0 = time.process_time()
+        fn()
+        best = min(best, 1000 * (time.process_time() - t0))
+    return best
 
 
 def main(argv=None) -> int:
@@ -126,11 +144,16 @@ def main(argv=None) -> int:
                                      P2=32 * block * block, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
         bm_ms = _median_ms(lambda: bm.compute(right, left), args.repeat)
         sgbm_ms = _median_ms(lambda: sgbm.compute(right, left), args.repeat)
+        cpu = {"prismdepth_frame_cpu_ms": _cpu_ms(lambda: depth_band(tables, band, image, params, cache), args.repeat),
+               "prismdepth_match_lookup_cpu_ms": _cpu_ms(match_lookup, args.repeat),
+               "opencv_bm_cpu_ms": _cpu_ms(lambda: bm.compute(right, left), args.repeat),
+               "opencv_sgbm_cpu_ms": _cpu_ms(lambda: sgbm.compute(right, left), args.repeat)}
         result["bands"][band] = {"prismdepth_frame_ms": frame_ms, "prismdepth_match_lookup_ms": match_ms,
                                  "prismdepth_frame_2threads_ms": frame2_ms,
                                  "prismdepth_match_lookup_2threads_ms": match2_ms,
                                  "opencv_bm_ms": bm_ms, "opencv_sgbm_ms": sgbm_ms, "points": points,
-                                 "candidates": int(pts.shape[0]), "opencv_image": f"{right.shape[1]}x{right.shape[0]}"}
+                                 "candidates": int(pts.shape[0]), "opencv_image": f"{right.shape[1]}x{right.shape[0]}",
+                                 **cpu}
     # Two daemon-style workers: two band frames at once, one thread each (depth_band releases the GIL).
     images = {band: cs.load_image(entries[0]) for band, entries in frames.items()}
     jobs = [b for b in ("red", "green", "blue") if b in images] * 2
@@ -153,6 +176,10 @@ def main(argv=None) -> int:
     result["prismdepth_2threads_ms"] = statistics.median(x["prismdepth_frame_2threads_ms"] for x in b)
     result["prismdepth_match_lookup_2threads_ms"] = statistics.median(x["prismdepth_match_lookup_2threads_ms"] for x in b)
     result["ratio_bm_match_lookup_2threads"] = result["prismdepth_match_lookup_2threads_ms"] / result["opencv_bm_ms"]
+    for key in ("prismdepth_frame_cpu_ms", "prismdepth_match_lookup_cpu_ms", "opencv_bm_cpu_ms", "opencv_sgbm_cpu_ms"):
+        result[key] = statistics.median(x[key] for x in b)
+    result["ratio_bm_match_lookup_cpu"] = result["prismdepth_match_lookup_cpu_ms"] / result["opencv_bm_cpu_ms"]
+    result["ratio_sgbm_match_lookup_cpu"] = result["prismdepth_match_lookup_cpu_ms"] / result["opencv_sgbm_cpu_ms"]
     result["points_per_frame"] = statistics.median(x["points"] for x in b)
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     if args.json:
@@ -169,6 +196,9 @@ def main(argv=None) -> int:
         print(f"  fuse_results, one cycle          {result['fuse_ms']:8.2f} ms ({result['fuse_points_in']} points in)")
         print(f"  OpenCV StereoBM                  {result['opencv_bm_ms']:8.2f} ms   ratio {result['ratio_bm']:.2f}")
         print(f"  OpenCV StereoSGBM (3-way)        {result['opencv_sgbm_ms']:8.2f} ms   ratio {result['ratio_sgbm']:.2f}")
+        print(f"  CPU (fastest run, all threads)   frame {result['prismdepth_frame_cpu_ms']:.2f} ms, match + lookup "
+              f"{result['prismdepth_match_lookup_cpu_ms']:.2f} ms, BM {result['opencv_bm_cpu_ms']:.2f} ms, "
+              f"SGBM {result['opencv_sgbm_cpu_ms']:.2f} ms; match + lookup / BM {result['ratio_bm_match_lookup_cpu']:.2f}")
         print(f"  table load (SHA-256 + mmap)      {load_ms:8.1f} ms; peak RSS {result['peak_rss_mb']:.0f} MB")
     return 0
 
