@@ -339,11 +339,14 @@ def depth_band(tables: Tables, band: str, image: NDArray, params: DepthParams = 
     ``cache`` (a dict kept by the caller, one per table set) holds per-band
     work that depends on the tables only (see :class:`_BandCache`): filled on
     a band's first frame under a lock, then only read, so one dict may be
-    shared by threads calling this at once. ``threads`` is passed to
-    :func:`prismdepth.match.match_along_curves` (default
-    ``match.DEFAULT_THREADS`` = 1: no internal pool, for a caller that runs
-    band frames in parallel itself). The kernels release the GIL; what holds
-    it is a few numpy calls (about a tenth of the time).
+    shared by threads calling this at once. ``threads`` share the texture
+    score and the matching (:func:`prismdepth.match.match_along_curves`;
+    default ``match.DEFAULT_THREADS`` = 1: no internal pool, for a caller
+    that runs band frames in parallel itself); the result does not depend on
+    it. The kernels release the GIL; about 3-5 ms of a bench-a frame (the
+    channel, point selection, the tables' sampling, the lookup) stays on the
+    calling thread. The channel goes to a buffer of the calling thread,
+    reused from frame to frame (see :class:`_Channel`).
     """
     return _depth_band(tables, band, image, params, cache, threads)
 
