@@ -19,7 +19,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from conftest import HALF, z_errors
 from prismdepth.config import load_config

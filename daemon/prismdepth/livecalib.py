@@ -212,7 +212,7 @@ def run_live(args) -> int:
     import datetime
 
     from .config import apply_overrides, load_config, sim_overrides
-    from .daemon import _cache_dir, open_daemon_camera
+    from .daemon import open_daemon_camera
     from .leds import BandLeds, make_pin_factory
     from .rig import load_rig
     from .scene import calibration_scene

@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from .angle_per_pixel import AngleModel, fit_angle_model, triangulate
 from .calib import band_channel
-from .depth import BandResult, DepthParams, depth_band, depth_cycle, fuse_results
+from .depth import DepthParams, depth_band, depth_cycle, fuse_results
 from .dots import find_split
 from .errormodel import ErrorModel, board_pairs, fit_error_model
 from .errors import PrismDepthError

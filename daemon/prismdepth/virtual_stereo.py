@@ -46,7 +46,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .calib import band_channel, measure_frame
-from .capture import CaptureSet, Target, read_capture_set
+from .capture import CaptureSet, read_capture_set
 from .dots import find_split
 from .errors import CalibrationError, TablesError
 
