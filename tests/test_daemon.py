@@ -164,7 +164,10 @@ def test_subprocess_publishes_right_points_and_stops_cleanly_on_sigterm(small_ca
         assert sub.alive() == ["prismdepth/testbot/alive"]
         assert _wait(lambda: len(sub.status) >= 2, 5)
         st = sub.status[-1]
-        assert st["sync"]["rejected_mixed"] <= 2 and st["sync"]["image_check_failures"] == 0
+        # A switch the OS delays past its gap mixes a frame (rejected, counted); with the planned
+        # switches that is rare even on a loaded machine. No frame may fail the colour check.
+        assert st["sync"]["rejected_mixed"] <= max(2, 0.05 * st["sync"]["frames_seen"]), st["sync"]
+        assert st["sync"]["image_check_failures"] == 0
         assert st["tables"]["id"] == small_calibration.tables.table_id
         for (msg, attachment), t_rx in zip(sub.points[-3:], sub.received_ns[-3:]):
             assert msg.band is None and attachment
