@@ -90,6 +90,50 @@ class _Receiver:
         self.session.close()
 
 
+def _connect(proc: subprocess.Popen, endpoint: str, device: str, timeout_s: float, log_path: Path) -> "_Receiver":
+    """Connect to a starting daemon and wait for its first points; raises if it exits or times out."""
+    def check() -> None:
+        if proc.poll() is not None:
+            raise RuntimeError(f"the daemon exited with {proc.returncode}: {log_path.read_text()[-2000:]}")
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"no points from the daemon within {timeout_s:.0f} s: {log_path.read_text()[-2000:]}")
+
+    deadline = time.monotonic() + timeout_s
+    rx = None
+    while rx is None:
+        check()
+        try:
+            rx = _Receiver(endpoint, device)
+        except Exception:  # noqa: BLE001  (the daemon is not listening yet)
+            time.sleep(0.05)
+    try:
+        while rx.first_t is None:
+            check()
+            time.sleep(0.01)
+    except BaseException:
+        rx.close()
+        raise
+    return rx
+
+
+def _shutdown(proc: subprocess.Popen, rx: "_Receiver | None") -> None:
+    """Close the subscriber, then SIGTERM the daemon (SIGKILL after 10 s)."""
+    if rx is not None:
+        rx.close()
+    proc.terminate()
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+def _spawn(cmd: list[str], env: dict, log_path: Path) -> subprocess.Popen:
+    """``prismdepth <cmd>`` as a subprocess logging to a file (a pipe nobody reads could block it)."""
+    with open(log_path, "w") as log:
+        return subprocess.Popen([sys.executable, "-m", "prismdepth.cli", *cmd], env=env, stdout=log,
+                                stderr=subprocess.STDOUT, text=True)
+
+
 def _config(path: Path, *, captures: Path, tables: Path, fps: float, endpoint: str, device: str,
             workers: int = 2, frame_threads: int = 1) -> None:
     path.write_text(f"""
@@ -127,24 +171,13 @@ def _run_mode(args, name: str, fps: float, numba_cache: Path, seconds: float, wa
                 workers=workers, frame_threads=frame_threads)
         env = {**os.environ, "NUMBA_CACHE_DIR": str(numba_cache), "XDG_STATE_HOME": tmp}
         t_spawn = time.monotonic()
-        proc = subprocess.Popen([sys.executable, "-m", "prismdepth.cli", "run", "--config", str(cfg),
-                                 "--duration", str(warmup_s + seconds + 30), "--log-level", "WARNING"],
-                                env=env, stderr=subprocess.PIPE, text=True)
+        log_path = Path(tmp) / "daemon.log"
+        proc = _spawn(["run", "--config", str(cfg), "--duration", str(warmup_s + seconds + 30),
+                       "--log-level", "WARNING"], env, log_path)
         rx = None
         try:
-            deadline = time.monotonic() + 120
-            while rx is None and time.monotonic() < deadline:
-                try:
-                    rx = _Receiver(endpoint, device)
-                except Exception:  # noqa: BLE001  (the daemon is not listening yet)
-                    time.sleep(0.05)
-                if proc.poll() is not None:
-                    raise RuntimeError(f"the daemon exited with {proc.returncode}: {proc.stderr.read()}")
-            while rx.first_t is None and time.monotonic() < deadline:
-                if proc.poll() is not None:
-                    raise RuntimeError(f"the daemon exited with {proc.returncode}: {proc.stderr.read()}")
-                time.sleep(0.01)
-            first_points_s = rx.first_t - t_spawn if rx.first_t else None
+            rx = _connect(proc, endpoint, device, 120, log_path)
+            first_points_s = rx.first_t - t_spawn
             time.sleep(warmup_s)
             rx.reset()
             s0 = rx.status
@@ -157,13 +190,7 @@ def _run_mode(args, name: str, fps: float, numba_cache: Path, seconds: float, wa
                 pts = np.array(rx.points)
                 seqs = np.array(rx.seqs)
         finally:
-            if rx is not None:
-                rx.close()
-            proc.terminate()
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            _shutdown(proc, rx)
     done0 = sum(s0["band_frames_done"].values())
     done1 = sum(s1["band_frames_done"].values())
     return {

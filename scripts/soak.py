@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -26,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_daemon import _config, _free_port, _Receiver  # noqa: E402
+from bench_daemon import _config, _connect, _free_port, _shutdown, _spawn  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -54,23 +53,12 @@ def main(argv=None) -> int:
             _config(cfg, captures=(root / "scenes" / args.scene).resolve(), tables=(root / "tables").resolve(),
                     fps=30.0, endpoint=endpoint, device=device)
             cmd = ["run", "--config", str(cfg)]
-        proc = subprocess.Popen([sys.executable, "-m", "prismdepth.cli", *cmd, "--duration", str(duration_s + 60),
-                                 "--log-level", "WARNING"], env=env)
+        log_path = Path(tmp) / "daemon.log"
+        proc = _spawn([*cmd, "--duration", str(duration_s + 60), "--log-level", "WARNING"], env, log_path)
         rx = None
         samples = []
         try:
-            deadline = time.monotonic() + 300
-            while rx is None:
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    raise SystemExit(f"the daemon did not come up (exit {proc.poll()})")
-                try:
-                    rx = _Receiver(endpoint, device)
-                except Exception:  # noqa: BLE001  (not listening yet)
-                    time.sleep(0.2)
-            while rx.first_t is None:
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    raise SystemExit(f"no points from the daemon (exit {proc.poll()})")
-                time.sleep(0.1)
+            rx = _connect(proc, endpoint, device, 300, log_path)
             time.sleep(args.warmup)
             rx.reset()
             t0 = time.monotonic()
@@ -89,13 +77,7 @@ def main(argv=None) -> int:
             with rx.lock:
                 seqs = np.array(rx.seqs)
         finally:
-            if rx is not None:
-                rx.close()
-            proc.terminate()
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            _shutdown(proc, rx)
     t = np.array([s["t_s"] for s in samples])
     rss = np.array([s["rss_mb"] for s in samples])
     slope = float(np.polyfit(t / 60.0, rss, 1)[0]) if len(samples) >= 2 else float("nan")
