@@ -24,7 +24,9 @@ def score_depth(depth_npz: str | Path, captures: str | Path) -> list[dict]:
     truth_files = cs.extra.get("simulation", {}).get("truth") or {}
     if not truth_files:
         raise CaptureError(f"{captures}: no ground truth (not a simulated scene set, or rendered with --no-truth)")
-    d = np.load(depth_npz)
+    # Read every array once: an NpzFile re-reads (and inflates) an array from the zip on each d[key].
+    with np.load(depth_npz) as f:
+        d = {k: f[k] for k in f.files}
     rows = []
     for seq, frames in sorted(cs.scene_cycles().items()):
         band = "green" if "green" in frames else next(iter(frames))
