@@ -33,13 +33,18 @@ def _intersect_z(origin: NDArray[np.float64], direction: NDArray[np.float64], z_
     return origin[:, :2] + t[:, None] * direction[:, :2], t
 
 
-def _trace_to_plane(rig: Rig, camera: PinholeCamera, u, v, wavelength_nm: float, z_mm):
-    """(X, Y) where pixel rays meet the planes ``Z = z_mm``; NaN where the ray does not see the scene."""
-    tr = trace_fast(rig.prism, camera.pixel_to_ray(u, v), wavelength_nm)
+def _plane_xy(tr, z_mm) -> NDArray[np.float64]:
+    """(X, Y) where traced rays meet the planes ``Z = z_mm``; NaN where the ray does not see the scene."""
     xy, t = _intersect_z(tr.origin_mm, tr.direction, np.asarray(z_mm, dtype=np.float64))
     bad = (tr.status != RAY_OK) | ~(t > 0)
     xy[bad] = np.nan
-    return xy, tr.face
+    return xy
+
+
+def _trace_to_plane(rig: Rig, camera: PinholeCamera, u, v, wavelength_nm: float, z_mm):
+    """(X, Y) where pixel rays meet the planes ``Z = z_mm``, and the leg each ray left by."""
+    tr = trace_fast(rig.prism, camera.pixel_to_ray(u, v), wavelength_nm)
+    return _plane_xy(tr, z_mm), tr.face
 
 
 def project_points(rig: Rig, camera: PinholeCamera, points_mm: NDArray[np.float64], wavelength_nm: float,
@@ -143,12 +148,10 @@ class DesignReport:
         return asdict(self)
 
 
-def _binocular(rig: Rig, camera: PinholeCamera, lam: float, z_mm: float):
-    """X extent seen by both halves on the centre row at depth z, and the columns that see it."""
-    u = np.arange(0.0, camera.width, 0.25)
-    v = np.full_like(u, camera.cy_px)
-    xy, face = _trace_to_plane(rig, camera, u, v, lam, np.full_like(u, z_mm))
-    x = xy[:, 0]
+def _binocular(u: NDArray[np.float64], tr, z_mm: float):
+    """X extent seen by both halves at depth z, and the columns that see it, from the rays ``tr`` of columns ``u``."""
+    x = _plane_xy(tr, np.full_like(u, z_mm))[:, 0]
+    face = tr.face
     left = (face == -1) & np.isfinite(x)
     right = (face == 1) & np.isfinite(x)
     if not left.any() or not right.any():
@@ -210,7 +213,7 @@ def design_report(rig: Rig, z_mm=(600, 700, 800, 900, 1000, 1100, 1200), matchin
         b_eff = np.abs(dd_dinv) / f
         res = z**2 * matching_precision_px / (f * b_eff)
         proj[band] = (uv_l[:m], uv_r[:m])
-        bino = [_binocular(rig, camera, lam, zz) for zz in z]
+        bino = [_binocular(u, tr, zz) for zz in z]  # the centre row's rays, traced once above
         imid = m // 2
         bands.append(BandFigures(
             band=band, wavelength_nm=lam, refractive_index=n, tir_columns=tir,
