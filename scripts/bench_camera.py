@@ -2,7 +2,7 @@
 """What a frame of the simulated camera costs, and whether it keeps 30 frames/s with band sync.
 
 Runs the sim camera (default rig and scene, mock pins) in real time with the
-band scheduler for ``--seconds``, twice: with correct timing (every frame
+band scheduler for ``--seconds``, three times: with correct timing (every frame
 lit by one band: the pre-noised fast path) and with a half-period phase
 error (every frame mixed: rows composed from the bands' renders), then correct
 timing again with the switching thread at normal priority and Python's
