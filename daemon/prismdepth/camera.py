@@ -713,11 +713,11 @@ class SimCamera:
             self._pure_images((band, round(self.leds.brightness.get(band, 1.0), 6)))
         self._pure_images(())
 
-    def _noisy(self, mean: NDArray[np.float32], i: int, rows: slice | NDArray | None = None) -> NDArray[np.uint8]:
+    def _noisy(self, mean: NDArray[np.float32], i: int) -> NDArray[np.uint8]:
         """Mean DN plus shot and read noise from field ``i``, rounded and clipped to 8 bits."""
         if not self.noise:
             return np.clip(np.rint(mean), 0, 255).astype(np.uint8)
-        z = (self._z[i] if rows is None else self._z[i][rows]).astype(np.float32) * np.float32(1.0 / Z_SCALE)
+        z = self._z[i].astype(np.float32) * np.float32(1.0 / Z_SCALE)
         sigma = np.sqrt(np.maximum(mean, 0.0) * np.float32(self._dn_per_e) + np.float32(self._read_dn ** 2))
         return np.clip(np.rint(mean + sigma * z), 0, 255).astype(np.uint8)
 
