@@ -206,30 +206,29 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
                          "host's, the router running?)") from None
 
 
-def _json_default(obj: Any) -> Any:
+def _plain(obj: Any) -> Any:
+    """``obj`` with numpy scalars and arrays as Python numbers and lists, paths as text, non-finite floats as None.
+
+    Strict JSON has no NaN/Infinity (browsers and jq reject them): unknown values travel as null.
+    """
     if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
+        obj = obj.item()
+    elif isinstance(obj, np.ndarray):
+        obj = obj.tolist()
+    elif isinstance(obj, Path):
         return str(obj)
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
-
-
-def _finite(obj: Any) -> Any:
-    # Strict JSON has no NaN/Infinity (browsers and jq reject them): unknown values travel as null.
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
     if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
+        return {k: _plain(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
+        return [_plain(v) for v in obj]
     return obj
 
 
 def to_json(obj: Any) -> str:
     """Strict JSON (non-finite floats as null, numpy scalars and arrays as numbers and lists)."""
-    return json.dumps(_finite(json.loads(json.dumps(obj, default=_json_default))), allow_nan=False)
+    return json.dumps(_plain(obj), allow_nan=False)
 
 
 class Outlet:
