@@ -505,6 +505,17 @@ def _save_atomic(path: Path, array: NDArray) -> None:
     os.replace(tmp, path)
 
 
+def _require_8bit(rig: Any) -> None:
+    if rig.sensor.output_bits != 8:
+        raise CameraError(f"the sim camera gives 8-bit RGB frames but rig {rig.name!r} has "
+                          f"[sensor] output_bits = {rig.sensor.output_bits}; set output_bits = 8")
+
+
+def _dn_per_e(sensor: Any) -> float:
+    """8-bit DN per electron: the renderer's ADC scale (gain * max_dn / full well, then to 8 bits)."""
+    return sensor.analogue_gain * 255.0 / sensor.full_well_e
+
+
 def band_mean_dn(rig: Any, scene: Any, band: str, width: int, height: int,
                  cache_dir: str | os.PathLike | None = None) -> NDArray[np.float32]:
     """The noise-free mean image of ``scene`` under ``band``, float32 (H, W, 3) in 8-bit DN.
@@ -517,9 +528,7 @@ def band_mean_dn(rig: Any, scene: Any, band: str, width: int, height: int,
     so the seed is not in the key). With a Bayer sensor the demosaiced
     noise-free image is used instead (its noise is then approximate).
     """
-    if rig.sensor.output_bits != 8:
-        raise CameraError(f"the sim camera gives 8-bit RGB frames but rig {rig.name!r} has "
-                          f"[sensor] output_bits = {rig.sensor.output_bits}; set output_bits = 8")
+    _require_8bit(rig)
     key = (_render_key(rig, scene, width, height), band)
     path = Path(cache_dir) / f"sim-{key[0]}-{band}.npy" if cache_dir else None
     with _RENDER_LOCK:
@@ -545,8 +554,7 @@ def band_mean_dn(rig: Any, scene: Any, band: str, width: int, height: int,
         if sensor.bayer:
             mean = frame.image.astype(np.float32)
         else:
-            dn_per_e = sensor.analogue_gain * 255.0 / sensor.full_well_e
-            mean = np.clip(frame.electrons * dn_per_e, 0.0, 255.0).astype(np.float32)
+            mean = np.clip(frame.electrons * _dn_per_e(sensor), 0.0, 255.0).astype(np.float32)
         if path is not None:
             _save_atomic(path, mean)
     _read_only(mean)
@@ -662,9 +670,7 @@ class SimCamera:
         if not 0 <= self.readout_ns < self.frame_ns:
             raise CameraError(f"readout_us = {readout_us} must be in [0, frame period = "
                               f"{self.frame_ns / 1000:.0f} us)")
-        if self.rig.sensor.output_bits != 8:
-            raise CameraError(f"the sim camera gives 8-bit RGB frames but rig {self.rig.name!r} has "
-                              f"[sensor] output_bits = {self.rig.sensor.output_bits}; set output_bits = 8")
+        _require_8bit(self.rig)
         missing = [b for b in BANDS if b not in getattr(leds, "devices", {})]
         if missing:
             raise CameraError(f"the sim camera needs an LED for every band; these LEDs have none for "
@@ -676,7 +682,7 @@ class SimCamera:
         self.buffer_count = max(1, int(buffer_count))
         self.noise_fields = max(1, int(noise_fields)) if self.noise else 1
         sensor = self.rig.sensor
-        self._dn_per_e = sensor.analogue_gain * 255.0 / sensor.full_well_e
+        self._dn_per_e = _dn_per_e(sensor)
         self._read_dn = sensor.read_noise_e * self._dn_per_e
         self._line_ns = self.readout_ns / (self.height - 1) if self.height > 1 else 0.0
         self._mean: dict[str, NDArray[np.float32]] = {}
