@@ -95,13 +95,13 @@ def detect_views(cs: CaptureSet, band: str = "green") -> tuple[list[View], tuple
     t = cs.target
     views = []
     split = (0, 0)
+    rr, cc = np.mgrid[0:t.rows, 0:t.cols]
+    obj = np.stack([*t.dot_xy_mm(rr, cc), np.zeros(rr.shape)], -1)
     for e in cs.calibration_frames(band=band):
         ch = band_channel(cs.load_image(e), band)
         first, last, _ = find_split(ch)
         split = (first, last)
         lat = measure_frame(ch, t, 0.83 * cs.width, float(e.z_mm), where=f"{cs.root} {e.file}")
-        rr, cc = np.mgrid[0:t.rows, 0:t.cols]
-        obj = np.stack([(cc - t.ref_col) * t.pitch_mm, (rr - t.ref_row) * t.pitch_mm, np.zeros(rr.shape)], -1)
         okl = np.isfinite(lat.left[..., 0])
         okr = np.isfinite(lat.right[..., 0])
         both = okl & okr
