@@ -267,8 +267,6 @@ class BandLeds:
             If the interval starts before the oldest switch still logged (the
             log is bounded), so nothing certain can be said about it.
         """
-        if t1_ns < t0_ns:
-            raise LedError(f"interval ends before it starts: [{t0_ns}, {t1_ns}] ns")
         log = self._switches_since(t0_ns, t1_ns)
         # Band i may be lit from the start of its switch until the end of the
         # next one; clip those intervals to the query and merge them per band
@@ -307,6 +305,8 @@ class BandLeds:
         Earlier ones are over by then; walking back from the newest keeps a
         frame's query to a few entries, not the whole log.
         """
+        if t1_ns < t0_ns:
+            raise LedError(f"interval ends before it starts: [{t0_ns}, {t1_ns}] ns")
         with self._lock:
             log: list[Switch] = []
             for sw in reversed(self._log):
@@ -332,8 +332,6 @@ class BandLeds:
         LedError
             As :meth:`bands_lit_between`.
         """
-        if t1_ns < t0_ns:
-            raise LedError(f"interval ends before it starts: [{t0_ns}, {t1_ns}] ns")
         log = self._switches_since(t0_ns, t1_ns)
         first = log[0]
         if first.t_ns > t0_ns or first.band is None:
