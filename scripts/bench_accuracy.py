@@ -101,11 +101,7 @@ def run(rig_name: str, work: Path, size: tuple[int, int] | None, log, baselines:
         if not (sdir / "capture.json").exists():
             log(f"[{rig_name}] rendering {name} ...")
             simulate_scene(rig, scene, sdir, width=w, height=h, seed=202, overwrite=True, progress=None)
-        cs = read_capture_set(sdir)
-        truth_files = cs.extra["simulation"]["truth"]
-        frames = cs.scene_cycles()[0]
-        images = {b: cs.load_image(e[0]) for b, e in frames.items()}
-        truth = {b: np.load(cs.root / truth_files[e[0].file])["xyz_mm"] for b, e in frames.items()}
+        images, truth = _scene_inputs(sdir)
         for lookup in ("dense", "paper"):
             t0 = time.perf_counter()
             fused, per_band = depth_cycle(tables, images, DepthParams(lookup=lookup), cache)
@@ -133,9 +129,14 @@ def run(rig_name: str, work: Path, size: tuple[int, int] | None, log, baselines:
     return rows
 
 
-def _cycles(cs) -> dict:
-    """{z: {band: image}} of a fronto-parallel calibration set (first frame of each (z, band))."""
-    return {z: {e.band: cs.load_image(e) for e in cs.calibration_frames(z_mm=z)} for z in cs.distances_mm()}
+def _scene_inputs(sdir: Path) -> tuple[dict, dict]:
+    """The first cycle of a rendered scene: {band: image} and {band: ground-truth xyz_mm}."""
+    cs = read_capture_set(sdir)
+    truth_files = cs.extra["simulation"]["truth"]
+    frames = cs.scene_cycles()[0]
+    images = {b: cs.load_image(e[0]) for b, e in frames.items()}
+    truth = {b: np.load(cs.root / truth_files[e[0].file])["xyz_mm"] for b, e in frames.items()}
+    return images, truth
 
 
 def _method_score(pts, truth: dict, kind: str) -> dict:
@@ -161,13 +162,12 @@ def run_baselines(rig_name: str, rig, root: Path, tables, size, methods: list[st
     from dataclasses import replace
 
     from prismdepth.errormodel import ErrorModelError
-    from prismdepth.methods import depth_method, fit_method_error_model
+    from prismdepth.methods import calibration_cycles, depth_method, fit_method_error_model
     from prismdepth.simulate import STANDARD_POSES
     from prismdepth.virtual_stereo import load_calibration, run_virtual_stereo_calibration, wls_available
 
     w, h = size or (None, None)
-    cal = read_capture_set(root / "calibration")
-    cycles = _cycles(cal)
+    cycles = calibration_cycles(read_capture_set(root / "calibration"))
     calibs = {}
     rows = []
     if any(m.startswith("virtual-stereo") for m in methods):
@@ -210,11 +210,7 @@ def run_baselines(rig_name: str, rig, root: Path, tables, size, methods: list[st
         rows.append({"rig": rig_name, "scene": "error-model", "kind": "report", "band": "-", "method": m,
                      "order": em.order, "cv_rms_rel": em.cv_rms_rel, "loo": em.loo})
     for name, (scene, kind) in scenes().items():
-        cs = read_capture_set(root / "scenes" / name)
-        truth_files = cs.extra["simulation"]["truth"]
-        frames = cs.scene_cycles()[0]
-        images = {b: cs.load_image(e[0]) for b, e in frames.items()}
-        truth = {b: np.load(cs.root / truth_files[e[0].file])["xyz_mm"] for b, e in frames.items()}
+        images, truth = _scene_inputs(root / "scenes" / name)
         for m, calib in calibs.items():
             cache = models[m][1] if m in models else {}
             depth_method(m, calib, images, cache)  # warm: JIT, maps, fitted angle models
