@@ -35,7 +35,8 @@ from .lattice import bicubic, bilinear, fill_small_holes, invert, invert_cubic, 
 __all__ = ["FrameLattices", "BandSamples", "BandTables", "measure_frame", "collect_samples",
            "build_band_tables", "leave_one_distance_out", "dense_lookup_numpy", "paper_lookup"]
 
-CHANNEL = {"red": 0, "green": 1, "blue": 2}
+#: Band -> colour channel of an RGB frame: the LED of BANDS[i] lights channel i.
+CHANNEL = {band: i for i, band in enumerate(BANDS)}
 #: A lookup within this many px of disparity beyond z_min or z_max is taken as at
 #: that end (the calibration's own disparity noise is ~0.03 px); further out, nothing.
 END_TOLERANCE_PX = 0.02
@@ -305,7 +306,7 @@ def build_band_tables(samples: BandSamples, target: Target, grid_step_px: float 
     disp0 = np.where(valid, disp[0], np.nan)
     offsets = sign * (disp - disp[0])  # (K, nv, nu), 0 at z_min, increasing
     off_max = np.where(valid, offsets[-1], np.nan)
-    max_off = float(np.nanmax(np.where(valid, offsets[-1], np.nan))) if valid.any() else 0.0
+    max_off = float(np.nanmax(off_max)) if valid.any() else 0.0
     J = int(np.ceil(max_off / disp_step_px)) + 2
     xq_all = np.arange(J) * disp_step_px
     xyz = np.full((J, grid.nv, grid.nu, 3), np.nan, dtype=np.float32)
