@@ -152,7 +152,8 @@ def _cells(xy: NDArray[np.float64], cell: float) -> tuple[NDArray[np.int64], NDA
     The points of cell ``k`` are ``order[start[k]:start[k + 1]]`` (ascending
     index); ``geo`` = (cell, ix0, iy0, nx, ny), with a ring of empty cells
     around the occupied ones so that a 3 x 3 (or 7 x 7) look-up never leaves
-    the grid; cells outside it are treated as empty by the kernels.
+    the grid; cells outside it are treated as empty by the kernels
+    (_cell_span). All three read-only, as the kernels take them.
     """
     ij = np.floor(xy / cell).astype(np.int64)
     ix0, iy0 = ij.min(axis=0) - 3
@@ -160,12 +161,22 @@ def _cells(xy: NDArray[np.float64], cell: float) -> tuple[NDArray[np.int64], NDA
     key = (ij[:, 1] - iy0) * nx + (ij[:, 0] - ix0)
     order = np.argsort(key, kind="stable")
     start = np.searchsorted(key[order], np.arange(nx * ny + 1)).astype(np.int64)
-    return order.astype(np.int64), start, np.array([cell, ix0, iy0, nx, ny], dtype=np.float64)
+    return _ro(order, np.int64), _ro(start, np.int64), _ro(np.array([cell, ix0, iy0, nx, ny]), np.float64)
 
 
 @_nb.njit(cache=True, nogil=True, inline="always")
 def _cell_of(x, y, geo):  # pragma: no cover - compiled
     return int(math.floor(x / geo[0])) - int(geo[1]), int(math.floor(y / geo[0])) - int(geo[2])
+
+
+@_nb.njit(cache=True, nogil=True, inline="always")
+def _cell_span(ca, cb, geo, start):  # pragma: no cover - compiled
+    """``(lo, hi)``: cell (ca, cb)'s points are ``order[lo:hi]``; (0, 0) for a cell outside the grid."""
+    nx, ny = int(geo[3]), int(geo[4])
+    if ca < 0 or cb < 0 or ca >= nx or cb >= ny:
+        return 0, 0
+    k = cb * nx + ca
+    return start[k], start[k + 1]
 
 
 @_nb.njit(
@@ -175,7 +186,6 @@ def _cell_of(x, y, geo):  # pragma: no cover - compiled
 )
 def _depth_at_kernel(pxy, pz, order, start, geo, qxy, radius, out, used):  # pragma: no cover - compiled
     """Per query (X, Y): the local plane through the points within ``radius``; see _depth_at."""
-    nx, ny = int(geo[3]), int(geo[4])
     nb = np.empty(64, dtype=np.int64)
     for i in range(qxy.shape[0]):
         out[i] = np.nan
@@ -184,11 +194,8 @@ def _depth_at_kernel(pxy, pz, order, start, geo, qxy, radius, out, used):  # pra
         n = 0
         for da in range(-1, 2):
             for db in range(-1, 2):
-                ca, cb = a + da, b + db
-                if ca < 0 or cb < 0 or ca >= nx or cb >= ny:
-                    continue
-                k = cb * nx + ca
-                for s in range(start[k], start[k + 1]):
+                lo, hi = _cell_span(a + da, b + db, geo, start)
+                for s in range(lo, hi):
                     j = order[s]
                     if math.hypot(pxy[j, 0] - px, pxy[j, 1] - py) <= radius:
                         if n == nb.shape[0]:
@@ -243,18 +250,16 @@ def _depth_at_kernel(pxy, pz, order, start, geo, qxy, radius, out, used):  # pra
           cache=True, nogil=True)
 def _near_any_kernel(rxy, order, start, geo, qxy, radius, out):  # pragma: no cover - compiled
     """Per query: is any reference point within ``radius``?"""
-    nx, ny = int(geo[3]), int(geo[4])
     for i in range(qxy.shape[0]):
         out[i] = False
         px, py = qxy[i, 0], qxy[i, 1]
         a, b = _cell_of(px, py, geo)
         for da in range(-1, 2):
             for db in range(-1, 2):
-                ca, cb = a + da, b + db
-                if out[i] or ca < 0 or cb < 0 or ca >= nx or cb >= ny:
+                if out[i]:
                     continue
-                k = cb * nx + ca
-                for s in range(start[k], start[k + 1]):
+                lo, hi = _cell_span(a + da, b + db, geo, start)
+                for s in range(lo, hi):
                     j = order[s]
                     if math.hypot(rxy[j, 0] - px, rxy[j, 1] - py) <= radius:
                         out[i] = True
@@ -264,7 +269,6 @@ def _near_any_kernel(rxy, order, start, geo, qxy, radius, out):  # pragma: no co
 @_nb.njit(_nt.void(_F8_2D_RO, _I8_1D_RO, _I8_1D_RO, _F8_1D_RO, _nt.float64[::1]), cache=True, nogil=True)
 def _nearest_kernel(xy, order, start, geo, out):  # pragma: no cover - compiled
     """Per point: distance to the nearest other point in the first ring of cells (1..3) that has one, else inf."""
-    nx, ny = int(geo[3]), int(geo[4])
     for i in range(xy.shape[0]):
         out[i] = np.inf
         px, py = xy[i, 0], xy[i, 1]
@@ -273,11 +277,8 @@ def _nearest_kernel(xy, order, start, geo, out):  # pragma: no cover - compiled
             best = np.inf
             for da in range(-ring, ring + 1):
                 for db in range(-ring, ring + 1):
-                    ca, cb = a + da, b + db
-                    if ca < 0 or cb < 0 or ca >= nx or cb >= ny:
-                        continue
-                    k = cb * nx + ca
-                    for s in range(start[k], start[k + 1]):
+                    lo, hi = _cell_span(a + da, b + db, geo, start)
+                    for s in range(lo, hi):
                         j = order[s]
                         if j != i:
                             best = min(best, math.hypot(xy[j, 0] - px, xy[j, 1] - py))
@@ -310,8 +311,8 @@ def _depth_at(band: BandPoints, xy: NDArray[np.float64], radius: float) -> tuple
     # Cells at least the radius (a 3 x 3 look-up then sees every neighbour), and
     # no more than ~2000 across, so that a tiny radius cannot ask for a huge grid.
     order, start, geo = _cells(pxy, max(radius, float(np.ptp(pxy, axis=0).max()) / 2000.0))
-    _depth_at_kernel(pxy, _ro(band.xyz_mm[:, 2], np.float64), _ro(order, np.int64), _ro(start, np.int64),
-                     _ro(geo, np.float64), _ro(xy, np.float64), float(radius), out, used)
+    _depth_at_kernel(pxy, _ro(band.xyz_mm[:, 2], np.float64), order, start, geo, _ro(xy, np.float64), float(radius),
+                     out, used)
     return out, used
 
 
@@ -321,8 +322,7 @@ def _near_any(xy: NDArray[np.float64], ref: NDArray[np.float64], radius: float) 
         return near
     ref = _ro(ref, np.float64)
     order, start, geo = _cells(ref, max(radius, float(np.ptp(ref, axis=0).max()) / 2000.0))
-    _near_any_kernel(ref, _ro(order, np.int64), _ro(start, np.int64), _ro(geo, np.float64), _ro(xy, np.float64),
-                     float(radius), near)
+    _near_any_kernel(ref, order, start, geo, _ro(xy, np.float64), float(radius), near)
     return near
 
 
@@ -335,6 +335,6 @@ def _median_spacing(xy: NDArray[np.float64]) -> float:
     xy = _ro(xy, np.float64)
     order, start, geo = _cells(xy, cell)
     nearest = np.empty(xy.shape[0])
-    _nearest_kernel(xy, _ro(order, np.int64), _ro(start, np.int64), _ro(geo, np.float64), nearest)
+    _nearest_kernel(xy, order, start, geo, nearest)
     finite = nearest[np.isfinite(nearest)]
     return float(np.median(finite)) if finite.size else 0.0
