@@ -119,11 +119,6 @@ def _sample(table: NDArray[np.float64], grid, uv: NDArray[np.float64]) -> NDArra
     return out
 
 
-def _curves(epi: NDArray, grid, uv: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(N, K, 2) calibrated curve of each point, bilinear in the table grid."""
-    return _sample(np.ascontiguousarray(epi, dtype=np.float64), grid, uv)
-
-
 def _jacobian_table(t: BandTables) -> NDArray[np.float64]:
     """(nv, nu, 4) local Jacobian d(u_R, v_R)/d(u_L, v_L) at the middle calibrated distance.
 
