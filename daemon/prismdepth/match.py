@@ -1267,9 +1267,6 @@ def match_along_curves(src: NDArray[np.float32], dst: NDArray[np.float32], pts_u
     uvt = np.empty((n_pts, 3))
     score = np.empty(n_pts, dtype=np.float32)
     reason = np.empty(n_pts, dtype=np.int8)
-    if n_pts == 0:
-        return Matches(u_px=uvt[:, 0].copy(), v_px=uvt[:, 1].copy(), t=uvt[:, 2].copy(), score=score,
-                       ok=reason == MATCH_OK, reason=reason)
     n_chunks = -(-n_pts // _CHUNK_PTS)
     bounds = np.linspace(0, n_pts, n_chunks + 1).astype(np.int64)
 
