@@ -17,13 +17,13 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-import types
 import typing
 from dataclasses import dataclass, field, fields
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from .capture import BANDS
 from .errors import ConfigError
 
 if sys.version_info >= (3, 11):
@@ -34,24 +34,20 @@ else:  # pragma: no cover
 __all__ = ["DaemonConfig", "load_config", "parse_config", "apply_overrides", "default_config_text",
            "config_to_dict", "sim_overrides"]
 
-BANDS = ("red", "green", "blue")
 
 
-def _key(default, *, choices=None, min=None, max=None, doc=""):
-    return field(default=default, metadata={"choices": choices, "min": min, "max": max, "doc": doc})
+def _key(default, *, choices=None, min=None, max=None):
+    return field(default=default, metadata={"choices": choices, "min": min, "max": max})
 
 
-def _list_key(default, *, choices=None, doc=""):
-    return field(default_factory=lambda: list(default), metadata={"choices": choices, "doc": doc})
-
-
-def _band_map(default: float | int | None):
-    return field(default_factory=lambda: {b: default for b in BANDS}, metadata={"bands": True})
+def _list_key(default):
+    # A list's items are checked by _check_list (by key), not by metadata.
+    return field(default_factory=lambda: list(default))
 
 
 @dataclass(frozen=True)
 class DeviceSection:
-    name: str = _key("prismdepth", doc="Zenoh key segment: keys are <prefix>/<name>/...")
+    name: str = _key("prismdepth")  # the Zenoh key segment: keys are <prefix>/<name>/...
 
 
 @dataclass(frozen=True)
@@ -95,7 +91,7 @@ class LedsSection:
 
 @dataclass(frozen=True)
 class SyncSection:
-    order: list = _list_key(["red", "green", "blue"], choices=BANDS)
+    order: list = _list_key(["red", "green", "blue"])
     guard_us: int = _key(500, min=0, max=100_000)
     image_check: bool = _key(True)
 
@@ -162,8 +158,6 @@ _TYPE_NAMES = {bool: "true or false", int: "an integer", float: "a number", str:
 
 def _field_type(cls, name: str) -> type:
     hint = typing.get_type_hints(cls)[name]
-    if isinstance(hint, types.UnionType):  # "str | None" style; none in the schema today
-        hint = next(a for a in typing.get_args(hint) if a is not type(None))
     return typing.get_origin(hint) or hint
 
 
@@ -171,11 +165,11 @@ def _check_value(kind: type, value: Any, meta: dict) -> tuple[Any, str | None]:
     """(converted value, problem or None) for one scalar key."""
     if kind is float and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)
-    if kind is bool and not isinstance(value, bool) or (kind is not bool and isinstance(value, bool)) \
-            or not isinstance(value, kind):
+    is_bool = isinstance(value, bool)  # bool is an int to isinstance: keep true/false out of numbers
+    if (kind is bool) != is_bool or not isinstance(value, kind):
         return value, f"expected {_TYPE_NAMES.get(kind, kind.__name__)}, found {value!r}"
     choices = meta.get("choices")
-    if choices and kind is not list and value not in choices:
+    if choices and value not in choices:
         return value, f"expected one of {', '.join(map(repr, choices))}, found {value!r}"
     lo, hi = meta.get("min"), meta.get("max")
     if lo is not None and value < lo or hi is not None and value > hi:

@@ -111,7 +111,7 @@ def tables_info(tables: Tables) -> dict[str, Any]:
     return {
         "id": tables.table_id,
         "dir": str(tables.root),
-        "tables_json_sha256": _sha256_file(tables.root / "tables.json"),
+        "tables_json_sha256": meta.get("_sha256"),  # hashed by load_tables while validating
         "format": meta.get("format"),
         "created": meta.get("created"),
         "image": meta.get("image"),
@@ -119,12 +119,6 @@ def tables_info(tables: Tables) -> dict[str, Any]:
         "z_mm": meta.get("z_mm"),
         "source": meta.get("source"),
     }
-
-
-def _sha256_file(path: Path) -> str:
-    import hashlib
-
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def open_daemon_camera(cfg: DaemonConfig, leds, scene=None):
@@ -164,7 +158,6 @@ class _Parts:
     leds: Any = None
     camera: Any = None
     scheduler: Any = None
-    session: Any = None
     outlet: Any = None
     pipeline: Any = None
     closers: list[Callable[[], None]] = field(default_factory=list)
@@ -237,9 +230,8 @@ class Daemon:
                                      skip_without_subscribers=cfg.pipeline.skip_without_subscribers,
                                      multicast_scouting=z.multicast_scouting,
                                      publish_nearest=cfg.pipeline.publish_nearest)
-            parts.session = open_session(settings)
-            # The outlet owns the session from here on (its close() closes it; so does a failed init).
-            parts.outlet = Outlet(parts.session, settings, info=self.info)
+            # The outlet owns the session (its close() closes it; so does a failed init).
+            parts.outlet = Outlet(open_session(settings), settings, info=self.info)
             parts.closers.append(parts.outlet.close)
             parts.pipeline = Pipeline(camera=parts.camera, scheduler=parts.scheduler, tables=tables,
                                       outlet=parts.outlet, params=params, bands=bands,
@@ -310,7 +302,7 @@ class Daemon:
             "restarts": self.restarts, "reloads": self.reloads, **rates, **pipe,
             "cpu_percent": round(cpu, 1), "rss_mb": round(_rss_mb(), 1),
             "cpu_temperature_c": read_cpu_temperature_c(), "throttled": read_throttled(),
-            "tables": {"id": parts.tables.table_id, "tables_json_sha256": tables_info(parts.tables)["tables_json_sha256"]}
+            "tables": {"id": parts.tables.table_id, "tables_json_sha256": parts.tables.meta.get("_sha256")}
             if parts else None,
             "first_points_s": self.first_points_s,
         }

@@ -32,6 +32,7 @@ import numpy as np
 
 from .depth import BandResult, DepthParams, depth_band, fuse_results
 from .fuse import FusedPoints
+from .nearest import nearest_object
 from .tables import Tables
 from .wire import PointsMessage
 
@@ -44,6 +45,8 @@ class Outlet(Protocol):
     def wants_points(self, band: str | None = None) -> bool: ...
 
     def put_points(self, message: PointsMessage, band: str | None = None) -> None: ...
+
+    def put_nearest(self, nearest: dict) -> None: ...  # only called with nearest_band_mm set
 
 
 class _DropOldestQueue:
@@ -130,21 +133,19 @@ class PipelineStats:
     last_error: str | None = None
 
 
+def _message(seq: int, t_ns: int, band: str | None, u, v, xyz, n_bands, sigma) -> PointsMessage:
+    return PointsMessage(seq=seq, t_ns=t_ns, band=band, u=u, v=v, x_mm=xyz[:, 0], y_mm=xyz[:, 1], z_mm=xyz[:, 2],
+                         n_bands=n_bands, sigma_mm=sigma)  # PointsMessage converts to the wire dtypes
+
+
 def band_message(seq: int, t_ns: int, band: str, r: BandResult) -> PointsMessage:
     """One band frame's points as a wire message (``n_bands`` 1)."""
-    n = r.u_px.size
-    return PointsMessage(seq=seq, t_ns=t_ns, band=band, u=r.u_px.astype(np.float32), v=r.v_px.astype(np.float32),
-                         x_mm=r.xyz_mm[:, 0].astype(np.float32), y_mm=r.xyz_mm[:, 1].astype(np.float32),
-                         z_mm=r.xyz_mm[:, 2].astype(np.float32), n_bands=np.ones(n, np.uint8),
-                         sigma_mm=r.sigma_mm.astype(np.float32))
+    return _message(seq, t_ns, band, r.u_px, r.v_px, r.xyz_mm, np.ones(r.u_px.size, np.uint8), r.sigma_mm)
 
 
 def fused_message(seq: int, t_ns: int, f: FusedPoints) -> PointsMessage:
     """Fused points as a wire message (``band`` None: fused)."""
-    return PointsMessage(seq=seq, t_ns=t_ns, band=None, u=f.u_px.astype(np.float32), v=f.v_px.astype(np.float32),
-                         x_mm=f.xyz_mm[:, 0].astype(np.float32), y_mm=f.xyz_mm[:, 1].astype(np.float32),
-                         z_mm=f.xyz_mm[:, 2].astype(np.float32), n_bands=f.n_bands.astype(np.uint8),
-                         sigma_mm=f.sigma_mm.astype(np.float32))
+    return _message(seq, t_ns, None, f.u_px, f.v_px, f.xyz_mm, f.n_bands, f.sigma_mm)
 
 
 def warm_up(tables: Tables, params: DepthParams, cache: dict, seed: int = 0) -> float:
@@ -189,8 +190,10 @@ class Pipeline:
         #: whose frames would otherwise be read (and dropped) hundreds of times a second
         self.paced = paced
         self.frame_threads = frame_threads
-        #: publish the nearest object of every fused message (None: off)
+        #: publish the nearest object of every fused message (None: off), within the calibrated z range
         self.nearest_band_mm = nearest_band_mm
+        z = tables.meta.get("z_mm", {})
+        self._nearest_z_mm = (z.get("min"), z.get("max"))
         self.heartbeat = heartbeat or (lambda: None)
         self.clock = clock
         self.cache = {} if cache is None else cache
@@ -353,11 +356,9 @@ class Pipeline:
                 self.stats.points_out += int(fused.u_px.size)
                 self._first_points.set()
         if self.nearest_band_mm is not None:
-            from .nearest import nearest_object
-
-            z = self.tables.meta.get("z_mm", {})
+            z_min, z_max = self._nearest_z_mm
             obj = nearest_object(fused.xyz_mm[:, 0], fused.xyz_mm[:, 1], fused.xyz_mm[:, 2],
-                                 z_min_mm=z.get("min"), z_max_mm=z.get("max"), band_mm=self.nearest_band_mm)
+                                 z_min_mm=z_min, z_max_mm=z_max, band_mm=self.nearest_band_mm)
             self.outlet.put_nearest({"seq": seq, "t_ns": t_latest, **obj.to_dict()})
 
     # -- status --------------------------------------------------------------------
