@@ -67,10 +67,8 @@ def count_dots(image: np.ndarray, band: str, target: Target, focal_px_hint: floa
 
 
 def _frame_lit_by(leds, frame, band: str) -> bool:
-    """True if ``band`` alone lit every row of ``frame`` for its whole exposure."""
-    t1 = frame.t_ns + frame.readout_ns + int(frame.exposure_us * 1000)
-    lit = leds.bands_lit_between(frame.t_ns, t1)
-    return lit.get(band, 0.0) >= 1.0 - 1e-9 and all(v <= 1e-9 for b, v in lit.items() if b != band)
+    """True if ``band`` alone certainly lit every row of ``frame`` for its whole exposure."""
+    return leds.band_alone_between(frame.t_ns, frame.exposure_end_ns) == band
 
 
 class LiveCalibration:
