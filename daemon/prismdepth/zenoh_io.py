@@ -367,29 +367,29 @@ class Outlet:
         payload = encode_points(msg)
         attachment = encode_attachment(msg.seq, msg.t_ns, msg.band)
         with self._lock:
-            if self._closed:
-                return False
-            try:
-                pub.put(payload, attachment=attachment)
-            except zenoh.ZError as exc:
-                self.put_errors += 1
-                self.last_error = _clean(exc)
+            if not self._put_locked(pub, payload, attachment=attachment):
                 return False
             self._sent[band] += 1
             self.bytes_sent += len(payload)
+        return True
+
+    def _put_locked(self, pub: zenoh.Publisher, payload: bytes | str, **options: Any) -> bool:
+        """``pub.put``, unless closed; a refusal is counted, not raised. The caller holds ``_lock``."""
+        if self._closed:
+            return False
+        try:
+            pub.put(payload, **options)
+        except zenoh.ZError as exc:
+            self.put_errors += 1
+            self.last_error = _clean(exc)
+            return False
         return True
 
     def put_status(self, status: dict[str, Any]) -> bool:
         """Publish ``status`` as strict JSON on ``status``; True if it was handed to Zenoh."""
         payload = to_json(status)
         with self._lock:
-            if self._closed:
-                return False
-            try:
-                self._status_pub.put(payload)
-            except zenoh.ZError as exc:
-                self.put_errors += 1
-                self.last_error = _clean(exc)
+            if not self._put_locked(self._status_pub, payload):
                 return False
             self.status_sent += 1
         return True
@@ -400,15 +400,7 @@ class Outlet:
             return False
         payload = to_json(nearest)
         with self._lock:
-            if self._closed:
-                return False
-            try:
-                self._nearest_pub.put(payload)
-            except zenoh.ZError as exc:
-                self.put_errors += 1
-                self.last_error = _clean(exc)
-                return False
-        return True
+            return self._put_locked(self._nearest_pub, payload)
 
     def stats(self) -> dict[str, Any]:
         """Counters for the status message."""
