@@ -8,12 +8,11 @@ import numpy as np
 import pytest
 
 from conftest import HALF, SMALL
+from prismdepth.calib import CHANNEL
 from prismdepth.design import design_report, project_points
 from prismdepth.render import render_band
 from prismdepth.scene import DotBoard, Plane, Scene, Texture, calibration_scene, plane_scene
 from prismdepth.simulate import DEFAULT_TARGET
-
-CHANNEL = {"red": 0, "green": 1, "blue": 2}
 
 
 def _dark_centroid(img: np.ndarray, u0: float, v0: float, r: int) -> tuple[float, float]:
