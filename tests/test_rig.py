@@ -188,7 +188,7 @@ ERROR_CASES = [
      "unknown glass 'glass'; expected one of ['N-BK7', 'fused-silica']"),
     ("angle-out-of-range", "[prism]\nangle_deg = 70.0\n", "", "[prism] angle_deg",
      "expected a wedge angle between 10 and 60 degrees, found 70.0"),
-        ("supersample-zero", "[render]\nsupersample = 0\n", "", "[render] supersample",
+    ("supersample-zero", "[render]\nsupersample = 0\n", "", "[render] supersample",
      "expected a positive number, found 0"),
 ]
 
