@@ -144,7 +144,7 @@ def check_image(image: NDArray, band: str, *, min_dominance: float = 2.0, stripe
     stripe): the band's channel over the largest other is 9.97-10.47 under
     red, 4.09-4.26 under green and 3.47-3.59 under blue (the sensor's channel
     response to each LED); a frame checked against a wrong band gives at
-    most 0.29. Two bands half and half give at most 1.24 in their weakest
+    most 0.29. Two bands half and half give at most 1.35 in their weakest
     stripe (1.90 in the strongest: the LEDs light the scene unevenly). A
     threshold of 2 passes every single-LED frame with margin and fails a
     wrong label, a dark frame and a frame whose rows switched band part-way.
