@@ -450,8 +450,6 @@ class Outlet:
 class _Stream:
     """Per-key counters of echo."""
 
-    messages: int = 0
-    points: int = 0
     last_seq: int | None = None
     gaps: int = 0  #: sequence numbers skipped (lost, dropped or skipped by the daemon)
     restarts: int = 0  #: times seq went backwards (the publisher restarted)
@@ -566,9 +564,7 @@ def echo(settings: ZenohSettings, *, device: str = "*", duration_s: float | None
                     elif msg.seq <= s.last_seq:
                         s.restarts += 1
                 s.last_seq = msg.seq
-                s.messages += 1
                 s.window_messages += 1
-                s.points += msg.count
                 s.window_points += msg.count
                 z = msg.z_mm[np.isfinite(msg.z_mm)]
                 z_lo, z_hi = (float(z.min()), float(z.max())) if z.size else (None, None)
