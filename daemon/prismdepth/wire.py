@@ -11,7 +11,7 @@ FORMATS.md's offline depth output as packed arrays, in that order::
         10     1  uint8     band: 0 = none (fused), 1 = red, 2 = green, 3 = blue
         11     1  uint8     reserved, 0
         12     4  uint32    count: number of points N
-        16     8  uint64    seq: the R/G/B cycle's sequence number (per message, not per point)
+        16     8  uint64    seq: fused, the count of fused messages (from 1); one band, the camera frame's
         24     8  int64     t_ns: sensor timestamp, ns, time.monotonic_ns() clock of the publishing host
         32    4N  float32   u      (px, full frame, left half)
             4N  float32   v      (px)
@@ -70,7 +70,9 @@ class PointsMessage:
     Attributes
     ----------
     seq : int
-        Sequence number of the R/G/B cycle (0 .. 2**64-1).
+        0 .. 2**64-1. Fused: the count of fused messages since the daemon
+        started, from 1. One band: the camera frame's sequence number (it
+        skips the other bands' frames between messages of one band).
     t_ns : int
         Sensor timestamp, ns, on the ``time.monotonic_ns()`` clock of the host
         that published it; for a fused message, the latest band frame's.
