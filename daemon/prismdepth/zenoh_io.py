@@ -298,7 +298,8 @@ class Outlet:
         # No Python callbacks here (nor for the queryable): zenoh-python runs each callback on a
         # non-daemon thread that keeps the interpreter from exiting until the session is closed, so
         # a daemon that dies without close() would hang instead of exiting. A ring channel keeps the
-        # latest changes, drained by wants_points (0.1 us; reading matching_status costs ~20 us).
+        # latest changes, drained by wants_points (median 0.4 us; reading matching_status directly: 0.5-0.6 us,
+        # both measured in an idle process with one loopback subscriber).
         # The listener is declared before the first status is read, so no change falls between the two.
         listener = pub.declare_matching_listener(zenoh.handlers.RingChannel(4))
         self._declared.append(listener)
