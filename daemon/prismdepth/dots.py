@@ -158,13 +158,14 @@ def detect_dots(channel: NDArray, columns: tuple[int, int], max_dot_px: float,
         ys, ye = max(0, y0[k] - pad), min(h, y0[k] + bh[k] + pad)
         xs, xe = max(0, x0[k] - pad), min(w, x0[k] + bw[k] + pad)
         own = labels[ys:ye, xs:xe] == k + 1
+        filled = _fill_holes(own)
         # The blob, its hole and a 2-px rim that holds the blurred edge.
-        mask = cv2.dilate(_fill_holes(own).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        mask = cv2.dilate(filled.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
         wgt = darkness[ys:ye, xs:xe] * mask
         if holes[k] > 0:
             # Inside the reference dot the inner white dot carries no darkness;
             # fill it so the weights stay symmetric about the centre.
-            inner = _fill_holes(own) & ~own
+            inner = filled & ~own
             wgt = np.where(inner, 1.0, wgt)
         vv, uu = np.mgrid[ys:ye, xs:xe]
         s = wgt.sum()
