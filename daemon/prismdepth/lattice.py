@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["bilinear", "invert", "fill_small_holes"]
+__all__ = ["bilinear", "invert", "fill_small_holes", "smooth", "bicubic", "invert_cubic"]
 
 
 def bilinear(lattice: NDArray[np.float64], r: NDArray[np.float64], c: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -233,15 +233,14 @@ def _ghosted(lattice: NDArray[np.float64]) -> NDArray[np.float64]:
     out = lattice.copy()
     miss = ~np.isfinite(lattice[..., 0])
     rows, cols = lattice.shape[:2]
-    p = np.pad(lattice, ((3, 3), (3, 3), (0, 0)), constant_values=np.nan)
-    # Two passes: the second fills the corners from the ghosts of the first.
-    for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0), (0, 1), (0, -1)):
-        if (dr, dc) == (0, 1) and np.isfinite(out[..., 0]).sum() > np.isfinite(lattice[..., 0]).sum():
-            p = np.pad(out, ((3, 3), (3, 3), (0, 0)), constant_values=np.nan)
-        p1 = p[3 + dr:3 + dr + rows, 3 + dc:3 + dc + cols]
-        p2 = p[3 + 2 * dr:3 + 2 * dr + rows, 3 + 2 * dc:3 + 2 * dc + cols]
-        p3 = p[3 + 3 * dr:3 + 3 * dr + rows, 3 + 3 * dc:3 + 3 * dc + cols]
-        est = 3 * p1 - 3 * p2 + p3
-        take = miss & np.isfinite(est[..., 0]) & ~np.isfinite(out[..., 0])
-        out[take] = est[take]
+    # Two passes: the second fills the corners along the rows from the ghosts of the first.
+    for directions in (((0, 1), (0, -1), (1, 0), (-1, 0)), ((0, 1), (0, -1))):
+        p = np.pad(out, ((3, 3), (3, 3), (0, 0)), constant_values=np.nan)
+        for dr, dc in directions:
+            p1 = p[3 + dr:3 + dr + rows, 3 + dc:3 + dc + cols]
+            p2 = p[3 + 2 * dr:3 + 2 * dr + rows, 3 + 2 * dc:3 + 2 * dc + cols]
+            p3 = p[3 + 3 * dr:3 + 3 * dr + rows, 3 + 3 * dc:3 + 3 * dc + cols]
+            est = 3 * p1 - 3 * p2 + p3
+            take = miss & np.isfinite(est[..., 0]) & ~np.isfinite(out[..., 0])
+            out[take] = est[take]
     return out
