@@ -572,6 +572,22 @@ def test_add_outside_with_block(tmp_path: Path, rng: np.random.Generator) -> Non
         CaptureWriter(tmp_path / "s", width=W, height=H).add(_image(rng), "red", seq=0)
 
 
+def test_sidecar_travels_with_the_set_and_readers_ignore_it(tmp_path: Path, rng: np.random.Generator) -> None:
+    with CaptureWriter(tmp_path / "s", width=W, height=H, extra={"truth": "truth/a.npz"}) as writer:
+        entry = writer.add(_image(rng), "red", seq=0)
+        side = writer.sidecar_path("truth/a.npz")
+        assert not side.is_relative_to(tmp_path / "s")  # written in the temporary directory
+        side.write_bytes(b"ground truth")
+        for bad in ("/abs.npz", "../up.npz", entry.file, entry.file.upper(), "capture.json", "truth/A.NPZ"):
+            with pytest.raises(CaptureError, match=r"must be a new relative path inside the set; give another name"):
+                writer.sidecar_path(bad)
+    assert (tmp_path / "s" / "truth" / "a.npz").read_bytes() == b"ground truth"
+    cs = read_capture_set(tmp_path / "s")
+    assert [e.file for e in cs.frames] == [entry.file] and cs.extra == {"truth": "truth/a.npz"}
+    with pytest.raises(CaptureError, match=r"sidecar_path\(\) called outside its with block"):
+        writer.sidecar_path("late.npz")
+
+
 def test_overwrite_false_refuses(good_set: Path, rng: np.random.Generator) -> None:
     before = (good_set / "capture.json").read_bytes()
     with pytest.raises(CaptureError, match=r"already exists; pass overwrite=True \(--overwrite on the command line\) to replace it"):

@@ -1398,8 +1398,9 @@ class CaptureWriter:
                                path=os.fspath(self.path))
         rel = PurePosixPath(name)
         if rel.is_absolute() or ".." in rel.parts or name.casefold() in self._names or name == CAPTURE_JSON:
-            raise CaptureError(f"sidecar file name {name!r} must be a new relative path inside the set",
-                               path=os.fspath(self.path))
+            raise CaptureError(f"sidecar file name {name!r} must be a new relative path inside the set; "
+                               f"give another name (not absolute, no '..', not {CAPTURE_JSON} nor a name "
+                               f"already used by a frame or sidecar)", path=os.fspath(self.path))
         self._names.add(name.casefold())
         out = self._tmp / rel
         out.parent.mkdir(parents=True, exist_ok=True)
