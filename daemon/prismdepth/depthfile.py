@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 
@@ -19,7 +20,7 @@ from .depth import DepthParams, depth_cycle
 from .errors import CaptureError
 from .tables import load_tables
 
-__all__ = ["depth_capture_set", "save_depth", "DEPTH_KEYS"]
+__all__ = ["depth_capture_set", "write_cycles", "save_depth", "DEPTH_KEYS"]
 
 DEPTH_KEYS = {"seq": np.int32, "u": np.float32, "v": np.float32, "x_mm": np.float32, "y_mm": np.float32,
               "z_mm": np.float32, "n_bands": np.uint8, "sigma_mm": np.float32}
@@ -41,34 +42,44 @@ def save_depth(path: str | Path, arrays: dict[str, np.ndarray]) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def write_cycles(cs, out: str | Path, depth_of_cycle: Callable[[dict[str, np.ndarray]], Any]) -> dict:
+    """Run ``depth_of_cycle({band: image})`` on every R/G/B cycle of scene set ``cs``; write FORMATS.md's npz.
+
+    ``depth_of_cycle`` returns the cycle's points (``u_px``, ``v_px``,
+    ``xyz_mm``, ``n_bands``, ``sigma_mm``, as :class:`~prismdepth.fuse.FusedPoints`);
+    every depth method (``prismdepth depth`` and its ``--method`` baselines) shares this loop.
+    """
+    cycles = cs.scene_cycles()
+    if not cycles:
+        raise CaptureError(f"{cs.root}: no scene frames (frames with seq); depth needs a scene capture set, "
+                           f"not a calibration set")
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in DEPTH_KEYS}
+    for seq, frames in sorted(cycles.items()):
+        p = depth_of_cycle({band: cs.load_image(entries[0]) for band, entries in frames.items()})
+        n = len(p.u_px)
+        for k, v in (("seq", np.full(n, seq)), ("u", p.u_px), ("v", p.v_px), ("x_mm", p.xyz_mm[:, 0]),
+                     ("y_mm", p.xyz_mm[:, 1]), ("z_mm", p.xyz_mm[:, 2]), ("n_bands", p.n_bands),
+                     ("sigma_mm", p.sigma_mm)):
+            cols[k].append(v)
+    arrays = {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()}
+    save_depth(out, arrays)
+    return {"points": int(arrays["seq"].size), "cycles": len(cycles)}
+
+
 def depth_capture_set(tables_dir: str | Path, captures: str | Path, out: str | Path,
                       lookup: str = "dense", params: DepthParams | None = None) -> dict:
     """Depth of every R/G/B cycle of a scene capture set, fused, written to ``out``."""
     tables = load_tables(tables_dir)
     cs = read_capture_set(captures)
     tables.check_frame_size(cs.width, cs.height, f"capture set {captures}")
-    cycles = cs.scene_cycles()
-    if not cycles:
-        raise CaptureError(f"{captures}: no scene frames (frames with seq); depth needs a scene capture set, "
-                           f"not a calibration set")
     params = params or DepthParams(lookup=lookup)
-    cols: dict[str, list[np.ndarray]] = {k: [] for k in DEPTH_KEYS}
     per_band_count: dict[str, int] = {}
     cache: dict = {}
-    for seq, frames in sorted(cycles.items()):
-        images = {band: cs.load_image(entries[0]) for band, entries in frames.items()}
+
+    def one_cycle(images):
         fused, per_band = depth_cycle(tables, images, params, cache)
         for b, r in per_band.items():
             per_band_count[b] = per_band_count.get(b, 0) + len(r.u_px)
-        n = len(fused)
-        cols["seq"].append(np.full(n, seq))
-        cols["u"].append(fused.u_px)
-        cols["v"].append(fused.v_px)
-        cols["x_mm"].append(fused.xyz_mm[:, 0])
-        cols["y_mm"].append(fused.xyz_mm[:, 1])
-        cols["z_mm"].append(fused.xyz_mm[:, 2])
-        cols["n_bands"].append(fused.n_bands)
-        cols["sigma_mm"].append(fused.sigma_mm)
-    arrays = {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()}
-    save_depth(out, arrays)
-    return {"points": int(arrays["seq"].size), "cycles": len(cycles), "per_band": per_band_count}
+        return fused
+
+    return {**write_cycles(cs, out, one_cycle), "per_band": per_band_count}

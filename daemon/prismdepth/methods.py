@@ -159,9 +159,8 @@ def depth_capture_set_method(method: str, tables_dir: str | Path, captures: str 
                              correct: str | Path | None = None) -> dict:
     """``prismdepth depth --method M [--correct MODEL]``: every cycle of a scene set, written as FORMATS.md's npz."""
     from .capture import read_capture_set
-    from .depthfile import DEPTH_KEYS, save_depth
+    from .depthfile import write_cycles
     from .errormodel import load_error_model
-    from .errors import CaptureError
 
     model = load_error_model(correct) if correct else None
     if model is not None and model.method and model.method != method.removesuffix("+corrected"):
@@ -171,23 +170,15 @@ def depth_capture_set_method(method: str, tables_dir: str | Path, captures: str 
     cs = read_capture_set(captures)
     if hasattr(calib, "check_frame_size"):
         calib.check_frame_size(cs.width, cs.height, f"capture set {captures}")
-    cycles = cs.scene_cycles()
-    if not cycles:
-        raise CaptureError(f"{captures}: no scene frames (frames with seq); depth needs a scene capture set, "
-                           f"not a calibration set")
-    cols: dict[str, list[np.ndarray]] = {k: [] for k in DEPTH_KEYS}
     cache: dict = {}
-    for seq, frames in sorted(cycles.items()):
-        images = {band: cs.load_image(entries[0]) for band, entries in frames.items()}
+
+    def one_cycle(images):
         p = depth_method(method, calib, images, cache)
-        xyz = model.correct_points(p.xyz_mm) if model is not None else p.xyz_mm
-        n = len(p)
-        for k, v in (("seq", np.full(n, seq)), ("u", p.u_px), ("v", p.v_px), ("x_mm", xyz[:, 0]),
-                     ("y_mm", xyz[:, 1]), ("z_mm", xyz[:, 2]), ("n_bands", p.n_bands), ("sigma_mm", p.sigma_mm)):
-            cols[k].append(v)
-    arrays = {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()}
-    save_depth(out, arrays)
-    return {"points": int(arrays["seq"].size), "cycles": len(cycles), "method": method,
+        if model is not None:
+            p = replace(p, xyz_mm=model.correct_points(p.xyz_mm))
+        return p
+
+    return {**write_cycles(cs, out, one_cycle), "method": method,
             "corrected": model is not None and model.order > 0}
 
 
