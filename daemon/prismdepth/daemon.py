@@ -31,6 +31,7 @@ from .config import DaemonConfig, apply_overrides, config_to_dict, load_config
 from .depth import DepthParams
 from .errors import PrismDepthError
 from .tables import Tables, load_tables
+from .wire import FORMAT as WIRE_FORMAT
 
 __all__ = ["Daemon", "run", "open_daemon_camera", "sim_tables_dir", "read_cpu_temperature_c", "read_throttled"]
 
@@ -278,7 +279,7 @@ class Daemon:
 
     def info(self) -> dict[str, Any]:
         parts = self._parts
-        return {"version": __version__, "device": self.cfg.device.name, "wire_format": "prismdepth.points/1",
+        return {"version": __version__, "device": self.cfg.device.name, "wire_format": WIRE_FORMAT,
                 "tables": tables_info(parts.tables) if parts else None,
                 "config": config_to_dict(self.cfg), "config_file": self.config_path}
 
