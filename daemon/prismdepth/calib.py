@@ -109,6 +109,11 @@ class BandSamples:
     left: NDArray[np.float64]  #: (K, rows, cols, 2)
     right: NDArray[np.float64]  #: (K, rows, cols, 2)
 
+    @property
+    def shared(self) -> NDArray[np.bool_]:
+        """(K, rows, cols): dots seen by both halves at each distance."""
+        return np.isfinite(self.left[..., 0]) & np.isfinite(self.right[..., 0])
+
     def without(self, k: int) -> "BandSamples":
         keep = np.arange(self.z_mm.size) != k
         return BandSamples(self.band, self.z_mm[keep], self.left[keep], self.right[keep])
@@ -116,8 +121,7 @@ class BandSamples:
     def sparse(self, target: Target) -> NDArray[np.float64]:
         """The paper's C_P with C_Z: rows (row, col, z, x, y, u_l, v_l, u_r, v_r) of dots seen by both halves."""
         rows = []
-        for k, z in enumerate(self.z_mm):
-            both = np.isfinite(self.left[k, ..., 0]) & np.isfinite(self.right[k, ..., 0])
+        for k, (z, both) in enumerate(zip(self.z_mm, self.shared)):
             rr, cc = np.nonzero(both)
             x, y = target.dot_xy_mm(rr, cc)
             rows.append(np.column_stack([rr, cc, np.full(rr.size, z), x, y,
@@ -412,8 +416,7 @@ def leave_one_distance_out(samples: BandSamples, target: Target, **build) -> lis
                "rms_rel": float("nan"), "max_abs_mm": float("nan"), "rms_xy_mm": float("nan")}
         if 0 < k < samples.z_mm.size - 1:
             tables = build_band_tables(samples.without(k), target, **build)
-            both = np.isfinite(samples.left[k, ..., 0]) & np.isfinite(samples.right[k, ..., 0])
-            rr, cc = np.nonzero(both)
+            rr, cc = np.nonzero(samples.shared[k])
             uv_l = samples.left[k, rr, cc]
             d = samples.right[k, rr, cc, 0] - uv_l[:, 0]
             xyz = dense_lookup_numpy(tables, uv_l[:, 0], uv_l[:, 1], d)

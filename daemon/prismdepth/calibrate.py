@@ -118,8 +118,7 @@ def _plots(out: Path, cs: CaptureSet, samples: dict[str, BandSamples], rows: lis
     # Coverage: calibrated dots over the image, per band, coloured by z.
     fig, axes = plt.subplots(1, len(samples), figsize=(4 * len(samples), 6))
     for ax, (band, s) in zip(np.atleast_1d(axes), samples.items()):
-        for k, z in enumerate(s.z_mm):
-            both = np.isfinite(s.left[k, ..., 0]) & np.isfinite(s.right[k, ..., 0])
+        for k, (z, both) in enumerate(zip(s.z_mm, s.shared)):
             sc = ax.scatter(s.left[k][both][:, 0], s.left[k][both][:, 1], s=4, c=np.full(both.sum(), z),
                             vmin=s.z_mm.min(), vmax=s.z_mm.max(), cmap="viridis")
             ax.scatter(s.right[k][both][:, 0], s.right[k][both][:, 1], s=4, c=np.full(both.sum(), z),
