@@ -95,43 +95,21 @@ def _zncc_reference(a, b):
     return float((a * b).sum() / math.sqrt((a * a).sum() * (b * b).sum()))
 
 
-def _major_axis_reference(curve):
-    """(axis, direction) the candidates follow, or None: u if the chord moves at least as far in u as in v, else v,
-    the other when the curve is not monotone in that one (segments that do not move are skipped)."""
-    steps = np.diff(curve, axis=0)
-    moving = np.any(steps != 0, axis=1)
-    chord = curve[-1] - curve[0]
-    preferred = 0 if abs(chord[0]) >= abs(chord[1]) else 1
-    for axis in (preferred, 1 - preferred):
-        if chord[axis] == 0:
-            continue
-        direction = 1.0 if chord[axis] > 0 else -1.0
-        if np.all(direction * steps[moving, axis] > 0):
-            return axis, direction
-    return None
-
-
-def _curve_point_reference(curve, axis, direction, c):
-    """(u, v, t) where the polyline's coordinate ``axis`` is ``c``, extended along its first and last moving
-    segments."""
-    steps = np.diff(curve, axis=0)
-    moving = np.flatnonzero(np.any(steps != 0, axis=1))
-    minor = 1 - axis
-    n_seg = len(steps)
-    if direction * (c - curve[0, axis]) < 0:
-        k = moving[0]
-        f = (c - curve[0, axis]) / steps[k, axis]
-        m, t = curve[0, minor] + f * steps[k, minor], f
-    elif direction * (c - curve[-1, axis]) > 0:
-        k = moving[-1]
-        f = (c - curve[-1, axis]) / steps[k, axis]
-        m, t = curve[-1, minor] + f * steps[k, minor], n_seg + f
-    else:
-        # The first segment that reaches c (a vertex belongs to the segment before it).
-        k = next(k for k in range(n_seg) if k == n_seg - 1 or direction * (c - curve[k + 1, axis]) <= 0)
-        f = min(max((c - curve[k, axis]) / steps[k, axis], 0.0), 1.0) if steps[k, axis] != 0 else 0.0
-        m, t = curve[k, minor] + f * steps[k, minor], k + f
-    return (c, m, t) if axis == 0 else (m, c, t)
+def _curve_point_reference(curve, s):
+    """(u, v, t) at arc length ``s`` along the polyline ``curve`` (K, 2), extended along its end segments."""
+    seg = np.hypot(*np.diff(curve, axis=0).T)  # (K-1,)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    n_seg = len(seg)
+    if s < 0:
+        k = int(np.flatnonzero(seg > 0)[0])
+        return (*(curve[0] + s * (curve[k + 1] - curve[k]) / seg[k]), s / seg[k])
+    if s > cum[-1]:
+        k = int(np.flatnonzero(seg > 0)[-1])
+        f = (s - cum[-1]) / seg[k]
+        return (*(curve[-1] + f * (curve[k + 1] - curve[k])), n_seg + f)
+    k = min(int(np.searchsorted(cum[1:], s, side="left")), n_seg - 1)  # first k with s <= cum[k+1]
+    f = min((s - cum[k]) / seg[k], 1.0) if seg[k] > 0 else 0.0
+    return (*(curve[k] + f * (curve[k + 1] - curve[k])), k + f)
 
 
 def zncc_along_curve_reference(src, dst, pt_uv, curve_uv, params, affine=None):
@@ -147,10 +125,9 @@ def zncc_along_curve_reference(src, dst, pt_uv, curve_uv, params, affine=None):
     curve = np.asarray(curve_uv, dtype=np.float64)
     if np.isnan(pt_uv).any() or np.isnan(curve).any():
         return nan
-    major = _major_axis_reference(curve)
-    if major is None:
+    total = float(np.hypot(*np.diff(curve, axis=0).T).sum())
+    if not total > 0:
         return nan
-    axis, direction = major
     if affine is not None and tuple(affine) != (1.0, 0.0, 0.0, 1.0):
         a = warped_patch_reference(src, *pt_uv, r, affine)
         if a is None:
@@ -166,18 +143,12 @@ def zncc_along_curve_reference(src, dst, pt_uv, curve_uv, params, affine=None):
         b = _bilinear_patch_reference(dst, u, v, r)
         return 0.0 if _is_flat_reference(b) else _zncc_reference(a, b)
 
-    # Candidates on every pixel column (row) of the major coordinate, over the curve extended by margin
-    # px of arc length along its end segments.
-    steps = np.diff(curve, axis=0)
-    moving = np.flatnonzero(np.any(steps != 0, axis=1))
-    ext = [params.margin_px * abs(steps[k, axis]) / math.hypot(*steps[k]) for k in (moving[0], moving[-1])]
-    lo, hi = curve[0, axis] - direction * ext[0], curve[-1, axis] + direction * ext[1]
-    c_cand = (np.arange(math.ceil(lo), math.floor(hi) + 1) if direction > 0
-              else np.arange(math.floor(lo), math.ceil(hi) - 1, -1)).astype(np.float64)
-    n_cand = len(c_cand)
+    # Candidates every step of arc length, centred on the curve, reaching margin beyond both ends.
+    n_cand = math.floor((total + 2 * params.margin_px) / params.step_px + 1e-9) + 1
+    s_cand = 0.5 * (total - (n_cand - 1) * params.step_px) + params.step_px * np.arange(n_cand)
     scores = np.full(n_cand, np.nan)
-    for j, c in enumerate(c_cand):
-        u, v, _ = _curve_point_reference(curve, axis, direction, c)
+    for j, s in enumerate(s_cand):
+        u, v, _ = _curve_point_reference(curve, s)
         if _patch_inside_reference(dst, u, v, r):
             scores[j] = zncc_at(u, v)
     valid = ~np.isnan(scores)
@@ -205,19 +176,19 @@ def zncc_along_curve_reference(src, dst, pt_uv, curve_uv, params, affine=None):
         curv = f_m - 2 * f_0 + f_p
         return 0.5 * (f_m - f_p) / curv if curv < 0 else 0.0
 
-    c_peak = c_cand[j] + direction * float(np.clip(vertex(scores[j - 1], best, scores[j + 1]), -0.5, 0.5))
+    s_peak = s_cand[j] + float(np.clip(vertex(scores[j - 1], best, scores[j + 1]), -0.5, 0.5)) * params.step_px
     score = best
     h = params.refine_px
     if h > 0:
-        fine = [_curve_point_reference(curve, axis, direction, c_peak + direction * d)[:2] for d in (-h, 0.0, h)]
+        fine = [_curve_point_reference(curve, s_peak + d)[:2] for d in (-h, 0.0, h)]
         if not all(_patch_inside_reference(dst, u, v, r) for u, v in fine):
             return rejected
         g = [zncc_at(u, v) for u, v in fine]
-        c_peak += direction * float(np.clip(vertex(*g), -1.0, 1.0)) * h
+        s_peak += float(np.clip(vertex(*g), -1.0, 1.0)) * h
         score = max(best, *g)
-    if direction * (c_peak - curve[0, axis]) < 0 or direction * (c_peak - curve[-1, axis]) > 0:
+    if not 0 <= s_peak <= total:
         return (math.nan, math.nan, math.nan, score, False)  # the peak is in the margin
-    u, v, t = _curve_point_reference(curve, axis, direction, c_peak)
+    u, v, t = _curve_point_reference(curve, s_peak)
     return u, v, float(np.clip(t, 0, len(curve) - 1)), score, True
 
 

@@ -11,7 +11,6 @@ from prismdepth.match import (
     MATCH_DST_OUTSIDE,
     MATCH_FLAT,
     MATCH_NAN,
-    MATCH_NOT_MONOTONE,
     MATCH_OK,
     MATCH_OUT_OF_RANGE,
     MATCH_SRC_OUTSIDE,
@@ -101,8 +100,8 @@ def assert_agrees_with_reference(src, dst, pts, curves, params, m, affine=None):
 
 @pytest.mark.parametrize("params", [
     MatchParams(),
-    MatchParams(radius_px=2, margin_px=1.5, min_zncc=0.6, uniqueness=0.95, refine_px=0.3),
-    MatchParams(radius_px=5, margin_px=3.0, refine_px=0.0),
+    MatchParams(radius_px=2, step_px=0.8, margin_px=1.5, min_zncc=0.6, uniqueness=0.95, refine_px=0.3),
+    MatchParams(radius_px=5, step_px=1.3, margin_px=3.0, refine_px=0.0),
 ])
 def test_kernel_matches_reference_on_random_scenes(rng, scene, params):
     src, dst = scene
@@ -193,9 +192,6 @@ def test_edge_cases_agree_with_reference_and_report_why(rng):
     add("NaN curve vertex", (60.0, 75.0), nan_curve, MATCH_NAN)
     add("NaN point", (np.nan, 75.0), (60.0, 75.0) + flat_curve, MATCH_NAN)
     add("degenerate curve", (60.0, 75.0), np.tile((63.0, 75.0), (5, 1)), MATCH_NAN)
-    # Out in u and back, and down in v and up: no coordinate orders the candidates.
-    add("curve turning back", (60.0, 75.0), (63.0, 75.0) + np.array(
-        [[-2, -2], [0, 0], [2, 2], [0, 4], [-2, 2]], float), MATCH_NOT_MONOTONE)
     add("flat src patch", (115.0, 55.0), (115.0, 55.0) + flat_curve, MATCH_FLAT)
     # The match 1.2 px before the first vertex / after the last: inside the 2 px margin.
     add("peak before the curve", (60.0, 90.0), (60.0 + 3 + 1.2, 90.0) + np.stack([SHIFTS_PX, np.zeros(5)], 1),
@@ -220,36 +216,6 @@ def test_edge_cases_agree_with_reference_and_report_why(rng):
     assert m.t[by_name["repeated middle vertex"]] == pytest.approx(2.5, abs=0.02)  # halfway from vertex 2 to 3
     assert m.t[by_name["repeated first vertex"]] == pytest.approx(1 + 2 / 3, abs=0.02)
     assert np.isnan(m.u_px[~m.ok]).all() and np.isnan(m.t[~m.ok]).all()
-
-
-@pytest.mark.parametrize("layout", ["reversed", "down", "up", "turns-in-v"])
-def test_curves_in_any_direction_agree_with_reference(rng, layout):
-    # The prism's curves run along the rows, left to right; the search also
-    # takes them right to left, down or up the image (the candidates then sit
-    # on pixel rows), and a curve that turns back in its chord's major
-    # coordinate but not in the other.
-    src = smooth_texture(rng)
-    q_shift = {"reversed": (3.0, 0.4), "down": (0.3, 3.0), "up": (-0.2, -3.0), "turns-in-v": (0.5, 1.0)}[layout]
-    dst = cv2.warpAffine(src, np.float32([[1, 0, q_shift[0]], [0, 1, q_shift[1]]]), SHAPE[::-1],
-                         flags=cv2.INTER_LANCZOS4, borderMode=cv2.BORDER_REFLECT_101)
-    n = 40
-    pts = random_points(rng, n) * 0.8 + 15
-    t_true = rng.uniform(0.5, 3.5, n)
-    k = np.arange(5, dtype=np.float64)
-    along = {"reversed": np.stack([-1.5 * k, 0.1 * k], 1), "down": np.stack([0.05 * k, 1.5 * k], 1),
-             "up": np.stack([0.1 * k, -1.5 * k], 1),
-             # u goes 0, 1.2, 1.0, 2.2, 3.4: not monotone in u, but monotone in v, which it takes.
-             "turns-in-v": np.array([[0, 0], [1.2, 1.0], [1.0, 2.0], [2.2, 3.0], [3.4, 4.0]])}[layout]
-    at_t = np.array([np.interp(t, k, along[:, 0]) for t in t_true]), np.array([np.interp(t, k, along[:, 1])
-                                                                              for t in t_true])
-    q = pts + q_shift
-    curves = q[:, None, :] + along[None] - np.stack(at_t, axis=1)[:, None, :]
-    params = MatchParams()
-    m = match_along_curves(src, dst, pts, curves, params)
-    assert m.ok.mean() > 0.8, np.bincount(m.reason)
-    # (the kinked curve's profile bends at its vertices, which the parabolas do not model)
-    np.testing.assert_allclose(m.t[m.ok], t_true[m.ok], atol=0.1 if layout == "turns-in-v" else 0.05)
-    assert_agrees_with_reference(src, dst, pts, curves, params, m)
 
 
 def test_two_vertex_curves(rng, scene):
@@ -300,9 +266,8 @@ def test_invariant_to_gain_and_offset_of_either_image(rng, scene):
 def test_uniqueness_rejects_periodic_texture(rng):
     height, width = SHAPE
     u = np.arange(width, dtype=np.float32)
-    # Period 6 px: two or more peaks in the 13.5 px search (7.5 px of curve and
-    # 3 px of margin at each end), and a sample within 0.5 px of every peak
-    # still scores cos(pi / 6) = 0.87 > min_zncc.
+    # Period 6 px: two or more periods in the 11.5 px search, and a sample
+    # within 0.5 px of every peak still scores cos(pi / 6) = 0.87 > min_zncc.
     stripes = 100 + 30 * np.sin(2 * np.pi * u / 6.0)
     src = np.tile(stripes, (height, 1)) + rng.normal(0, 0.5, SHAPE).astype(np.float32)
     dst = np.roll(src, 2, axis=1)
@@ -310,14 +275,14 @@ def test_uniqueness_rejects_periodic_texture(rng):
     pts = random_points(rng, n)
     curves = curves_through(pts + (2.0, 0.0), rng.uniform(0.5, 3.5, n))
     curves[:, :, 1] = pts[:, 1:]  # no v drift: every period is an equally good match
-    m = match_along_curves(src, dst, pts, curves, MatchParams(uniqueness=0.9, margin_px=3.0))
+    m = match_along_curves(src, dst, pts, curves, MatchParams(uniqueness=0.9))
     assert not m.ok.any()
     # Most fall to the uniqueness test; the rest peak on another period
     # at the end of the search (out of range).
     assert (m.reason == MATCH_AMBIGUOUS).mean() > 0.6
     assert np.isin(m.reason, [MATCH_AMBIGUOUS, MATCH_OUT_OF_RANGE]).all()
     # It is the uniqueness test that rejects them: without it most would pass.
-    loose = match_along_curves(src, dst, pts, curves, MatchParams(uniqueness=2.0, margin_px=3.0))
+    loose = match_along_curves(src, dst, pts, curves, MatchParams(uniqueness=2.0))
     assert loose.ok.mean() > 0.5
 
 
@@ -349,8 +314,8 @@ def test_bad_shapes_and_params_are_refused():
         match_along_curves(img, img, np.zeros((3, 2)), np.zeros((3, 1, 2)))
     with pytest.raises(ValueError, match=r"pts_uv must be \(N, 2\)"):
         match_along_curves(img, img, np.zeros((3, 3)), np.zeros((3, 5, 2)))
-    with pytest.raises(ValueError, match=r"refine_px must be in \[0, 0.5\] px, got 0.6"):
-        MatchParams(refine_px=0.6)
+    with pytest.raises(ValueError, match=r"refine_px must be in \[0, step_px / 2\]"):
+        MatchParams(step_px=0.4, refine_px=0.25)
     with pytest.raises(ValueError, match="radius_px must be >= 1"):
         MatchParams(radius_px=0)
 

@@ -57,7 +57,6 @@ __all__ = [
     "MATCH_OUT_OF_RANGE",
     "MATCH_LOW_SCORE",
     "MATCH_AMBIGUOUS",
-    "MATCH_NOT_MONOTONE",
     "FLAT_REL_STD",
     "FLAT_ABS_STD",
 ]
@@ -72,7 +71,6 @@ MATCH_DST_OUTSIDE = 4  #: the dst patch at the peak, or at a sample the refineme
 MATCH_OUT_OF_RANGE = 5  #: the peak is outside the curve (in the margin) or at the end of the search
 MATCH_LOW_SCORE = 6  #: the peak's ZNCC is below ``min_zncc``
 MATCH_AMBIGUOUS = 7  #: another peak of the profile scores above ``uniqueness`` times the best
-MATCH_NOT_MONOTONE = 8  #: the curve turns back in u and in v, so no pixel column or row orders its candidates
 
 #: A patch counts as flat when its standard deviation is at most
 #: ``FLAT_REL_STD * |mean| + FLAT_ABS_STD`` (intensity units). Relative, so the
@@ -229,13 +227,14 @@ class MatchParams:
     ----------
     radius_px : int
         Patch half-size: patches are ``(2 radius_px + 1)^2`` pixels.
+    step_px : float
+        Spacing of the candidates along the curve, px of arc length.
     margin_px : float
         The search extends this far (arc length, px) beyond both ends of the
         curve, along the end segments, so that a profile still rising at an
         end is seen to peak *outside* the calibrated range and rejected
-        rather than clamped to the end. Should be >= 1 (the candidates are
-        1 px apart) for a peak exactly at an end to have a neighbour on both
-        sides.
+        rather than clamped to the end. Should be >= ``step_px`` for a peak
+        exactly at an end to have a neighbour on both sides.
     min_zncc : float
         Lowest accepted ZNCC at the peak.
     uniqueness : float
@@ -248,17 +247,17 @@ class MatchParams:
     lr_tolerance_px : float
         Tolerance of :func:`left_right_check`, px (the caller passes it on).
     refine_px : float
-        Half-spacing, px of the curve's major coordinate (see
-        :func:`match_along_curves`), of a second parabola fitted around the
-        first one's vertex; 0 keeps the first parabola only. At most 0.5.
-        Why: the correlation profile of a real patch is not symmetric about
-        its peak, and a parabola through samples 1 px apart errs by up to
-        ~0.25 px (0.05 px rms) on blurred random texture; three more samples
-        0.25 px apart bring that to ~0.04 px max, for three more ZNCCs per
-        point that passed every other test.
+        Half-spacing, px of arc length, of a second parabola fitted around
+        the first one's vertex; 0 keeps the first parabola only. At most
+        ``step_px / 2``. Why: the correlation profile of a real patch is not
+        symmetric about its peak, and a parabola through samples 1 px apart
+        errs by up to ~0.25 px (0.05 px rms) on blurred random texture;
+        three more samples 0.25 px apart bring that to ~0.04 px max, for
+        three more ZNCCs per point that passed every other test.
     """
 
     radius_px: int = 4
+    step_px: float = 1.0
     margin_px: float = 2.0
     min_zncc: float = 0.8
     uniqueness: float = 0.9
@@ -268,12 +267,14 @@ class MatchParams:
     def __post_init__(self):
         if self.radius_px < 1:
             raise ValueError(f"MatchParams.radius_px must be >= 1, got {self.radius_px}")
+        if not self.step_px > 0:
+            raise ValueError(f"MatchParams.step_px must be > 0, got {self.step_px}")
         if not self.margin_px >= 0:
             raise ValueError(f"MatchParams.margin_px must be >= 0, got {self.margin_px}")
-        if not 0 <= self.refine_px <= 0.5:
+        if not 0 <= self.refine_px <= 0.5 * self.step_px:
             raise ValueError(
-                f"MatchParams.refine_px must be in [0, 0.5] px, got {self.refine_px}; the finer samples "
-                "must stay between the candidates, which are 1 px apart"
+                f"MatchParams.refine_px must be in [0, step_px / 2] = [0, {0.5 * self.step_px}], "
+                f"got {self.refine_px}; the finer samples must stay between the coarse ones"
             )
 
 
@@ -315,84 +316,34 @@ def _patch_inside(x, y, r, width, height):  # pragma: no cover - compiled
 
 
 @_nb.njit(cache=True, nogil=True, inline="always")
-def _curve_at_major(curve, axis, direction, first_seg, last_seg, c, k):  # pragma: no cover - compiled
-    """Point (u, v), parameter t and segment where the polyline's major coordinate is ``c``, extended beyond its ends.
+def _curve_at(curve, cum, first_seg, last_seg, s, k):  # pragma: no cover - compiled
+    """Point (u, v), parameter t and segment at arc length s along the polyline, extended beyond its ends.
 
-    The curve is monotone in coordinate ``axis`` (0: u, 1: v), increasing
-    along it for ``direction`` +1, decreasing for -1; beyond its ends it goes
-    on along its first and last segments that move (``first_seg``,
-    ``last_seg``). ``k`` is where to start looking for the segment: 0, or
-    the segment returned for a ``c`` earlier along the curve (the candidates
-    come in that order). On a vertex the earlier segment is taken; segments
-    that do not move are never taken (except the first, at its start).
+    ``k`` is where to start looking for the segment: 0, or the segment
+    returned for a smaller ``s`` (the candidates come in increasing ``s``).
+    On a vertex the earlier segment is taken; zero-length segments are never
+    taken (except the first, at ``s = 0``, where ``t = 0``).
     """
-    minor = 1 - axis
     k_last = curve.shape[0] - 1
-    if direction * (c - curve[0, axis]) < 0.0:
+    total = cum[k_last]
+    if s < 0.0:
         g = first_seg
-        f = (c - curve[0, axis]) / (curve[g + 1, axis] - curve[g, axis])
-        m = curve[0, minor] + f * (curve[g + 1, minor] - curve[g, minor])
-        t = f
-    elif direction * (c - curve[k_last, axis]) > 0.0:
+        f = s / (cum[g + 1] - cum[g])
+        return (curve[0, 0] + f * (curve[g + 1, 0] - curve[g, 0]),
+                curve[0, 1] + f * (curve[g + 1, 1] - curve[g, 1]), f, k)
+    if s > total:
         g = last_seg
-        f = (c - curve[k_last, axis]) / (curve[g + 1, axis] - curve[g, axis])
-        m = curve[k_last, minor] + f * (curve[g + 1, minor] - curve[g, minor])
-        t = k_last + f
-    else:
-        while k < k_last - 1 and direction * (c - curve[k + 1, axis]) > 0.0:
-            k += 1
-        span = curve[k + 1, axis] - curve[k, axis]
-        f = (c - curve[k, axis]) / span if span != 0.0 else 0.0
-        f = min(max(f, 0.0), 1.0)
-        m = curve[k, minor] + f * (curve[k + 1, minor] - curve[k, minor])
-        t = k + f
-    if axis == 0:
-        return c, m, t, k
-    return m, c, t, k
-
-
-@_nb.njit(cache=True, nogil=True)
-def _major_axis(curve):  # pragma: no cover - compiled
-    """``(axis, direction, first_seg, last_seg)`` of the polyline ``curve`` (K, 2) for the search.
-
-    ``axis`` 0 (u) when the chord moves at least as far in u as in v, else 1
-    (v); the other is tried when the curve is not monotone in that one.
-    Monotone: every segment that moves at all moves strictly forward in the
-    axis (``direction`` +1 or -1); ``first_seg``, ``last_seg`` are the
-    first and last such segments. ``axis`` -1: no segment moves; -2: the
-    curve is monotone in neither coordinate.
-    """
-    n = curve.shape[0]
-    moves = False
-    for k in range(n - 1):
-        if curve[k + 1, 0] != curve[k, 0] or curve[k + 1, 1] != curve[k, 1]:
-            moves = True
-    if not moves:
-        return -1, 0.0, 0, 0
-    du = curve[n - 1, 0] - curve[0, 0]
-    dv = curve[n - 1, 1] - curve[0, 1]
-    preferred = 0 if abs(du) >= abs(dv) else 1
-    for attempt in range(2):
-        axis = preferred if attempt == 0 else 1 - preferred
-        span = du if axis == 0 else dv
-        if span == 0.0:
-            continue
-        direction = 1.0 if span > 0.0 else -1.0
-        first = -1
-        last = -1
-        ok = True
-        for k in range(n - 1):
-            d = direction * (curve[k + 1, axis] - curve[k, axis])
-            if d > 0.0:
-                if first < 0:
-                    first = k
-                last = k
-            elif d < 0.0 or curve[k + 1, 1 - axis] != curve[k, 1 - axis]:
-                ok = False
-                break
-        if ok:
-            return axis, direction, first, last
-    return -2, 0.0, 0, 0
+        f = (s - total) / (cum[g + 1] - cum[g])
+        return (curve[k_last, 0] + f * (curve[g + 1, 0] - curve[g, 0]),
+                curve[k_last, 1] + f * (curve[g + 1, 1] - curve[g, 1]), k_last + f, k)
+    while k < k_last - 1 and s > cum[k + 1]:
+        k += 1
+    seg = cum[k + 1] - cum[k]
+    f = (s - cum[k]) / seg if seg > 0.0 else 0.0
+    if f > 1.0:
+        f = 1.0
+    return (curve[k, 0] + f * (curve[k + 1, 0] - curve[k, 0]),
+            curve[k, 1] + f * (curve[k + 1, 1] - curve[k, 1]), k + f, k)
 
 
 @_nb.njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})
@@ -668,18 +619,14 @@ def _box_kernel(img, x_org, y_org, size, out):  # pragma: no cover - compiled
 
 
 @_nb.njit(cache=True, nogil=True, inline="always")
-def _zncc_fast(x, y, r, n_pix, cw, nxp, xmin, ymin, nx, nyr, boxes, hb, wb, bx_org, by_org, shift, sum_a,
+def _zncc_fast(x, y, r, n_pix, cw, nxp, xmin, ymin, nx, nyr, boxes, bx_org, by_org, shift, sum_a,
                d_width, d_height):  # pragma: no cover - compiled
     """The bilinear ZNCC at (x, y) from the correlation block ``cw`` and the box sums; NaN if they do not cover it.
 
     ``cw[yy * nxp + xx]`` is C at the integer centre (xmin + xx, ymin + yy),
-    computed on ``D - shift``; ``boxes`` is _box_kernel's (hb, wb, 6) output
-    raveled; ``sum_a`` is ``sum a_hat`` (float64: a_hat's mean is zero only
-    to float32 rounding). Same tap convention and flat test as _zncc_at.
-    A candidate on a pixel column (``fx = 0``, every candidate of a curve
-    that runs along the rows) or row (``fy = 0``) needs two of the four
-    corners: the general sums with the other two weights zero, term for
-    term, so the value is the same to the last bit.
+    computed on ``D - shift``; ``sum_a`` is ``sum a_hat`` (float64: a_hat's
+    mean is zero only to float32 rounding). Same tap convention and flat test
+    as _zncc_at.
     """
     x0 = int(math.floor(x))
     y0 = int(math.floor(y))
@@ -692,46 +639,30 @@ def _zncc_fast(x, y, r, n_pix, cw, nxp, xmin, ymin, nx, nyr, boxes, hb, wb, bx_o
     bx = x0 - r - bx_org
     by = y0 - r - by_org
     if not (xx >= 0 and xx + 1 < nx and yy >= 0 and yy + 1 < nyr and bx >= 0 and by >= 0
-            and bx + 1 < wb and by + 1 < hb):
+            and bx + 1 < boxes.shape[1] and by + 1 < boxes.shape[0]):
         return np.nan
     fx = x - x0
     fy = y - y0
-    # Flat, non-negative offsets (checked above): no wraparound code per read.
-    b00 = _nb.uint64((by * wb + bx) * 6)
-    b01 = b00 + _nb.uint64(6)
-    b10 = b00 + _nb.uint64(wb * 6)
-    b11 = b10 + _nb.uint64(6)
-    q = _nb.uint64(yy * nxp + xx)
-    q1 = q + _nb.uint64(nxp)
-    if fx == 0.0:
-        w00 = 1.0 - fy
-        w10 = fy
-        sb = w00 * boxes[b00] + w10 * boxes[b10]
-        sbb = w00 * w00 * boxes[b00 + 1] + w10 * w10 * boxes[b10 + 1] + 2.0 * (w00 * w10 * boxes[b00 + 3])
-        sab_int = w00 * cw[q] + w10 * cw[q1]
-    elif fy == 0.0:
-        w00 = 1.0 - fx
-        w01 = fx
-        sb = w00 * boxes[b00] + w01 * boxes[b01]
-        sbb = w00 * w00 * boxes[b00 + 1] + w01 * w01 * boxes[b01 + 1] + 2.0 * (w00 * w01 * boxes[b00 + 2])
-        sab_int = w00 * cw[q] + w01 * cw[q + _nb.uint64(1)]
-    else:
-        w00 = (1.0 - fx) * (1.0 - fy)
-        w01 = fx * (1.0 - fy)
-        w10 = (1.0 - fx) * fy
-        w11 = fx * fy
-        sb = w00 * boxes[b00] + w01 * boxes[b01] + w10 * boxes[b10] + w11 * boxes[b11]
-        sbb = (w00 * w00 * boxes[b00 + 1] + w01 * w01 * boxes[b01 + 1] + w10 * w10 * boxes[b10 + 1]
-               + w11 * w11 * boxes[b11 + 1]
-               + 2.0 * (w00 * w01 * boxes[b00 + 2] + w10 * w11 * boxes[b10 + 2] + w00 * w10 * boxes[b00 + 3]
-                        + w01 * w11 * boxes[b01 + 3] + w00 * w11 * boxes[b00 + 4] + w01 * w10 * boxes[b00 + 5]))
-        sab_int = w00 * cw[q] + w01 * cw[q + _nb.uint64(1)] + w10 * cw[q1] + w11 * cw[q1 + _nb.uint64(1)]
+    w00 = (1.0 - fx) * (1.0 - fy)
+    w01 = fx * (1.0 - fy)
+    w10 = (1.0 - fx) * fy
+    w11 = fx * fy
+    # Scalar reads, not row views: a view of ``boxes`` costs a reference count update.
+    sb = (w00 * boxes[by, bx, 0] + w01 * boxes[by, bx + 1, 0] + w10 * boxes[by + 1, bx, 0]
+          + w11 * boxes[by + 1, bx + 1, 0])
+    sbb = (w00 * w00 * boxes[by, bx, 1] + w01 * w01 * boxes[by, bx + 1, 1] + w10 * w10 * boxes[by + 1, bx, 1]
+           + w11 * w11 * boxes[by + 1, bx + 1, 1]
+           + 2.0 * (w00 * w01 * boxes[by, bx, 2] + w10 * w11 * boxes[by + 1, bx, 2] + w00 * w10 * boxes[by, bx, 3]
+                    + w01 * w11 * boxes[by, bx + 1, 3] + w00 * w11 * boxes[by, bx, 4] + w01 * w10 * boxes[by, bx, 5]))
     ssd = sbb - sb * sb / n_pix
     mean = sb / n_pix
     thr = FLAT_REL_STD * abs(mean) + FLAT_ABS_STD
     if ssd <= thr * thr * n_pix:
         return 0.0  # flat candidate, as in _zncc_at
-    return (sab_int + (shift - mean) * sum_a) / math.sqrt(ssd)
+    q = yy * nxp + xx
+    sab = (w00 * cw[q] + w01 * cw[q + 1] + w10 * cw[q + nxp] + w11 * cw[q + nxp + 1]
+           + (shift - mean) * sum_a)
+    return sab / math.sqrt(ssd)
 
 
 _F4_2D_RO = _nt.Array(_nt.float32, 2, "C", readonly=True)
@@ -849,13 +780,10 @@ def _fill_block(dst, x_org, y_org, rows, cols, shift, dl):  # pragma: no cover -
     """``dl[rr * cols + cc] = dst[y_org + rr, x_org + cc] - shift``, 0 outside ``dst``."""
     height, width = dst.shape
     if x_org >= 0 and y_org >= 0 and x_org + cols <= width and y_org + rows <= height:
-        # Flat unsigned offsets: no negative-index wraparound per read, so LLVM vectorises the copy.
-        flat = dst.reshape(-1)
         for rr in range(rows):
-            src0 = _nb.uint64((y_org + rr) * width + x_org)
-            dst0 = _nb.uint64(rr * cols)
+            base = rr * cols
             for cc in range(cols):
-                dl[dst0 + _nb.uint64(cc)] = flat[src0 + _nb.uint64(cc)] - shift
+                dl[base + cc] = dst[y_org + rr, x_org + cc] - shift
         return
     for rr in range(rows):
         yy = y_org + rr
@@ -884,7 +812,7 @@ def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, boxes, box_org, 
 
     ``src_affine`` (N, 4) maps a dst patch offset (dx, dy) to the src offset
     (a0 dx + a1 dy, a2 dx + a3 dy); all rows (1, 0, 0, 1) for a plain patch.
-    ``prm`` = (radius_px, margin_px, min_zncc, uniqueness, refine_px);
+    ``prm`` = (radius_px, step_px, margin_px, min_zncc, uniqueness, refine_px);
     ``boxes`` (Hb, Wb, 6) are dst's box sums (_box_kernel) for windows with
     top-left ``box_org`` + (x, y); ``out_uvt`` (N, 3) gets (u, v, t),
     ``out_score`` (N,) and ``out_reason`` (N,) the rest.
@@ -894,17 +822,16 @@ def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, boxes, box_org, 
     cover it, from _zncc_at directly: same value to rounding.
     """
     r = int(prm[0])
-    margin = prm[1]
-    min_zncc = prm[2]
-    uniq = prm[3]
-    fine = prm[4]
+    step = prm[1]
+    margin = prm[2]
+    min_zncc = prm[3]
+    uniq = prm[4]
+    fine = prm[5]
     size = 2 * r + 1
     n_pix = size * size
     d_height, d_width = dst.shape
     bx_org = box_org[0]
     by_org = box_org[1]
-    hb, wb = boxes.shape[0], boxes.shape[1]
-    box_flat = boxes.reshape(-1)
     flat = dst.reshape(-1)
     offsets = np.empty(n_pix, dtype=np.int64)
     for dy in range(size):
@@ -922,6 +849,7 @@ def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, boxes, box_org, 
     n_pts = pts_uv.shape[0]
     n_vert = curves_uv.shape[1]
     a_hat = np.empty(n_pix, dtype=np.float32)
+    cum = np.empty(n_vert)
     prof = np.empty(64)
     valid = np.empty(64, dtype=np.bool_)
     cand_u = np.empty(64)
@@ -938,51 +866,43 @@ def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, boxes, box_org, 
         pu = pts_uv[i, 0]
         pv = pts_uv[i, 1]
         curve = curves_uv[i]
-        # --- the curve: no NaN, monotone in its major coordinate
+        # --- the curve: NaN vertices, arc length, non-degenerate end segments
         bad = math.isnan(pu) or math.isnan(pv)
+        cum[0] = 0.0
         for k in range(n_vert):
             if math.isnan(curve[k, 0]) or math.isnan(curve[k, 1]):
                 bad = True
-        if bad:
+            if k > 0:
+                cum[k] = cum[k - 1] + math.hypot(curve[k, 0] - curve[k - 1, 0], curve[k, 1] - curve[k - 1, 1])
+        total = cum[n_vert - 1]
+        if bad or not total > 0.0:
             out_reason[i] = 1  # MATCH_NAN
             continue
-        axis, direction, first_seg, last_seg = _major_axis(curve)
-        if axis < 0:
-            out_reason[i] = 8 if axis == -2 else 1  # MATCH_NOT_MONOTONE, or MATCH_NAN: the curve does not move
-            continue
-        c_start = curve[0, axis]
-        c_end = curve[n_vert - 1, axis]
+        first_seg = 0
+        while cum[first_seg + 1] - cum[first_seg] <= 0.0:
+            first_seg += 1
+        last_seg = n_vert - 2
+        while cum[last_seg + 1] - cum[last_seg] <= 0.0:
+            last_seg -= 1
         # --- the source patch, normalised once: a_hat = (a - mean) / ||a - mean||
         status, mean_a, sum_a = _source_patch(src, pu, pv, src_affine[i], r, tap_x, tap_y, a_hat, tap_fx, tap_fy,
                                               tap_k)
         if status != 0:
             out_reason[i] = status  # MATCH_SRC_OUTSIDE or MATCH_FLAT
             continue
-        # --- the candidates: every pixel column (row, for a curve running down the image) the curve
-        # crosses, extended by `margin` px of arc length along its end segments
-        g = first_seg
-        ext0 = margin * abs(curve[g + 1, axis] - curve[g, axis]) / math.hypot(curve[g + 1, 0] - curve[g, 0],
-                                                                             curve[g + 1, 1] - curve[g, 1])
-        g = last_seg
-        ext1 = margin * abs(curve[g + 1, axis] - curve[g, axis]) / math.hypot(curve[g + 1, 0] - curve[g, 0],
-                                                                             curve[g + 1, 1] - curve[g, 1])
-        if direction > 0.0:
-            c_first = math.ceil(c_start - ext0)
-            n_cand = int(math.floor(c_end + ext1) - c_first) + 1
-        else:
-            c_first = math.floor(c_start + ext0)
-            n_cand = int(c_first - math.ceil(c_end - ext1)) + 1
+        # --- the candidates: every `step` of arc length over [-margin, total + margin], centred
+        n_cand = int(math.floor((total + 2.0 * margin) / step + 1e-9)) + 1
         if n_cand > prof.shape[0]:
             prof = np.empty(2 * n_cand)
             valid = np.empty(2 * n_cand, dtype=np.bool_)
             cand_u = np.empty(2 * n_cand)
             cand_v = np.empty(2 * n_cand)
+        s_first = 0.5 * (total - (n_cand - 1) * step)
         seg = 0
         xmin = ymin = 1 << 40
         xmax = ymax = -(1 << 40)
         for j in range(n_cand):
-            cu, cv, _t, seg = _curve_at_major(curve, axis, direction, first_seg, last_seg, c_first + direction * j,
-                                              seg)
+            cu, cv, _t, seg = _curve_at(curve, cum, first_seg, last_seg, s_first + j * step, seg)
             cand_u[j] = cu
             cand_v[j] = cv
             valid[j] = _patch_inside(cu, cv, r, d_width, d_height)
@@ -1020,8 +940,8 @@ def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, boxes, box_org, 
         j_best = -1
         for j in range(n_cand):
             if valid[j]:
-                z = _zncc_fast(cand_u[j], cand_v[j], r, n_pix, cw, nxp, xmin, ymin, nx, nyr, box_flat, hb, wb,
-                               bx_org, by_org, shift, sum_a, d_width, d_height)
+                z = _zncc_fast(cand_u[j], cand_v[j], r, n_pix, cw, nxp, xmin, ymin, nx, nyr, boxes, bx_org, by_org,
+                               shift, sum_a, d_width, d_height)
                 if math.isnan(z):
                     z = _zncc_at(flat, d_width, cand_u[j], cand_v[j], r, a_hat, offsets)
                 prof[j] = z
@@ -1064,19 +984,18 @@ def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, boxes, box_org, 
         curv = f_m - 2.0 * best + f_p
         delta = 0.5 * (f_m - f_p) / curv if curv < 0.0 else 0.0
         delta = min(max(delta, -0.5), 0.5)
-        c_peak = c_first + direction * (j_best + delta)
+        s_peak = s_first + (j_best + delta) * step
         # ... then a second one, `fine` px either side of the first vertex
         if fine > 0.0:
             g_m = g_0 = g_p = 0.0
             inside = True
             for h in range(3):
-                cu, cv, _t, _k = _curve_at_major(curve, axis, direction, first_seg, last_seg,
-                                                 c_peak + direction * (h - 1) * fine, 0)
+                cu, cv, _t, _k = _curve_at(curve, cum, first_seg, last_seg, s_peak + (h - 1) * fine, 0)
                 if not _patch_inside(cu, cv, r, d_width, d_height):
                     inside = False
                     break
-                z = _zncc_fast(cu, cv, r, n_pix, cw, nxp, xmin, ymin, nx, nyr, box_flat, hb, wb, bx_org, by_org,
-                               shift, sum_a, d_width, d_height)
+                z = _zncc_fast(cu, cv, r, n_pix, cw, nxp, xmin, ymin, nx, nyr, boxes, bx_org, by_org, shift,
+                               sum_a, d_width, d_height)
                 if math.isnan(z):
                     z = _zncc_at(flat, d_width, cu, cv, r, a_hat, offsets)
                 if h == 0:
@@ -1090,12 +1009,12 @@ def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, boxes, box_org, 
                 continue
             curv = g_m - 2.0 * g_0 + g_p
             delta = 0.5 * (g_m - g_p) / curv if curv < 0.0 else 0.0
-            c_peak += direction * min(max(delta, -1.0), 1.0) * fine
+            s_peak += min(max(delta, -1.0), 1.0) * fine
             out_score[i] = max(best, g_m, g_0, g_p)
-        if direction * (c_peak - c_start) < 0.0 or direction * (c_peak - c_end) > 0.0:
+        if s_peak < 0.0 or s_peak > total:
             out_reason[i] = 5  # MATCH_OUT_OF_RANGE: the peak is in the margin
             continue
-        cu, cv, t, _k = _curve_at_major(curve, axis, direction, first_seg, last_seg, c_peak, 0)
+        cu, cv, t, _k = _curve_at(curve, cum, first_seg, last_seg, s_peak, 0)
         out_uvt[i, 0] = cu
         out_uvt[i, 1] = cv
         out_uvt[i, 2] = min(max(t, 0.0), n_vert - 1.0)
@@ -1246,30 +1165,24 @@ def match_along_curves(src: NDArray[np.float32], dst: NDArray[np.float32], pts_u
     For point ``i``, the ``(2r+1)^2`` patch of ``src`` centred on
     ``pts_uv[i]`` (bilinear when not on the pixel grid) is compared with
     ``dst`` patches sampled bilinearly at candidates along the polyline
-    ``curves_uv[i]``. The candidates are where the curve crosses a pixel
-    column -- or a pixel row, for a curve that runs more down the image than
-    across it (its *major coordinate*, which it must be monotone in) --
-    1 px apart, over the curve extended by ``margin_px`` of arc length along
-    its end segments. The ZNCC
+    ``curves_uv[i]``: ``M = floor((L + 2 margin) / step) + 1`` candidates
+    ``step`` px of arc length apart, centred on the curve of length ``L``,
+    those beyond the ends on the end segments extended. The ZNCC
 
     .. math:: \\rho = \\frac{\\sum (a - \\bar a)(b - \\bar b)}
                           {\\sqrt{\\sum (a - \\bar a)^2 \\sum (b - \\bar b)^2}}
 
     is maximised over the candidates whose patch lies inside ``dst`` (the
     others are skipped). The parabola through the best sample and its two
-    neighbours gives a sub-pixel major coordinate, a second parabola through
-    three samples ``refine_px`` apart around it the final one (see
+    neighbours gives a sub-pixel arc length, a second parabola through three
+    samples ``refine_px`` apart around it the final one (see
     :class:`MatchParams`), which is mapped back to ``(u, v)`` and ``t``.
-    Why columns rather than equal steps of arc length: a candidate on a
-    pixel column needs two of the four bilinear corners, so its ZNCC costs
-    7 reads of precomputed sums instead of 26 (see Notes); the prism's
-    curves run along the rows, 1.00-1.01 px of arc per column.
 
     The tests, in order; the first that fails rejects the point (``ok``
     False, ``reason`` the ``MATCH_*`` code):
 
     1. ``MATCH_NAN``: the point or a curve vertex is NaN, or the curve has
-       zero length; ``MATCH_NOT_MONOTONE``: it turns back in both u and v;
+       zero length;
     2. ``MATCH_SRC_OUTSIDE``: the source patch leaves ``src``;
     3. ``MATCH_FLAT``: the source patch is flat (see :data:`FLAT_REL_STD`);
     4. ``MATCH_DST_OUTSIDE``: no candidate patch lies inside ``dst``;
@@ -1282,9 +1195,6 @@ def match_along_curves(src: NDArray[np.float32], dst: NDArray[np.float32], pts_u
     9. ``MATCH_DST_OUTSIDE``: a sample of the second parabola leaves ``dst``;
     10. ``MATCH_OUT_OF_RANGE``: the refined peak is outside the curve,
         i.e. ``t`` outside ``[0, K-1]`` (it lies in the margin).
-
-    ``t = k + f`` on the k-th segment, ``f`` the fraction of the segment's
-    major-coordinate span (the same as the fraction of its length).
 
     A candidate whose own dst patch is flat scores 0.
 
@@ -1349,8 +1259,8 @@ def match_along_curves(src: NDArray[np.float32], dst: NDArray[np.float32], pts_u
     src_affine = _as_c(src_affine, np.float64)
     if src_affine.shape != (n_pts, 4):
         raise ValueError(f"src_affine must be (N, 4) with N = {n_pts}, got shape {src_affine.shape}")
-    prm = np.array([params.radius_px, params.margin_px, params.min_zncc, params.uniqueness, params.refine_px],
-                   dtype=np.float64)
+    prm = np.array([params.radius_px, params.step_px, params.margin_px, params.min_zncc, params.uniqueness,
+                    params.refine_px], dtype=np.float64)
     threads = DEFAULT_THREADS if threads is None else int(threads)
     if threads < 1:
         raise ValueError(f"threads must be >= 1, got {threads}")
