@@ -73,3 +73,15 @@ def test_wls_without_contrib_says_how_to_get_it(vs, rig):
     img = np.zeros((calib.height, calib.width, 3), np.uint8)
     with pytest.raises(RuntimeError, match="opencv-contrib"):
         depth_virtual_stereo(calib, img, SgbmParams(wls=True))
+
+
+def test_model_free_calibration_refuses_a_posed_set(vs, tmp_path):
+    # A posed set calibrates "fine" as model-free tables (the dots are found and
+    # indexed) but every depth would be wrong: it must be refused, naming the fix.
+    from prismdepth.calibrate import run_calibration
+    from prismdepth.errors import CalibrationError
+
+    _, root = vs
+    with pytest.raises(CalibrationError, match=r"tilted/shifted poses .*--method virtual-stereo.*without --poses"):
+        run_calibration(root / "posed", tmp_path / "tables", plots=False, progress=None)
+    assert not (tmp_path / "tables").exists()  # nothing written

@@ -20,6 +20,7 @@ from typing import Callable
 import numpy as np
 
 from .calib import BandSamples, build_band_tables, collect_samples, leave_one_distance_out
+from .errors import CalibrationError
 from .capture import CaptureSet, read_capture_set
 from .tables import Tables, load_tables, write_tables
 
@@ -36,6 +37,16 @@ def run_calibration(captures: str | Path, out: str | Path, *, grid_step_px: floa
     """Calibrate from a capture set; returns the loaded tables and the report."""
     t0 = time.monotonic()
     cs = read_capture_set(captures)
+    poses = (cs.extra.get("simulation") or {}).get("request", {}).get("poses")
+    if poses:
+        # The tables take each frame's board as fronto-parallel at its z_mm: a
+        # tilted or shifted board would calibrate without complaint and put every
+        # point at the wrong depth.
+        raise CalibrationError(
+            f"{captures}: the board was rendered at {len(poses)} tilted/shifted poses (simulate calibration "
+            f"--poses), which is a set for `--method virtual-stereo`; the model-free tables need the board "
+            f"fronto-parallel at known distances: render one with `prismdepth simulate calibration --z ...` "
+            f"(without --poses) and calibrate from that")
     if progress:
         progress(f"calibrating from {captures}: {len(cs.frames)} frames, {cs.width}x{cs.height}, "
                  f"z = {', '.join(f'{z:g}' for z in cs.distances_mm())} mm")
