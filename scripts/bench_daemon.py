@@ -206,6 +206,9 @@ def _run_mode(args, name: str, fps: float, numba_cache: Path, seconds: float, wa
         "latency_receipt_ms": {"p50": round(float(np.percentile(lat, 50)), 2),
                                "p99": round(float(np.percentile(lat, 99)), 2)} if lat.size else None,
         "band_frame_ms": s1["band_frame_ms"],
+        # where the put latency goes (the pipeline's own split)
+        "delivery_ms": s1.get("delivery_ms"), "queue_wait_ms": s1.get("queue_wait_ms"),
+        "fuse_ms": s1.get("fuse_ms"),
         "cpu_percent": s1["cpu_percent"], "rss_mb": s1["rss_mb"],
         "first_points_s": round(first_points_s, 2) if first_points_s else None,
     }

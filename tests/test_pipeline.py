@@ -82,6 +82,12 @@ def test_replayed_cycles_give_fused_points_that_match_the_truth(small_calibratio
         assert len(m.u) > 300 and np.median(rel) < SCENE_MEDIAN_BOUND and np.mean(rel > 0.05) < 0.2
     assert status["sync"]["assigned"]["green"] >= 3 and status["worker_errors"] == 0
     assert status["latency_put_ms"]["n"] == status["fused_out"]
+    # Where the latency goes, one sample per frame read, per band frame taken and per fusion.
+    assert status["delivery_ms"]["n"] == min(status["frames_in"], 1000)
+    assert status["queue_wait_ms"]["n"] >= sum(status["band_frames_done"].values()) == status["band_frame_ms"]["n"]
+    assert status["fuse_ms"]["n"] == status["fused_out"]
+    for part in ("delivery_ms", "queue_wait_ms", "band_frame_ms", "fuse_ms"):
+        assert 0 <= status[part]["p50"] <= status[part]["p99"], (part, status[part])
 
 
 def test_falling_behind_drops_the_oldest_frames_and_never_grows(small_calibration, small_scene, warm_cache):

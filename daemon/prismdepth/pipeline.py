@@ -200,7 +200,13 @@ class Pipeline:
         self.stats = PipelineStats(band_frames_in={b: 0 for b in bands}, band_frames_done={b: 0 for b in bands},
                                    band_points={b: 0 for b in bands})
         self.latency_put_ms = _Percentiles()
+        # Where that latency goes, per band frame: the camera's delivery (sensor timestamp to
+        # the capture thread holding the frame: exposure, readout, the driver), the wait in
+        # the queue for a worker, the band frame's depth, and per fused message the fusion.
+        self.delivery_ms = _Percentiles()
+        self.queue_wait_ms = _Percentiles()
         self.band_ms = _Percentiles()
+        self.fuse_ms = _Percentiles()
         self._queue = _DropOldestQueue(queue_frames)
         self._n_workers = workers
         self._stop = threading.Event()
@@ -283,9 +289,11 @@ class Pipeline:
                 st.last_error = f"camera: {exc}"
                 log.warning("camera: %s", exc)
                 continue
+            t_read_ns = self.clock()
             self.heartbeat()
             self._first_frame.set()
             st.frames_in += 1
+            self.delivery_ms.add((t_read_ns - frame.t_ns) / 1e6)
             # observe (timing), assign (LED log: lit / mixed / dark) and the image check, counted there.
             band = self.scheduler.process(frame).band
             if band is None or band not in st.band_frames_in:
@@ -294,7 +302,7 @@ class Pipeline:
             if not (self.outlet.wants_points(None) or (self.publish_bands and self.outlet.wants_points(band))):
                 st.skipped_no_subscriber += 1
                 continue
-            self._queue.put((frame, band), key=band)
+            self._queue.put((frame, band, t_read_ns), key=band)
 
     def _worker_loop(self) -> None:
         st = self.stats
@@ -302,7 +310,8 @@ class Pipeline:
             item = self._queue.get(timeout_s=0.2)
             if item is None:
                 continue
-            frame, band = item
+            frame, band, t_read_ns = item
+            self.queue_wait_ms.add((self.clock() - t_read_ns) / 1e6)
             t0 = time.perf_counter()
             try:
                 result = depth_band(self.tables, band, frame.image, self.params, self.cache,
@@ -342,7 +351,9 @@ class Pipeline:
                 return
             group = {b: self._newest.pop(b)[1] for b in self.bands}
             t_latest = max(times)
+        t0 = time.perf_counter()
         fused = fuse_results(group, self.params)
+        self.fuse_ms.add(1000 * (time.perf_counter() - t0))
         # seq is taken where the message is put, so subscribers see it increase by one per message
         # even when two workers fuse at once.
         with self._publish_lock:
@@ -382,5 +393,8 @@ class Pipeline:
             "last_error": st.last_error,
             "sync": sched.as_dict() if sched is not None else None,
             "latency_put_ms": self.latency_put_ms.summary(),
+            "delivery_ms": self.delivery_ms.summary(),
+            "queue_wait_ms": self.queue_wait_ms.summary(),
             "band_frame_ms": self.band_ms.summary(),
+            "fuse_ms": self.fuse_ms.summary(),
         }
