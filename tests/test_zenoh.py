@@ -399,6 +399,31 @@ def test_snapshot_needs_a_frame_size(endpoint, device, tmp_path):
     assert not (tmp_path / "x.png").exists()
 
 
+def test_snapshot_finds_the_info_of_a_device_named_like_a_suffix(endpoint, device, tmp_path):
+    # The device's keys sit one chunk deeper than the subscriber's prefix, and the chunk holds "points":
+    # snapshot must ask robot/<device>/points-rig/info for the frame size, not robot/<device>/info.
+    s = ZenohSettings(mode="peer", listen=[endpoint], prefix=f"robot/{device}", device="points-rig",
+                      multicast_scouting=False)
+    with Outlet(open_session(s), s, info=lambda: INFO) as o:
+        result: dict = {}
+        mine = ZenohSettings(mode="peer", connect=[endpoint], prefix="robot", multicast_scouting=False)
+
+        def run():
+            try:
+                result.update(snapshot(mine, tmp_path / "x.png", device="**", timeout_s=30))
+            except ZenohError as exc:
+                result["error"] = exc
+
+        t = threading.Thread(target=run)
+        t.start()
+        assert wait_for(lambda: o.wants_points(None), 30)
+        while t.is_alive():
+            o.put_points(make_message(5))
+            t.join(0.02)
+    assert result.get("device") == f"{device}/points-rig" and result.get("frame") == (820, 616), result
+    assert (tmp_path / "x.png").is_file()
+
+
 def test_snapshot_times_out_clearly(endpoint, tmp_path):
     with pytest.raises(ZenohError, match=r"no points message on prismdepth/nobody/points within 0.2 s"):
         snapshot(ZenohSettings(mode="peer", listen=[endpoint], multicast_scouting=False), tmp_path / "x.png",
@@ -449,6 +474,23 @@ def test_bad_endpoints_and_names(endpoint):
     with pytest.raises(ZenohError, match=r"zenoh prefix 'a//b': expected one or more non-empty key chunks"):
         Keys("a//b", "cam")
     assert Keys("robot1/prismdepth", "*").all_points == "robot1/prismdepth/*/points/**"
+
+
+def test_device_of_takes_the_suffix_whole_chunks_from_the_end():
+    # Regression: device_of cut the key at the first "/status" (etc.) it found, so a device whose
+    # name holds a suffix's text came back truncated ("cam/statusboard" -> "cam"), and snapshot then
+    # asked the wrong device's info for the frame size.
+    keys = Keys("prismdepth", "*")
+    for device in ("cam", "points", "lab/robot-1", "cam/statusboard", "lab/points-rig", "x/points"):
+        k = Keys("prismdepth", device)
+        for key in (k.points(), k.points("green"), k.status, k.info, k.alive, k.nearest):
+            assert keys.device_of(key) == device, key
+    deep = Keys("robot1/prismdepth", "**")
+    assert deep.device_of("robot1/prismdepth/lab/points-rig/points/blue") == "lab/points-rig"
+    for foreign in ("other/cam/points", "prismdepth/points", "prismdepth/cam/pointsx", "prismdepth/points/red",
+                    "prismdepth/cam/points/violet"):
+        with pytest.raises(ValueError, match=r"expected prismdepth/<device>/<suffix>"):
+            keys.device_of(foreign)
 
 
 def test_cli_reports_zenoh_errors_in_one_line(capsys, tmp_path):

@@ -48,6 +48,8 @@ __all__ = ["ZenohSettings", "Keys", "open_session", "zenoh_config", "Outlet", "e
 
 BANDS = ("red", "green", "blue")
 _MODES = ("peer", "client", "router")
+#: The last chunk of each key ``Keys`` builds (``points/<band>`` has ``points`` before the band).
+_SUFFIXES = ("points", "status", "info", "alive", "nearest")
 _POINTS_ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(FORMAT)
 _JSON_ENCODING = zenoh.Encoding.APPLICATION_JSON
 
@@ -130,13 +132,27 @@ class Keys:
         return f"{self.base}/nearest"
 
     def device_of(self, key: str) -> str:
-        """The device chunk(s) of a concrete key under this prefix."""
-        rest = str(key)[len(self.prefix) + 1:]
-        for suffix in ("/points", "/status", "/info", "/alive", "/nearest"):
-            i = rest.find(suffix)
-            if i > 0:
-                return rest[:i]
-        return rest
+        """The device chunk(s) of a concrete key under this prefix: what lies between the prefix and the suffix.
+
+        The suffix is matched as whole chunks at the end of the key, so a device
+        name of several chunks, or one containing a suffix's text (``lab/points-rig``,
+        ``cam/statusboard``), comes back whole.
+
+        Raises
+        ------
+        ValueError
+            ``key`` is not ``<prefix>/<device>/<suffix>`` with one of this
+            class's suffixes (``points``, ``points/<band>``, ``status``, ...).
+        """
+        key = str(key)
+        chunks = key.split("/")
+        prefix = self.prefix.split("/")
+        tail = 2 if len(chunks) >= 2 and chunks[-2] == "points" and chunks[-1] in BANDS else 1
+        if (chunks[:len(prefix)] != prefix or len(chunks) < len(prefix) + 1 + tail
+                or (tail == 1 and chunks[-1] not in _SUFFIXES)):
+            raise ValueError(f"key {key!r}: expected {self.prefix}/<device>/<suffix> with a suffix of "
+                             f"{', '.join(_SUFFIXES)} or points/<band>")
+        return "/".join(chunks[len(prefix):-tail])
 
 
 def _clean(exc: BaseException) -> str:
