@@ -26,7 +26,7 @@ import zenoh
 from prismdepth.cli import main
 from prismdepth.errors import ZenohError
 from prismdepth.wire import PointsMessage, decode_attachment, decode_points
-from prismdepth.zenoh_io import Keys, Outlet, ZenohSettings, open_session, snapshot
+from prismdepth.zenoh_io import REORDER_WINDOW, Keys, Outlet, ZenohSettings, _Stream, open_session, snapshot
 
 REPO = Path(__file__).resolve().parents[1]
 INFO = {"version": "test", "tables": {"image": {"width": 820, "height": 616}, "z_mm": [600.0, 1200.0]},
@@ -331,6 +331,78 @@ def test_echo_stops_cleanly_on_ctrl_c(outlet, endpoint, device):
         proc.kill()
     assert proc.returncode == 0, err
     assert "# received 0 points message(s)" in err and "Traceback" not in err
+
+
+def _counted(seqs) -> _Stream:
+    s = _Stream()
+    for seq in seqs:
+        s.add(seq)
+    s.flush()
+    return s
+
+
+def test_seq_counter_gaps_late_messages_and_restarts():
+    s = _counted([1, 2, 3, 5, 6, 9])
+    assert (s.gaps, s.late, s.restarts) == (3, 0, 0)  # 4, 7 and 8
+    # Out of order within the window: the late one fills its gap.
+    s = _counted([0, 2, 1, 3, 6, 4, 5, 7])
+    assert (s.gaps, s.late, s.restarts) == (0, 3, 0)
+    # A gap is final once REORDER_WINDOW higher numbers have come: it counts in that rate window.
+    s = _Stream()
+    for seq in [0, *range(2, 1 + REORDER_WINDOW)]:  # 1 missing, and REORDER_WINDOW - 1 higher ones came
+        s.add(seq)
+    assert s.gaps == 0 and s.pending == {1}
+    s.add(1 + REORDER_WINDOW)
+    assert s.gaps == 1 and s.window_gaps == 1 and not s.pending
+    # A jump of a billion costs no memory: only the window's numbers wait.
+    s = _Stream()
+    s.add(0)
+    s.add(10**9)
+    assert len(s.pending) == REORDER_WINDOW - 1
+    s.flush()
+    assert s.gaps == 10**9 - 1
+    # The daemon restarted: seq from 1 again. Not a gap, not late.
+    s = _counted([5, 6, 7, 1, 2, 3])
+    assert (s.gaps, s.late, s.restarts) == (0, 0, 1)
+
+
+def test_echo_counts_band_gaps_over_the_frames_of_all_bands(outlet, endpoint, device):
+    # Regression: the per-band keys carry the camera's frame number, one counter for every band
+    # (red 0, green 1, blue 2, red 3, ...), and echo counted each band key on its own: two false
+    # gaps per band message. Here frame 10 is never published (a mixed frame the daemon rejected)
+    # and frames 15 and 16 are put out of order (two workers finishing in the other order).
+    frames = [f for f in range(10**5) if f != 10]
+    frames[14], frames[15] = frames[15], frames[14]
+    order = ("red", "green", "blue")
+    proc = _echo(endpoint, device, "--count", "40", "--duration", "60", "--json", "--no-status")
+    try:
+        assert wait_for(lambda: all(outlet.wants_points(b) for b in order) or proc.poll() is not None, 30)
+        i, fused = 0, 0
+        deadline = time.monotonic() + 30
+        while proc.poll() is None and time.monotonic() < deadline:
+            frame = frames[i]
+            i += 1
+            band = order[frame % 3]
+            outlet.put_points(make_message(frame, n=5, band=band), band)
+            if band == "blue":  # a cycle done: one fused message, numbered from 1
+                fused += 1
+                outlet.put_points(make_message(fused, n=5))
+            time.sleep(0.01)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    points = [json.loads(line) for line in out.splitlines() if '"seq"' in line]
+    band_seqs = sorted(r["seq"] for r in points if r["band"] != "fused")
+    fused_seqs = [r["seq"] for r in points if r["band"] == "fused"]
+    assert len(points) == 40 and 10 < band_seqs[-1] and 16 in band_seqs
+    # What echo should count, from what it received: the numbers missing between the first and
+    # the last of each stream (normally just frame 10; more only if a put was dropped).
+    expected = (band_seqs[-1] - band_seqs[0] + 1 - len(band_seqs)) + (fused_seqs[-1] - fused_seqs[0] + 1
+                                                                      - len(fused_seqs))
+    assert expected >= 1
+    assert f"{expected} gap(s) in seq; 1 late (out of order); 0 restart(s)" in err, err
+    assert "on 4 key(s)" in err
 
 
 def _snapshot_cli(endpoint: str, device: str, out: Path, *args: str) -> subprocess.Popen:

@@ -463,16 +463,70 @@ class Outlet:
 
 # -- prismdepth echo ------------------------------------------------------------------
 
+#: How far out of order a message may arrive and still fill its gap, in sequence numbers. Band messages
+#: of one device come from ``workers`` threads over ``queue_frames`` frames (2 and 3 by default), so a
+#: later frame's message can overtake an earlier one by a few; 16 leaves room.
+REORDER_WINDOW = 16
+
+
 @dataclass
 class _Stream:
-    """Per-key counters of echo."""
+    """The counters of one stream of sequence numbers in echo.
 
-    last_seq: int | None = None
-    gaps: int = 0  #: sequence numbers skipped (lost, dropped or skipped by the daemon)
-    restarts: int = 0  #: times seq went backwards (the publisher restarted)
+    A stream is one device's fused key, whose ``seq`` counts fused messages, or
+    all of one device's band keys together (``.../points/*``): their ``seq`` is the
+    camera's frame number, one counter for every band, so each band key on its own
+    skips the frames of the other bands. A sequence number is a gap once it has not
+    come while ``REORDER_WINDOW`` higher ones have (or by the end), so that a message
+    that arrives a little out of order fills its gap instead of counting one. A number
+    at or below the highest that fills no gap (a repeat, or one more than
+    ``REORDER_WINDOW`` late) means the numbering started again: a restart.
+    """
+
+    highest: int | None = None
+    pending: set[int] = field(default_factory=set)  #: missing numbers that may still come
+    gaps: int = 0  #: sequence numbers skipped (lost, dropped, or frames the daemon did not publish)
+    late: int = 0  #: messages that came out of order and filled a pending gap
+    restarts: int = 0  #: times seq went back to a number already seen (the publisher restarted)
     window_messages: int = 0
     window_points: int = 0
     window_gaps: int = 0
+
+    def add(self, seq: int) -> None:
+        """Count message ``seq``: a gap for each number it skips, a late arrival or a restart."""
+        if self.highest is not None and seq in self.pending:
+            self.pending.discard(seq)
+            self.late += 1
+            return
+        if self.highest is not None and seq <= self.highest:
+            self.restarts += 1  # a number seen before: the numbering started again
+            self._settle(len(self.pending))
+            self.pending.clear()
+            self.highest = None
+        if self.highest is not None and seq > self.highest + 1:
+            first = max(self.highest + 1, seq - REORDER_WINDOW + 1)
+            self._settle(first - self.highest - 1)  # too far back to come any more
+            self.pending.update(range(first, seq))
+        self.highest = seq
+        gone = [n for n in self.pending if n <= seq - REORDER_WINDOW]
+        self.pending.difference_update(gone)
+        self._settle(len(gone))
+
+    def flush(self) -> None:
+        """At the end: whatever is still missing is a gap."""
+        self._settle(len(self.pending))
+        self.pending.clear()
+
+    def _settle(self, n: int) -> None:
+        self.gaps += n
+        self.window_gaps += n
+
+
+def _stream_of(key: str, band: str | None) -> str:
+    """The stream a message on ``key`` belongs to: its key if fused, ``<device>/points/*`` for a band's."""
+    if band is not None and key.endswith(f"/points/{band}"):
+        return key[:-len(band)] + "*"
+    return key
 
 
 def _latency_ms(now_ns: int, t_ns: int) -> float | None:
@@ -512,6 +566,7 @@ def echo(settings: ZenohSettings, *, device: str = "*", duration_s: float | None
         print(to_json(record) if as_json else text, file=out, flush=True)
 
     streams: dict[str, _Stream] = {}
+    keys_seen: set[str] = set()
     received = bad = 0
     t_start = time.monotonic()
     deadline = t_start + duration_s if duration_s is not None else None
@@ -534,12 +589,12 @@ def echo(settings: ZenohSettings, *, device: str = "*", duration_s: float | None
                     break
                 if now >= next_rate:
                     window = now - (next_rate - rate_every_s)
-                    for key, s in streams.items():
+                    for name, s in streams.items():
                         if s.window_messages or s.window_gaps:
-                            emit(f"rate  {key}  {s.window_messages / window:.1f} msg/s  "
+                            emit(f"rate  {name}  {s.window_messages / window:.1f} msg/s  "
                                  f"{s.window_points / window:.0f} points/s  gaps {s.window_gaps} "
                                  f"(total {s.gaps})",
-                                 {"rate": key, "msg_per_s": s.window_messages / window,
+                                 {"rate": name, "msg_per_s": s.window_messages / window,
                                   "points_per_s": s.window_points / window, "gaps": s.window_gaps,
                                   "gaps_total": s.gaps})
                         s.window_messages = s.window_points = s.window_gaps = 0
@@ -573,14 +628,9 @@ def echo(settings: ZenohSettings, *, device: str = "*", duration_s: float | None
                     emit(f"bad payload  {key}: {exc}", {"key": key, "error": str(exc)})
                     continue
                 received += 1
-                s = streams.setdefault(key, _Stream())
-                if s.last_seq is not None:
-                    if msg.seq > s.last_seq + 1:
-                        s.gaps += msg.seq - s.last_seq - 1
-                        s.window_gaps += msg.seq - s.last_seq - 1
-                    elif msg.seq <= s.last_seq:
-                        s.restarts += 1
-                s.last_seq = msg.seq
+                keys_seen.add(key)
+                s = streams.setdefault(_stream_of(key, msg.band), _Stream())
+                s.add(msg.seq)
                 s.window_messages += 1
                 s.window_points += msg.count
                 z = msg.z_mm[np.isfinite(msg.z_mm)]
@@ -599,11 +649,14 @@ def echo(settings: ZenohSettings, *, device: str = "*", duration_s: float | None
     finally:
         session.close()
     elapsed = time.monotonic() - t_start
+    for s in streams.values():
+        s.flush()
     gaps = sum(s.gaps for s in streams.values())
+    late = sum(s.late for s in streams.values())
     restarts = sum(s.restarts for s in streams.values())
-    print(f"# received {received} points message(s) in {elapsed:.1f} s on {len(streams)} key(s); "
-          f"{gaps} gap(s) in seq; {restarts} restart(s) (seq went back); {bad} bad payload(s)",
-          file=sys.stderr, flush=True)
+    print(f"# received {received} points message(s) in {elapsed:.1f} s on {len(keys_seen)} key(s); "
+          f"{gaps} gap(s) in seq; {late} late (out of order); {restarts} restart(s) (seq went back); "
+          f"{bad} bad payload(s)", file=sys.stderr, flush=True)
     if count is not None and received < count:
         print(f"# expected {count} points messages, received {received}: is the daemon running and reachable "
               f"(--connect/--listen, --device {device})?", file=sys.stderr, flush=True)
