@@ -394,3 +394,36 @@ def test_render_to_a_file_that_is_not_png(tmp_path: Path, capsys: pytest.Capture
                           "--out", str(tmp_path / "frame.txt"))
     assert status == 2
     assert "expected a file name ending in .png" in err
+
+
+# --------------------------------------------------------------------------
+# run, echo and snapshot: one definition of the Zenoh options
+
+
+def test_run_echo_and_snapshot_share_the_zenoh_options(capsys: pytest.CaptureFixture[str]) -> None:
+    from prismdepth.cli import _parser, _zenoh_settings
+
+    parser = _parser()
+    # run: an option not given is None, so the config's [zenoh] value stands (an empty list would
+    # replace the file's endpoints with none).
+    args = parser.parse_args(["run"])
+    assert (args.zenoh_config, args.connect, args.listen) == (None, None, None)
+    args = parser.parse_args(["run", "--zenoh-config", "z.json5", "--connect", "tcp/10.0.0.2:7447",
+                              "--connect", "tcp/10.0.0.3:7447", "--listen", "tcp/0.0.0.0:7447"])
+    assert args.zenoh_config == "z.json5" and args.listen == ["tcp/0.0.0.0:7447"]
+    assert args.connect == ["tcp/10.0.0.2:7447", "tcp/10.0.0.3:7447"]
+    # The subscribers' own options are not the daemon's: its config file has [zenoh] mode, prefix, scouting.
+    for option in ("--mode=peer", "--prefix=x", "--no-multicast-scouting"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["run", option])
+        assert f"unrecognized arguments: {option}" in capsys.readouterr().err
+    for command in (["echo"], ["snapshot", "--out", "x.png"]):
+        s = _zenoh_settings(parser.parse_args(command))
+        assert (s.config_file, s.mode, s.connect, s.listen, s.prefix, s.multicast_scouting) == \
+            (None, None, [], [], "prismdepth", None), command
+        s = _zenoh_settings(parser.parse_args([*command, "--zenoh-config", "z.json5", "--mode", "client",
+                                               "--connect", "tcp/10.0.0.2:7447", "--listen", "tcp/0.0.0.0:1",
+                                               "--listen", "tcp/0.0.0.0:2", "--prefix", "robot1",
+                                               "--no-multicast-scouting"]))
+        assert (str(s.config_file), s.mode, s.connect, s.listen, s.prefix, s.multicast_scouting) == \
+            ("z.json5", "client", ["tcp/10.0.0.2:7447"], ["tcp/0.0.0.0:1", "tcp/0.0.0.0:2"], "robot1", False)

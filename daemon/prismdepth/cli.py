@@ -54,6 +54,29 @@ def _z_list(text: str) -> list[float]:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+def _add_zenoh_options(p: argparse.ArgumentParser, *, daemon: bool) -> None:
+    """The Zenoh options, defined once: for ``run`` (``daemon``), or for the subscribers echo and snapshot.
+
+    ``run`` lays them over the config's [zenoh] section, so an option not given
+    is None there (the config's value stands). The subscribers have no config
+    file: they also take the mode, scouting and key prefix.
+    """
+    if daemon:
+        p.add_argument("--zenoh-config", help="Zenoh JSON5 config file (overrides [zenoh] config_file)")
+    else:
+        p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config file (default: Zenoh's defaults)")
+        p.add_argument("--mode", choices=("peer", "client", "router"),
+                       help="Zenoh mode (default: the file's, or peer)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to" + ("" if daemon else ", e.g. tcp/192.168.1.10:7447")
+                   + " (repeatable)")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on (repeatable)")
+    if not daemon:
+        p.add_argument("--no-multicast-scouting", action="store_true",
+                       help="find peers only through --connect/--listen (tests, busy networks)")
+        p.add_argument("--prefix", default="prismdepth", help="key prefix (default: %(default)s)")
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="prismdepth", description=__doc__.split("\n\n")[0])
     parser.add_argument("--version", action="version", version=f"prismdepth {__version__}")
@@ -132,9 +155,7 @@ def _parser() -> argparse.ArgumentParser:
     rn.add_argument("--config", help="daemon config file (TOML; default: the packaged defaults)")
     rn.add_argument("--sim", action="store_true",
                     help="run against the built-in sim rig: sim camera, mock pins, calib_tables/sim-default")
-    rn.add_argument("--zenoh-config", help="Zenoh JSON5 config file (overrides [zenoh] config_file)")
-    rn.add_argument("--connect", action="append", metavar="ENDPOINT", help="Zenoh endpoint to connect to (repeatable)")
-    rn.add_argument("--listen", action="append", metavar="ENDPOINT", help="Zenoh endpoint to listen on (repeatable)")
+    _add_zenoh_options(rn, daemon=True)
     rn.add_argument("--device", help="device name in the Zenoh keys (overrides [device] name)")
     rn.add_argument("--tables", help="table directory (overrides [tables] dir)")
     rn.add_argument("--duration", type=float, metavar="SECONDS", help="stop cleanly after this long")
@@ -156,15 +177,7 @@ def _parser() -> argparse.ArgumentParser:
 
     # echo and snapshot: Zenoh subscribers of a running daemon (prismdepth.zenoh_io)
     zc = argparse.ArgumentParser(add_help=False)
-    zc.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config file (default: Zenoh's defaults)")
-    zc.add_argument("--mode", choices=("peer", "client", "router"), help="Zenoh mode (default: the file's, or peer)")
-    zc.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                    help="Zenoh endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)")
-    zc.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                    help="Zenoh endpoint to listen on (repeatable)")
-    zc.add_argument("--no-multicast-scouting", action="store_true",
-                    help="find peers only through --connect/--listen (tests, busy networks)")
-    zc.add_argument("--prefix", default="prismdepth", help="key prefix (default: %(default)s)")
+    _add_zenoh_options(zc, daemon=False)
     ec = sub.add_parser("echo", parents=[zc], help="print the points (and status) a daemon publishes")
     ec.add_argument("--device", default="*", help="device name, or * for every device (default)")
     ec.add_argument("--duration", type=float, metavar="SECONDS", help="stop after this long")
@@ -344,7 +357,7 @@ def _zenoh_settings(args: argparse.Namespace):
     from .zenoh_io import ZenohSettings
 
     return ZenohSettings(config_file=Path(args.zenoh_config) if args.zenoh_config else None, mode=args.mode,
-                         connect=args.connect, listen=args.listen, prefix=args.prefix,
+                         connect=args.connect or [], listen=args.listen or [], prefix=args.prefix,
                          multicast_scouting=False if args.no_multicast_scouting else None)
 
 
