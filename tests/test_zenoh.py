@@ -321,16 +321,69 @@ def test_echo_text_and_status_and_a_count_not_reached(outlet, endpoint, device):
     assert any(line.startswith("rate  ") and "msg/s" in line for line in lines), out
 
 
+class _Lines:
+    """Collects a pipe's lines on a thread, so a test can wait for one without blocking on the pipe."""
+
+    def __init__(self, stream):
+        self.lines: list[str] = []
+        self._thread = threading.Thread(target=lambda: self.lines.extend(stream), daemon=True)
+        self._thread.start()
+
+    def wait_for(self, prefix: str, timeout_s: float) -> bool:
+        return wait_for(lambda: any(line.startswith(prefix) for line in list(self.lines)), timeout_s)
+
+    def text(self, timeout_s: float = 30) -> str:
+        self._thread.join(timeout_s)  # the pipe ends with the process
+        return "".join(self.lines)
+
+
 def test_echo_stops_cleanly_on_ctrl_c(outlet, endpoint, device):
+    # Regression (flaky): the test sent SIGINT as soon as the outlet saw echo's subscriber, which can be
+    # before echo is done declaring the rest; now it waits for echo's "# listening" line, printed once
+    # everything is declared and Ctrl-C is echo's own (see the next test for why that matters).
     proc = _echo(endpoint, device)  # no --count, no --duration: runs until interrupted
+    err = _Lines(proc.stderr)
     try:
-        assert wait_for(lambda: outlet.wants_points(None) or proc.poll() is not None, 30)
+        assert err.wait_for("# listening on ", 60) or proc.poll() is not None
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=30)
+        rc = proc.wait(timeout=30)
     finally:
         proc.kill()
+    text = err.text()
+    assert rc == 0, text
+    assert "# received 0 points message(s)" in text and "Traceback" not in text
+    proc.stdout.close()
+
+
+def test_echo_ctrl_c_is_not_lost_in_a_finalizer(outlet, endpoint, device):
+    # Regression: echo relied on KeyboardInterrupt, and Python drops an exception raised in a finalizer
+    # or a ctypes callback ("Exception ignored in ..."). A Ctrl-C that landed in one (numba's
+    # object-cache callback, say) was lost and echo ran on for ever. Here the interrupt is raised
+    # inside a __del__ that runs when echo prints its first line (the liveliness token's "alive").
+    code = ("import signal, sys\n"
+            "from prismdepth.zenoh_io import ZenohSettings, echo\n"
+            "class Finalizer:\n"
+            "    def __del__(self):\n"
+            "        signal.raise_signal(signal.SIGINT)\n"
+            "class Out:\n"
+            "    def write(self, text):\n"
+            "        Finalizer()  # dropped at once: its __del__ runs here\n"
+            "        return sys.stdout.write(text)\n"
+            "    def flush(self):\n"
+            "        sys.stdout.flush()\n"
+            f"s = ZenohSettings(mode='peer', connect=[{endpoint!r}], multicast_scouting=False)\n"
+            f"sys.exit(echo(s, device={device!r}, status=False, out=Out()))\n")
+    env = {**os.environ, "PYTHONPATH": str(REPO / "daemon") + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        out, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+        pytest.fail(f"echo lost the interrupt and ran on until killed; its stderr:\n{err}")
     assert proc.returncode == 0, err
-    assert "# received 0 points message(s)" in err and "Traceback" not in err
+    assert out.startswith(f"alive  prismdepth/{device}/alive") and "# received 0 points message(s)" in err, err
 
 
 def _counted(seqs) -> _Stream:

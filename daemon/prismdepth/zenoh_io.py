@@ -30,6 +30,7 @@ import json
 import math
 import queue
 import re
+import signal
 import sys
 import threading
 import time
@@ -541,7 +542,8 @@ def echo(settings: ZenohSettings, *, device: str = "*", duration_s: float | None
     """Subscribe to points (and status) and print a line per message; see ``prismdepth echo --help``.
 
     Returns 0, or 1 if ``count`` messages were asked for and fewer came before
-    ``duration_s``. Ctrl-C ends it cleanly (0).
+    ``duration_s``. Ctrl-C ends it cleanly (0): called from the main thread, echo
+    handles SIGINT itself while it runs (the previous handler is put back after).
     """
     out = out or sys.stdout
     keys = Keys(settings.prefix, device)
@@ -571,19 +573,32 @@ def echo(settings: ZenohSettings, *, device: str = "*", duration_s: float | None
     t_start = time.monotonic()
     deadline = t_start + duration_s if duration_s is not None else None
     next_rate = t_start + rate_every_s
-    session = open_session(settings)
+    # Ctrl-C sets a flag (and wakes the loop) instead of raising KeyboardInterrupt: Python drops an
+    # exception raised inside a finalizer or a ctypes callback ("Exception ignored in ..."), so a
+    # KeyboardInterrupt that landed in one (llvmlite's object-cache callback, a __del__ run by the
+    # GC) was lost and echo ran on for ever. A plain flag and SimpleQueue.put take no lock the
+    # interrupted code could hold (SimpleQueue is documented as safe to call from a signal handler).
+    interrupted = False
+
+    def on_sigint(_signum, _frame) -> None:
+        nonlocal interrupted
+        interrupted = True
+        inbox.put(("stop", "", None, None, 0))
+
+    own_sigint = threading.current_thread() is threading.main_thread()  # signal.signal works only there
+    previous = signal.signal(signal.SIGINT, on_sigint) if own_sigint else None
     subs: list = []
     try:
-        # Ctrl-C may come as soon as the first subscriber is declared (a test sends it then):
-        # the declarations sit inside the handler that turns it into a clean exit.
+        session = open_session(settings)
         try:
             subs.append(session.declare_subscriber(keys.all_points, on_points))
             if status:
                 subs.append(session.declare_subscriber(keys.status, on_status))
             subs.append(session.liveliness().declare_subscriber(keys.alive, on_alive, history=True))
+            # The readiness line: everything is declared (a test waits for it before its Ctrl-C).
             print(f"# listening on {keys.all_points}{' and ' + keys.status if status else ''}", file=sys.stderr,
                   flush=True)
-            while count is None or received < count:
+            while not interrupted and (count is None or received < count):
                 now = time.monotonic()
                 if deadline is not None and now >= deadline:
                     break
@@ -604,6 +619,8 @@ def echo(settings: ZenohSettings, *, device: str = "*", duration_s: float | None
                     kind, key, data, att, recv_ns = inbox.get(timeout=max(0.001, min(wait, 0.25)))
                 except queue.Empty:
                     continue
+                if kind == "stop":
+                    break
                 if kind == "alive":
                     emit(f"{'alive' if data else 'gone'}  {key}", {"alive": key, "present": data})
                     continue
@@ -642,12 +659,13 @@ def echo(settings: ZenohSettings, *, device: str = "*", duration_s: float | None
                      f"latency {'n/a' if lat is None else f'{lat:.1f} ms'}",
                      {"key": key, "band": band, "seq": msg.seq, "t_ns": msg.t_ns, "count": msg.count,
                       "z_min_mm": z_lo, "z_max_mm": z_hi, "latency_ms": lat})
-        except KeyboardInterrupt:
-            pass
-        for sub in subs:
-            sub.undeclare()
+            for sub in subs:
+                sub.undeclare()
+        finally:
+            session.close()
     finally:
-        session.close()
+        if own_sigint:  # None: the handler before was not set from Python; the default is the best guess
+            signal.signal(signal.SIGINT, previous if previous is not None else signal.SIG_DFL)
     elapsed = time.monotonic() - t_start
     for s in streams.values():
         s.flush()
