@@ -301,3 +301,54 @@ def test_sighup_reloads_a_good_config_and_keeps_running_on_a_bad_one(small_calib
             proc.kill()
         notify.close()
     assert "keeping the running config" in _log(proc)
+
+
+def test_the_watchdog_is_fed_while_a_reload_outlasts_it(small_calibration, sim_cache, tmp_path, monkeypatch):
+    # Regression: systemd keeps the watchdog armed through a reload, but only the frame loop fed it,
+    # and a reload closes that loop until the new pipeline runs: a warm-up longer than WatchdogSec=
+    # (a cold numba cache on a Pi) got the daemon killed mid-reload. The reload's warm-up is held here
+    # until the notify socket has seen WATCHDOG=1 over more than a whole WatchdogSec (1 s).
+    from prismdepth import pipeline
+    from prismdepth.sdnotify import Notifier
+
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+    real_warm_up = pipeline.warm_up
+    warm_ups, reload_held, release = [], threading.Event(), threading.Event()
+
+    def warm_up(*args, **kwargs):
+        warm_ups.append(1)
+        if len(warm_ups) > 1:  # the reload's, not the start's
+            reload_held.set()
+            release.wait(60)
+        return real_warm_up(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "warm_up", warm_up)
+    port = _free_port()
+    config = write_config(tmp_path / "d.toml", tables=small_calibration.tables_dir, sim_cache=sim_cache, port=port)
+    notify = NotifySocket(tmp_path / "notify.sock")
+    watchdog_s = 1.0
+    daemon = Daemon(load_config(config), config_path=str(config),
+                    notifier=Notifier(notify.path, watchdog_usec=int(watchdog_s * 1e6)))
+    runner = threading.Thread(target=daemon.run, daemon=True)
+    runner.start()
+    try:
+        assert notify.wait_for("READY=1", 240), notify.messages
+        daemon.request_reload()  # what SIGHUP does
+        assert reload_held.wait(60)
+        notify.messages.clear()
+        t0 = time.monotonic()
+        # The daemon's notifier is the only sender; its frame loop is closed while the warm-up is held.
+        fed = _wait(lambda: sum(m == "WATCHDOG=1" for m in notify.drain()) >= 3
+                    and time.monotonic() - t0 > watchdog_s, 30)
+        held_msgs = list(notify.messages)
+        release.set()
+        assert fed, f"no watchdog ping while the reload ran: {held_msgs}"
+        assert not any("READY=1" in m for m in held_msgs)
+        assert notify.wait_for("READY=1", 120)  # the reload finished
+        assert daemon.reloads == 1
+    finally:
+        release.set()
+        daemon.request_stop()
+        runner.join(10)
+        notify.close()
+    assert not runner.is_alive()

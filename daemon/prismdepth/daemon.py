@@ -7,6 +7,9 @@ loaded from the cache and the per-band caches filled, the LEDs and the camera
 are opened, Zenoh is opened, the pipeline starts, and only when the camera
 has delivered its first frame is READY=1 sent. The systemd watchdog is fed
 from the frame loop (no frames, no WATCHDOG=1), STOPPING=1 precedes shutdown.
+systemd keeps the watchdog armed through a reload, when no frames flow (the old
+pipeline is closed, kernels warmed and the camera restarted for the new one), so
+a thread feeds it then, for at most ``RELOAD_WATCHDOG_LIMIT_S``.
 
 Signals: SIGTERM and SIGINT stop within about 2 s (LEDs off, Zenoh closed,
 exit 0). SIGHUP re-reads the config file: a new config that does not parse,
@@ -16,6 +19,7 @@ replaces the running pipeline (RELOADING=1 ... READY=1).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -24,7 +28,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from . import __version__
 from .config import DaemonConfig, apply_overrides, config_to_dict, load_config
@@ -39,6 +43,11 @@ log = logging.getLogger("prismdepth")
 
 #: Seconds a first frame may take after the camera starts before start-up fails.
 FIRST_FRAME_TIMEOUT_S = 10.0
+
+#: Longest a reload keeps systemd's watchdog fed, s. systemd gives a reload (RELOADING=1 ... READY=1)
+#: the unit's TimeoutStartSec (180 s in systemd/prismdepth.service), like a start: as long may a cold
+#: numba cache take. A reload hung for longer stops feeding it, and the watchdog restarts the daemon.
+RELOAD_WATCHDOG_LIMIT_S = 180.0
 
 
 def sim_tables_dir() -> Path:
@@ -369,12 +378,46 @@ class Daemon:
             return
         self.notifier.reloading()
         log.info("SIGHUP: reloading %s", self.config_path)
-        self._parts.close()
-        self._parts = None
-        self.cfg = cfg
-        self._parts = self._open(cfg, tables)  # a failure here ends the run: systemd restarts us
+        # From here until the new pipeline runs, no frame feeds the watchdog, which systemd keeps armed
+        # through a reload; the warm-up alone can outlast WatchdogSec= with a cold numba cache.
+        with _watchdog_fed(self.notifier, RELOAD_WATCHDOG_LIMIT_S, "reload"):
+            self._parts.close()
+            self._parts = None
+            self.cfg = cfg
+            self._parts = self._open(cfg, tables)  # a failure here ends the run: systemd restarts us
         self.reloads += 1
         self.notifier.ready(status="reloaded")
+
+
+@contextlib.contextmanager
+def _watchdog_fed(notifier, limit_s: float, what: str) -> Iterator[None]:
+    """Feed systemd's watchdog from a thread while the block runs, for at most ``limit_s`` seconds.
+
+    Pings at once, then every quarter of ``WatchdogSec=`` (half of
+    ``notifier.watchdog_interval_s``); does nothing when the watchdog is off.
+    """
+    interval_s = notifier.watchdog_interval_s
+    if interval_s is None:
+        yield
+        return
+    done = threading.Event()
+
+    def feed() -> None:
+        deadline = time.monotonic() + limit_s
+        while time.monotonic() < deadline:
+            notifier.watchdog()
+            if done.wait(interval_s / 2):
+                return
+        log.error("the %s has run for %.0f s: no longer feeding the watchdog, so systemd restarts the daemon",
+                  what, limit_s)
+
+    feeder = threading.Thread(target=feed, name=f"prismdepth-{what}-watchdog", daemon=True)
+    feeder.start()
+    try:
+        yield
+    finally:
+        done.set()
+        feeder.join(timeout=1.0)  # it wakes at once on done
 
 
 def _rss_mb() -> float:
