@@ -352,3 +352,25 @@ def test_the_watchdog_is_fed_while_a_reload_outlasts_it(small_calibration, sim_c
         runner.join(10)
         notify.close()
     assert not runner.is_alive()
+
+
+def test_reload_watchdog_feeding_stops_at_its_limit(tmp_path, caplog):
+    # A reload that hangs must still get the daemon restarted: the feeding ends after limit_s.
+    from prismdepth.daemon import _watchdog_fed
+    from prismdepth.sdnotify import Notifier
+
+    def feeders() -> list[threading.Thread]:
+        return [t for t in threading.enumerate() if t.name == "prismdepth-hung-watchdog"]
+
+    notify = NotifySocket(tmp_path / "notify.sock")
+    try:
+        # WatchdogSec=0.2 s: a ping at once, then every 50 ms until the limit.
+        with Notifier(notify.path, watchdog_usec=200_000) as notifier, \
+                caplog.at_level("ERROR", logger="prismdepth"), _watchdog_fed(notifier, 0.3, "hung"):
+            assert _wait(lambda: "the hung has run for 0.3 s: no longer feeding the watchdog" in caplog.text, 30)
+            assert _wait(lambda: not feeders(), 10)
+            assert sum(m == "WATCHDOG=1" for m in notify.drain()) >= 2
+        with Notifier(notify.path) as off, _watchdog_fed(off, 0.3, "hung"):  # no WatchdogSec: nothing to feed
+            assert not feeders()
+    finally:
+        notify.close()

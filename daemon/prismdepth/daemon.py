@@ -408,7 +408,7 @@ def _watchdog_fed(notifier, limit_s: float, what: str) -> Iterator[None]:
             notifier.watchdog()
             if done.wait(interval_s / 2):
                 return
-        log.error("the %s has run for %.0f s: no longer feeding the watchdog, so systemd restarts the daemon",
+        log.error("the %s has run for %g s: no longer feeding the watchdog, so systemd restarts the daemon",
                   what, limit_s)
 
     feeder = threading.Thread(target=feed, name=f"prismdepth-{what}-watchdog", daemon=True)
