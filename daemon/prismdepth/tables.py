@@ -18,8 +18,9 @@ Layout of a table directory (one per rig)::
 Every array loads with ``np.load(path, mmap_mode="r")``. :func:`load_tables`
 checks everything against ``tables.json`` and refuses a bad set with an error
 naming the file and what is wrong; :func:`write_tables` builds the set in a
-temporary directory and renames it into place, so an interrupted calibration
-never leaves a half-written set where a good one was.
+temporary directory, fsyncs every file and the directory, and renames it into
+place (then fsyncs the parent), so neither an interrupted calibration nor a power
+cut after it leaves a half-written set where a good one was.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from .calib import BandSamples, BandTables, GridSpec
-from .capture import BANDS, Target, _fsync_dir, _make_temp_dir, _swap_into_place
+from .capture import BANDS, Target, _fsync_dir, _make_temp_dir, _swap_into_place, _write_synced
 from .errors import TablesError
 
 __all__ = ["FORMAT", "Tables", "write_tables", "load_tables"]
@@ -100,7 +101,12 @@ def write_tables(path: str | Path, *, width: int, height: int, target: Target, t
 
         def save(name: str, array: np.ndarray) -> None:
             p = tmp / f"{name}.npy"
-            np.save(p, np.ascontiguousarray(array))
+            with open(p, "wb") as f:
+                np.save(f, np.ascontiguousarray(array))
+                f.flush()
+                # Before the rename: otherwise a power cut soon after can leave the new names
+                # pointing at empty files (ext4 and others write data later than metadata).
+                os.fsync(f.fileno())
             files[p.name] = {"shape": list(array.shape), "dtype": str(array.dtype), "sha256": _sha256(p)}
 
         z_all = None
@@ -134,8 +140,8 @@ def write_tables(path: str | Path, *, width: int, height: int, target: Target, t
             "source": source,
             "quality": quality,
         }
-        (tmp / "tables.json").write_text(json.dumps(meta, indent=2, allow_nan=True) + "\n")
-        _fsync_dir(tmp)
+        _write_synced(tmp / "tables.json", (json.dumps(meta, indent=2, allow_nan=True) + "\n").encode())
+        _fsync_dir(tmp)  # the names inside it, then the rename in the parent (_swap_into_place)
         _swap_into_place(tmp, dest)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
