@@ -37,7 +37,14 @@ from typing import Any
 import numpy as np
 
 from .calib import BandSamples, BandTables, GridSpec
-from .capture import BANDS, Target, _fsync_dir, _make_temp_dir, _swap_into_place, _write_synced
+from .capture import (
+    BANDS,
+    Target,
+    _fsync_dir,
+    _make_temp_dir,
+    _swap_into_place,
+    _write_synced,
+)
 from .errors import TablesError
 
 __all__ = ["FORMAT", "Tables", "write_tables", "load_tables"]
