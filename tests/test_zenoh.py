@@ -26,7 +26,7 @@ import zenoh
 from prismdepth.cli import main
 from prismdepth.errors import ZenohError
 from prismdepth.wire import PointsMessage, decode_attachment, decode_points
-from prismdepth.zenoh_io import Keys, Outlet, ZenohSettings, open_session, snapshot
+from prismdepth.zenoh_io import REORDER_WINDOW, Keys, Outlet, ZenohSettings, _Stream, open_session, snapshot
 
 REPO = Path(__file__).resolve().parents[1]
 INFO = {"version": "test", "tables": {"image": {"width": 820, "height": 616}, "z_mm": [600.0, 1200.0]},
@@ -321,16 +321,141 @@ def test_echo_text_and_status_and_a_count_not_reached(outlet, endpoint, device):
     assert any(line.startswith("rate  ") and "msg/s" in line for line in lines), out
 
 
+class _Lines:
+    """Collects a pipe's lines on a thread, so a test can wait for one without blocking on the pipe."""
+
+    def __init__(self, stream):
+        self.lines: list[str] = []
+        self._thread = threading.Thread(target=lambda: self.lines.extend(stream), daemon=True)
+        self._thread.start()
+
+    def wait_for(self, prefix: str, timeout_s: float) -> bool:
+        return wait_for(lambda: any(line.startswith(prefix) for line in list(self.lines)), timeout_s)
+
+    def text(self, timeout_s: float = 30) -> str:
+        self._thread.join(timeout_s)  # the pipe ends with the process
+        return "".join(self.lines)
+
+
 def test_echo_stops_cleanly_on_ctrl_c(outlet, endpoint, device):
+    # Regression (flaky): the test sent SIGINT as soon as the outlet saw echo's subscriber, which can be
+    # before echo is done declaring the rest; now it waits for echo's "# listening" line, printed once
+    # everything is declared and Ctrl-C is echo's own (see the next test for why that matters).
     proc = _echo(endpoint, device)  # no --count, no --duration: runs until interrupted
+    err = _Lines(proc.stderr)
     try:
-        assert wait_for(lambda: outlet.wants_points(None) or proc.poll() is not None, 30)
+        assert err.wait_for("# listening on ", 60) or proc.poll() is not None
         proc.send_signal(signal.SIGINT)
+        rc = proc.wait(timeout=30)
+    finally:
+        proc.kill()
+    text = err.text()
+    assert rc == 0, text
+    assert "# received 0 points message(s)" in text and "Traceback" not in text
+    proc.stdout.close()
+
+
+def test_echo_ctrl_c_is_not_lost_in_a_finalizer(outlet, endpoint, device):
+    # Regression: echo relied on KeyboardInterrupt, and Python drops an exception raised in a finalizer
+    # or a ctypes callback ("Exception ignored in ..."). A Ctrl-C that landed in one (numba's
+    # object-cache callback, say) was lost and echo ran on for ever. Here the interrupt is raised
+    # inside a __del__ that runs when echo prints its first line (the liveliness token's "alive").
+    code = ("import signal, sys\n"
+            "from prismdepth.zenoh_io import ZenohSettings, echo\n"
+            "class Finalizer:\n"
+            "    def __del__(self):\n"
+            "        signal.raise_signal(signal.SIGINT)\n"
+            "class Out:\n"
+            "    def write(self, text):\n"
+            "        Finalizer()  # dropped at once: its __del__ runs here\n"
+            "        return sys.stdout.write(text)\n"
+            "    def flush(self):\n"
+            "        sys.stdout.flush()\n"
+            f"s = ZenohSettings(mode='peer', connect=[{endpoint!r}], multicast_scouting=False)\n"
+            f"sys.exit(echo(s, device={device!r}, status=False, out=Out()))\n")
+    env = {**os.environ, "PYTHONPATH": str(REPO / "daemon") + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        out, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+        pytest.fail(f"echo lost the interrupt and ran on until killed; its stderr:\n{err}")
+    assert proc.returncode == 0, err
+    assert out.startswith(f"alive  prismdepth/{device}/alive") and "# received 0 points message(s)" in err, err
+
+
+def _counted(seqs) -> _Stream:
+    s = _Stream()
+    for seq in seqs:
+        s.add(seq)
+    s.flush()
+    return s
+
+
+def test_seq_counter_gaps_late_messages_and_restarts():
+    s = _counted([1, 2, 3, 5, 6, 9])
+    assert (s.gaps, s.late, s.restarts) == (3, 0, 0)  # 4, 7 and 8
+    # Out of order within the window: the late one fills its gap.
+    s = _counted([0, 2, 1, 3, 6, 4, 5, 7])
+    assert (s.gaps, s.late, s.restarts) == (0, 3, 0)
+    # A gap is final once REORDER_WINDOW higher numbers have come: it counts in that rate window.
+    s = _Stream()
+    for seq in [0, *range(2, 1 + REORDER_WINDOW)]:  # 1 missing, and REORDER_WINDOW - 1 higher ones came
+        s.add(seq)
+    assert s.gaps == 0 and s.pending == {1}
+    s.add(1 + REORDER_WINDOW)
+    assert s.gaps == 1 and s.window_gaps == 1 and not s.pending
+    # A jump of a billion costs no memory: only the window's numbers wait.
+    s = _Stream()
+    s.add(0)
+    s.add(10**9)
+    assert len(s.pending) == REORDER_WINDOW - 1
+    s.flush()
+    assert s.gaps == 10**9 - 1
+    # The daemon restarted: seq from 1 again. Not a gap, not late.
+    s = _counted([5, 6, 7, 1, 2, 3])
+    assert (s.gaps, s.late, s.restarts) == (0, 0, 1)
+
+
+def test_echo_counts_band_gaps_over_the_frames_of_all_bands(outlet, endpoint, device):
+    # Regression: the per-band keys carry the camera's frame number, one counter for every band
+    # (red 0, green 1, blue 2, red 3, ...), and echo counted each band key on its own: two false
+    # gaps per band message. Here frame 10 is never published (a mixed frame the daemon rejected)
+    # and frames 15 and 16 are put out of order (two workers finishing in the other order).
+    frames = [f for f in range(10**5) if f != 10]
+    frames[14], frames[15] = frames[15], frames[14]
+    order = ("red", "green", "blue")
+    proc = _echo(endpoint, device, "--count", "40", "--duration", "60", "--json", "--no-status")
+    try:
+        assert wait_for(lambda: all(outlet.wants_points(b) for b in order) or proc.poll() is not None, 30)
+        i, fused = 0, 0
+        deadline = time.monotonic() + 30
+        while proc.poll() is None and time.monotonic() < deadline:
+            frame = frames[i]
+            i += 1
+            band = order[frame % 3]
+            outlet.put_points(make_message(frame, n=5, band=band), band)
+            if band == "blue":  # a cycle done: one fused message, numbered from 1
+                fused += 1
+                outlet.put_points(make_message(fused, n=5))
+            time.sleep(0.01)
         out, err = proc.communicate(timeout=30)
     finally:
         proc.kill()
     assert proc.returncode == 0, err
-    assert "# received 0 points message(s)" in err and "Traceback" not in err
+    points = [json.loads(line) for line in out.splitlines() if '"seq"' in line]
+    band_seqs = sorted(r["seq"] for r in points if r["band"] != "fused")
+    fused_seqs = [r["seq"] for r in points if r["band"] == "fused"]
+    assert len(points) == 40 and 10 < band_seqs[-1] and 16 in band_seqs
+    # What echo should count, from what it received: the numbers missing between the first and
+    # the last of each stream (normally just frame 10; more only if a put was dropped).
+    expected = (band_seqs[-1] - band_seqs[0] + 1 - len(band_seqs)) + (fused_seqs[-1] - fused_seqs[0] + 1
+                                                                      - len(fused_seqs))
+    assert expected >= 1
+    assert f"{expected} gap(s) in seq; 1 late (out of order); 0 restart(s)" in err, err
+    assert "on 4 key(s)" in err
 
 
 def _snapshot_cli(endpoint: str, device: str, out: Path, *args: str) -> subprocess.Popen:
@@ -399,6 +524,31 @@ def test_snapshot_needs_a_frame_size(endpoint, device, tmp_path):
     assert not (tmp_path / "x.png").exists()
 
 
+def test_snapshot_finds_the_info_of_a_device_named_like_a_suffix(endpoint, device, tmp_path):
+    # The device's keys sit one chunk deeper than the subscriber's prefix, and the chunk holds "points":
+    # snapshot must ask robot/<device>/points-rig/info for the frame size, not robot/<device>/info.
+    s = ZenohSettings(mode="peer", listen=[endpoint], prefix=f"robot/{device}", device="points-rig",
+                      multicast_scouting=False)
+    with Outlet(open_session(s), s, info=lambda: INFO) as o:
+        result: dict = {}
+        mine = ZenohSettings(mode="peer", connect=[endpoint], prefix="robot", multicast_scouting=False)
+
+        def run():
+            try:
+                result.update(snapshot(mine, tmp_path / "x.png", device="**", timeout_s=30))
+            except ZenohError as exc:
+                result["error"] = exc
+
+        t = threading.Thread(target=run)
+        t.start()
+        assert wait_for(lambda: o.wants_points(None), 30)
+        while t.is_alive():
+            o.put_points(make_message(5))
+            t.join(0.02)
+    assert result.get("device") == f"{device}/points-rig" and result.get("frame") == (820, 616), result
+    assert (tmp_path / "x.png").is_file()
+
+
 def test_snapshot_times_out_clearly(endpoint, tmp_path):
     with pytest.raises(ZenohError, match=r"no points message on prismdepth/nobody/points within 0.2 s"):
         snapshot(ZenohSettings(mode="peer", listen=[endpoint], multicast_scouting=False), tmp_path / "x.png",
@@ -449,6 +599,23 @@ def test_bad_endpoints_and_names(endpoint):
     with pytest.raises(ZenohError, match=r"zenoh prefix 'a//b': expected one or more non-empty key chunks"):
         Keys("a//b", "cam")
     assert Keys("robot1/prismdepth", "*").all_points == "robot1/prismdepth/*/points/**"
+
+
+def test_device_of_takes_the_suffix_whole_chunks_from_the_end():
+    # Regression: device_of cut the key at the first "/status" (etc.) it found, so a device whose
+    # name holds a suffix's text came back truncated ("cam/statusboard" -> "cam"), and snapshot then
+    # asked the wrong device's info for the frame size.
+    keys = Keys("prismdepth", "*")
+    for device in ("cam", "points", "lab/robot-1", "cam/statusboard", "lab/points-rig", "x/points"):
+        k = Keys("prismdepth", device)
+        for key in (k.points(), k.points("green"), k.status, k.info, k.alive, k.nearest):
+            assert keys.device_of(key) == device, key
+    deep = Keys("robot1/prismdepth", "**")
+    assert deep.device_of("robot1/prismdepth/lab/points-rig/points/blue") == "lab/points-rig"
+    for foreign in ("other/cam/points", "prismdepth/points", "prismdepth/cam/pointsx", "prismdepth/points/red",
+                    "prismdepth/cam/points/violet"):
+        with pytest.raises(ValueError, match=r"expected prismdepth/<device>/<suffix>"):
+            keys.device_of(foreign)
 
 
 def test_cli_reports_zenoh_errors_in_one_line(capsys, tmp_path):

@@ -30,6 +30,7 @@ import json
 import math
 import queue
 import re
+import signal
 import sys
 import threading
 import time
@@ -48,6 +49,8 @@ __all__ = ["ZenohSettings", "Keys", "open_session", "zenoh_config", "Outlet", "e
 
 BANDS = ("red", "green", "blue")
 _MODES = ("peer", "client", "router")
+#: The last chunk of each key ``Keys`` builds (``points/<band>`` has ``points`` before the band).
+_SUFFIXES = ("points", "status", "info", "alive", "nearest")
 _POINTS_ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(FORMAT)
 _JSON_ENCODING = zenoh.Encoding.APPLICATION_JSON
 
@@ -130,13 +133,27 @@ class Keys:
         return f"{self.base}/nearest"
 
     def device_of(self, key: str) -> str:
-        """The device chunk(s) of a concrete key under this prefix."""
-        rest = str(key)[len(self.prefix) + 1:]
-        for suffix in ("/points", "/status", "/info", "/alive", "/nearest"):
-            i = rest.find(suffix)
-            if i > 0:
-                return rest[:i]
-        return rest
+        """The device chunk(s) of a concrete key under this prefix: what lies between the prefix and the suffix.
+
+        The suffix is matched as whole chunks at the end of the key, so a device
+        name of several chunks, or one containing a suffix's text (``lab/points-rig``,
+        ``cam/statusboard``), comes back whole.
+
+        Raises
+        ------
+        ValueError
+            ``key`` is not ``<prefix>/<device>/<suffix>`` with one of this
+            class's suffixes (``points``, ``points/<band>``, ``status``, ...).
+        """
+        key = str(key)
+        chunks = key.split("/")
+        prefix = self.prefix.split("/")
+        tail = 2 if len(chunks) >= 2 and chunks[-2] == "points" and chunks[-1] in BANDS else 1
+        if (chunks[:len(prefix)] != prefix or len(chunks) < len(prefix) + 1 + tail
+                or (tail == 1 and chunks[-1] not in _SUFFIXES)):
+            raise ValueError(f"key {key!r}: expected {self.prefix}/<device>/<suffix> with a suffix of "
+                             f"{', '.join(_SUFFIXES)} or points/<band>")
+        return "/".join(chunks[len(prefix):-tail])
 
 
 def _clean(exc: BaseException) -> str:
@@ -447,16 +464,70 @@ class Outlet:
 
 # -- prismdepth echo ------------------------------------------------------------------
 
+#: How far out of order a message may arrive and still fill its gap, in sequence numbers. Band messages
+#: of one device come from ``workers`` threads over ``queue_frames`` frames (2 and 3 by default), so a
+#: later frame's message can overtake an earlier one by a few; 16 leaves room.
+REORDER_WINDOW = 16
+
+
 @dataclass
 class _Stream:
-    """Per-key counters of echo."""
+    """The counters of one stream of sequence numbers in echo.
 
-    last_seq: int | None = None
-    gaps: int = 0  #: sequence numbers skipped (lost, dropped or skipped by the daemon)
-    restarts: int = 0  #: times seq went backwards (the publisher restarted)
+    A stream is one device's fused key, whose ``seq`` counts fused messages, or
+    all of one device's band keys together (``.../points/*``): their ``seq`` is the
+    camera's frame number, one counter for every band, so each band key on its own
+    skips the frames of the other bands. A sequence number is a gap once it has not
+    come while ``REORDER_WINDOW`` higher ones have (or by the end), so that a message
+    that arrives a little out of order fills its gap instead of counting one. A number
+    at or below the highest that fills no gap (a repeat, or one more than
+    ``REORDER_WINDOW`` late) means the numbering started again: a restart.
+    """
+
+    highest: int | None = None
+    pending: set[int] = field(default_factory=set)  #: missing numbers that may still come
+    gaps: int = 0  #: sequence numbers skipped (lost, dropped, or frames the daemon did not publish)
+    late: int = 0  #: messages that came out of order and filled a pending gap
+    restarts: int = 0  #: times seq went back to a number already seen (the publisher restarted)
     window_messages: int = 0
     window_points: int = 0
     window_gaps: int = 0
+
+    def add(self, seq: int) -> None:
+        """Count message ``seq``: a gap for each number it skips, a late arrival or a restart."""
+        if self.highest is not None and seq in self.pending:
+            self.pending.discard(seq)
+            self.late += 1
+            return
+        if self.highest is not None and seq <= self.highest:
+            self.restarts += 1  # a number seen before: the numbering started again
+            self._settle(len(self.pending))
+            self.pending.clear()
+            self.highest = None
+        if self.highest is not None and seq > self.highest + 1:
+            first = max(self.highest + 1, seq - REORDER_WINDOW + 1)
+            self._settle(first - self.highest - 1)  # too far back to come any more
+            self.pending.update(range(first, seq))
+        self.highest = seq
+        gone = [n for n in self.pending if n <= seq - REORDER_WINDOW]
+        self.pending.difference_update(gone)
+        self._settle(len(gone))
+
+    def flush(self) -> None:
+        """At the end: whatever is still missing is a gap."""
+        self._settle(len(self.pending))
+        self.pending.clear()
+
+    def _settle(self, n: int) -> None:
+        self.gaps += n
+        self.window_gaps += n
+
+
+def _stream_of(key: str, band: str | None) -> str:
+    """The stream a message on ``key`` belongs to: its key if fused, ``<device>/points/*`` for a band's."""
+    if band is not None and key.endswith(f"/points/{band}"):
+        return key[:-len(band)] + "*"
+    return key
 
 
 def _latency_ms(now_ns: int, t_ns: int) -> float | None:
@@ -471,7 +542,8 @@ def echo(settings: ZenohSettings, *, device: str = "*", duration_s: float | None
     """Subscribe to points (and status) and print a line per message; see ``prismdepth echo --help``.
 
     Returns 0, or 1 if ``count`` messages were asked for and fewer came before
-    ``duration_s``. Ctrl-C ends it cleanly (0).
+    ``duration_s``. Ctrl-C ends it cleanly (0): called from the main thread, echo
+    handles SIGINT itself while it runs (the previous handler is put back after).
     """
     out = out or sys.stdout
     keys = Keys(settings.prefix, device)
@@ -496,34 +568,48 @@ def echo(settings: ZenohSettings, *, device: str = "*", duration_s: float | None
         print(to_json(record) if as_json else text, file=out, flush=True)
 
     streams: dict[str, _Stream] = {}
+    keys_seen: set[str] = set()
     received = bad = 0
     t_start = time.monotonic()
     deadline = t_start + duration_s if duration_s is not None else None
     next_rate = t_start + rate_every_s
-    session = open_session(settings)
+    # Ctrl-C sets a flag (and wakes the loop) instead of raising KeyboardInterrupt: Python drops an
+    # exception raised inside a finalizer or a ctypes callback ("Exception ignored in ..."), so a
+    # KeyboardInterrupt that landed in one (llvmlite's object-cache callback, a __del__ run by the
+    # GC) was lost and echo ran on for ever. A plain flag and SimpleQueue.put take no lock the
+    # interrupted code could hold (SimpleQueue is documented as safe to call from a signal handler).
+    interrupted = False
+
+    def on_sigint(_signum, _frame) -> None:
+        nonlocal interrupted
+        interrupted = True
+        inbox.put(("stop", "", None, None, 0))
+
+    own_sigint = threading.current_thread() is threading.main_thread()  # signal.signal works only there
+    previous = signal.signal(signal.SIGINT, on_sigint) if own_sigint else None
     subs: list = []
     try:
-        # Ctrl-C may come as soon as the first subscriber is declared (a test sends it then):
-        # the declarations sit inside the handler that turns it into a clean exit.
+        session = open_session(settings)
         try:
             subs.append(session.declare_subscriber(keys.all_points, on_points))
             if status:
                 subs.append(session.declare_subscriber(keys.status, on_status))
             subs.append(session.liveliness().declare_subscriber(keys.alive, on_alive, history=True))
+            # The readiness line: everything is declared (a test waits for it before its Ctrl-C).
             print(f"# listening on {keys.all_points}{' and ' + keys.status if status else ''}", file=sys.stderr,
                   flush=True)
-            while count is None or received < count:
+            while not interrupted and (count is None or received < count):
                 now = time.monotonic()
                 if deadline is not None and now >= deadline:
                     break
                 if now >= next_rate:
                     window = now - (next_rate - rate_every_s)
-                    for key, s in streams.items():
+                    for name, s in streams.items():
                         if s.window_messages or s.window_gaps:
-                            emit(f"rate  {key}  {s.window_messages / window:.1f} msg/s  "
+                            emit(f"rate  {name}  {s.window_messages / window:.1f} msg/s  "
                                  f"{s.window_points / window:.0f} points/s  gaps {s.window_gaps} "
                                  f"(total {s.gaps})",
-                                 {"rate": key, "msg_per_s": s.window_messages / window,
+                                 {"rate": name, "msg_per_s": s.window_messages / window,
                                   "points_per_s": s.window_points / window, "gaps": s.window_gaps,
                                   "gaps_total": s.gaps})
                         s.window_messages = s.window_points = s.window_gaps = 0
@@ -533,6 +619,8 @@ def echo(settings: ZenohSettings, *, device: str = "*", duration_s: float | None
                     kind, key, data, att, recv_ns = inbox.get(timeout=max(0.001, min(wait, 0.25)))
                 except queue.Empty:
                     continue
+                if kind == "stop":
+                    break
                 if kind == "alive":
                     emit(f"{'alive' if data else 'gone'}  {key}", {"alive": key, "present": data})
                     continue
@@ -557,14 +645,9 @@ def echo(settings: ZenohSettings, *, device: str = "*", duration_s: float | None
                     emit(f"bad payload  {key}: {exc}", {"key": key, "error": str(exc)})
                     continue
                 received += 1
-                s = streams.setdefault(key, _Stream())
-                if s.last_seq is not None:
-                    if msg.seq > s.last_seq + 1:
-                        s.gaps += msg.seq - s.last_seq - 1
-                        s.window_gaps += msg.seq - s.last_seq - 1
-                    elif msg.seq <= s.last_seq:
-                        s.restarts += 1
-                s.last_seq = msg.seq
+                keys_seen.add(key)
+                s = streams.setdefault(_stream_of(key, msg.band), _Stream())
+                s.add(msg.seq)
                 s.window_messages += 1
                 s.window_points += msg.count
                 z = msg.z_mm[np.isfinite(msg.z_mm)]
@@ -576,18 +659,22 @@ def echo(settings: ZenohSettings, *, device: str = "*", duration_s: float | None
                      f"latency {'n/a' if lat is None else f'{lat:.1f} ms'}",
                      {"key": key, "band": band, "seq": msg.seq, "t_ns": msg.t_ns, "count": msg.count,
                       "z_min_mm": z_lo, "z_max_mm": z_hi, "latency_ms": lat})
-        except KeyboardInterrupt:
-            pass
-        for sub in subs:
-            sub.undeclare()
+            for sub in subs:
+                sub.undeclare()
+        finally:
+            session.close()
     finally:
-        session.close()
+        if own_sigint:  # None: the handler before was not set from Python; the default is the best guess
+            signal.signal(signal.SIGINT, previous if previous is not None else signal.SIG_DFL)
     elapsed = time.monotonic() - t_start
+    for s in streams.values():
+        s.flush()
     gaps = sum(s.gaps for s in streams.values())
+    late = sum(s.late for s in streams.values())
     restarts = sum(s.restarts for s in streams.values())
-    print(f"# received {received} points message(s) in {elapsed:.1f} s on {len(streams)} key(s); "
-          f"{gaps} gap(s) in seq; {restarts} restart(s) (seq went back); {bad} bad payload(s)",
-          file=sys.stderr, flush=True)
+    print(f"# received {received} points message(s) in {elapsed:.1f} s on {len(keys_seen)} key(s); "
+          f"{gaps} gap(s) in seq; {late} late (out of order); {restarts} restart(s) (seq went back); "
+          f"{bad} bad payload(s)", file=sys.stderr, flush=True)
     if count is not None and received < count:
         print(f"# expected {count} points messages, received {received}: is the daemon running and reachable "
               f"(--connect/--listen, --device {device})?", file=sys.stderr, flush=True)
