@@ -84,7 +84,9 @@ def _parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("design", help="print the design figures of a rig")
     d.add_argument("--rig", default="default", help="rig file or packaged rig name (default: %(default)s)")
-    d.add_argument("--z", type=_z_list, default=_z_list("600:1200:100"), help="distances, mm (default 600:1200:100)")
+    # A string default: argparse converts it only when `design` runs, so building the parser
+    # (every command, echo's start-up included) does not import the simulator and numba.
+    d.add_argument("--z", type=_z_list, default="600:1200:100", help="distances, mm (default 600:1200:100)")
     d.add_argument("--precision", type=float, default=0.1, help="matching precision Delta d, px (default 0.1)")
     d.add_argument("--size", type=_size, help="image size WxH (default: the rig's)")
     d.add_argument("--plot", metavar="FILE.png", help="also draw the binocular region and disparity curves")
