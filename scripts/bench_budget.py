@@ -12,6 +12,10 @@ position whose scene point is nearest the left pixel's, sampled every
 * the tables alone: the dense lookup at the true disparity, against the truth;
 * the matcher alone: reported minus true disparity, px.
 
+The matcher's error is also given by where the match falls between pixel
+columns (five bins of the right position's fractional u: the bias of
+sub-pixel peaks on bilinear samples), and ``--pre-blur-px`` blurs the frame
+(Gaussian, both halves) before matching, to see what that does to it.
 ``--no-noise`` renders without sensor noise (what is left is deterministic:
 the same texture gives it in every band), ``--wavelengths 1`` without the
 glass's dispersion inside the band (the tables were calibrated with the rig's
@@ -28,6 +32,7 @@ import json
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 from scipy import ndimage
 
@@ -75,6 +80,7 @@ def main(argv=None) -> int:
     parser.add_argument("--band", default="green", choices=("red", "green", "blue"))
     parser.add_argument("--no-noise", action="store_true", help="render without sensor noise")
     parser.add_argument("--wavelengths", type=int, default=None, help="wavelengths per band in the render")
+    parser.add_argument("--pre-blur-px", type=float, default=0.0, help="Gaussian sigma applied before matching")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
@@ -89,8 +95,14 @@ def main(argv=None) -> int:
     t = tables.bands[args.band]
     scene = bench_accuracy.scenes()[args.scene][0]
     frame = render_band(rig, scene, args.band, seed=args.seed, noise=not args.no_noise)
+    image = frame.image
+    if args.pre_blur_px > 0:
+        # uint16, so the blurred values keep their fractions (depth_band takes uint8 or uint16)
+        scale = 65535.0 / (255.0 if image.dtype == np.uint8 else 65535.0)
+        blurred = cv2.GaussianBlur(image.astype(np.float32) * np.float32(scale), (0, 0), args.pre_blur_px)
+        image = np.clip(np.rint(blurred), 0, 65535).astype(np.uint16)
     params, cache = DepthParams(), {}
-    r = depth_band(tables, args.band, frame.image, params, cache)
+    r = depth_band(tables, args.band, image, params, cache)
     pts = np.column_stack([r.u_px, r.v_px])
     z_true = frame.truth_xyz_mm[np.rint(r.v_px).astype(int), np.rint(r.u_px).astype(int), 2].astype(np.float64)
     curves = _sample(_band_cache(t, frame.image.shape[:2], params, cache).epi, t.grid, pts)
@@ -110,7 +122,11 @@ def main(argv=None) -> int:
         "matcher_median_abs_px": float(np.median(np.abs(d_err[ok]))),
         "matcher_p90_abs_px": float(np.percentile(np.abs(d_err[ok]), 90)),
         "matcher_signed_median_px": float(np.median(d_err[ok])),
+        "pre_blur_px": args.pre_blur_px,
     }
+    frac = (r.u_px + r.disparity_px) % 1.0  # where the right match falls between pixel columns
+    bins = np.minimum((frac * 5).astype(int), 4)
+    out["matcher_mean_px_by_fraction"] = [float(np.mean(d_err[ok & (bins == b)])) for b in range(5)]
     if args.json:
         print(json.dumps(out, indent=1))
     else:
@@ -122,6 +138,8 @@ def main(argv=None) -> int:
               f"(signed {100 * out['table_signed_median_rel']:+.3f} %)")
         print(f"  matcher alone |disparity error| median {out['matcher_median_abs_px']:.4f} px, "
               f"p90 {out['matcher_p90_abs_px']:.3f} px (signed median {out['matcher_signed_median_px']:+.4f} px)")
+        print("  matcher mean error by the match's fractional column (0-0.2 ... 0.8-1): "
+              + " ".join(f"{x:+.3f}" for x in out["matcher_mean_px_by_fraction"]) + " px")
     return 0
 
 
