@@ -301,3 +301,30 @@ def median_spacing_reference(xy):
                 break
     finite = nearest[np.isfinite(nearest)]
     return float(np.median(finite)) if finite.size else 0.0
+
+
+# ---------------------------------------------------------------------------
+# prismdepth.edges: the depth-edge guard's neighbour count, every pair (no cells)
+
+
+def edge_conflicts_reference(q_uv, q_z, ref_uv, ref_z, radius, tol_rel):
+    """Twin of :func:`prismdepth.edges.edge_conflicts`: per query, the references within ``radius`` (px)
+    whose depth differs from the query's by more than ``tol_rel * |z|``; non-finite positions have no
+    neighbours, NaN depths never count."""
+    q_uv = np.asarray(q_uv, dtype=np.float64).reshape(-1, 2)
+    q_z = np.asarray(q_z, dtype=np.float64).ravel()
+    ref_uv = np.asarray(ref_uv, dtype=np.float64).reshape(-1, 2)
+    ref_z = np.asarray(ref_z, dtype=np.float64).ravel()
+    placed = np.all(np.isfinite(ref_uv), axis=1)
+    ref_uv, ref_z = ref_uv[placed], ref_z[placed]
+    out = np.zeros(q_uv.shape[0], dtype=np.int64)
+    for i in range(q_uv.shape[0]):
+        if not np.all(np.isfinite(q_uv[i])):
+            continue
+        du = ref_uv[:, 0] - q_uv[i, 0]
+        dv = ref_uv[:, 1] - q_uv[i, 1]
+        within = du * du + dv * dv <= radius * radius
+        with np.errstate(invalid="ignore"):
+            other = np.abs(ref_z - q_z[i]) > tol_rel * abs(q_z[i])
+        out[i] = int(np.sum(within & other))
+    return out

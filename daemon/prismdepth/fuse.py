@@ -52,6 +52,14 @@ class FusedPoints:
     def __len__(self) -> int:
         return int(self.u_px.size)
 
+    def select(self, keep: NDArray[np.bool_]) -> FusedPoints:
+        """The points where ``keep`` (shape (N,), bool) is true, in the same order."""
+        keep = np.asarray(keep, dtype=bool)
+        if keep.shape != (len(self),):
+            raise ValueError(f"FusedPoints.select expects a bool mask of shape ({len(self)},), got {keep.shape}")
+        return FusedPoints(self.u_px[keep], self.v_px[keep], self.xyz_mm[keep], self.n_bands[keep],
+                           self.sigma_mm[keep], None if self.source is None else self.source[keep])
+
 
 def fuse_bands(points: list[BandPoints], radius_mm: float | None = None, reject_sigma: float = 3.0,
                min_bands: int = 1) -> FusedPoints:
