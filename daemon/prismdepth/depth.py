@@ -51,6 +51,14 @@ class DepthParams:
     #: points must be confirmed by this many bands: a false match in one band
     #: (0.1 % of candidates on a plane beyond z_max) is almost never repeated in another
     min_bands: int = 2
+    #: depth-edge guard (prismdepth.edges): drop a fused point when at least edge_min_points band
+    #: points within edge_radius_px of it in the image are more than edge_tol_rel from its depth.
+    #: On sphere-box-wall it took the fused RMS from 6.1 to 1.4 % (bench-a) and 8.5 to 1.5 % (bench-b),
+    #: keeping 79 and 74 % of the points; the planes keep >= 99 % (README, conventional-stereo baselines).
+    edge_guard: bool = True
+    edge_radius_px: float | None = None  #: None: 2 (match.radius_px + 1) + cell_px (19 px)
+    edge_tol_rel: float = 0.10
+    edge_min_points: int | None = None  #: None: the number of bands + 1
 
 
 @dataclass(frozen=True)
@@ -424,7 +432,9 @@ def fuse_results(per_band: dict[str, BandResult], params: DepthParams = DepthPar
     """Fuse the band results of one R/G/B cycle (green anchors the groups).
 
     Split from :func:`depth_cycle` so that the daemon, which computes the bands
-    on different workers, fuses the same way.
+    on different workers, fuses the same way. Then, unless
+    ``params.edge_guard`` is off, the points at depth edges are dropped
+    (:func:`prismdepth.edges.guard_depth_edges`).
     """
     order = [b for b in ("green", "red", "blue") if b in per_band]
     pts = []
@@ -432,4 +442,12 @@ def fuse_results(per_band: dict[str, BandResult], params: DepthParams = DepthPar
         r = per_band[b]
         rel = np.where(r.xyz_mm[:, 2] > 0, r.sigma_mm / r.xyz_mm[:, 2], np.nan)
         pts.append(BandPoints(b, r.u_px, r.v_px, r.xyz_mm, float(np.nanmedian(rel)) if rel.size else 0.002))
-    return fuse_bands(pts, radius_mm=params.fuse_radius_mm, min_bands=min(params.min_bands, len(pts)))
+    fused = fuse_bands(pts, radius_mm=params.fuse_radius_mm, min_bands=min(params.min_bands, len(pts)))
+    if not params.edge_guard:
+        return fused
+    from .edges import default_guard_radius_px, guard_depth_edges  # here: this function is the stage's one caller
+    # Every band's points are the evidence, also those fusion dropped (seen by one band only):
+    # near an edge they are often the only points of the far surface.
+    radius = (params.edge_radius_px if params.edge_radius_px is not None
+              else default_guard_radius_px(params.match.radius_px, params.cell_px))
+    return fused.select(guard_depth_edges(fused, pts, radius, params.edge_tol_rel, params.edge_min_points))
