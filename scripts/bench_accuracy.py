@@ -26,7 +26,10 @@ renders; those rows carry ``method``, ``section`` = ``methods`` and
 A.json,B.json --markdown`` renders them from saved ``--json`` output (one run
 per rig, or WLS rows from a venv with opencv-contrib) without recomputing.
 
-    python scripts/bench_accuracy.py [--rigs bench-a,bench-b] [--size 1640x1232] [--methods all|none|M,...] [--json|--markdown]
+``--scenes`` restricts the scenes (default all); the calibrations and error
+models are the same whatever the scenes.
+
+    python scripts/bench_accuracy.py [--rigs bench-a,bench-b] [--scenes S,...] [--size 1640x1232] [--methods all|none|M,...] [--json|--markdown]
     python scripts/bench_accuracy.py --from-json out/a.json,out/b.json --markdown
 """
 
@@ -81,7 +84,9 @@ def _score(rel: np.ndarray) -> dict:
             "outlier_frac": float(np.mean(rel > 0.05))}
 
 
-def run(rig_name: str, work: Path, size: tuple[int, int] | None, log, baselines: list[str] | None = None) -> list[dict]:
+def run(rig_name: str, work: Path, size: tuple[int, int] | None, log, baselines: list[str] | None = None,
+        only: list[str] | None = None) -> list[dict]:
+    """Every scene (or those named in ``only``) of one rig: model-free rows, then ``baselines``' rows."""
     rig = load_rig(rig_name)
     w, h = size or (None, None)
     root = work / rig_name
@@ -96,7 +101,7 @@ def run(rig_name: str, work: Path, size: tuple[int, int] | None, log, baselines:
     tables = load_tables(tables_dir)
     rows = []
     cache: dict = {}
-    for name, (scene, kind) in scenes().items():
+    for name, (scene, kind) in _selected(only).items():
         sdir = root / "scenes" / name
         if not (sdir / "capture.json").exists():
             log(f"[{rig_name}] rendering {name} ...")
@@ -125,8 +130,19 @@ def run(rig_name: str, work: Path, size: tuple[int, int] | None, log, baselines:
                 row["n_bands_mean"] = float(np.mean(fused.n_bands))
             rows.append(row)
     if baselines:
-        rows += run_baselines(rig_name, rig, root, tables, size, baselines, log)
+        rows += run_baselines(rig_name, rig, root, tables, size, baselines, log, only)
     return rows
+
+
+def _selected(only: list[str] | None) -> dict[str, tuple[Scene, str]]:
+    """scenes(), or those of them named in ``only`` (in scenes()' order)."""
+    all_scenes = scenes()
+    if only is None:
+        return all_scenes
+    unknown = [n for n in only if n not in all_scenes]
+    if unknown:
+        raise ValueError(f"unknown scene(s) {', '.join(unknown)}; expected any of {', '.join(all_scenes)}")
+    return {n: v for n, v in all_scenes.items() if n in only}
 
 
 def _scene_inputs(sdir: Path) -> tuple[dict, dict]:
@@ -150,7 +166,8 @@ def _method_score(pts, truth: dict, kind: str) -> dict:
     return _score(rel[np.isfinite(rel)])
 
 
-def run_baselines(rig_name: str, rig, root: Path, tables, size, methods: list[str], log) -> list[dict]:
+def run_baselines(rig_name: str, rig, root: Path, tables, size, methods: list[str], log,
+                  only: list[str] | None = None) -> list[dict]:
     """Every method of prismdepth.methods on the same renders, raw and with paper 001's error model.
 
     Rows carry ``method`` (``+corrected`` when the error model was applied),
@@ -209,7 +226,7 @@ def run_baselines(rig_name: str, rig, root: Path, tables, size, methods: list[st
         models[m] = (em, cache)
         rows.append({"rig": rig_name, "scene": "error-model", "kind": "report", "band": "-", "method": m,
                      "order": em.order, "cv_rms_rel": em.cv_rms_rel, "loo": em.loo})
-    for name, (scene, kind) in scenes().items():
+    for name, (scene, kind) in _selected(only).items():
         images, truth = _scene_inputs(root / "scenes" / name)
         for m, calib in calibs.items():
             cache = models[m][1] if m in models else {}
@@ -238,6 +255,8 @@ def main(argv=None) -> int:
     parser.add_argument("--methods", default="all",
                         help=f"comma-separated methods to compare (default all: {', '.join(METHODS)}); "
                              f"'none' gives the model-free rows only")
+    parser.add_argument("--scenes", default=None, metavar="S[,S...]",
+                        help=f"comma-separated scenes to run (default all: {', '.join(scenes())})")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--markdown", action="store_true",
                         help="print the README's comparison tables (markdown) instead of the text table")
@@ -254,10 +273,15 @@ def main(argv=None) -> int:
     bad = [m for m in methods if m not in METHODS]
     if bad:
         parser.error(f"--methods: unknown {bad}; expected any of {', '.join(METHODS)}, 'all' or 'none'")
+    only = args.scenes.split(",") if args.scenes else None
+    try:
+        _selected(only)
+    except ValueError as exc:
+        parser.error(f"--scenes: {exc}")
     log = (lambda m: print(m, file=sys.stderr, flush=True))
     rows = []
     for rig in args.rigs.split(","):
-        rows += run(rig, Path(args.work), size, log, methods)
+        rows += run(rig, Path(args.work), size, log, methods, only)
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0

@@ -28,9 +28,9 @@ edge nothing says which surface the point's own pixel is on.
 match repeated in every band (three band points at one wrong depth) does
 not remove its neighbours; the false match itself is removed by its many
 disagreeing neighbours. ``tol_rel`` (10 %) is above the matcher's noise
-(on the benchmark planes, 0.1-0.7 % of a band's points are off by more
-than 8 %) and below the depth steps that cause the damage (25-40 % on the
-sphere-and-box scene). A 10 % difference over the guard radius is also the
+(on the benchmark planes, 0-0.7 % of a band's points are off by more
+than 8 %) and below the depth steps that cause the damage (the box and the
+sphere are 30-60 % nearer than the wall behind them). A 10 % difference over the guard radius is also the
 depth change across 19 px of a surface inclined ~80 deg to the view (at a
 1250 px focal length): only grazing surfaces are cut.
 
