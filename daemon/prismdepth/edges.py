@@ -71,8 +71,9 @@ def default_guard_radius_px(radius_px: int, cell_px: int) -> float:
 _F8_1D_RO = _nt.Array(_nt.float64, 1, "C", readonly=True)
 _F8_2D_RO = _nt.Array(_nt.float64, 2, "C", readonly=True)
 
-#: Cells of side radius / _CELLS_PER_RADIUS: the cells a query reads (those that reach its disc) cover
-#: ~1.8x the disc's area, against 2.9x for 3 x 3 cells of side radius (fuse's searches).
+#: Cells of side radius / _CELLS_PER_RADIUS. Smaller cells fit the disc better but make shorter
+#: loops: on bench-a's sphere-box-wall (12,852 band points, 3,339 queries) 2, 4 and 6 took 1.7,
+#: 1.8 and 2.2 ms of CPU; 3 x 3 cells of side radius (as fuse's searches) took ~2x as long.
 _CELLS_PER_RADIUS = 2
 #: ... but no more than this many cells across, so that a tiny radius cannot ask for a huge grid.
 _MAX_CELLS_ACROSS = 2000
@@ -83,10 +84,10 @@ _MAX_CELLS_ACROSS = 2000
 def _conflicts_kernel(ref_uv, ref_z, q_uv, q_z, radius, tol_rel, out):  # pragma: no cover - compiled
     """Per query: how many reference points within ``radius`` lie more than ``tol_rel * |z|`` from its depth.
 
-    Buckets the references in square cells (a counting sort, so that each
-    cell's points are read from consecutive memory), then looks at every
-    cell within ``ceil(radius / side)`` cells of the query's unless its
-    nearest point is beyond ``radius``. Squared distances:
+    Buckets the references in square cells, row by row (a counting sort), so
+    that the cells of one row that the query's disc reaches are one span of
+    consecutive points; reads, in each row of cells within reach, the span
+    under the disc's chord at the row's nearest v. Squared distances:
     ``du^2 + dv^2 <= radius^2``, as the twin computes them. A point whose
     u or v is not finite is nobody's neighbour (a query: count 0); a NaN
     depth never counts, as every comparison with it is false. (All in one
@@ -130,8 +131,7 @@ def _conflicts_kernel(ref_uv, ref_z, q_uv, q_z, radius, tol_rel, out):  # pragma
             fill[k] += 1
     reach = int(math.ceil(radius / side))
     r2 = radius * radius
-    # A cell is skipped only when clearly out of reach: its gap is computed with a rounding that
-    # must not skip a point at exactly ``radius``.
+    # The spans are widened by a hair so that rounding cannot skip a point at exactly ``radius``.
     r2_cells = r2 * (1.0 + 1e-9) + 1e-9
     for i in range(q_uv.shape[0]):
         out[i] = 0
@@ -140,29 +140,29 @@ def _conflicts_kernel(ref_uv, ref_z, q_uv, q_z, radius, tol_rel, out):  # pragma
         fv = (pv - v_lo) / side
         if not (fu > -reach - 1 and fu < nx + reach + 1 and fv > -reach - 1 and fv < ny + reach + 1):
             continue  # not finite, or no reference within reach
-        a = int(math.floor(fu))
         b = int(math.floor(fv))
-        # The query's offset within its cell, px, for the gap to the cells around it.
-        ou = pu - (u_lo + a * side)
-        ov = pv - (v_lo + b * side)
+        ov = pv - (v_lo + b * side)  # the query's offset within its row of cells, px
         limit = tol_rel * abs(pz)
         count = 0
         for cb in range(max(b - reach, 0), min(b + reach, ny - 1) + 1):
             db = cb - b
             gv = 0.0 if db == 0 else (db * side - ov if db > 0 else ov - (db + 1) * side)
-            for ca in range(max(a - reach, 0), min(a + reach, nx - 1) + 1):
-                da = ca - a
-                gu = 0.0 if da == 0 else (da * side - ou if da > 0 else ou - (da + 1) * side)
-                if gu * gu + gv * gv > r2_cells:
-                    continue
-                k = cb * nx + ca
-                for s in range(start[k], start[k + 1]):
-                    # The depth test first: it is false for most neighbours, which then need no distance.
-                    if abs(sz[s] - pz) > limit:
-                        du = su[s] - pu
-                        dv = sv[s] - pv
-                        if du * du + dv * dv <= r2:
-                            count += 1
+            if gv * gv > r2_cells:
+                continue
+            # The disc's chord at this row's nearest v: the row's cells from ca_lo to ca_hi are
+            # consecutive in memory, so one span of points.
+            half = math.sqrt(r2_cells - gv * gv) * (1.0 + 1e-9)
+            ca_lo = max(int(math.floor((pu - half - u_lo) / side)), 0)
+            ca_hi = min(int(math.floor((pu + half - u_lo) / side)), nx - 1)
+            if ca_lo > ca_hi:
+                continue
+            for s in range(start[cb * nx + ca_lo], start[cb * nx + ca_hi + 1]):
+                # The depth test first: it is false for most neighbours, which then need no distance.
+                if abs(sz[s] - pz) > limit:
+                    du = su[s] - pu
+                    dv = sv[s] - pv
+                    if du * du + dv * dv <= r2:
+                        count += 1
         out[i] = count
 
 
