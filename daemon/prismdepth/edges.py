@@ -72,8 +72,8 @@ _F8_1D_RO = _nt.Array(_nt.float64, 1, "C", readonly=True)
 _F8_2D_RO = _nt.Array(_nt.float64, 2, "C", readonly=True)
 
 #: Cells of side radius / _CELLS_PER_RADIUS. Smaller cells fit the disc better but make shorter
-#: loops: on bench-a's sphere-box-wall (12,852 band points, 3,339 queries) 2, 4 and 6 took 1.7,
-#: 1.8 and 2.2 ms of CPU; 3 x 3 cells of side radius (as fuse's searches) took ~2x as long.
+#: loops; on bench-a's sphere-box-wall and plane-980 (~13,000 band points, 3,300-4,000 queries),
+#: fastest CPU of 41 at a load average of 3-4: 1 -> 1.6-2.0 ms, 2 -> 1.5-1.8, 4 -> 1.8-2.1, 6 -> 2.2-2.7.
 _CELLS_PER_RADIUS = 2
 #: ... but no more than this many cells across, so that a tiny radius cannot ask for a huge grid.
 _MAX_CELLS_ACROSS = 2000
