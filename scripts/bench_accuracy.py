@@ -27,7 +27,10 @@ A.json,B.json --markdown`` renders them from saved ``--json`` output (one run
 per rig, or WLS rows from a venv with opencv-contrib) without recomputing.
 
 ``--scenes`` restricts the scenes (default all); the calibrations and error
-models are the same whatever the scenes.
+models are the same whatever the scenes. ``--edge-guard off`` and
+``--edge-radius-px R`` change the depth-edge guard (prismdepth.edges) of the
+model-free rows of the first table only (``DepthParams.edge_guard`` and
+``edge_radius_px``); the ``--methods`` rows always use the defaults.
 
     python scripts/bench_accuracy.py [--rigs bench-a,bench-b] [--scenes S,...] [--size 1640x1232] [--methods all|none|M,...] [--json|--markdown]
     python scripts/bench_accuracy.py --from-json out/a.json,out/b.json --markdown
@@ -85,8 +88,11 @@ def _score(rel: np.ndarray) -> dict:
 
 
 def run(rig_name: str, work: Path, size: tuple[int, int] | None, log, baselines: list[str] | None = None,
-        only: list[str] | None = None) -> list[dict]:
-    """Every scene (or those named in ``only``) of one rig: model-free rows, then ``baselines``' rows."""
+        only: list[str] | None = None, guard: dict | None = None) -> list[dict]:
+    """Every scene (or those named in ``only``) of one rig: model-free rows, then ``baselines``' rows.
+
+    ``guard``: DepthParams fields of the edge guard for the model-free rows (default: the defaults).
+    """
     rig = load_rig(rig_name)
     w, h = size or (None, None)
     root = work / rig_name
@@ -109,7 +115,8 @@ def run(rig_name: str, work: Path, size: tuple[int, int] | None, log, baselines:
         images, truth = _scene_inputs(sdir)
         for lookup in ("dense", "paper"):
             t0 = time.perf_counter()
-            fused, per_band = depth_cycle(tables, images, DepthParams(lookup=lookup), cache)
+            prm = DepthParams(lookup=lookup, **(guard or {}))
+            fused, per_band = depth_cycle(tables, images, prm, cache)
             ms = 1000 * (time.perf_counter() - t0)
             log(f"[{rig_name}] {name} model-free {lookup}: {len(fused)} points, {ms:.0f} ms")
             order = list(per_band)
@@ -125,7 +132,7 @@ def run(rig_name: str, work: Path, size: tuple[int, int] | None, log, baselines:
             rel = np.abs(fused.xyz_mm[:, 2] - zt) / zt
             row = {"rig": rig_name, "scene": name, "kind": kind, "band": "fused", "lookup": lookup,
                    "method": f"model-free-{lookup}", **_score(rel[np.isfinite(rel)] if kind == "inside" else np.full(len(fused), np.inf)),
-                   "cycle_ms": ms}
+                   "cycle_ms": ms, "edge_guard": prm.edge_guard, "edge_radius_px": prm.edge_radius_px}
             if len(fused):
                 row["n_bands_mean"] = float(np.mean(fused.n_bands))
             rows.append(row)
@@ -257,6 +264,10 @@ def main(argv=None) -> int:
                              f"'none' gives the model-free rows only")
     parser.add_argument("--scenes", default=None, metavar="S[,S...]",
                         help=f"comma-separated scenes to run (default all: {', '.join(scenes())})")
+    parser.add_argument("--edge-guard", choices=("on", "off"), default="on",
+                        help="the depth-edge guard of the model-free rows (not of the --methods rows)")
+    parser.add_argument("--edge-radius-px", type=float, default=None,
+                        help="its radius, px (default 2 (match radius + 1) + cell_px = 19)")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--markdown", action="store_true",
                         help="print the README's comparison tables (markdown) instead of the text table")
@@ -281,7 +292,8 @@ def main(argv=None) -> int:
     log = (lambda m: print(m, file=sys.stderr, flush=True))
     rows = []
     for rig in args.rigs.split(","):
-        rows += run(rig, Path(args.work), size, log, methods, only)
+        rows += run(rig, Path(args.work), size, log, methods, only,
+                    {"edge_guard": args.edge_guard == "on", "edge_radius_px": args.edge_radius_px})
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0
