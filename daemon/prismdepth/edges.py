@@ -29,8 +29,8 @@ match repeated in every band (three band points at one wrong depth) does
 not remove its neighbours; the false match itself is removed by its many
 disagreeing neighbours. ``tol_rel`` (10 %) is above the matcher's noise
 (on the benchmark planes, 0-0.7 % of a band's points are off by more
-than 8 %) and below the depth steps that cause the damage (the box and the
-sphere are 30-60 % nearer than the wall behind them). A 10 % difference over the guard radius is also the
+than 8 %) and below the depth steps that cause the damage (the sphere and
+the box are 345-450 mm, 30-40 % of the wall's distance, nearer than the wall). A 10 % difference over the guard radius is also the
 depth change across 19 px of a surface inclined ~80 deg to the view (at a
 1250 px focal length): only grazing surfaces are cut.
 
