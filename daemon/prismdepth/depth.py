@@ -445,7 +445,8 @@ def fuse_results(per_band: dict[str, BandResult], params: DepthParams = DepthPar
     fused = fuse_bands(pts, radius_mm=params.fuse_radius_mm, min_bands=min(params.min_bands, len(pts)))
     if not params.edge_guard:
         return fused
-    from .edges import default_guard_radius_px, guard_depth_edges  # here: this function is the stage's one caller
+    # Imported here: this function is the guard's one caller.
+    from .edges import default_guard_radius_px, guard_depth_edges
     # Every band's points are the evidence, also those fusion dropped (seen by one band only):
     # near an edge they are often the only points of the far surface.
     radius = (params.edge_radius_px if params.edge_radius_px is not None
