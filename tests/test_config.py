@@ -72,11 +72,21 @@ def test_a_frame_too_short_for_exposure_and_readout_is_refused():
     ("device", "name", "bot/1", "Zenoh key segment"),
     ("pipeline", "workers", True, "expected an integer, found True"),
     ("camera", "backend", "replay", "the replay backend needs a capture set"),
+    ("depth", "edge_tol_rel", 0.0, "expected a value in 0.01..1"),
 ])
 def test_bad_values(section, key, value, needle):
     with pytest.raises(ConfigError, match=None) as err:
         parse_config({section: {key: value}}, "x.toml")
     assert needle in str(err.value)
+
+
+def test_depth_section_reaches_the_depth_params():
+    from prismdepth.daemon import depth_params
+
+    cfg = parse_config({"depth": {"cell_px": 6, "edge_guard": False, "edge_tol_rel": 0.2, "lr_check": False}})
+    p = depth_params(cfg)
+    assert (p.cell_px, p.edge_guard, p.edge_tol_rel, p.lr_check) == (6, False, 0.2, False)
+    assert depth_params(load_config(None)).edge_guard is True  # on by default, as offline
 
 
 def test_overrides_go_through_the_same_checks():

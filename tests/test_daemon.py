@@ -173,7 +173,8 @@ def test_subprocess_publishes_right_points_and_stops_cleanly_on_sigterm(small_ca
             assert msg.band is None and attachment
             assert 0 < (t_rx - msg.t_ns) / 1e6 < 5000  # same host, same monotonic clock
             rel = z_errors(msg.u, msg.v, msg.z_mm, small_scene.truth_xyz_mm)
-            assert len(msg.u) > 300 and np.median(rel) < SCENE_MEDIAN_BOUND
+            # 239 points at this size (the depth-edge guard's 19 px band covers much of a half-size scene)
+            assert len(msg.u) > 150 and np.median(rel) < SCENE_MEDIAN_BOUND and np.mean(rel > 0.05) < 0.05
         seqs = [m.seq for m, _ in sub.points]
         assert seqs == sorted(seqs)
         t0 = time.monotonic()

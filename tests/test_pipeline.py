@@ -76,10 +76,12 @@ def test_replayed_cycles_give_fused_points_that_match_the_truth(small_calibratio
         assert m.band is None and np.all(m.n_bands >= 2)
         np.testing.assert_array_equal(m.u, offline.u_px.astype(np.float32))
         np.testing.assert_array_equal(m.z_mm, offline.xyz_mm[:, 2].astype(np.float32))
-        # ... and right for the scene. Measured at this size: median 1.2 %, 11 % of the points
-        # > 5 % off, on the sphere's and the box's rims, where a patch straddles two depths.
+        # ... and right for the scene. Measured at this size: 240 points, median 0.97 %, 0.8 % of
+        # them > 5 % off. The depth-edge guard (prismdepth.edges) drops the points near the
+        # sphere's and the box's rims, where a patch straddles two depths: without it 524 points
+        # and 10.7 % > 5 % off. Its 19 px band covers twice as much of a half-size scene.
         rel = z_errors(m.u, m.v, m.z_mm, small_scene.truth_xyz_mm)
-        assert len(m.u) > 300 and np.median(rel) < SCENE_MEDIAN_BOUND and np.mean(rel > 0.05) < 0.2
+        assert len(m.u) > 150 and np.median(rel) < SCENE_MEDIAN_BOUND and np.mean(rel > 0.05) < 0.05
     assert status["sync"]["assigned"]["green"] >= 3 and status["worker_errors"] == 0
     assert status["latency_put_ms"]["n"] == status["fused_out"]
     # Where the latency goes, one sample per frame read, per band frame taken and per fusion.

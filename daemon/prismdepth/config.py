@@ -119,6 +119,8 @@ class DepthSection:
     min_score: float = _key(0.02, min=0.0)
     min_bands: int = _key(2, min=1, max=3)
     lr_check: bool = _key(True)
+    edge_guard: bool = _key(True)
+    edge_tol_rel: float = _key(0.10, min=0.01, max=1.0)
 
 
 @dataclass(frozen=True)

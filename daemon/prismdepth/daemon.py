@@ -112,7 +112,8 @@ def _count_start() -> int:
 
 def depth_params(cfg: DaemonConfig) -> DepthParams:
     d = cfg.depth
-    return DepthParams(cell_px=d.cell_px, min_score=d.min_score, min_bands=d.min_bands, lr_check=d.lr_check)
+    return DepthParams(cell_px=d.cell_px, min_score=d.min_score, min_bands=d.min_bands, lr_check=d.lr_check,
+                       edge_guard=d.edge_guard, edge_tol_rel=d.edge_tol_rel)
 
 
 def tables_info(tables: Tables) -> dict[str, Any]:

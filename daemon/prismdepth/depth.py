@@ -41,7 +41,7 @@ class DepthParams:
 
     cell_px: int = 5  #: one candidate point per cell_px x cell_px block
     min_score: float = 0.02  #: texture threshold (px^-2 of relative gradient, see texture_score)
-    #: Radius 6, 13 x 13 patches: on the sim rig, 9 x 9 left 0.26 px of disparity spread (IQR), 15 x 15 0.20.
+    #: Radius 6, 13 x 13 patches (on the sim rig, 9 x 9 left 0.26 px of disparity spread (IQR), 15 x 15 0.20).
     #: The search runs 4 px past both ends of the curve: with 2 px, the flank of a
     #: true peak just beyond z_min let 5 false points through on a plane at 480 mm.
     match: MatchParams = field(default_factory=lambda: MatchParams(radius_px=6, margin_px=4.0))

@@ -115,7 +115,10 @@ def depth_method(method: str, calib: Any, images: dict[str, NDArray], cache: dic
     # angle-per-pixel: the model-free matcher's matches, triangulated analytically
     variant = "circular" if base.endswith("circular") else "linear"
     models = _angle_models(calib, images, variant, cache)
-    prm = params or DepthParams()
+    # No depth-edge guard: it tests each fused point against the model-free depths of its
+    # neighbours within 10 %, and the analytic triangulation scatters by more than that, so
+    # it left 0-17 points of a textured scene (and bench-b's error model nothing to fit).
+    prm = replace(params or DepthParams(), edge_guard=False)
     per_band = {}
     for band in [b for b in ("green", "red", "blue") if b in models]:
         r = depth_band(calib, band, images[band], prm, cache)
