@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -165,9 +167,25 @@ def test_fusion_searches_match_reference(rng, radius_mm):
     np.testing.assert_array_equal(np.isnan(z), np.isnan(z_ref))
     np.testing.assert_allclose(z, z_ref, atol=1e-6)
     assert np.isnan(z[:3]).all() and np.isfinite(z).sum() > 600
-    np.testing.assert_array_equal(_near_any(query, band.xyz_mm[:, :2], radius_mm),
-                                  near_any_reference(query, band.xyz_mm[:, :2], radius_mm))
+    near, cells = _near_any(query, band.xyz_mm[:, :2], radius_mm)
+    np.testing.assert_array_equal(near, near_any_reference(query, band.xyz_mm[:, :2], radius_mm))
+    # The reference's cells, passed back in, give the same answer for other queries (fuse_bands reuses them).
+    again, _ = _near_any(query[::-1], band.xyz_mm[:, :2], radius_mm, cells)
+    np.testing.assert_array_equal(again, near_any_reference(query[::-1], band.xyz_mm[:, :2], radius_mm))
     assert _median_spacing(band.xyz_mm[:, :2]) == pytest.approx(median_spacing_reference(band.xyz_mm[:, :2]))
+
+
+def test_row_nanmedian_is_numpys():
+    from prismdepth.fuse import _row_nanmedian
+
+    rng = np.random.default_rng(3)
+    z = rng.normal(900, 50, (500, 3))
+    z[rng.random(z.shape) < 0.35] = np.nan  # rows with 0, 1, 2 and 3 finite bands
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # numpy warns on the all-NaN rows
+        want = np.nanmedian(z, axis=1)
+    assert {0, 1, 2, 3} <= set(np.isfinite(z).sum(axis=1))
+    np.testing.assert_array_equal(_row_nanmedian(z), want)
 
 
 def test_curve_kernel_matches_lattice_bilinear(rng):

@@ -105,7 +105,7 @@ def fuse_bands(points: list[BandPoints], radius_mm: float | None = None, reject_
         used_other.append(used)
     z = np.stack(zs, axis=1)  # (n, B)
     sig = np.stack(sig_rel, axis=1) * np.where(np.isfinite(z), z, 1.0)
-    med = np.nanmedian(z, axis=1)
+    med = _row_nanmedian(z)
     keep = np.isfinite(z) & (np.abs(z - med[:, None]) <= reject_sigma * sig)
     # Two bands that disagree: trust the anchor alone.
     two = np.isfinite(z).sum(axis=1) == 2
@@ -120,7 +120,12 @@ def fuse_bands(points: list[BandPoints], radius_mm: float | None = None, reject_
     spread = np.zeros(n)
     multi = n_b >= 2
     if multi.any():
-        spread[multi] = np.nanstd(np.where(keep, z, np.nan)[multi], axis=1, ddof=1) / np.sqrt(n_b[multi])
+        # The sample std (ddof 1) of each row's kept depths, written out: np.nanstd over
+        # rows of 2-3 values spends most of its time in generic NaN handling.
+        zk, kk, nk = z[multi], keep[multi], n_b[multi]
+        mean_k = np.where(kk, zk, 0.0).sum(axis=1) / nk
+        var_k = np.where(kk, (zk - mean_k[:, None]) ** 2, 0.0).sum(axis=1) / (nk - 1)
+        spread[multi] = np.sqrt(var_k) / np.sqrt(nk)
     sigma = np.maximum(sigma, np.nan_to_num(spread))
     # X, Y follow the fused Z along the anchor pixel's ray (X, Y proportional to Z near the axis).
     scale = z_f / anchor.xyz_mm[:, 2]
@@ -131,8 +136,10 @@ def fuse_bands(points: list[BandPoints], radius_mm: float | None = None, reject_
     out_n = [n_b]
     out_sigma = [sigma]
     out_src = [np.zeros(n, dtype=np.uint8)]
+    anchor_cells = None  # one grid of the anchor's points serves every other band's look-up
     for b, (other, used) in enumerate(zip(points[1:], used_other), start=1):
-        alone = ~used & ~_near_any(other.xyz_mm[:, :2], anchor.xyz_mm[:, :2], radius_mm)
+        near, anchor_cells = _near_any(other.xyz_mm[:, :2], anchor.xyz_mm[:, :2], radius_mm, anchor_cells)
+        alone = ~used & ~near
         u.append(other.u_px[alone])
         v.append(other.v_px[alone])
         out_xyz.append(other.xyz_mm[alone])
@@ -324,14 +331,35 @@ def _depth_at(band: BandPoints, xy: NDArray[np.float64], radius: float) -> tuple
     return out, used
 
 
-def _near_any(xy: NDArray[np.float64], ref: NDArray[np.float64], radius: float) -> NDArray[np.bool_]:
+def _near_any(xy: NDArray[np.float64], ref: NDArray[np.float64], radius: float,
+              ref_cells: tuple | None = None) -> tuple[NDArray[np.bool_], tuple | None]:
+    """Which of the points ``xy`` have a point of ``ref`` within ``radius``; and ``ref``'s cells, to pass back in.
+
+    ``ref_cells`` is what an earlier call with the same ``ref`` and ``radius`` returned (None: build them).
+    """
     near = np.zeros(xy.shape[0], dtype=bool)
     if ref.shape[0] == 0 or xy.shape[0] == 0:
-        return near
+        return near, ref_cells
     ref = _ro(ref, np.float64)
-    order, start, geo = _cells(ref, max(radius, float(np.ptp(ref, axis=0).max()) / 2000.0))
+    if ref_cells is None:
+        ref_cells = _cells(ref, max(radius, float(np.ptp(ref, axis=0).max()) / 2000.0))
+    order, start, geo = ref_cells
     _near_any_kernel(ref, order, start, geo, _ro(xy, np.float64), float(radius), near)
-    return near
+    return near, ref_cells
+
+
+def _row_nanmedian(z: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``np.nanmedian(z, axis=1)`` for a few columns (the bands), NaN for an all-NaN row, without its warning.
+
+    Sorting puts NaN last, so the finite values of a row are its first ``k``:
+    their median is the middle one, or the mean of the two middle ones.
+    """
+    s = np.sort(z, axis=1)
+    k = np.isfinite(s).sum(axis=1)
+    rows = np.arange(z.shape[0])
+    lo = s[rows, np.maximum(k - 1, 0) // 2]
+    hi = s[rows, np.maximum(k, 1) // 2]
+    return np.where(k == 0, np.nan, np.where(k % 2 == 1, lo, 0.5 * (lo + hi)))
 
 
 def _median_spacing(xy: NDArray[np.float64]) -> float:
