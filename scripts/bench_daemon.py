@@ -135,7 +135,7 @@ def _spawn(cmd: list[str], env: dict, log_path: Path) -> subprocess.Popen:
 
 
 def _config(path: Path, *, captures: Path, tables: Path, fps: float, endpoint: str, device: str,
-            workers: int = 2, frame_threads: int = 1) -> None:
+            workers: int = 2, frame_threads: int = 1, queue_frames: int = 3) -> None:
     path.write_text(f"""
 [device]
 name = "{device}"
@@ -155,20 +155,21 @@ multicast_scouting = false
 [pipeline]
 workers = {workers}
 frame_threads = {frame_threads}
+queue_frames = {queue_frames}
 [status]
 interval_s = 1.0
 """)
 
 
 def _run_mode(args, name: str, fps: float, numba_cache: Path, seconds: float, warmup_s: float,
-              workers: int = 2, frame_threads: int = 1) -> dict:
+              workers: int = 2, frame_threads: int = 1, queue_frames: int = 3) -> dict:
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     device = f"bench{port}"
     with tempfile.TemporaryDirectory() as tmp:
         cfg = Path(tmp) / "daemon.toml"
         _config(cfg, captures=args.captures, tables=args.tables, fps=fps, endpoint=endpoint, device=device,
-                workers=workers, frame_threads=frame_threads)
+                workers=workers, frame_threads=frame_threads, queue_frames=queue_frames)
         env = {**os.environ, "NUMBA_CACHE_DIR": str(numba_cache), "XDG_STATE_HOME": tmp}
         t_spawn = time.monotonic()
         log_path = Path(tmp) / "daemon.log"
@@ -195,6 +196,7 @@ def _run_mode(args, name: str, fps: float, numba_cache: Path, seconds: float, wa
     done1 = sum(s1["band_frames_done"].values())
     return {
         "mode": name, "replay_fps": fps or None, "workers": workers, "frame_threads": frame_threads,
+        "queue_frames": queue_frames,
         "seconds": round(dt, 1),
         "band_frames_per_s": round((done1 - done0) / dt, 2),
         "frames_in_per_s": round((s1["frames_in"] - s0["frames_in"]) / dt, 2),
@@ -240,6 +242,10 @@ def main(argv=None) -> int:
         for workers, threads in ((2, 1), (1, 2)):
             rows.append(_run_mode(args, "30fps", 30.0, Path(cold), args.seconds, args.warmup, workers, threads))
             rows.append(_run_mode(args, "max", 0.0, Path(cold), args.seconds, args.warmup, workers, threads))
+            # One waiting frame instead of one per band: the newest frame waits, whatever its band, so
+            # a frame waits for at most one worker to finish (latency) at the cost of more drops.
+            rows.append(_run_mode(args, "30fps", 30.0, Path(cold), args.seconds, args.warmup, workers, threads,
+                                  queue_frames=1))
     machine = {"machine": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version(),
                "image": "1640x1232", "rig": args.rig, "scene": args.scene}
     if args.json:
