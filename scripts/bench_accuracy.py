@@ -30,7 +30,8 @@ per rig, or WLS rows from a venv with opencv-contrib) without recomputing.
 models are the same whatever the scenes. ``--edge-guard off`` and
 ``--edge-radius-px R`` change the depth-edge guard (prismdepth.edges) of the
 model-free rows of the first table only (``DepthParams.edge_guard`` and
-``edge_radius_px``); the ``--methods`` rows always use the defaults.
+``edge_radius_px``), and ``--min-zncc Z`` their matcher's threshold
+(``MatchParams.min_zncc``); the ``--methods`` rows always use the defaults.
 
     python scripts/bench_accuracy.py [--rigs bench-a,bench-b] [--scenes S,...] [--size 1640x1232] [--methods all|none|M,...] [--json|--markdown]
     python scripts/bench_accuracy.py --from-json out/a.json,out/b.json --markdown
@@ -39,6 +40,7 @@ model-free rows of the first table only (``DepthParams.edge_guard`` and
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -115,7 +117,11 @@ def run(rig_name: str, work: Path, size: tuple[int, int] | None, log, baselines:
         images, truth = _scene_inputs(sdir)
         for lookup in ("dense", "paper"):
             t0 = time.perf_counter()
-            prm = DepthParams(lookup=lookup, **(guard or {}))
+            overrides = dict(guard or {})
+            min_zncc = overrides.pop("min_zncc", None)
+            prm = DepthParams(lookup=lookup, **overrides)
+            if min_zncc is not None:
+                prm = dataclasses.replace(prm, match=dataclasses.replace(prm.match, min_zncc=min_zncc))
             fused, per_band = depth_cycle(tables, images, prm, cache)
             ms = 1000 * (time.perf_counter() - t0)
             log(f"[{rig_name}] {name} model-free {lookup}: {len(fused)} points, {ms:.0f} ms")
@@ -132,7 +138,8 @@ def run(rig_name: str, work: Path, size: tuple[int, int] | None, log, baselines:
             rel = np.abs(fused.xyz_mm[:, 2] - zt) / zt
             row = {"rig": rig_name, "scene": name, "kind": kind, "band": "fused", "lookup": lookup,
                    "method": f"model-free-{lookup}", **_score(rel[np.isfinite(rel)] if kind == "inside" else np.full(len(fused), np.inf)),
-                   "cycle_ms": ms, "edge_guard": prm.edge_guard, "edge_radius_px": prm.edge_radius_px}
+                   "cycle_ms": ms, "edge_guard": prm.edge_guard, "edge_radius_px": prm.edge_radius_px,
+                   "min_zncc": prm.match.min_zncc}
             if len(fused):
                 row["n_bands_mean"] = float(np.mean(fused.n_bands))
             rows.append(row)
@@ -268,6 +275,8 @@ def main(argv=None) -> int:
                         help="the depth-edge guard of the model-free rows (not of the --methods rows)")
     parser.add_argument("--edge-radius-px", type=float, default=None,
                         help="its radius, px (default 2 (match radius + 1) + cell_px = 19)")
+    parser.add_argument("--min-zncc", type=float, default=None,
+                        help="the matcher's lowest accepted ZNCC for the model-free rows (default 0.8)")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--markdown", action="store_true",
                         help="print the README's comparison tables (markdown) instead of the text table")
@@ -293,7 +302,8 @@ def main(argv=None) -> int:
     rows = []
     for rig in args.rigs.split(","):
         rows += run(rig, Path(args.work), size, log, methods, only,
-                    {"edge_guard": args.edge_guard == "on", "edge_radius_px": args.edge_radius_px})
+                    {"edge_guard": args.edge_guard == "on", "edge_radius_px": args.edge_radius_px,
+                     "min_zncc": args.min_zncc})
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0
