@@ -193,6 +193,8 @@ def test_a_real_pin_factory_off_a_pi_says_what_it_needs():
         factory = make_pin_factory("native")
     except LedError as exc:
         assert "cannot load here" in str(exc) and 'pin_factory = "mock"' in str(exc)
+        # ... and that the service's device policy would block it anyway, with the way out.
+        assert "only /dev/gpiochip* is allowed" in str(exc) and 'pin_factory = "lgpio"' in str(exc)
     else:  # pragma: no cover - only on a real Pi
         factory.close()
         pytest.skip("running on a Raspberry Pi: the native factory loads")

@@ -30,13 +30,20 @@ __all__ = ["LedError", "PIN_FACTORIES", "make_pin_factory", "Switch", "BandLeds"
 #: Names accepted by :func:`make_pin_factory` ("default" = gpiozero's own choice).
 PIN_FACTORIES: tuple[str, ...] = ("default", "mock", "lgpio", "rpigpio", "pigpio", "native")
 
+# systemd/prismdepth.service allows only /dev/gpiochip* (DevicePolicy=closed): the factories
+# that need /dev/gpiomem or a socket to pigpiod fail under it with a bare permission error.
+_UNIT_NOTE = ("; under systemd/prismdepth.service only /dev/gpiochip* is allowed, so use pin_factory = "
+              "\"lgpio\" (\"default\" picks it on Raspberry Pi OS bookworm) or add the device to the unit "
+              "in a drop-in (systemctl edit prismdepth)")
+
 #: Module and class of each real pin factory, and what to install when it is missing.
 _FACTORY_CLASSES = {
     "lgpio": ("gpiozero.pins.lgpio", "LGPIOFactory",
               "the lgpio module (apt install python3-lgpio, or pip install lgpio)"),
-    "rpigpio": ("gpiozero.pins.rpigpio", "RPiGPIOFactory", "RPi.GPIO (apt install python3-rpi.gpio)"),
-    "pigpio": ("gpiozero.pins.pigpio", "PiGPIOFactory", "the pigpio module and a running pigpiod daemon"),
-    "native": ("gpiozero.pins.native", "NativeFactory", "a Raspberry Pi (/dev/gpiomem)"),
+    "rpigpio": ("gpiozero.pins.rpigpio", "RPiGPIOFactory", "RPi.GPIO (apt install python3-rpi.gpio) and "
+                f"/dev/gpiomem{_UNIT_NOTE}"),
+    "pigpio": ("gpiozero.pins.pigpio", "PiGPIOFactory", f"the pigpio module and a running pigpiod daemon{_UNIT_NOTE}"),
+    "native": ("gpiozero.pins.native", "NativeFactory", f"a Raspberry Pi's /dev/gpiomem{_UNIT_NOTE}"),
 }
 
 
