@@ -22,6 +22,8 @@ import numpy as np
 from numba import types as _nt
 from numpy.typing import NDArray
 
+from ._arrays import readonly as _ro
+
 __all__ = ["BandPoints", "FusedPoints", "fuse_bands"]
 
 
@@ -300,14 +302,6 @@ def _nearest_kernel(xy, order, start, geo, out):  # pragma: no cover - compiled
             if best < np.inf:
                 out[i] = best
                 break
-
-
-def _ro(a: NDArray, dtype) -> NDArray:
-    a = np.ascontiguousarray(a, dtype=dtype)
-    if a.flags.writeable:
-        a = a.view()
-        a.flags.writeable = False
-    return a
 
 
 def _depth_at(band: BandPoints, xy: NDArray[np.float64], radius: float) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:

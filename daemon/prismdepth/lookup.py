@@ -16,6 +16,7 @@ import numpy as np
 from numba import types
 from numpy.typing import NDArray
 
+from ._arrays import readonly as _readonly
 from .calib import END_TOLERANCE_PX, BandTables
 
 __all__ = ["lookup_dense", "lookup_dense_slope"]
@@ -67,14 +68,6 @@ def _lookup_kernel(xyz, disp0, off_max, grid, u, v, d, out, dz_dd):  # pragma: n
             out[n, c] = a * (1 - wk) + b * wk  # NaN if any corner is outside the calibration
             if c == 2:
                 dz_dd[n] = abs(b - a) / grid[3]
-
-
-def _readonly(a: np.ndarray, dtype) -> np.ndarray:
-    a = np.ascontiguousarray(a, dtype=dtype)
-    if a.flags.writeable:
-        a = a.view()
-        a.flags.writeable = False
-    return a
 
 
 def lookup_dense(t: BandTables, u_px: NDArray[np.float64], v_px: NDArray[np.float64],

@@ -316,6 +316,23 @@ def _patch_inside(x, y, r, width, height):  # pragma: no cover - compiled
 
 
 @_nb.njit(cache=True, nogil=True, inline="always")
+def _tap_origin(x, y, r, width, height):  # pragma: no cover - compiled
+    """Top-left pixel (x0, y0) of the bilinear taps of a patch centred on (x, y).
+
+    ``floor`` of the position, except that a sample exactly on the last
+    column (row) takes the tap pair before it, so that the taps stay inside
+    the image (``_patch_inside`` allows a centre up to ``width - 1 - r``).
+    """
+    x0 = int(math.floor(x))
+    y0 = int(math.floor(y))
+    if x0 + r >= width - 1:
+        x0 -= 1
+    if y0 + r >= height - 1:
+        y0 -= 1
+    return x0, y0
+
+
+@_nb.njit(cache=True, nogil=True, inline="always")
 def _curve_at(curve, cum, first_seg, last_seg, s, k):  # pragma: no cover - compiled
     """Point (u, v), parameter t and segment at arc length s along the polyline, extended beyond its ends.
 
@@ -369,13 +386,7 @@ def _zncc_at(flat, width, x, y, r, a_hat, offsets):  # pragma: no cover - compil
     micro-benchmark (45 000 patches, r = 4).
     """
     height = flat.shape[0] // width
-    x0 = int(math.floor(x))
-    y0 = int(math.floor(y))
-    # A sample exactly on the last column/row takes the tap pair before it.
-    if x0 + r >= width - 1:
-        x0 -= 1
-    if y0 + r >= height - 1:
-        y0 -= 1
+    x0, y0 = _tap_origin(x, y, r, width, height)
     fx = np.float32(x - x0)
     fy = np.float32(y - y0)
     w00 = (np.float32(1.0) - fx) * (np.float32(1.0) - fy)
@@ -628,12 +639,7 @@ def _zncc_fast(x, y, r, n_pix, cw, nxp, xmin, ymin, nx, nyr, boxes, bx_org, by_o
     mean is zero only to float32 rounding). Same tap convention and flat test
     as _zncc_at.
     """
-    x0 = int(math.floor(x))
-    y0 = int(math.floor(y))
-    if x0 + r >= d_width - 1:
-        x0 -= 1
-    if y0 + r >= d_height - 1:
-        y0 -= 1
+    x0, y0 = _tap_origin(x, y, r, d_width, d_height)
     xx = x0 - xmin
     yy = y0 - ymin
     bx = x0 - r - bx_org
@@ -696,12 +702,7 @@ def _source_patch(src, pu, pv, aff, r, tap_x, tap_y, a_hat, tap_fx, tap_fy, tap_
     if plain:
         if not _patch_inside(pu, pv, r, s_width, s_height):
             return 2, 0.0, 0.0  # MATCH_SRC_OUTSIDE
-        x0 = int(math.floor(pu))
-        y0 = int(math.floor(pv))
-        if x0 + r >= s_width - 1:
-            x0 -= 1
-        if y0 + r >= s_height - 1:
-            y0 -= 1
+        x0, y0 = _tap_origin(pu, pv, r, s_width, s_height)
         fx = pu - x0
         fy = pv - y0
         for dy in range(size):
@@ -907,12 +908,7 @@ def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, boxes, box_org, 
             cand_v[j] = cv
             valid[j] = _patch_inside(cu, cv, r, d_width, d_height)
             if valid[j]:
-                x0 = int(math.floor(cu))
-                y0 = int(math.floor(cv))
-                if x0 + r >= d_width - 1:
-                    x0 -= 1
-                if y0 + r >= d_height - 1:
-                    y0 -= 1
+                x0, y0 = _tap_origin(cu, cv, r, d_width, d_height)
                 xmin = min(xmin, x0)
                 xmax = max(xmax, x0 + 1)
                 ymin = min(ymin, y0)
