@@ -20,8 +20,8 @@ from typing import Callable
 import numpy as np
 
 from .calib import BandSamples, build_band_tables, collect_samples, leave_one_distance_out
-from .errors import CalibrationError
 from .capture import CaptureSet, read_capture_set
+from .errors import CalibrationError
 from .tables import Tables, load_tables, write_tables
 
 __all__ = ["run_calibration", "format_loo"]
