@@ -445,6 +445,12 @@ class Target:
         return target
 
 
+def _unknown_keys(obj: dict, allowed: Iterable[str], key: str, has: str) -> list[str]:
+    """``[problem]`` naming the keys of ``obj`` not in ``allowed`` (``has`` says what is allowed), or ``[]``."""
+    unknown = [k for k in obj if k not in allowed]
+    return [f"{key}: unknown key(s) {', '.join(map(repr, unknown))}; {has}"] if unknown else []
+
+
 def _target_from_json(obj: Any, key: str = "target") -> tuple[list[str], Target | None]:
     """Parse a ``target`` object; (problems, None) or ([], Target)."""
     example = (
@@ -453,13 +459,7 @@ def _target_from_json(obj: Any, key: str = "target") -> tuple[list[str], Target 
     )
     if not isinstance(obj, dict):
         return [f"{key}: expected an object like {example}, found {_describe(obj)}"], None
-    problems: list[str] = []
-    unknown = [k for k in obj if k not in _TARGET_KEYS]
-    if unknown:
-        problems.append(
-            f"{key}: unknown key(s) {', '.join(map(repr, unknown))}; a target has exactly "
-            f"{', '.join(_TARGET_KEYS)}"
-        )
+    problems = _unknown_keys(obj, _TARGET_KEYS, key, f"a target has exactly {', '.join(_TARGET_KEYS)}")
     for name in _TARGET_KEYS:
         if name not in obj:
             problems.append(f"{key}.{name}: missing; a target looks like {example}")
@@ -472,12 +472,8 @@ def _target_from_json(obj: Any, key: str = "target") -> tuple[list[str], Target 
                 f'{{"row": 15, "col": 10, "inner_diameter_mm": 5.0}}, found {_describe(reference)}'
             )
         else:
-            unknown = [k for k in reference if k not in _REFERENCE_KEYS]
-            if unknown:
-                problems.append(
-                    f"{key}.reference: unknown key(s) {', '.join(map(repr, unknown))}; the "
-                    f"reference has exactly {', '.join(_REFERENCE_KEYS)}"
-                )
+            problems += _unknown_keys(reference, _REFERENCE_KEYS, f"{key}.reference",
+                                      f"the reference has exactly {', '.join(_REFERENCE_KEYS)}")
             for name in _REFERENCE_KEYS:
                 if name in reference:
                     ref[name] = reference[name]
@@ -566,13 +562,8 @@ def _frame_from_json(obj: Any, key: str) -> tuple[list[str], FrameEntry | None]:
             f'{key}: expected an object like {{"file": "z0600_red.png", "band": "red", '
             f'"z_mm": 600.0}}, found {_describe(obj)}'
         ], None
-    problems: list[str] = []
-    unknown = [k for k in obj if k not in _FRAME_KEYS]
-    if unknown:
-        problems.append(
-            f"{key}: unknown key(s) {', '.join(map(repr, unknown))}; a frame has file, band "
-            f"and either z_mm (calibration) or seq (scene)"
-        )
+    problems = _unknown_keys(obj, _FRAME_KEYS, key, "a frame has file, band and either z_mm (calibration) or seq "
+                             "(scene)")
     if "file" not in obj:
         problems.append(f"{key}.file: missing; give the image file name, e.g. 'z0600_red.png'")
     else:
