@@ -135,7 +135,7 @@ def _spawn(cmd: list[str], env: dict, log_path: Path) -> subprocess.Popen:
 
 
 def _config(path: Path, *, captures: Path, tables: Path, fps: float, endpoint: str, device: str,
-            workers: int = 2, frame_threads: int = 1, queue_frames: int = 3) -> None:
+            workers: int = 2, frame_threads: int = 1, queue_frames: int = 3, queue_take: str = "oldest") -> None:
     path.write_text(f"""
 [device]
 name = "{device}"
@@ -156,20 +156,21 @@ multicast_scouting = false
 workers = {workers}
 frame_threads = {frame_threads}
 queue_frames = {queue_frames}
+queue_take = "{queue_take}"
 [status]
 interval_s = 1.0
 """)
 
 
 def _run_mode(args, name: str, fps: float, numba_cache: Path, seconds: float, warmup_s: float,
-              workers: int = 2, frame_threads: int = 1, queue_frames: int = 3) -> dict:
+              workers: int = 2, frame_threads: int = 1, queue_frames: int = 3, queue_take: str = "oldest") -> dict:
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     device = f"bench{port}"
     with tempfile.TemporaryDirectory() as tmp:
         cfg = Path(tmp) / "daemon.toml"
         _config(cfg, captures=args.captures, tables=args.tables, fps=fps, endpoint=endpoint, device=device,
-                workers=workers, frame_threads=frame_threads, queue_frames=queue_frames)
+                workers=workers, frame_threads=frame_threads, queue_frames=queue_frames, queue_take=queue_take)
         env = {**os.environ, "NUMBA_CACHE_DIR": str(numba_cache), "XDG_STATE_HOME": tmp}
         t_spawn = time.monotonic()
         log_path = Path(tmp) / "daemon.log"
@@ -196,7 +197,7 @@ def _run_mode(args, name: str, fps: float, numba_cache: Path, seconds: float, wa
     done1 = sum(s1["band_frames_done"].values())
     return {
         "mode": name, "replay_fps": fps or None, "workers": workers, "frame_threads": frame_threads,
-        "queue_frames": queue_frames,
+        "queue_frames": queue_frames, "queue_take": queue_take,
         "seconds": round(dt, 1),
         "band_frames_per_s": round((done1 - done0) / dt, 2),
         "frames_in_per_s": round((s1["frames_in"] - s0["frames_in"]) / dt, 2),
@@ -246,6 +247,9 @@ def main(argv=None) -> int:
             # a frame waits for at most one worker to finish (latency) at the cost of more drops.
             rows.append(_run_mode(args, "30fps", 30.0, Path(cold), args.seconds, args.warmup, workers, threads,
                                   queue_frames=1))
+            # One slot per band, newest first (an old frame goes first once it has waited half a cycle).
+            rows.append(_run_mode(args, "30fps", 30.0, Path(cold), args.seconds, args.warmup, workers, threads,
+                                  queue_take="newest"))
     machine = {"machine": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version(),
                "image": "1640x1232", "rig": args.rig, "scene": args.scene}
     if args.json:

@@ -184,3 +184,33 @@ def test_a_hung_worker_is_reported_so_the_watchdog_goes_unfed(small_calibration,
     finally:
         release.set()
         pipe.stop()
+
+
+def test_queue_takes_oldest_or_newest_and_never_starves_a_band():
+    from prismdepth.pipeline import _DropOldestQueue
+
+    now = [0]
+    clock = lambda: now[0]  # noqa: E731  (a fake clock the test moves)
+
+    def fill(q):
+        for i, band in enumerate(("red", "green", "blue")):
+            now[0] = 10 * i
+            q.put(band, key=band)
+
+    fifo = _DropOldestQueue(3, clock=clock)
+    fill(fifo)
+    assert [fifo.get(0) for _ in range(3)] == ["red", "green", "blue"]
+    newest = _DropOldestQueue(3, take="newest", max_wait_ns=100, clock=clock)
+    fill(newest)
+    now[0] = 50  # nobody has waited 100 ns: the newest goes first
+    assert newest.get(0) == "blue"
+    now[0] = 100  # red has waited 100: it goes before green, which is newer
+    assert newest.get(0) == "red" and newest.get(0) == "green" and newest.get(0) is None
+    # A newer frame of a band replaces the waiting one (and is counted), under either policy.
+    newest.put("red-1", key="red")
+    newest.put("red-2", key="red")
+    assert len(newest) == 1 and newest.dropped == 1 and newest.get(0) == "red-2"
+    with pytest.raises(ValueError, match="needs max_wait_ns"):
+        _DropOldestQueue(3, take="newest")
+    with pytest.raises(ValueError, match="take must be 'oldest' or 'newest'"):
+        _DropOldestQueue(3, take="lifo")

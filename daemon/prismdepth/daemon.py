@@ -247,6 +247,7 @@ class Daemon:
             parts.pipeline = Pipeline(camera=parts.camera, scheduler=parts.scheduler, tables=tables,
                                       outlet=parts.outlet, params=params, bands=bands,
                                       workers=cfg.pipeline.workers, queue_frames=cfg.pipeline.queue_frames,
+                                      queue_take=cfg.pipeline.queue_take,
                                       max_cycle_ns=int(cfg.pipeline.max_cycle_ms * 1e6),
                                       publish_bands=cfg.pipeline.publish_bands,
                                       paced=cam.backend == "replay" and not cfg.replay.fps,

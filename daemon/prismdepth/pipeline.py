@@ -50,17 +50,30 @@ class Outlet(Protocol):
 
 
 class _DropOldestQueue:
-    """A bounded FIFO whose ``put`` never blocks; it drops the *stale* item instead.
+    """A bounded queue whose ``put`` never blocks; it drops the *stale* item instead.
 
     An item of the same key (band) already waiting is dropped first: a newer
     frame of a band supersedes an older one, so when the workers fall behind,
     every band stays represented and each fused message still gets all three.
     Beyond that, a full queue drops its oldest item.
+
+    ``get`` takes the oldest item (``take="oldest"``, FIFO), or the newest
+    (``take="newest"``) unless an item has waited ``max_wait_ns`` or longer:
+    then the oldest of those, so that no key starves however the workers'
+    timing falls against the frames'.
     """
 
-    def __init__(self, maxlen: int):
-        self._items: collections.OrderedDict = collections.OrderedDict()
+    def __init__(self, maxlen: int, take: str = "oldest", max_wait_ns: int | None = None,
+                 clock: Callable[[], int] = time.monotonic_ns):
+        if take not in ("oldest", "newest"):
+            raise ValueError(f"take must be 'oldest' or 'newest', not {take!r}")
+        if take == "newest" and max_wait_ns is None:
+            raise ValueError("take='newest' needs max_wait_ns (the bound that keeps every key served)")
+        self._items: collections.OrderedDict = collections.OrderedDict()  # (key, n) -> (t_put_ns, item)
         self._maxlen = maxlen
+        self._take = take
+        self._max_wait_ns = max_wait_ns
+        self._clock = clock
         self._cond = threading.Condition()
         self._n = 0
         self.dropped = 0
@@ -74,14 +87,22 @@ class _DropOldestQueue:
                 self._items.popitem(last=False)
                 self.dropped += 1
             self._n += 1
-            self._items[(key, self._n)] = item
+            self._items[(key, self._n)] = (self._clock(), item)
             self._cond.notify()
 
     def get(self, timeout_s: float):
         with self._cond:
             if not self._items:
                 self._cond.wait(timeout_s)
-            item = self._items.popitem(last=False)[1] if self._items else None
+            if not self._items:
+                self._cond.notify_all()
+                return None
+            oldest = next(iter(self._items))
+            if self._take == "oldest" or self._clock() - self._items[oldest][0] >= self._max_wait_ns:
+                k = oldest  # FIFO, or the oldest has waited long enough: it goes first
+            else:
+                k = next(reversed(self._items))
+            item = self._items.pop(k)[1]
             self._cond.notify_all()
             return item
 
@@ -176,6 +197,7 @@ class Pipeline:
 
     def __init__(self, *, camera, scheduler, tables: Tables, outlet: Outlet, params: DepthParams = DepthParams(),
                  bands: tuple[str, ...] = ("red", "green", "blue"), workers: int = 2, queue_frames: int = 3,
+                 queue_take: str = "oldest",
                  max_cycle_ns: int = 200_000_000, publish_bands: bool = False, paced: bool = False,
                  frame_threads: int = 1, nearest_band_mm: float | None = None,
                  heartbeat: Callable[[], None] | None = None, clock: Callable[[], int] = time.monotonic_ns,
@@ -207,7 +229,10 @@ class Pipeline:
         self.queue_wait_ms = _Percentiles()
         self.band_ms = _Percentiles()
         self.fuse_ms = _Percentiles()
-        self._queue = _DropOldestQueue(queue_frames)
+        # Newest first: a frame waits for at most one worker to finish, unless another band's frame
+        # has waited half a cycle; then that one goes, so the three bands of a fused message
+        # stay within max_cycle_ns of each other and none starves.
+        self._queue = _DropOldestQueue(queue_frames, queue_take, max_cycle_ns // 2 if queue_take == "newest" else None)
         self._n_workers = workers
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
