@@ -135,7 +135,7 @@ def _spawn(cmd: list[str], env: dict, log_path: Path) -> subprocess.Popen:
 
 
 def _config(path: Path, *, captures: Path, tables: Path, fps: float, endpoint: str, device: str,
-            workers: int = 2, frame_threads: int = 1, queue_frames: int = 3, queue_take: str = "oldest") -> None:
+            workers: int = 2, frame_threads: int = 1, queue_frames: int = 3, queue_take: str = "newest") -> None:
     path.write_text(f"""
 [device]
 name = "{device}"
@@ -163,7 +163,7 @@ interval_s = 1.0
 
 
 def _run_mode(args, name: str, fps: float, numba_cache: Path, seconds: float, warmup_s: float,
-              workers: int = 2, frame_threads: int = 1, queue_frames: int = 3, queue_take: str = "oldest") -> dict:
+              workers: int = 2, frame_threads: int = 1, queue_frames: int = 3, queue_take: str = "newest") -> dict:
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     device = f"bench{port}"
@@ -243,13 +243,12 @@ def main(argv=None) -> int:
         for workers, threads in ((2, 1), (1, 2)):
             rows.append(_run_mode(args, "30fps", 30.0, Path(cold), args.seconds, args.warmup, workers, threads))
             rows.append(_run_mode(args, "max", 0.0, Path(cold), args.seconds, args.warmup, workers, threads))
-            # One waiting frame instead of one per band: the newest frame waits, whatever its band, so
-            # a frame waits for at most one worker to finish (latency) at the cost of more drops.
+            # The alternatives to the default (one slot per band, newest first): first in, first out,
+            # and a single slot (the newest frame of any band waits).
             rows.append(_run_mode(args, "30fps", 30.0, Path(cold), args.seconds, args.warmup, workers, threads,
-                                  queue_frames=1))
-            # One slot per band, newest first (an old frame goes first once it has waited half a cycle).
+                                  queue_take="oldest"))
             rows.append(_run_mode(args, "30fps", 30.0, Path(cold), args.seconds, args.warmup, workers, threads,
-                                  queue_take="newest"))
+                                  queue_frames=1, queue_take="oldest"))
     machine = {"machine": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version(),
                "image": "1640x1232", "rig": args.rig, "scene": args.scene}
     if args.json:

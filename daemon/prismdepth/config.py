@@ -106,7 +106,7 @@ class PipelineSection:
     workers: int = _key(2, min=1, max=16)
     frame_threads: int = _key(1, min=1, max=16)
     queue_frames: int = _key(3, min=1, max=256)
-    queue_take: str = _key("oldest", choices=("oldest", "newest"))
+    queue_take: str = _key("newest", choices=("oldest", "newest"))
     max_cycle_ms: float = _key(200.0, min=1.0, max=10_000.0)
     publish_bands: bool = _key(False)
     publish_nearest: bool = _key(False)

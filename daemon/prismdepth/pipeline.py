@@ -12,7 +12,10 @@ Back-pressure never reaches the camera: when the workers fall behind, a
 band frame waiting in the queue is replaced by the next frame of the same
 band, and a full queue drops its oldest frame (the freshest depth is the one
 worth having, and every band stays represented for the fuser); drops are
-counted and memory stays bounded by ``queue_frames``.
+counted and memory stays bounded by ``queue_frames``. A free worker takes the
+newest waiting frame unless another has waited half of ``max_cycle_ns``
+(``queue_take="newest"``; "oldest" is first in, first out): the frame that
+completes a fused message then waits for at most one worker.
 
 The pipeline knows nothing of Zenoh or systemd: it talks to an *outlet*
 (``wants_points(band)``, ``put_points(message, band)``) and a heartbeat
@@ -197,7 +200,7 @@ class Pipeline:
 
     def __init__(self, *, camera, scheduler, tables: Tables, outlet: Outlet, params: DepthParams = DepthParams(),
                  bands: tuple[str, ...] = ("red", "green", "blue"), workers: int = 2, queue_frames: int = 3,
-                 queue_take: str = "oldest",
+                 queue_take: str = "newest",
                  max_cycle_ns: int = 200_000_000, publish_bands: bool = False, paced: bool = False,
                  frame_threads: int = 1, nearest_band_mm: float | None = None,
                  heartbeat: Callable[[], None] | None = None, clock: Callable[[], int] = time.monotonic_ns,
