@@ -90,14 +90,21 @@ def _score(rel: np.ndarray) -> dict:
 
 
 def run(rig_name: str, work: Path, size: tuple[int, int] | None, log, baselines: list[str] | None = None,
-        only: list[str] | None = None, guard: dict | None = None) -> list[dict]:
+        only: list[str] | None = None, guard: dict | None = None, wavelengths: int | None = None) -> list[dict]:
     """Every scene (or those named in ``only``) of one rig: model-free rows, then ``baselines``' rows.
 
     ``guard``: DepthParams fields of the edge guard for the model-free rows (default: the defaults).
+    ``wavelengths``: render (calibration and scenes) with this many wavelengths per band instead of
+    the rig's own; the renders then go to their own directory (``<rig>-w<N>``), never mixed with the
+    rig's.
     """
     rig = load_rig(rig_name)
     w, h = size or (None, None)
     root = work / rig_name
+    if wavelengths is not None:
+        rig = dataclasses.replace(rig, render=dataclasses.replace(rig.render, wavelengths=wavelengths))
+        rig_name = f"{rig_name}-w{wavelengths}"  # the rows say which renders they come from
+        root = work / rig_name
     cal = root / "calibration"
     if not (cal / "capture.json").exists():
         log(f"[{rig_name}] simulating the calibration set ...")
@@ -275,6 +282,9 @@ def main(argv=None) -> int:
                         help="the depth-edge guard of the model-free rows (not of the --methods rows)")
     parser.add_argument("--edge-radius-px", type=float, default=None,
                         help="its radius, px (default 2 (match radius + 1) + cell_px = 19)")
+    parser.add_argument("--wavelengths", type=int, default=None,
+                        help="render with this many wavelengths per band (1: no dispersion inside a band); "
+                             "renders go to <work>/<rig>-w<N>")
     parser.add_argument("--min-zncc", type=float, default=None,
                         help="the matcher's lowest accepted ZNCC for the model-free rows (default 0.8)")
     parser.add_argument("--json", action="store_true")
@@ -303,7 +313,7 @@ def main(argv=None) -> int:
     for rig in args.rigs.split(","):
         rows += run(rig, Path(args.work), size, log, methods, only,
                     {"edge_guard": args.edge_guard == "on", "edge_radius_px": args.edge_radius_px,
-                     "min_zncc": args.min_zncc})
+                     "min_zncc": args.min_zncc}, wavelengths=args.wavelengths)
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0
