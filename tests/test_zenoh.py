@@ -502,23 +502,29 @@ def test_snapshot_draws_points_coloured_by_depth(outlet, endpoint, device, tmp_p
     assert len(np.unique(legend, axis=0)) > 50  # a colour bar
 
 
+def snapshot_while_publishing(outlet, settings, path, device, n_points):
+    """``snapshot(...)``'s result dict (or ``{"error": ZenohError}``), run while ``outlet`` publishes points."""
+    result: dict = {}
+
+    def run():
+        try:
+            result.update(snapshot(settings, path, device=device, timeout_s=30))
+        except ZenohError as exc:
+            result["error"] = exc
+
+    t = threading.Thread(target=run)
+    t.start()
+    assert wait_for(lambda: outlet.wants_points(None), 30)
+    while t.is_alive():
+        outlet.put_points(make_message(n_points))
+        t.join(0.02)
+    return result
+
+
 def test_snapshot_needs_a_frame_size(endpoint, device, tmp_path):
     s = daemon_settings(endpoint, device)
     with Outlet(open_session(s), s, info=lambda: {"version": "test"}) as o:  # info without tables
-        result: dict = {}
-
-        def run():
-            try:
-                result["ok"] = snapshot(client_settings(endpoint), tmp_path / "x.png", device=device, timeout_s=30)
-            except ZenohError as exc:
-                result["error"] = exc
-
-        t = threading.Thread(target=run)
-        t.start()
-        assert wait_for(lambda: o.wants_points(None), 30)
-        while t.is_alive():
-            o.put_points(make_message(3))
-            t.join(0.02)
+        result = snapshot_while_publishing(o, client_settings(endpoint), tmp_path / "x.png", device, n_points=3)
     assert "pass --size WIDTHxHEIGHT" in str(result["error"])
     assert f"prismdepth/{device}/info" in str(result["error"])
     assert not (tmp_path / "x.png").exists()
@@ -530,21 +536,8 @@ def test_snapshot_finds_the_info_of_a_device_named_like_a_suffix(endpoint, devic
     s = ZenohSettings(mode="peer", listen=[endpoint], prefix=f"robot/{device}", device="points-rig",
                       multicast_scouting=False)
     with Outlet(open_session(s), s, info=lambda: INFO) as o:
-        result: dict = {}
         mine = ZenohSettings(mode="peer", connect=[endpoint], prefix="robot", multicast_scouting=False)
-
-        def run():
-            try:
-                result.update(snapshot(mine, tmp_path / "x.png", device="**", timeout_s=30))
-            except ZenohError as exc:
-                result["error"] = exc
-
-        t = threading.Thread(target=run)
-        t.start()
-        assert wait_for(lambda: o.wants_points(None), 30)
-        while t.is_alive():
-            o.put_points(make_message(5))
-            t.join(0.02)
+        result = snapshot_while_publishing(o, mine, tmp_path / "x.png", "**", n_points=5)
     assert result.get("device") == f"{device}/points-rig" and result.get("frame") == (820, 616), result
     assert (tmp_path / "x.png").is_file()
 
