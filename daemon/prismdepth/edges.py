@@ -30,9 +30,10 @@ not remove its neighbours; the false match itself is removed by its many
 disagreeing neighbours. ``tol_rel`` (10 %) is above the matcher's noise
 (on the benchmark planes, 0-0.7 % of a band's points are off by more
 than 8 %) and below the depth steps that cause the damage (the sphere and
-the box are 345-450 mm, 30-40 % of the wall's distance, nearer than the wall). A 10 % difference over the guard radius is also the
-depth change across 19 px of a surface inclined ~80 deg to the view (at a
-1250 px focal length): only grazing surfaces are cut.
+the box are 345-450 mm, 30-40 % of the wall's distance, nearer than the
+wall). A 10 % difference over the guard radius is also the depth change
+across 19 px of a surface inclined ~80 deg to the view (at a 1250 px focal
+length): only grazing surfaces are cut.
 
 The nearest relative in dense stereo is the speckle filter (OpenCV's
 ``filterSpeckles``, which the virtual-stereo baseline runs): it removes
@@ -52,7 +53,8 @@ import numpy as np
 from numba import types as _nt
 from numpy.typing import NDArray
 
-from .fuse import BandPoints, FusedPoints, _ro
+from ._arrays import readonly as _ro
+from .fuse import BandPoints, FusedPoints
 
 __all__ = ["default_guard_radius_px", "edge_conflicts", "guard_depth_edges"]
 
