@@ -12,8 +12,9 @@ endpoint. Runs, per mode:
 each with 2 workers x 1 thread and 1 x 2, with the default queue (one slot
 per band, newest first); at 30 fps also with first in, first out and with a
 single slot (``queue_take``, ``queue_frames`` in each row). And, for
-start-up, a cold numba cache (an empty NUMBA_CACHE_DIR) and a warm one. Reports sustained band frames/s and fused messages/s (from the
-daemon's status), latency p50/p99 from sensor timestamp to ``put`` (the
+start-up, a cold numba cache (an empty NUMBA_CACHE_DIR) and a warm one.
+Reports sustained band frames/s and fused messages/s (from the daemon's
+status), latency p50/p99 from sensor timestamp to ``put`` (the
 daemon's own measurement) and to receipt here (same host, same monotonic
 clock) and where the put latency goes (delivery, queue wait, band frame,
 fusion: the daemon's split), CPU % and RSS of the daemon, drops, and the time
