@@ -6,6 +6,8 @@ Renders at the full 1640x1232 take seconds each, so tests use reduced sizes
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -110,6 +112,16 @@ def small_scene(tmp_path_factory, rig):
     truth = np.load(cs.root / cs.extra["simulation"]["truth"][green.file])["xyz_mm"]
     _read_only(root)
     return SimpleNamespace(captures=root / "scene", truth_xyz_mm=truth)
+
+
+def wait_for(predicate, timeout_s: float = 10.0, poll_s: float = 0.01) -> bool:
+    """Poll ``predicate`` until it is true or ``timeout_s`` passes; its last value (be generous: the machine is shared)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(poll_s)
+    return bool(predicate())
 
 
 def z_errors(u, v, z_mm, truth_xyz_mm):

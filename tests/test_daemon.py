@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from conftest import HALF, z_errors
+from conftest import HALF, wait_for, z_errors
 from prismdepth.config import load_config
 from prismdepth.daemon import Daemon
 from prismdepth.wire import decode_points
@@ -34,15 +34,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _wait(pred, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return bool(pred())
 
 
 def write_config(path: Path, *, tables: Path, sim_cache: Path, port: int, device: str = "testbot",
@@ -121,7 +112,7 @@ class NotifySocket:
                 return self.messages
 
     def wait_for(self, needle: str, timeout_s: float) -> bool:
-        return _wait(lambda: any(needle in m for m in self.drain()), timeout_s)
+        return wait_for(lambda: any(needle in m for m in self.drain()), timeout_s)
 
     def close(self):
         self.sock.close()
@@ -156,13 +147,13 @@ def test_subprocess_publishes_right_points_and_stops_cleanly_on_sigterm(small_ca
     try:
         assert notify.wait_for("READY=1", 240), (proc.poll(), notify.messages)
         sub = Subscriber(port)
-        assert _wait(lambda: len(sub.points) >= 3, 60), (sub.status[-1:] if sub.status else None)
+        assert wait_for(lambda: len(sub.points) >= 3, 60), (sub.status[-1:] if sub.status else None)
         assert notify.wait_for("WATCHDOG=1", 5)
         info = sub.info()
         assert info["tables"]["id"] == small_calibration.tables.table_id
         assert info["config"]["camera"]["backend"] == "sim" and info["wire_format"] == "prismdepth.points/1"
         assert sub.alive() == ["prismdepth/testbot/alive"]
-        assert _wait(lambda: len(sub.status) >= 2, 5)
+        assert wait_for(lambda: len(sub.status) >= 2, 5)
         st = sub.status[-1]
         # A switch the OS delays past its gap mixes a frame (rejected, counted); with the planned
         # switches that is rare even on a loaded machine. No frame may fail the colour check.
@@ -203,14 +194,14 @@ def test_in_process_peer_leaves_and_returns_and_leds_end_off(small_calibration, 
     runner = threading.Thread(target=daemon.run, daemon=True)
     runner.start()
     try:
-        assert _wait(lambda: daemon._parts is not None and daemon._parts.pipeline is not None
+        assert wait_for(lambda: daemon._parts is not None and daemon._parts.pipeline is not None
                      and daemon._parts.pipeline.stats.frames_in > 0, 240)
         leds = daemon._parts.leds
         sub = Subscriber(port)
         nearest = []
         sub.subs.append(sub.session.declare_subscriber("prismdepth/testbot/nearest",
                                                        lambda s: nearest.append(json.loads(s.payload.to_bytes()))))
-        assert _wait(lambda: len(sub.points) >= 2 and nearest, 60)
+        assert wait_for(lambda: len(sub.points) >= 2 and nearest, 60)
         sub.close()
         # The default scene's nearest object is the box (X = +20, Y = -110 mm, front face at 650 mm).
         box = nearest[-1]
@@ -220,11 +211,11 @@ def test_in_process_peer_leaves_and_returns_and_leds_end_off(small_calibration, 
         # Nobody listens: capture goes on, matching pauses.
         frames = daemon._parts.pipeline.stats.frames_in
         skipped = daemon._parts.pipeline.stats.skipped_no_subscriber
-        assert _wait(lambda: daemon._parts.pipeline.stats.skipped_no_subscriber > skipped + 5, 10)
+        assert wait_for(lambda: daemon._parts.pipeline.stats.skipped_no_subscriber > skipped + 5, 10)
         assert daemon._parts.pipeline.stats.frames_in > frames
         sub2 = Subscriber(port)
         try:
-            assert _wait(lambda: len(sub2.points) >= 2, 60)
+            assert wait_for(lambda: len(sub2.points) >= 2, 60)
         finally:
             sub2.close()
     finally:
@@ -292,7 +283,7 @@ def test_sighup_reloads_a_good_config_and_keeps_running_on_a_bad_one(small_calib
         assert notify.wait_for("RELOADING=1", 10)
         sub = Subscriber(port, device="renamed")
         try:
-            assert _wait(lambda: len(sub.points) >= 1, 120)
+            assert wait_for(lambda: len(sub.points) >= 1, 120)
         finally:
             sub.close()
         proc.send_signal(signal.SIGTERM)
@@ -339,7 +330,7 @@ def test_the_watchdog_is_fed_while_a_reload_outlasts_it(small_calibration, sim_c
         notify.messages.clear()
         t0 = time.monotonic()
         # The daemon's notifier is the only sender; its frame loop is closed while the warm-up is held.
-        fed = _wait(lambda: sum(m == "WATCHDOG=1" for m in notify.drain()) >= 3
+        fed = wait_for(lambda: sum(m == "WATCHDOG=1" for m in notify.drain()) >= 3
                     and time.monotonic() - t0 > watchdog_s, 30)
         held_msgs = list(notify.messages)
         release.set()
@@ -368,8 +359,8 @@ def test_reload_watchdog_feeding_stops_at_its_limit(tmp_path, caplog):
         # WatchdogSec=0.2 s: a ping at once, then every 50 ms until the limit.
         with Notifier(notify.path, watchdog_usec=200_000) as notifier, \
                 caplog.at_level("ERROR", logger="prismdepth"), _watchdog_fed(notifier, 0.3, "hung"):
-            assert _wait(lambda: "the hung has run for 0.3 s: no longer feeding the watchdog" in caplog.text, 30)
-            assert _wait(lambda: not feeders(), 10)
+            assert wait_for(lambda: "the hung has run for 0.3 s: no longer feeding the watchdog" in caplog.text, 30)
+            assert wait_for(lambda: not feeders(), 10)
             assert sum(m == "WATCHDOG=1" for m in notify.drain()) >= 2
         with Notifier(notify.path) as off, _watchdog_fed(off, 0.3, "hung"):  # no WatchdogSec: nothing to feed
             assert not feeders()

@@ -7,12 +7,11 @@ test_zenoh.py and, end to end with this pipeline, in test_daemon.py).
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 import pytest
 
-from conftest import HALF, z_errors
+from conftest import HALF, wait_for, z_errors
 from prismdepth.bandsync import BandScheduler
 from prismdepth.camera import ReplayCamera, SimCamera
 from prismdepth.capture import read_capture_set
@@ -39,15 +38,6 @@ class RecordingOutlet:
             self.messages.append((band, message))
 
 
-def _wait(pred, timeout_s):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return pred()
-
-
 @pytest.fixture(scope="module")
 def warm_cache(small_calibration):
     cache: dict = {}
@@ -62,7 +52,7 @@ def test_replayed_cycles_give_fused_points_that_match_the_truth(small_calibratio
                     workers=2, queue_frames=3, cache=warm_cache)
     pipe.start()
     try:
-        assert _wait(lambda: len(outlet.messages) >= 3, 60), pipe.status()
+        assert wait_for(lambda: len(outlet.messages) >= 3, 60), pipe.status()
     finally:
         pipe.stop()
     status = pipe.status()
@@ -99,7 +89,7 @@ def test_falling_behind_drops_the_oldest_frames_and_never_grows(small_calibratio
                     workers=1, queue_frames=2, cache=warm_cache)
     pipe.start()
     try:
-        assert _wait(lambda: pipe.dropped > 20 and len(outlet.messages) >= 1, 60), pipe.status()
+        assert wait_for(lambda: pipe.dropped > 20 and len(outlet.messages) >= 1, 60), pipe.status()
         queued = [pipe.status()["queued"] for _ in range(20)]
     finally:
         pipe.stop()
@@ -116,9 +106,9 @@ def test_nobody_subscribed_means_no_matching(small_calibration, small_scene, war
                     cache=warm_cache)
     pipe.start()
     try:
-        assert _wait(lambda: pipe.status()["skipped_no_subscriber"] >= 6, 30)
+        assert wait_for(lambda: pipe.status()["skipped_no_subscriber"] >= 6, 30)
         outlet.subscribed = True  # a subscriber appears: work resumes
-        assert _wait(lambda: len(outlet.messages) >= 1, 60)
+        assert wait_for(lambda: len(outlet.messages) >= 1, 60)
     finally:
         pipe.stop()
     assert pipe.status()["band_frames_done"]["green"] >= 1
@@ -138,7 +128,7 @@ def test_sim_camera_frames_reach_the_matcher_only_when_one_band_lit_them(
     try:
         scheduler.start()
         pipe.start()
-        _wait(lambda: pipe.stats.frames_in >= 40, 60)
+        wait_for(lambda: pipe.stats.frames_in >= 40, 60)
     finally:
         pipe.stop()
         scheduler.close()
@@ -179,7 +169,7 @@ def test_a_hung_worker_is_reported_so_the_watchdog_goes_unfed(small_calibration,
     pipe.start()
     try:
         assert pipe.stalled(after_s=60.0) is None
-        assert _wait(lambda: pipe.stalled(after_s=0.5) is not None, 10)
+        assert wait_for(lambda: pipe.stalled(after_s=0.5) is not None, 10)
         assert "no worker finished one" in pipe.stalled(after_s=0.5)
     finally:
         release.set()

@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from conftest import wait_for
 from prismdepth.cli import main
 from prismdepth.errors import ZenohError
 from prismdepth.wire import PointsMessage, decode_attachment, decode_points
@@ -37,16 +38,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def wait_for(predicate, timeout_s: float = 10.0) -> bool:
-    """Poll ``predicate`` until it is true or the deadline passes (generous: the machine is shared)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return bool(predicate())
 
 
 def make_message(seq: int, n: int = 50, band: str | None = None, z_mm=None, rng=None) -> PointsMessage:
@@ -196,7 +187,7 @@ def test_liveliness_token_appears_and_disappears(endpoint, device):
     try:
         events = Inbox()
         sub = watcher.liveliness().declare_subscriber(keys.alive, events, history=True)
-        with Outlet(open_session(s), s) as o:
+        with Outlet(open_session(s), s):
             assert wait_for(lambda: any(e.kind == zenoh.SampleKind.PUT for e in events.samples))
             assert [str(r.ok.key_expr) for r in watcher.liveliness().get(f"prismdepth/{device}/**", timeout=5)] \
                 == [keys.alive]
