@@ -557,12 +557,34 @@ BOX_D, BOX_DD, BOX_H, BOX_V, BOX_DIAG, BOX_ANTI = range(6)
 
 @_nb.njit(cache=True, nogil=True)
 def _box_row(img, yy, x_org, sign, col):  # pragma: no cover - compiled
-    """Add (sign +1) or remove (-1) image row ``yy``'s six products to the column sums ``col`` (wc, 6)."""
+    """Add (sign +1) or remove (-1) image row ``yy``'s six products to the column sums ``col`` (6, wc).
+
+    Rows whose pixels and right and lower neighbours are all inside ``img``
+    (all but the image's last row and column) take a loop without per-pixel
+    tests, which LLVM vectorises; the rest test each pixel.
+    """
     height, width = img.shape
     if yy < 0 or yy >= height:
         return
+    wc = col.shape[1]
+    if x_org >= 0 and x_org + wc < width and yy + 1 < height:
+        top = img[yy, x_org:x_org + wc + 1]
+        low = img[yy + 1, x_org:x_org + wc + 1]
+        c0, c1, c2, c3, c4, c5 = col[0], col[1], col[2], col[3], col[4], col[5]
+        for j in range(wc):
+            d = np.float64(top[j])
+            dr = np.float64(top[j + 1])
+            dd = np.float64(low[j])
+            ddr = np.float64(low[j + 1])
+            c0[j] += sign * d
+            c1[j] += sign * (d * d)
+            c2[j] += sign * (d * dr)
+            c3[j] += sign * (d * dd)
+            c4[j] += sign * (d * ddr)
+            c5[j] += sign * (dr * dd)
+        return
     below = yy + 1 < height
-    for j in range(col.shape[0]):
+    for j in range(wc):
         xx = x_org + j
         if xx < 0 or xx >= width:
             continue
@@ -571,12 +593,12 @@ def _box_row(img, yy, x_org, sign, col):  # pragma: no cover - compiled
         dr = np.float64(img[yy, xx + 1]) if right else 0.0
         dd = np.float64(img[yy + 1, xx]) if below else 0.0
         ddr = np.float64(img[yy + 1, xx + 1]) if below and right else 0.0
-        col[j, 0] += sign * d
-        col[j, 1] += sign * d * d
-        col[j, 2] += sign * d * dr
-        col[j, 3] += sign * d * dd
-        col[j, 4] += sign * d * ddr
-        col[j, 5] += sign * dr * dd
+        col[0, j] += sign * d
+        col[1, j] += sign * (d * d)
+        col[2, j] += sign * (d * dr)
+        col[3, j] += sign * (d * dd)
+        col[4, j] += sign * (d * ddr)
+        col[5, j] += sign * (dr * dd)
 
 
 @_nb.njit(
@@ -593,10 +615,13 @@ def _box_kernel(img, x_org, y_org, size, out):  # pragma: no cover - compiled
     sum D(q) D(q+ey), sum D(q) D(q+ex+ey), sum D(q+ex) D(q+ey) (the BOX_*
     order); pixels outside ``img`` count as 0. Running sums down the columns,
     then along the rows: O(1) per window and quantity, float64 so that
-    ``sum b^2 - (sum b)^2 / n`` keeps its digits on bright patches.
+    ``sum b^2 - (sum b)^2 / n`` keeps its digits on bright patches. The
+    column sums are quantity-major (6, columns), so that the row updates
+    vectorise: 2.6x faster than pixel-major with per-pixel tests (bench-a).
     """
     hb, wb = out.shape[0], out.shape[1]
-    col = np.zeros((wb + size - 1, 6))
+    col = np.zeros((6, wb + size - 1))
+    c0, c1, c2, c3, c4, c5 = col[0], col[1], col[2], col[3], col[4], col[5]
     for yy in range(y_org, y_org + size - 1):
         _box_row(img, yy, x_org, 1.0, col)
     for y in range(hb):
@@ -604,22 +629,22 @@ def _box_kernel(img, x_org, y_org, size, out):  # pragma: no cover - compiled
         # Six independent running sums side by side (one chain each would wait on its adds).
         s0 = s1 = s2 = s3 = s4 = s5 = 0.0
         for j in range(size):
-            s0 += col[j, 0]
-            s1 += col[j, 1]
-            s2 += col[j, 2]
-            s3 += col[j, 3]
-            s4 += col[j, 4]
-            s5 += col[j, 5]
+            s0 += c0[j]
+            s1 += c1[j]
+            s2 += c2[j]
+            s3 += c3[j]
+            s4 += c4[j]
+            s5 += c5[j]
         for x in range(wb):
             if x > 0:
                 a = x + size - 1
                 b = x - 1
-                s0 += col[a, 0] - col[b, 0]
-                s1 += col[a, 1] - col[b, 1]
-                s2 += col[a, 2] - col[b, 2]
-                s3 += col[a, 3] - col[b, 3]
-                s4 += col[a, 4] - col[b, 4]
-                s5 += col[a, 5] - col[b, 5]
+                s0 += c0[a] - c0[b]
+                s1 += c1[a] - c1[b]
+                s2 += c2[a] - c2[b]
+                s3 += c3[a] - c3[b]
+                s4 += c4[a] - c4[b]
+                s5 += c5[a] - c5[b]
             out[y, x, 0] = s0
             out[y, x, 1] = s1
             out[y, x, 2] = s2
@@ -660,8 +685,9 @@ def _zncc_fast(x, y, r, n_pix, cw, nxp, xmin, ymin, nx, nyr, boxes, bx_org, by_o
            + w11 * w11 * boxes[by + 1, bx + 1, 1]
            + 2.0 * (w00 * w01 * boxes[by, bx, 2] + w10 * w11 * boxes[by + 1, bx, 2] + w00 * w10 * boxes[by, bx, 3]
                     + w01 * w11 * boxes[by, bx + 1, 3] + w00 * w11 * boxes[by, bx, 4] + w01 * w10 * boxes[by, bx, 5]))
-    ssd = sbb - sb * sb / n_pix
-    mean = sb / n_pix
+    # A product, not two divisions: the reciprocal is loop-invariant once this is inlined in the profile loop.
+    mean = sb * (1.0 / n_pix)
+    ssd = sbb - sb * mean
     thr = FLAT_REL_STD * abs(mean) + FLAT_ABS_STD
     if ssd <= thr * thr * n_pix:
         return 0.0  # flat candidate, as in _zncc_at
