@@ -257,3 +257,25 @@ def test_channel_kernel_matches_band_channel(rng):
         np.testing.assert_array_equal(ch.data, want)
     with pytest.raises(ValueError, match="uint8 or uint16 RGB image"):
         _Channel(np.zeros((4, 4), np.float32), "red")
+
+
+def test_reverse_search_runs_lr_margin_px_past_its_curve(small_calibration, plane_sets, monkeypatch):
+    # The forward search keeps match.margin_px (4 px: the flank of a true peak beyond the range must
+    # be seen); the reverse one only confirms the match and takes lr_margin_px.
+    import prismdepth.depth as depth_mod
+
+    seen = []
+    real = depth_mod.match_along_curves
+
+    def spy(src, dst, pts, curves, params, **kw):
+        seen.append(params.margin_px)
+        return real(src, dst, pts, curves, params, **kw)
+
+    monkeypatch.setattr(depth_mod, "match_along_curves", spy)
+    images, _ = _cycle(plane_sets[820.0])
+    prm = DepthParams(lr_margin_px=2.0)
+    r = depth_mod.depth_band(small_calibration.tables, "green", images["green"], prm, {})
+    assert len(r.u_px) > 100
+    assert seen == [prm.match.margin_px, 2.0]
+    with pytest.raises(ValueError, match="lr_margin_px must be >= 0"):
+        DepthParams(lr_margin_px=-1.0)

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numba as _nb
 import numpy as np
@@ -46,6 +46,13 @@ class DepthParams:
     #: true peak just beyond z_min let 5 false points through on a plane at 480 mm.
     match: MatchParams = field(default_factory=lambda: MatchParams(radius_px=6, margin_px=4.0))
     lr_check: bool = True
+    #: The reverse search of the left-right check runs this far past the ends of its curve (px of
+    #: arc length) instead of ``match.margin_px``: the forward search has already put the peak inside
+    #: the calibrated range, the reverse one only confirms that the match is mutual, and one step each
+    #: side lets its parabola fit at an end. 1 px against 4: a third fewer candidates in the reverse
+    #: search and the same accuracy, outliers and zero points outside the range on both benchmark rigs
+    #: (scripts/bench_accuracy.py, every scene).
+    lr_margin_px: float = 1.0
     lookup: str = "dense"  #: "dense" or "paper"
     fuse_radius_mm: float | None = None  #: None: 1.5 x the anchor band's median point spacing
     #: points must be confirmed by this many bands: a false match in one band
@@ -59,6 +66,10 @@ class DepthParams:
     edge_radius_px: float | None = None  #: None: 2 (match.radius_px + 1) + cell_px (19 px)
     edge_tol_rel: float = 0.10
     edge_min_points: int | None = None  #: None: the number of bands + 1
+
+    def __post_init__(self):
+        if not self.lr_margin_px >= 0:
+            raise ValueError(f"DepthParams.lr_margin_px must be >= 0 px, got {self.lr_margin_px}")
 
 
 @dataclass(frozen=True)
@@ -368,6 +379,7 @@ def _depth_band(tables: Tables, band: str, image: NDArray, params: DepthParams, 
     # bilinear taps within margin_px of the curves (one more pixel for the box
     # sums' neighbour products).
     dst_pad = params.match.margin_px + r + 3.0
+    back_params = replace(params.match, margin_px=params.lr_margin_px)
     ch.need(c.roi[1].start, c.roi[1].stop - 1, c.roi[0].start, c.roi[0].stop - 1)
     pts = select_candidates(t, channel, params, cache, threads)
     n_cand = pts.shape[0]
@@ -384,7 +396,7 @@ def _depth_band(tables: Tables, band: str, image: NDArray, params: DepthParams, 
         back_curves = _sample(c.epi_back, t.back_grid, right[idx])
         ch.need_around(right[idx], _patch_reach_px(jac_pts[idx], r))
         ch.need_around(back_curves, dst_pad)
-        back = match_along_curves(channel, channel, right[idx], back_curves, params.match, src_affine=jac_pts[idx],
+        back = match_along_curves(channel, channel, right[idx], back_curves, back_params, src_affine=jac_pts[idx],
                                   threads=threads)
         full_back_u = np.full(pts.shape[0], np.nan)
         full_back_v = np.full(pts.shape[0], np.nan)
