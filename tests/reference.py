@@ -248,13 +248,15 @@ def _neighbours_reference(buckets, xy_all, p, radius):
 
 
 def depth_at_reference(band, xy, radius):
-    """Depth of ``band``'s surface at each (X, Y): a local plane fit, NaN where it has no point near."""
+    """Depth of ``band``'s surface at each (X, Y): a local plane fit, NaN where it has no point near; and its sigma."""
     out = np.full(xy.shape[0], np.nan)
+    out_sig = np.full(xy.shape[0], np.nan)
     used = np.zeros(len(band), dtype=bool)
     if len(band) == 0:
-        return out, used
+        return out, out_sig, used
     pxy = band.xyz_mm[:, :2]
     pz = band.xyz_mm[:, 2]
+    psig = band.sigmas_mm()
     buckets = _grid_index_reference(pxy, radius)
     for i, p in enumerate(xy):
         nb = _neighbours_reference(buckets, pxy, p, radius)
@@ -268,9 +270,12 @@ def depth_at_reference(band, xy, radius):
                 # A robust guard: the plane must not leave the neighbours' range (edges, outliers).
                 if pz[nb].min() - 1e-6 <= coef[0] <= pz[nb].max() + 1e-6:
                     out[i] = coef[0]
+                    out_sig[i] = psig[nb].mean()
                     continue
-        out[i] = pz[nb[np.argmin(np.hypot(*(pxy[nb] - p).T))]]
-    return out, used
+        nearest = nb[np.argmin(np.hypot(*(pxy[nb] - p).T))]
+        out[i] = pz[nearest]
+        out_sig[i] = psig[nearest]
+    return out, out_sig, used
 
 
 def near_any_reference(xy, ref, radius):

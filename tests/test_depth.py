@@ -128,6 +128,25 @@ def test_fusion_averages_agreeing_bands_and_rejects_an_outlier_band(rng):
     assert np.all(np.isfinite(fused.sigma_mm)) and np.all(fused.sigma_mm > 0)
 
 
+def test_fused_sigma_follows_each_points_own_sigma(rng):
+    # The matcher's error grows as Z^2: a band's near and far points must not share one relative sigma.
+    n = 400
+    xy = rng.uniform(-50, 50, (n, 2))
+    z = np.where(xy[:, 0] < 0, 600.0, 1200.0)
+    sigma = 1e-6 * z**2  # 0.36 mm at 600 mm, 1.44 mm at 1200 mm
+    bands = [BandPoints(name, np.arange(n, dtype=float), np.zeros(n), np.column_stack([xy, z]), 0.001, sigma_mm=sigma)
+             for name in ("green", "red", "blue")]
+    fused = fuse_bands(bands, radius_mm=0.5)
+    near, far = fused.xyz_mm[:, 2] < 900, fused.xyz_mm[:, 2] > 900
+    assert near.sum() > 100 and far.sum() > 100
+    # Three agreeing bands: sigma / sqrt(3) at each point, so 4x as large at twice the distance.
+    np.testing.assert_allclose(fused.sigma_mm[near], 0.36 / np.sqrt(3), rtol=1e-4)
+    np.testing.assert_allclose(fused.sigma_mm[far], 1.44 / np.sqrt(3), rtol=1e-4)
+    # Without per-point sigmas, sigma_rel * Z as before.
+    plain = fuse_bands([BandPoints(b.band, b.u_px, b.v_px, b.xyz_mm, 0.001) for b in bands], radius_mm=0.5)
+    np.testing.assert_allclose(plain.sigma_mm / plain.xyz_mm[:, 2], 0.001 / np.sqrt(3), rtol=1e-4)
+
+
 def test_fusion_keeps_points_only_other_bands_see():
     green = _band("green", [[0.0, 0.0, 900.0]])
     red = _band("red", [[0.1, 0.0, 901.0], [40.0, 0.0, 950.0]])
@@ -158,14 +177,17 @@ def test_fusion_searches_match_reference(rng, radius_mm):
     from prismdepth.fuse import BandPoints, _depth_at, _median_spacing, _near_any
     from reference import depth_at_reference, median_spacing_reference, near_any_reference
 
-    band = BandPoints("red", np.zeros(900), np.zeros(900), _cloud(rng, 900), 0.004)
+    cloud = _cloud(rng, 900)
+    band = BandPoints("red", np.zeros(900), np.zeros(900), cloud, 0.004, sigma_mm=rng.uniform(1.0, 5.0, 900))
     query = _cloud(rng, 700)[:, :2] + rng.uniform(-2, 2, (700, 2))
     query[:3] = (1e4, -1e4)  # far from every point: NaN
-    z, used = _depth_at(band, query, radius_mm)
-    z_ref, used_ref = depth_at_reference(band, query, radius_mm)
+    z, sig, used = _depth_at(band, query, radius_mm)
+    z_ref, sig_ref, used_ref = depth_at_reference(band, query, radius_mm)
     np.testing.assert_array_equal(used, used_ref)
     np.testing.assert_array_equal(np.isnan(z), np.isnan(z_ref))
     np.testing.assert_allclose(z, z_ref, atol=1e-6)
+    np.testing.assert_allclose(sig, sig_ref, rtol=1e-12)
+    assert np.array_equal(np.isnan(sig), np.isnan(z))
     assert np.isnan(z[:3]).all() and np.isfinite(z).sum() > 600
     near, cells = _near_any(query, band.xyz_mm[:, :2], radius_mm)
     np.testing.assert_array_equal(near, near_any_reference(query, band.xyz_mm[:, :2], radius_mm))

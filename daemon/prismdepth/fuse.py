@@ -36,9 +36,20 @@ class BandPoints:
     v_px: NDArray[np.float64]
     xyz_mm: NDArray[np.float64]  #: (N, 3)
     sigma_rel: float  #: expected 1-sigma |dZ|/Z of this band (from calibration)
+    #: (N,) each point's own expected 1-sigma |dZ|, mm (the matcher's error grows as Z^2, the
+    #: calibration's as Z); None: ``sigma_rel * Z`` for every point
+    sigma_mm: NDArray[np.float64] | None = None
 
     def __len__(self) -> int:
         return int(self.u_px.size)
+
+    def sigmas_mm(self) -> NDArray[np.float64]:
+        """(N,) the points' 1-sigma |dZ|, mm: ``sigma_mm``, or ``sigma_rel * Z`` where it is not given or not finite."""
+        fallback = max(self.sigma_rel, 1e-6) * np.abs(self.xyz_mm[:, 2].astype(np.float64))
+        if self.sigma_mm is None:
+            return fallback
+        own = np.asarray(self.sigma_mm, dtype=np.float64)
+        return np.where(np.isfinite(own) & (own > 0), own, fallback)
 
 
 @dataclass(frozen=True)
@@ -70,9 +81,12 @@ def fuse_bands(points: list[BandPoints], radius_mm: float | None = None, reject_
     Each anchor point (the first band's) takes, from every other band, the
     depth that band's points give at the anchor's (X, Y): a local plane
     through that band's points within ``radius_mm`` (the nearest one if there
-    are fewer than three). A band further than ``reject_sigma`` of the
-    expected error from the median of the bands is rejected; the rest are
-    averaged with inverse-variance weights. Points of the other bands with no
+    are fewer than three), with the mean of those points' own sigmas. A band
+    further than ``reject_sigma`` of its expected error from the median of
+    the bands is rejected; the rest are averaged with inverse-variance
+    weights, each point's from its own sigma (``BandPoints.sigma_mm``).
+    ``sigma_mm`` of a fused point is the larger of the weights' combined
+    sigma and the spread of the kept bands (their standard error). Points of the other bands with no
     anchor within ``radius_mm`` are reported as they are, so fusing never
     loses coverage.
 
@@ -98,15 +112,15 @@ def fuse_bands(points: list[BandPoints], radius_mm: float | None = None, reject_
     if radius_mm is None:
         radius_mm = max(1.0, 1.5 * _median_spacing(anchor.xyz_mm[:, :2]))
     zs = [anchor.xyz_mm[:, 2].astype(np.float64)]
-    sig_rel = [np.full(n, max(anchor.sigma_rel, 1e-6))]
+    sigs = [anchor.sigmas_mm()]
     used_other = []
     for other in points[1:]:
-        z_at, used = _depth_at(other, anchor.xyz_mm[:, :2], radius_mm)
+        z_at, sig_at, used = _depth_at(other, anchor.xyz_mm[:, :2], radius_mm)
         zs.append(z_at)
-        sig_rel.append(np.full(n, max(other.sigma_rel, 1e-6)))
+        sigs.append(np.where(np.isfinite(sig_at), sig_at, 1.0))  # 1.0 where z_at is NaN: never kept
         used_other.append(used)
     z = np.stack(zs, axis=1)  # (n, B)
-    sig = np.stack(sig_rel, axis=1) * np.where(np.isfinite(z), z, 1.0)
+    sig = np.stack(sigs, axis=1)
     med = _row_nanmedian(z)
     keep = np.isfinite(z) & (np.abs(z - med[:, None]) <= reject_sigma * sig)
     # Two bands that disagree: trust the anchor alone.
@@ -146,7 +160,7 @@ def fuse_bands(points: list[BandPoints], radius_mm: float | None = None, reject_
         v.append(other.v_px[alone])
         out_xyz.append(other.xyz_mm[alone])
         out_n.append(np.ones(int(alone.sum()), dtype=int))
-        out_sigma.append(other.sigma_rel * other.xyz_mm[alone, 2])
+        out_sigma.append(other.sigmas_mm()[alone])
         out_src.append(np.full(int(alone.sum()), b, dtype=np.uint8))
     keep_all = np.concatenate(out_n) >= min_bands
     return FusedPoints(np.concatenate(u).astype(np.float32)[keep_all], np.concatenate(v).astype(np.float32)[keep_all],
@@ -197,15 +211,16 @@ def _cell_span(ca, cb, geo, start):  # pragma: no cover - compiled
 
 
 @_nb.njit(
-    _nt.void(_F8_2D_RO, _F8_1D_RO, _I8_1D_RO, _I8_1D_RO, _F8_1D_RO, _F8_2D_RO, _nt.float64, _nt.float64[::1],
-             _nt.bool_[::1]),
+    _nt.void(_F8_2D_RO, _F8_1D_RO, _F8_1D_RO, _I8_1D_RO, _I8_1D_RO, _F8_1D_RO, _F8_2D_RO, _nt.float64,
+             _nt.float64[::1], _nt.float64[::1], _nt.bool_[::1]),
     cache=True, nogil=True,
 )
-def _depth_at_kernel(pxy, pz, order, start, geo, qxy, radius, out, used):  # pragma: no cover - compiled
-    """Per query (X, Y): the local plane through the points within ``radius``; see _depth_at."""
+def _depth_at_kernel(pxy, pz, psig, order, start, geo, qxy, radius, out, out_sig, used):  # pragma: no cover - compiled
+    """Per query (X, Y): the local plane through the points within ``radius``, and their mean sigma; see _depth_at."""
     nb = np.empty(64, dtype=np.int64)
     for i in range(qxy.shape[0]):
         out[i] = np.nan
+        out_sig[i] = np.nan
         px, py = qxy[i, 0], qxy[i, 1]
         a, b = _cell_of(px, py, geo)
         n = 0
@@ -225,10 +240,12 @@ def _depth_at_kernel(pxy, pz, order, start, geo, qxy, radius, out, used):  # pra
             continue
         zmin = np.inf
         zmax = -np.inf
+        sig_sum = 0.0
         for m in range(n):
             used[nb[m]] = True
             zmin = min(zmin, pz[nb[m]])
             zmax = max(zmax, pz[nb[m]])
+            sig_sum += psig[nb[m]]
         if n >= 3:
             # Least squares z = c0 + c1 dx + c2 dy by the normal equations (3 x 3, Cramer).
             s1 = sx = sy = sxx = sxy = syy = sz = sxz = syz = 0.0
@@ -253,6 +270,8 @@ def _depth_at_kernel(pxy, pz, order, start, geo, qxy, radius, out, used):  # pra
                 # A robust guard: the plane must not leave the neighbours' range (edges, outliers).
                 if zmin - 1e-6 <= c0 <= zmax + 1e-6:
                     out[i] = c0
+                    # The mean, not sigma / sqrt(n): neighbouring points' patches overlap, their errors are not independent.
+                    out_sig[i] = sig_sum / n
                     continue
         best = np.inf
         for m in range(n):
@@ -261,6 +280,7 @@ def _depth_at_kernel(pxy, pz, order, start, geo, qxy, radius, out, used):  # pra
             if d < best:
                 best = d
                 out[i] = pz[j]
+                out_sig[i] = psig[j]
 
 
 @_nb.njit(_nt.void(_F8_2D_RO, _I8_1D_RO, _I8_1D_RO, _F8_1D_RO, _F8_2D_RO, _nt.float64, _nt.bool_[::1]),
@@ -304,25 +324,29 @@ def _nearest_kernel(xy, order, start, geo, out):  # pragma: no cover - compiled
                 break
 
 
-def _depth_at(band: BandPoints, xy: NDArray[np.float64], radius: float) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+def _depth_at(band: BandPoints, xy: NDArray[np.float64],
+              radius: float) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
     """Depth of ``band``'s surface at each (X, Y): a local plane fit, NaN where it has no point near.
 
     The plane is the least-squares ``z = c0 + c1 dX + c2 dY`` through the
     band's points within ``radius`` (at least three, not collinear); where it
     leaves those points' Z range, or there are fewer, the nearest point's Z.
-    Also returns which of the band's points were used.
+    Returns ``(z, sigma, used)``: the depths, their 1-sigma (the mean of the
+    plane's points' own sigmas, or the nearest point's), and which of the
+    band's points were used.
     """
     out = np.full(xy.shape[0], np.nan)
+    out_sig = np.full(xy.shape[0], np.nan)
     used = np.zeros(len(band), dtype=bool)
     if len(band) == 0 or xy.shape[0] == 0:
-        return out, used
+        return out, out_sig, used
     pxy = _ro(band.xyz_mm[:, :2], np.float64)
     # Cells at least the radius (a 3 x 3 look-up then sees every neighbour), and
     # no more than ~2000 across, so that a tiny radius cannot ask for a huge grid.
     order, start, geo = _cells(pxy, max(radius, float(np.ptp(pxy, axis=0).max()) / 2000.0))
-    _depth_at_kernel(pxy, _ro(band.xyz_mm[:, 2], np.float64), order, start, geo, _ro(xy, np.float64), float(radius),
-                     out, used)
-    return out, used
+    _depth_at_kernel(pxy, _ro(band.xyz_mm[:, 2], np.float64), _ro(band.sigmas_mm(), np.float64), order, start, geo,
+                     _ro(xy, np.float64), float(radius), out, out_sig, used)
+    return out, out_sig, used
 
 
 def _near_any(xy: NDArray[np.float64], ref: NDArray[np.float64], radius: float,
