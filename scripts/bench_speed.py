@@ -8,15 +8,18 @@ plane at 980 mm, times in this one process, JIT warm, medians over
 
 * ``prismdepth``: a whole band frame -- texture score, point selection,
   matching along the calibrated curves, the reverse (left-right) check and
-  the dense lookup (``depth.depth_band``), and the match + lookup part alone;
-  each with one thread (the default) and with ``threads=2``; then two
-  worker threads running band frames at once (as the daemon does: wall time
-  per band frame), and ``fuse_results`` on one cycle;
+  the dense lookup (``depth.depth_band``), and the match + lookup part alone
+  (``depth.match_points``: both searches and the left-right check, then the
+  lookup; ``*_forward_*``: the forward search and the lookup only, the
+  figure earlier rounds quoted); each with one thread (the default) and
+  with ``threads=2``; then two worker threads running band frames at once
+  (as the daemon does: wall time per band frame), and ``fuse_results`` on
+  one cycle;
 * ``opencv_bm`` / ``opencv_sgbm``: StereoBM and StereoSGBM (3-way) on the
-  same two half-images: the left half's calibrated columns and the right
-  half's columns that hold their matches, cropped so that the disparity
-  range covers the calibrated 600..1200 mm (numDisparities 16) with the
-  same patch size.
+  same two half-images: the rows and the left half's columns of the
+  calibrated region, and the right half's columns that hold their matches,
+  cropped so that the disparity range covers the calibrated 600..1200 mm
+  (numDisparities 16) with the same patch size.
 
 Also the fastest CPU time of each (``*_cpu_ms``: the process's, all threads,
 so OpenCV's own threads count), the table set's load time (SHA-256 checked,
@@ -49,7 +52,7 @@ import bench_accuracy  # noqa: E402  (same renders, same tables)
 from prismdepth.calib import band_channel  # noqa: E402
 from prismdepth.capture import read_capture_set  # noqa: E402
 from prismdepth.depth import (DepthParams, _affines, _band_cache, _inverse2, _sample, depth_band,  # noqa: E402
-                              fuse_results, select_candidates)
+                              fuse_results, match_points, select_candidates)
 from prismdepth.lookup import lookup_dense  # noqa: E402
 from prismdepth.match import match_along_curves  # noqa: E402
 from prismdepth.tables import load_tables  # noqa: E402
@@ -117,11 +120,16 @@ def main(argv=None) -> int:
         aff = _inverse2(_affines(c.jac, t.grid, pts))
 
         def match_lookup(threads=1):
-            m = match_along_curves(channel, channel, pts, curves, params.match, src_affine=aff, threads=threads)
+            m, ok = match_points(t, channel, pts, params, cache, threads)
+            lookup_dense(t, pts[ok, 0], pts[ok, 1], m.u_px[ok] - pts[ok, 0])
+
+        def forward_lookup():
+            m = match_along_curves(channel, channel, pts, curves, params.match, src_affine=aff)
             lookup_dense(t, pts[m.ok, 0], pts[m.ok, 1], m.u_px[m.ok] - pts[m.ok, 0])
 
         match_ms = _median_ms(match_lookup, args.repeat)
         match2_ms = _median_ms(lambda: match_lookup(2), args.repeat)
+        forward_ms = _median_ms(forward_lookup, args.repeat)
         points = len(depth_band(tables, band, image, params, cache).u_px)
         # The same two half-images for OpenCV: left calibrated columns, and the
         # right columns holding their matches, offset so disparity >= 0.
@@ -133,8 +141,9 @@ def main(argv=None) -> int:
         shift = int(np.floor(d_min)) - margin
         width = c1 - c0
         img8 = np.clip(channel * 255.0, 0, 255).astype(np.uint8)
-        left = np.ascontiguousarray(img8[:, c0:c1])
-        right = np.ascontiguousarray(img8[:, c0 + shift:c0 + shift + width + 16])
+        rows = c.roi[0]  # the calibrated rows, with the patch's reach: no point is matched outside them
+        left = np.ascontiguousarray(img8[rows, c0:c1])
+        right = np.ascontiguousarray(img8[rows, c0 + shift:c0 + shift + width + 16])
         left = np.ascontiguousarray(np.pad(left, ((0, 0), (0, right.shape[1] - left.shape[1])), mode="edge"))
         # StereoBM wants the match at x - disparity in its second image: the
         # right half's crop goes first.
@@ -146,11 +155,13 @@ def main(argv=None) -> int:
         sgbm_ms = _median_ms(lambda: sgbm.compute(right, left), args.repeat)
         cpu = {"prismdepth_frame_cpu_ms": _cpu_ms(lambda: depth_band(tables, band, image, params, cache), args.repeat),
                "prismdepth_match_lookup_cpu_ms": _cpu_ms(match_lookup, args.repeat),
+               "prismdepth_forward_lookup_cpu_ms": _cpu_ms(forward_lookup, args.repeat),
                "opencv_bm_cpu_ms": _cpu_ms(lambda: bm.compute(right, left), args.repeat),
                "opencv_sgbm_cpu_ms": _cpu_ms(lambda: sgbm.compute(right, left), args.repeat)}
         result["bands"][band] = {"prismdepth_frame_ms": frame_ms, "prismdepth_match_lookup_ms": match_ms,
                                  "prismdepth_frame_2threads_ms": frame2_ms,
                                  "prismdepth_match_lookup_2threads_ms": match2_ms,
+                                 "prismdepth_forward_lookup_ms": forward_ms,
                                  "opencv_bm_ms": bm_ms, "opencv_sgbm_ms": sgbm_ms, "points": points,
                                  "candidates": int(pts.shape[0]), "opencv_image": f"{right.shape[1]}x{right.shape[0]}",
                                  **cpu}
@@ -176,9 +187,12 @@ def main(argv=None) -> int:
     result["prismdepth_2threads_ms"] = statistics.median(x["prismdepth_frame_2threads_ms"] for x in b)
     result["prismdepth_match_lookup_2threads_ms"] = statistics.median(x["prismdepth_match_lookup_2threads_ms"] for x in b)
     result["ratio_bm_match_lookup_2threads"] = result["prismdepth_match_lookup_2threads_ms"] / result["opencv_bm_ms"]
-    for key in ("prismdepth_frame_cpu_ms", "prismdepth_match_lookup_cpu_ms", "opencv_bm_cpu_ms", "opencv_sgbm_cpu_ms"):
+    for key in ("prismdepth_frame_cpu_ms", "prismdepth_match_lookup_cpu_ms", "prismdepth_forward_lookup_cpu_ms",
+                "opencv_bm_cpu_ms", "opencv_sgbm_cpu_ms"):
         result[key] = statistics.median(x[key] for x in b)
+    result["prismdepth_forward_lookup_ms"] = statistics.median(x["prismdepth_forward_lookup_ms"] for x in b)
     result["ratio_bm_match_lookup_cpu"] = result["prismdepth_match_lookup_cpu_ms"] / result["opencv_bm_cpu_ms"]
+    result["ratio_bm_forward_lookup_cpu"] = result["prismdepth_forward_lookup_cpu_ms"] / result["opencv_bm_cpu_ms"]
     result["ratio_sgbm_match_lookup_cpu"] = result["prismdepth_match_lookup_cpu_ms"] / result["opencv_sgbm_cpu_ms"]
     result["points_per_frame"] = statistics.median(x["points"] for x in b)
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -189,7 +203,8 @@ def main(argv=None) -> int:
         print(f"  prismdepth, whole band frame     {result['prismdepth_ms']:8.2f} ms "
               f"({result['points_per_frame']:.0f} points)")
         print(f"  prismdepth, match + lookup       {result['prismdepth_match_lookup_ms']:8.2f} ms   "
-              f"ratio to BM {result['ratio_bm_match_lookup']:.2f}")
+              f"ratio to BM {result['ratio_bm_match_lookup']:.2f} (both searches and the left-right check)")
+        print(f"  the forward search + lookup      {result['prismdepth_forward_lookup_ms']:8.2f} ms")
         print(f"  the same, threads=2              {result['prismdepth_2threads_ms']:8.2f} ms frame, "
               f"{result['prismdepth_match_lookup_2threads_ms']:.2f} ms match + lookup")
         print(f"  two workers, per band frame      {result['pool2_band_frame_ms']:8.2f} ms (wall)")
@@ -198,7 +213,8 @@ def main(argv=None) -> int:
         print(f"  OpenCV StereoSGBM (3-way)        {result['opencv_sgbm_ms']:8.2f} ms   ratio {result['ratio_sgbm']:.2f}")
         print(f"  CPU (fastest run, all threads)   frame {result['prismdepth_frame_cpu_ms']:.2f} ms, match + lookup "
               f"{result['prismdepth_match_lookup_cpu_ms']:.2f} ms, BM {result['opencv_bm_cpu_ms']:.2f} ms, "
-              f"SGBM {result['opencv_sgbm_cpu_ms']:.2f} ms; match + lookup / BM {result['ratio_bm_match_lookup_cpu']:.2f}")
+              f"SGBM {result['opencv_sgbm_cpu_ms']:.2f} ms; match + lookup / BM {result['ratio_bm_match_lookup_cpu']:.2f}, "
+              f"forward only / BM {result['ratio_bm_forward_lookup_cpu']:.2f}")
         print(f"  table load (SHA-256 + mmap)      {load_ms:8.1f} ms; peak RSS {result['peak_rss_mb']:.0f} MB")
     return 0
 

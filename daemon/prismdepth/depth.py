@@ -346,6 +346,50 @@ def select_candidates(t: BandTables, channel: NDArray[np.float32], params: Depth
     return pts + (c.roi[1].start, c.roi[0].start)
 
 
+def match_points(t: BandTables, channel: NDArray[np.float32], pts: NDArray[np.float64], params: DepthParams,
+                 cache: dict, threads: int | None = None, need=None) -> tuple[Matches, NDArray[np.bool_]]:
+    """Match the left-half points ``pts`` (N, 2) along their curves, then confirm them by the reverse search.
+
+    Returns the forward :class:`~prismdepth.match.Matches` and which points
+    passed every test, the left-right check included (unless
+    ``params.lr_check`` is off). The reverse search runs ``lr_margin_px``
+    past its curve. ``need(uv, pad_px)``, if given, is told which pixels each
+    search reads before it runs (depth_band converts the channel lazily).
+    """
+    c = _band_cache(t, channel.shape, params, cache)
+    r = params.match.radius_px
+    # What each search reads (see match_along_curves): each source patch's
+    # parallelogram; the dst patches and their bilinear taps within margin_px
+    # of the curves (one more pixel for the box sums' neighbour products).
+    dst_pad = params.match.margin_px + r + 3.0
+    curves = _sample(c.epi, t.grid, pts)
+    jac_pts = _affines(c.jac, t.grid, pts)
+    src_affine = _inverse2(jac_pts)
+    if need is not None:
+        need(pts, _patch_reach_px(src_affine, r))
+        need(curves, dst_pad)
+    m = match_along_curves(channel, channel, pts, curves, params.match, src_affine=src_affine, threads=threads)
+    ok = m.ok.copy()
+    if params.lr_check and ok.any():
+        right = np.column_stack([m.u_px, m.v_px])
+        idx = np.flatnonzero(ok)
+        back_curves = _sample(c.epi_back, t.back_grid, right[idx])
+        if need is not None:
+            need(right[idx], _patch_reach_px(jac_pts[idx], r))
+            need(back_curves, dst_pad)
+        back = match_along_curves(channel, channel, right[idx], back_curves,
+                                  replace(params.match, margin_px=params.lr_margin_px), src_affine=jac_pts[idx],
+                                  threads=threads)
+        full_back_u = np.full(pts.shape[0], np.nan)
+        full_back_v = np.full(pts.shape[0], np.nan)
+        full_back_ok = np.zeros(pts.shape[0], dtype=bool)
+        full_back_u[idx], full_back_v[idx], full_back_ok[idx] = back.u_px, back.v_px, back.ok
+        back_all = Matches(full_back_u, full_back_v, np.full(pts.shape[0], np.nan),
+                           np.zeros(pts.shape[0], np.float32), full_back_ok)
+        ok &= left_right_check(m, back_all, pts, params.match.lr_tolerance_px)
+    return m, ok
+
+
 def depth_band(tables: Tables, band: str, image: NDArray, params: DepthParams = DepthParams(),
                cache: dict | None = None, threads: int | None = None) -> BandResult:
     """Depth points of one band frame (an RGB image lit by ``band``'s LED).
@@ -373,38 +417,10 @@ def _depth_band(tables: Tables, band: str, image: NDArray, params: DepthParams, 
     channel = ch.data
     cache = {} if cache is None else cache
     c = _band_cache(t, channel.shape, params, cache)
-    r = params.match.radius_px
-    # What each stage reads (see match_along_curves): the texture window over
-    # the ROI; each source patch's parallelogram; the dst patches and their
-    # bilinear taps within margin_px of the curves (one more pixel for the box
-    # sums' neighbour products).
-    dst_pad = params.match.margin_px + r + 3.0
-    back_params = replace(params.match, margin_px=params.lr_margin_px)
-    ch.need(c.roi[1].start, c.roi[1].stop - 1, c.roi[0].start, c.roi[0].stop - 1)
+    ch.need(c.roi[1].start, c.roi[1].stop - 1, c.roi[0].start, c.roi[0].stop - 1)  # the texture score's window
     pts = select_candidates(t, channel, params, cache, threads)
     n_cand = pts.shape[0]
-    curves = _sample(c.epi, t.grid, pts)
-    jac_pts = _affines(c.jac, t.grid, pts)
-    src_affine = _inverse2(jac_pts)
-    ch.need_around(pts, _patch_reach_px(src_affine, r))
-    ch.need_around(curves, dst_pad)
-    m = match_along_curves(channel, channel, pts, curves, params.match, src_affine=src_affine, threads=threads)
-    ok = m.ok.copy()
-    if params.lr_check and ok.any():
-        right = np.column_stack([m.u_px, m.v_px])
-        idx = np.flatnonzero(ok)
-        back_curves = _sample(c.epi_back, t.back_grid, right[idx])
-        ch.need_around(right[idx], _patch_reach_px(jac_pts[idx], r))
-        ch.need_around(back_curves, dst_pad)
-        back = match_along_curves(channel, channel, right[idx], back_curves, back_params, src_affine=jac_pts[idx],
-                                  threads=threads)
-        full_back_u = np.full(pts.shape[0], np.nan)
-        full_back_v = np.full(pts.shape[0], np.nan)
-        full_back_ok = np.zeros(pts.shape[0], dtype=bool)
-        full_back_u[idx], full_back_v[idx], full_back_ok[idx] = back.u_px, back.v_px, back.ok
-        back_all = Matches(full_back_u, full_back_v, np.full(pts.shape[0], np.nan),
-                           np.zeros(pts.shape[0], np.float32), full_back_ok)
-        ok &= left_right_check(m, back_all, pts, params.match.lr_tolerance_px)
+    m, ok = match_points(t, channel, pts, params, cache, threads, need=ch.need_around)
     u, v = pts[ok, 0], pts[ok, 1]
     d = m.u_px[ok] - u
     if params.lookup == "dense":
@@ -453,7 +469,8 @@ def fuse_results(per_band: dict[str, BandResult], params: DepthParams = DepthPar
     for b in order:
         r = per_band[b]
         rel = np.where(r.xyz_mm[:, 2] > 0, r.sigma_mm / r.xyz_mm[:, 2], np.nan)
-        pts.append(BandPoints(b, r.u_px, r.v_px, r.xyz_mm, float(np.nanmedian(rel)) if rel.size else 0.002))
+        pts.append(BandPoints(b, r.u_px, r.v_px, r.xyz_mm, float(np.nanmedian(rel)) if rel.size else 0.002,
+                              sigma_mm=r.sigma_mm))
     fused = fuse_bands(pts, radius_mm=params.fuse_radius_mm, min_bands=min(params.min_bands, len(pts)))
     if not params.edge_guard:
         return fused
