@@ -213,7 +213,8 @@ def main(argv=None) -> int:
         print(f"  OpenCV StereoSGBM (3-way)        {result['opencv_sgbm_ms']:8.2f} ms   ratio {result['ratio_sgbm']:.2f}")
         print(f"  CPU (fastest run, all threads)   frame {result['prismdepth_frame_cpu_ms']:.2f} ms, match + lookup "
               f"{result['prismdepth_match_lookup_cpu_ms']:.2f} ms, BM {result['opencv_bm_cpu_ms']:.2f} ms, "
-              f"SGBM {result['opencv_sgbm_cpu_ms']:.2f} ms; match + lookup / BM {result['ratio_bm_match_lookup_cpu']:.2f}, "
+              f"SGBM {result['opencv_sgbm_cpu_ms']:.2f} ms; "
+              f"match + lookup / BM {result['ratio_bm_match_lookup_cpu']:.2f}, "
               f"forward only / BM {result['ratio_bm_forward_lookup_cpu']:.2f}")
         print(f"  table load (SHA-256 + mmap)      {load_ms:8.1f} ms; peak RSS {result['peak_rss_mb']:.0f} MB")
     return 0

@@ -333,3 +333,23 @@ def edge_conflicts_reference(q_uv, q_z, ref_uv, ref_z, radius, tol_rel):
             other = np.abs(ref_z - q_z[i]) > tol_rel * abs(q_z[i])
         out[i] = int(np.sum(within & other))
     return out
+
+
+def texture_score_reference(img, radius_px):
+    """Twin of ``prismdepth.match.texture_score`` (a numba kernel): OpenCV's Sobel and box filters, then numpy."""
+    import cv2
+
+    img = np.asarray(img, dtype=np.float32)
+    size = (2 * radius_px + 1, 2 * radius_px + 1)
+    # Sobel 3x3 is [1 2 1]^T x [-1 0 1]: 8 x the derivative.
+    gu = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    gv = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    juu = cv2.boxFilter(gu * gu, cv2.CV_32F, size, normalize=False)
+    jvv = cv2.boxFilter(gv * gv, cv2.CV_32F, size, normalize=False)
+    juv = cv2.boxFilter(gu * gv, cv2.CV_32F, size, normalize=False)
+    mean = cv2.boxFilter(img, cv2.CV_32F, size, normalize=True)
+    lam_min = 0.5 * (juu + jvv) - np.sqrt(0.25 * (juu - jvv) ** 2 + juv * juv)
+    mean2 = mean * mean
+    out = np.zeros_like(lam_min)
+    np.divide(np.maximum(lam_min, 0.0), mean2, out=out, where=mean2 > 0)
+    return out

@@ -373,6 +373,19 @@ def test_texture_score_is_opencv_min_eigenvalue_over_mean_squared(rng):
         np.testing.assert_allclose(score, expected, rtol=2e-3, atol=1e-3 * expected.max())
 
 
+@pytest.mark.parametrize("shape", [(61, 83), (7, 5), (1, 9), (9, 1), (2, 2), (3, 40)])
+@pytest.mark.parametrize("radius", [1, 4, 6])
+def test_texture_score_kernel_matches_opencv_twin(rng, shape, radius):
+    # Shapes smaller than the window: the borders reflect several times (cv2.BORDER_REFLECT_101).
+    from reference import texture_score_reference
+
+    img = cv2.GaussianBlur(rng.random(shape).astype(np.float32), (0, 0), 1.2) + 0.2
+    score = texture_score(img, radius)
+    want = texture_score_reference(img, radius)
+    assert score.dtype == np.float32 and score.shape == shape
+    np.testing.assert_allclose(score, want, rtol=1e-4, atol=1e-5 * max(float(want.max()), 1e-12))
+
+
 def test_texture_score_ignores_global_brightness(rng):
     img = smooth_texture(rng, sigma_px=1.5)
     base = texture_score(img, 4)

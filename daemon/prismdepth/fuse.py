@@ -270,7 +270,8 @@ def _depth_at_kernel(pxy, pz, psig, order, start, geo, qxy, radius, out, out_sig
                 # A robust guard: the plane must not leave the neighbours' range (edges, outliers).
                 if zmin - 1e-6 <= c0 <= zmax + 1e-6:
                     out[i] = c0
-                    # The mean, not sigma / sqrt(n): neighbouring points' patches overlap, their errors are not independent.
+                    # The mean, not sigma / sqrt(n): neighbouring points' patches overlap,
+                    # so their errors are not independent.
                     out_sig[i] = sig_sum / n
                     continue
         best = np.inf

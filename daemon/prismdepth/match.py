@@ -35,7 +35,6 @@ import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
-import cv2
 import numba as _nb
 import numpy as np
 from numba import types as _nt
@@ -124,23 +123,114 @@ def texture_score(img: NDArray[np.float32], radius_px: int) -> NDArray[np.float3
     """
     if radius_px < 1:
         raise ValueError(f"radius_px must be >= 1, got {radius_px}")
-    img = np.asarray(img, dtype=np.float32)
+    img = np.ascontiguousarray(img, dtype=np.float32)
     if img.ndim != 2:
         raise ValueError(f"texture_score expects a single-channel (H, W) image, got shape {img.shape}")
-    size = (2 * radius_px + 1, 2 * radius_px + 1)
-    # Sobel 3x3 is [1 2 1]^T x [-1 0 1]: 8 x the derivative.
-    gu = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-    gv = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-    juu = cv2.boxFilter(gu * gu, cv2.CV_32F, size, normalize=False)
-    jvv = cv2.boxFilter(gv * gv, cv2.CV_32F, size, normalize=False)
-    juv = cv2.boxFilter(gu * gv, cv2.CV_32F, size, normalize=False)
-    mean = cv2.boxFilter(img, cv2.CV_32F, size, normalize=True)
-    half_trace = 0.5 * (juu + jvv)
-    lam_min = half_trace - np.sqrt(0.25 * (juu - jvv) ** 2 + juv * juv)
-    mean2 = mean * mean
-    out = np.zeros_like(lam_min)
-    np.divide(np.maximum(lam_min, 0.0), mean2, out=out, where=mean2 > 0)
+    out = np.empty(img.shape, dtype=np.float32)
+    if img.size:
+        _texture_kernel(img, int(radius_px), out)
     return out
+
+
+@_nb.njit(cache=True, nogil=True, inline="always")
+def _reflect101(i, n):  # pragma: no cover - compiled
+    """Index ``i`` folded into ``[0, n)`` the way cv2.BORDER_REFLECT_101 does (``-1 -> 1``, ``n -> n - 2``)."""
+    if n == 1:
+        return 0
+    while i < 0 or i >= n:
+        i = -i if i < 0 else 2 * n - 2 - i
+    return i
+
+
+@_nb.njit(_nt.void(_nt.Array(_nt.float32, 2, "C", readonly=True), _nt.int64, _nt.float32[:, ::1]),
+          cache=True, nogil=True)
+def _texture_kernel(img, r, out):  # pragma: no cover - compiled
+    """texture_score in one pass; its twin (Sobel and boxFilter of OpenCV) is in tests/reference.py.
+
+    Per row of the image padded by ``r`` (reflected, as cv2.boxFilter pads):
+    the Sobel derivatives of its pixels (the image reflected by one more, as
+    cv2.Sobel pads), in float32 as OpenCV computes them; then running column
+    sums of I_u^2, I_v^2, I_u I_v and I over the window in float64, and
+    running sums along the row. Four OpenCV filters and six numpy passes over
+    the frame became one: 4.5 -> ~1 ms a bench-a band frame.
+    """
+    h, w = img.shape
+    size = 2 * r + 1
+    wp = w + 2 * r
+    inv_n = 1.0 / (size * size)
+    col = np.zeros((4, wp))  # column sums over the window's rows: I_u^2, I_v^2, I_u I_v, I
+    rows = np.empty((4, size, wp))  # the window's rows' quantities, to take out again (a ring)
+    xs = np.empty(wp, dtype=np.int64)
+    xm = np.empty(wp, dtype=np.int64)
+    xq = np.empty(wp, dtype=np.int64)
+    for xp in range(wp):
+        x = _reflect101(xp - r, w)
+        xs[xp] = x
+        xm[xp] = _reflect101(x - 1, w)
+        xq[xp] = _reflect101(x + 1, w)
+    eighth = np.float32(0.125)
+    two = np.float32(2.0)
+    for yp in range(h + 2 * r):
+        y = _reflect101(yp - r, h)
+        top = img[_reflect101(y - 1, h)]
+        mid = img[y]
+        low = img[_reflect101(y + 1, h)]
+        slot = yp % size
+        q = rows[:, slot]  # this padded row's four quantities replace the row that leaves the window
+        if yp >= size:
+            for k in range(4):
+                ck = col[k]
+                qk = q[k]
+                for xp in range(wp):
+                    ck[xp] -= qk[xp]
+        q0, q1, q2, q3 = q[0], q[1], q[2], q[3]
+        for xp in range(wp):
+            # Inner columns in a loop of their own, with plain neighbours: it vectorises.
+            if xp == r + 1 and w > 2:
+                for xi in range(1, w - 1):
+                    gu = eighth * ((top[xi + 1] + two * mid[xi + 1] + low[xi + 1]) - (top[xi - 1] + two * mid[xi - 1]
+                                                                                     + low[xi - 1]))
+                    gv = eighth * ((low[xi - 1] + two * low[xi] + low[xi + 1]) - (top[xi - 1] + two * top[xi]
+                                                                                 + top[xi + 1]))
+                    q0[xi + r] = gu * gu
+                    q1[xi + r] = gv * gv
+                    q2[xi + r] = gu * gv
+                    q3[xi + r] = mid[xi]
+            if r + 1 <= xp < r + w - 1:
+                continue
+            a, c = xm[xp], xq[xp]
+            gu = eighth * ((top[c] + two * mid[c] + low[c]) - (top[a] + two * mid[a] + low[a]))
+            x = xs[xp]
+            gv = eighth * ((low[a] + two * low[x] + low[c]) - (top[a] + two * top[x] + top[c]))
+            q0[xp] = gu * gu
+            q1[xp] = gv * gv
+            q2[xp] = gu * gv
+            q3[xp] = mid[x]
+        for k in range(4):
+            ck = col[k]
+            qk = q[k]
+            for xp in range(wp):
+                ck[xp] += qk[xp]
+        if yp < size - 1:
+            continue
+        yo = yp - 2 * r  # the output row whose window ends on this padded row
+        s0 = s1 = s2 = s3 = 0.0
+        for j in range(size):
+            s0 += col[0, j]
+            s1 += col[1, j]
+            s2 += col[2, j]
+            s3 += col[3, j]
+        for x in range(w):
+            if x > 0:
+                s0 += col[0, x + size - 1] - col[0, x - 1]
+                s1 += col[1, x + size - 1] - col[1, x - 1]
+                s2 += col[2, x + size - 1] - col[2, x - 1]
+                s3 += col[3, x + size - 1] - col[3, x - 1]
+            half_trace = 0.5 * (s0 + s1)
+            lam_min = half_trace - math.sqrt(0.25 * (s0 - s1) ** 2 + s2 * s2)
+            mean = s3 * inv_n
+            mean2 = mean * mean
+            out[yo, x] = max(lam_min, 0.0) / mean2 if mean2 > 0 else 0.0
 
 
 @_nb.njit(
