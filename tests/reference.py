@@ -8,6 +8,7 @@ in float64, so that a disagreement points at the kernel (stumpy's
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 
@@ -353,3 +354,24 @@ def texture_score_reference(img, radius_px):
     out = np.zeros_like(lam_min)
     np.divide(np.maximum(lam_min, 0.0), mean2, out=out, where=mean2 > 0)
     return out
+
+
+def combine_rows_reference(z, sig, reject_sigma):
+    """Twin of ``prismdepth.fuse._combine_kernel``: (z_f, sigma, n_bands) per row, in numpy."""
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows
+        med = np.nanmedian(z, axis=1)
+    keep = np.isfinite(z) & (np.abs(z - med[:, None]) <= reject_sigma * sig)
+    two = np.isfinite(z).sum(axis=1) == 2  # two bands that disagree: trust the anchor alone
+    clash = two & (keep.sum(axis=1) < 2)
+    keep[clash] = False
+    keep[clash, 0] = True
+    keep[:, 0] |= keep.sum(axis=1) == 0
+    w = np.where(keep, 1.0 / sig**2, 0.0)
+    z_f = np.nansum(np.where(keep, z, 0.0) * w, axis=1) / w.sum(axis=1)
+    sigma = np.sqrt(1.0 / w.sum(axis=1))
+    n_b = keep.sum(axis=1)
+    spread = np.zeros(z.shape[0])
+    for i in np.flatnonzero(n_b >= 2):
+        spread[i] = np.std(z[i, keep[i]], ddof=1) / np.sqrt(n_b[i])
+    return z_f, np.maximum(sigma, spread), n_b

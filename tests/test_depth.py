@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 import pytest
 
@@ -197,17 +195,22 @@ def test_fusion_searches_match_reference(rng, radius_mm):
     assert _median_spacing(band.xyz_mm[:, :2]) == pytest.approx(median_spacing_reference(band.xyz_mm[:, :2]))
 
 
-def test_row_nanmedian_is_numpys():
-    from prismdepth.fuse import _row_nanmedian
+def test_combining_the_bands_matches_reference():
+    from prismdepth.fuse import _combine_rows
+    from reference import combine_rows_reference
 
     rng = np.random.default_rng(3)
-    z = rng.normal(900, 50, (500, 3))
-    z[rng.random(z.shape) < 0.35] = np.nan  # rows with 0, 1, 2 and 3 finite bands
-    with np.errstate(all="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # numpy warns on the all-NaN rows
-        want = np.nanmedian(z, axis=1)
-    assert {0, 1, 2, 3} <= set(np.isfinite(z).sum(axis=1))
-    np.testing.assert_array_equal(_row_nanmedian(z), want)
+    z = rng.normal(900, 2, (2000, 3))
+    z[rng.random(z.shape) < 0.1] += 60.0  # outlier bands
+    z[:, 1:][rng.random((2000, 2)) < 0.35] = np.nan  # rows with 1, 2 and 3 finite bands (the anchor always has one)
+    sig = rng.uniform(0.5, 3.0, z.shape)
+    assert {1, 2, 3} <= set(np.isfinite(z).sum(axis=1))
+    got = _combine_rows(z, sig, 3.0)
+    want = combine_rows_reference(z, sig, 3.0)
+    np.testing.assert_allclose(got[0], want[0], rtol=1e-12)
+    np.testing.assert_allclose(got[1], want[1], rtol=1e-9)
+    np.testing.assert_array_equal(got[2], want[2])
+    assert set(got[2]) == {1, 2, 3}  # every branch taken: one band, two, three
 
 
 def test_curve_kernel_matches_lattice_bilinear(rng):

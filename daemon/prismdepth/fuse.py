@@ -23,6 +23,7 @@ from numba import types as _nt
 from numpy.typing import NDArray
 
 from ._arrays import readonly as _ro
+from .match import finite_bbox
 
 __all__ = ["BandPoints", "FusedPoints", "fuse_bands"]
 
@@ -121,28 +122,7 @@ def fuse_bands(points: list[BandPoints], radius_mm: float | None = None, reject_
         used_other.append(used)
     z = np.stack(zs, axis=1)  # (n, B)
     sig = np.stack(sigs, axis=1)
-    med = _row_nanmedian(z)
-    keep = np.isfinite(z) & (np.abs(z - med[:, None]) <= reject_sigma * sig)
-    # Two bands that disagree: trust the anchor alone.
-    two = np.isfinite(z).sum(axis=1) == 2
-    clash = two & (keep.sum(axis=1) < 2)
-    keep[clash] = False
-    keep[clash, 0] = True
-    keep[:, 0] |= keep.sum(axis=1) == 0
-    w = np.where(keep, 1.0 / sig**2, 0.0)
-    z_f = np.nansum(np.where(keep, z, 0.0) * w, axis=1) / w.sum(axis=1)
-    sigma = np.sqrt(1.0 / w.sum(axis=1))
-    n_b = keep.sum(axis=1)
-    spread = np.zeros(n)
-    multi = n_b >= 2
-    if multi.any():
-        # The sample std (ddof 1) of each row's kept depths, written out: np.nanstd over
-        # rows of 2-3 values spends most of its time in generic NaN handling.
-        zk, kk, nk = z[multi], keep[multi], n_b[multi]
-        mean_k = np.where(kk, zk, 0.0).sum(axis=1) / nk
-        var_k = np.where(kk, (zk - mean_k[:, None]) ** 2, 0.0).sum(axis=1) / (nk - 1)
-        spread[multi] = np.sqrt(var_k) / np.sqrt(nk)
-    sigma = np.maximum(sigma, np.nan_to_num(spread))
+    z_f, sigma, n_b = _combine_rows(z, sig, float(reject_sigma))
     # X, Y follow the fused Z along the anchor pixel's ray (X, Y proportional to Z near the axis).
     scale = z_f / anchor.xyz_mm[:, 2]
     xyz = np.column_stack([anchor.xyz_mm[:, 0] * scale, anchor.xyz_mm[:, 1] * scale, z_f])
@@ -170,29 +150,88 @@ def fuse_bands(points: list[BandPoints], radius_mm: float | None = None, reject_
 
 
 # ---------------------------------------------------------------------------
+# The bands' depths at each anchor point, combined (numba); numpy twin in tests/reference.py
+
+
+@_nb.njit(_nt.void(_nt.Array(_nt.float64, 2, "C", readonly=True), _nt.Array(_nt.float64, 2, "C", readonly=True),
+                   _nt.float64, _nt.float64[::1], _nt.float64[::1], _nt.int64[::1]), cache=True, nogil=True)
+def _combine_kernel(z, sig, reject_sigma, z_f, sigma, n_b):  # pragma: no cover - compiled
+    """Per row (anchor point): the median of the finite depths; the bands within ``reject_sigma`` of it kept
+    (of two that disagree, the anchor alone; none kept: the anchor); their inverse-variance mean, its sigma
+    and the kept bands' standard error, the larger of the two. One loop over rows of 2-3 values: numpy's
+    per-row reductions took ~3 ms a bench-a cycle (4,400 rows), this ~0.1."""
+    n, nb = z.shape
+    vals = np.empty(nb)
+    keep = np.empty(nb, dtype=np.bool_)
+    for i in range(n):
+        k = 0
+        for b in range(nb):
+            if math.isfinite(z[i, b]):
+                vals[k] = z[i, b]
+                k += 1
+        # Insertion sort in place: a few values, and np.sort would allocate per row.
+        for a in range(1, k):
+            x = vals[a]
+            c = a - 1
+            while c >= 0 and vals[c] > x:
+                vals[c + 1] = vals[c]
+                c -= 1
+            vals[c + 1] = x
+        med = np.nan
+        if k > 0:
+            med = vals[(k - 1) // 2] if k % 2 == 1 else 0.5 * (vals[k // 2 - 1] + vals[k // 2])
+        n_keep = 0
+        for b in range(nb):
+            keep[b] = math.isfinite(z[i, b]) and abs(z[i, b] - med) <= reject_sigma * sig[i, b]
+            if keep[b]:
+                n_keep += 1
+        if k == 2 and n_keep < 2:  # two bands that disagree: trust the anchor alone
+            for b in range(nb):
+                keep[b] = False
+            keep[0] = True
+            n_keep = 1
+        if n_keep == 0:
+            keep[0] = True
+            n_keep = 1
+        w_sum = 0.0
+        wz_sum = 0.0
+        z_sum = 0.0
+        for b in range(nb):
+            if keep[b]:
+                w = 1.0 / (sig[i, b] * sig[i, b])
+                w_sum += w
+                wz_sum += w * z[i, b]  # NaN when the anchor is kept without a depth: as numpy's nansum of it
+                z_sum += z[i, b]
+        z_f[i] = wz_sum / w_sum
+        s = math.sqrt(1.0 / w_sum)
+        if n_keep >= 2:
+            mean_k = z_sum / n_keep
+            var_k = 0.0
+            for b in range(nb):
+                if keep[b]:
+                    var_k += (z[i, b] - mean_k) ** 2
+            spread = math.sqrt(var_k / (n_keep - 1)) / math.sqrt(n_keep)
+            if spread > s:
+                s = spread
+        sigma[i] = s
+        n_b[i] = n_keep
+
+
+def _combine_rows(z: NDArray[np.float64], sig: NDArray[np.float64],
+                  reject_sigma: float) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
+    """``(z_f, sigma, n_bands)`` of each row of ``z`` (n, B; NaN where a band has no depth) with 1-sigma ``sig``."""
+    n = z.shape[0]
+    z_f, sigma, n_b = np.empty(n), np.empty(n), np.empty(n, dtype=np.int64)
+    _combine_kernel(_ro(z, np.float64), _ro(sig, np.float64), reject_sigma, z_f, sigma, n_b)
+    return z_f, sigma, n_b
+
+
+# ---------------------------------------------------------------------------
 # Neighbour searches on a grid of cells (numba); numpy twins in tests/reference.py
 
 _F8_1D_RO = _nt.Array(_nt.float64, 1, "C", readonly=True)
 _F8_2D_RO = _nt.Array(_nt.float64, 2, "C", readonly=True)
 _I8_1D_RO = _nt.Array(_nt.int64, 1, "C", readonly=True)
-
-
-def _cells(xy: NDArray[np.float64], cell: float) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
-    """Bucket the points (N, 2) in square cells of side ``cell``: (order, start, geo).
-
-    The points of cell ``k`` are ``order[start[k]:start[k + 1]]`` (ascending
-    index); ``geo`` = (cell, ix0, iy0, nx, ny), with a ring of empty cells
-    around the occupied ones so that a 3 x 3 (or 7 x 7) look-up never leaves
-    the grid; cells outside it are treated as empty by the kernels
-    (_cell_span). All three read-only, as the kernels take them.
-    """
-    ij = np.floor(xy / cell).astype(np.int64)
-    ix0, iy0 = ij.min(axis=0) - 3
-    nx, ny = ij.max(axis=0) - (ix0, iy0) + 4
-    key = (ij[:, 1] - iy0) * nx + (ij[:, 0] - ix0)
-    order = np.argsort(key, kind="stable")
-    start = np.searchsorted(key[order], np.arange(nx * ny + 1)).astype(np.int64)
-    return _ro(order, np.int64), _ro(start, np.int64), _ro(np.array([cell, ix0, iy0, nx, ny]), np.float64)
 
 
 @_nb.njit(cache=True, nogil=True, inline="always")
@@ -210,6 +249,68 @@ def _cell_span(ca, cb, geo, start):  # pragma: no cover - compiled
     return start[k], start[k + 1]
 
 
+def _cells(xy: NDArray[np.float64], cell: float) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+    """Bucket the points (N, 2) in square cells of side ``cell``: (order, start, geo).
+
+    The points of cell ``k`` are ``order[start[k]:start[k + 1]]`` (ascending
+    index); ``geo`` = (cell, ix0, iy0, nx, ny), with a ring of empty cells
+    around the occupied ones so that a 3 x 3 (or 7 x 7) look-up never leaves
+    the grid; cells outside it are treated as empty by the kernels
+    (_cell_span). All three read-only, as the kernels take them.
+    """
+    xy = _ro(xy, np.float64)
+    geo = _cells_geo_kernel(xy, float(cell))
+    order = np.empty(xy.shape[0], dtype=np.int64)
+    start = np.zeros(int(geo[3]) * int(geo[4]) + 1, dtype=np.int64)
+    _cells_kernel(xy, geo, order, start)
+    return _ro(order, np.int64), _ro(start, np.int64), _ro(geo, np.float64)
+
+
+@_nb.njit(_nt.float64[::1](_F8_2D_RO, _nt.float64), cache=True, nogil=True)
+def _cells_geo_kernel(xy, cell):  # pragma: no cover - compiled
+    """``geo`` of _cells: the occupied cells' index range, and a ring of three empty cells around it."""
+    ix_lo = iy_lo = 1 << 62
+    ix_hi = iy_hi = -(1 << 62)
+    for i in range(xy.shape[0]):
+        ix = int(math.floor(xy[i, 0] / cell))
+        iy = int(math.floor(xy[i, 1] / cell))
+        ix_lo, ix_hi = min(ix_lo, ix), max(ix_hi, ix)
+        iy_lo, iy_hi = min(iy_lo, iy), max(iy_hi, iy)
+    geo = np.empty(5)
+    geo[0] = cell
+    geo[1] = ix_lo - 3
+    geo[2] = iy_lo - 3
+    geo[3] = ix_hi - (ix_lo - 3) + 4
+    geo[4] = iy_hi - (iy_lo - 3) + 4
+    return geo
+
+
+@_nb.njit(_nt.void(_F8_2D_RO, _F8_1D_RO, _nt.int64[::1], _nt.int64[::1]), cache=True, nogil=True)
+def _cells_kernel(xy, geo, order, start):  # pragma: no cover - compiled
+    """A counting sort of the points by cell: stable (ascending index within a cell), O(N + cells).
+
+    numpy's argsort and searchsorted took ~0.5 ms a call at 4,400 points.
+    """
+    nx = int(geo[3])
+    key = np.empty(xy.shape[0], dtype=np.int64)
+    for i in range(xy.shape[0]):
+        a, b = _cell_of(xy[i, 0], xy[i, 1], geo)
+        key[i] = b * nx + a
+        start[key[i] + 1] += 1
+    for k in range(start.shape[0] - 1):
+        start[k + 1] += start[k]
+    fill = start[:-1].copy()
+    for i in range(xy.shape[0]):
+        order[fill[key[i]]] = i
+        fill[key[i]] += 1
+
+
+def _span_max(xy: NDArray[np.float64]) -> tuple[float, float]:
+    """The points' (N, 2) extent in X and Y (``np.ptp`` along axis 0, which numpy computes slowly)."""
+    box = finite_bbox(xy)
+    return (0.0, 0.0) if box is None else (box[1] - box[0], box[3] - box[2])
+
+
 @_nb.njit(
     _nt.void(_F8_2D_RO, _F8_1D_RO, _F8_1D_RO, _I8_1D_RO, _I8_1D_RO, _F8_1D_RO, _F8_2D_RO, _nt.float64,
              _nt.float64[::1], _nt.float64[::1], _nt.bool_[::1]),
@@ -218,6 +319,7 @@ def _cell_span(ca, cb, geo, start):  # pragma: no cover - compiled
 def _depth_at_kernel(pxy, pz, psig, order, start, geo, qxy, radius, out, out_sig, used):  # pragma: no cover - compiled
     """Per query (X, Y): the local plane through the points within ``radius``, and their mean sigma; see _depth_at."""
     nb = np.empty(64, dtype=np.int64)
+    r2 = radius * radius
     for i in range(qxy.shape[0]):
         out[i] = np.nan
         out_sig[i] = np.nan
@@ -229,7 +331,9 @@ def _depth_at_kernel(pxy, pz, psig, order, start, geo, qxy, radius, out, out_sig
                 lo, hi = _cell_span(a + da, b + db, geo, start)
                 for s in range(lo, hi):
                     j = order[s]
-                    if math.hypot(pxy[j, 0] - px, pxy[j, 1] - py) <= radius:
+                    dx = pxy[j, 0] - px
+                    dy = pxy[j, 1] - py
+                    if dx * dx + dy * dy <= r2:  # squared: math.hypot is a libm call, ~10x dearer
                         if n == nb.shape[0]:
                             grown = np.empty(2 * n, dtype=np.int64)
                             grown[:n] = nb
@@ -277,7 +381,9 @@ def _depth_at_kernel(pxy, pz, psig, order, start, geo, qxy, radius, out, out_sig
         best = np.inf
         for m in range(n):
             j = nb[m]
-            d = math.hypot(pxy[j, 0] - px, pxy[j, 1] - py)
+            dx = pxy[j, 0] - px
+            dy = pxy[j, 1] - py
+            d = dx * dx + dy * dy
             if d < best:
                 best = d
                 out[i] = pz[j]
@@ -288,6 +394,7 @@ def _depth_at_kernel(pxy, pz, psig, order, start, geo, qxy, radius, out, out_sig
           cache=True, nogil=True)
 def _near_any_kernel(rxy, order, start, geo, qxy, radius, out):  # pragma: no cover - compiled
     """Per query: is any reference point within ``radius``?"""
+    r2 = radius * radius
     for i in range(qxy.shape[0]):
         out[i] = False
         px, py = qxy[i, 0], qxy[i, 1]
@@ -299,7 +406,9 @@ def _near_any_kernel(rxy, order, start, geo, qxy, radius, out):  # pragma: no co
                 lo, hi = _cell_span(a + da, b + db, geo, start)
                 for s in range(lo, hi):
                     j = order[s]
-                    if math.hypot(rxy[j, 0] - px, rxy[j, 1] - py) <= radius:
+                    dx = rxy[j, 0] - px
+                    dy = rxy[j, 1] - py
+                    if dx * dx + dy * dy <= r2:
                         out[i] = True
                         break
 
@@ -319,9 +428,11 @@ def _nearest_kernel(xy, order, start, geo, out):  # pragma: no cover - compiled
                     for s in range(lo, hi):
                         j = order[s]
                         if j != i:
-                            best = min(best, math.hypot(xy[j, 0] - px, xy[j, 1] - py))
+                            dx = xy[j, 0] - px
+                            dy = xy[j, 1] - py
+                            best = min(best, dx * dx + dy * dy)
             if best < np.inf:
-                out[i] = best
+                out[i] = math.sqrt(best)
                 break
 
 
@@ -344,7 +455,7 @@ def _depth_at(band: BandPoints, xy: NDArray[np.float64],
     pxy = _ro(band.xyz_mm[:, :2], np.float64)
     # Cells at least the radius (a 3 x 3 look-up then sees every neighbour), and
     # no more than ~2000 across, so that a tiny radius cannot ask for a huge grid.
-    order, start, geo = _cells(pxy, max(radius, float(np.ptp(pxy, axis=0).max()) / 2000.0))
+    order, start, geo = _cells(pxy, max(radius, max(_span_max(pxy)) / 2000.0))
     _depth_at_kernel(pxy, _ro(band.xyz_mm[:, 2], np.float64), _ro(band.sigmas_mm(), np.float64), order, start, geo,
                      _ro(xy, np.float64), float(radius), out, out_sig, used)
     return out, out_sig, used
@@ -361,32 +472,18 @@ def _near_any(xy: NDArray[np.float64], ref: NDArray[np.float64], radius: float,
         return near, ref_cells
     ref = _ro(ref, np.float64)
     if ref_cells is None:
-        ref_cells = _cells(ref, max(radius, float(np.ptp(ref, axis=0).max()) / 2000.0))
+        ref_cells = _cells(ref, max(radius, max(_span_max(ref)) / 2000.0))
     order, start, geo = ref_cells
     _near_any_kernel(ref, order, start, geo, _ro(xy, np.float64), float(radius), near)
     return near, ref_cells
-
-
-def _row_nanmedian(z: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``np.nanmedian(z, axis=1)`` for a few columns (the bands), NaN for an all-NaN row, without its warning.
-
-    Sorting puts NaN last, so the finite values of a row are its first ``k``:
-    their median is the middle one, or the mean of the two middle ones.
-    """
-    s = np.sort(z, axis=1)
-    k = np.isfinite(s).sum(axis=1)
-    rows = np.arange(z.shape[0])
-    lo = s[rows, np.maximum(k - 1, 0) // 2]
-    hi = s[rows, np.maximum(k, 1) // 2]
-    return np.where(k == 0, np.nan, np.where(k % 2 == 1, lo, 0.5 * (lo + hi)))
 
 
 def _median_spacing(xy: NDArray[np.float64]) -> float:
     """Median distance from each point to its nearest neighbour (0 for fewer than 2 points)."""
     if xy.shape[0] < 2:
         return 0.0
-    span = np.ptp(xy, axis=0)
-    cell = max(float(np.sqrt(span[0] * span[1] / xy.shape[0])), 1e-3) if np.all(span > 0) else 1.0
+    span = _span_max(xy)
+    cell = max(float(np.sqrt(span[0] * span[1] / xy.shape[0])), 1e-3) if span[0] > 0 and span[1] > 0 else 1.0
     xy = _ro(xy, np.float64)
     order, start, geo = _cells(xy, cell)
     nearest = np.empty(xy.shape[0])
