@@ -28,7 +28,7 @@ from .match import (Matches, MatchParams, _share, finite_bbox, left_right_check,
                     select_points, texture_score)
 from .tables import Tables
 
-__all__ = ["DepthParams", "BandResult", "depth_band", "depth_cycle", "fuse_results", "MATCH_SIGMA_PX"]
+__all__ = ["DepthParams", "BandResult", "depth_band", "depth_cycle", "fuse_results", "match_points", "MATCH_SIGMA_PX"]
 
 #: 1-sigma disparity error of the matcher on textured surfaces, px (measured on
 #: the sim rig; see scripts/bench_accuracy.py). Used for the points' sigma_mm.

@@ -1140,7 +1140,10 @@ DEFAULT_THREADS = 1
 #: Points per chunk: each chunk (rows of points in raster order) takes the
 #: box sums of its own curves' bounding box, so chunks split that work too;
 #: the chunks depend on N only, never on ``threads``, so the results do not
-#: either (the box sums' float64 rounding depends on where they start).
+#: either (the box sums' float64 rounding depends on where they start). At
+#: most this many points a chunk, and an even number of chunks (when more than
+#: one), so that two threads get the same share: 6,512 points made 5 chunks,
+#: and one of two threads matched 3 of them.
 _CHUNK_PTS = 1536
 # One pool for the process, created on first use: starting threads costs about
 # as much as matching a few hundred points. Calls from several threads share
@@ -1380,6 +1383,7 @@ def match_along_curves(src: NDArray[np.float32], dst: NDArray[np.float32], pts_u
     score = np.empty(n_pts, dtype=np.float32)
     reason = np.empty(n_pts, dtype=np.int8)
     n_chunks = -(-n_pts // _CHUNK_PTS)
+    n_chunks += n_chunks % 2 if n_chunks > 1 else 0
     bounds = np.linspace(0, n_pts, n_chunks + 1).astype(np.int64)
 
     def run(k):
