@@ -118,10 +118,11 @@ def zncc_along_curve_reference(src, dst, pt_uv, curve_uv, params, affine=None):
 
     ``affine`` (4,) is the point's row of ``src_affine`` (None: a square
     patch). Returns ``(u, v, t, score, ok)`` as the kernel fills them (NaN
-    where the kernel leaves NaN).
+    where the kernel leaves NaN), and the profile's curvature at its best sample (per px^2 of arc length;
+    NaN for a point rejected before the sub-pixel stage).
     """
     r = params.radius_px
-    nan = (math.nan, math.nan, math.nan, math.nan, False)
+    nan = (math.nan, math.nan, math.nan, math.nan, False, math.nan)
     pt_uv = np.asarray(pt_uv, dtype=np.float64)
     curve = np.asarray(curve_uv, dtype=np.float64)
     if np.isnan(pt_uv).any() or np.isnan(curve).any():
@@ -157,7 +158,7 @@ def zncc_along_curve_reference(src, dst, pt_uv, curve_uv, params, affine=None):
         return nan
     j = int(np.argmax(np.where(valid, scores, -np.inf)))
     best = scores[j]
-    rejected = (math.nan, math.nan, math.nan, best, False)
+    rejected = (math.nan, math.nan, math.nan, best, False, math.nan)
     if j == 0 or j == n_cand - 1:
         return rejected  # still rising at the end of the search
     if not (valid[j - 1] and valid[j + 1]):
@@ -178,6 +179,8 @@ def zncc_along_curve_reference(src, dst, pt_uv, curve_uv, params, affine=None):
         return 0.5 * (f_m - f_p) / curv if curv < 0 else 0.0
 
     s_peak = s_cand[j] + float(np.clip(vertex(scores[j - 1], best, scores[j + 1]), -0.5, 0.5)) * params.step_px
+    curvature = (scores[j - 1] - 2 * best + scores[j + 1]) / params.step_px**2
+    rejected = (math.nan, math.nan, math.nan, best, False, curvature)
     score = best
     h = params.refine_px
     if h > 0:
@@ -188,9 +191,9 @@ def zncc_along_curve_reference(src, dst, pt_uv, curve_uv, params, affine=None):
         s_peak += float(np.clip(vertex(*g), -1.0, 1.0)) * h
         score = max(best, *g)
     if not 0 <= s_peak <= total:
-        return (math.nan, math.nan, math.nan, score, False)  # the peak is in the margin
+        return (math.nan, math.nan, math.nan, score, False, curvature)  # the peak is in the margin
     u, v, t = _curve_point_reference(curve, s_peak)
-    return u, v, float(np.clip(t, 0, len(curve) - 1)), score, True
+    return u, v, float(np.clip(t, 0, len(curve) - 1)), score, True, curvature
 
 
 def box_sums_reference(img, x_org, y_org, size, shape):

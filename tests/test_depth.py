@@ -56,6 +56,12 @@ def test_planes_between_calibration_distances(small_calibration, plane_sets, z_m
         assert np.median(np.abs(r.xyz_mm[:, 2] - zb) / zb) < 2 * FUSED_MEDIAN_BOUND
     # Fusing used several bands for most points.
     assert np.mean(fused.n_bands >= 2) > 0.5
+    # sigma_mm is an error estimate, not a constant: about as many points within 2 sigma as a normal law puts
+    # there (95 %), and the larger sigma, the larger the error.
+    within = np.abs(fused.xyz_mm[:, 2] - zt) <= 2 * fused.sigma_mm
+    assert 0.7 < np.mean(within) < 0.995, np.mean(within)
+    big = fused.sigma_mm > np.median(fused.sigma_mm)
+    assert np.median(rel[big]) > np.median(rel[~big])
 
 
 def test_nothing_is_reported_outside_the_calibrated_range(small_calibration, plane_sets):
@@ -304,3 +310,51 @@ def test_reverse_search_runs_lr_margin_px_past_its_curve(small_calibration, plan
     assert seen == [prm.match.margin_px, 2.0]
     with pytest.raises(ValueError, match="lr_margin_px must be >= 0"):
         DepthParams(lr_margin_px=-1.0)
+
+
+def test_disparity_sigma_follows_the_peaks_height_and_sharpness():
+    from prismdepth.depth import MATCH_SIGMA_K, MATCH_SIGMA_MIN_PX, disparity_sigma_px
+
+    score = np.array([0.99, 0.96, 0.96, 0.9, 1.0, 0.95, 0.95])
+    curv = np.array([-0.04, -0.04, -0.01, -0.01, -0.05, 0.0, np.nan])
+    s = disparity_sigma_px(score, curv)
+    np.testing.assert_allclose(s[0], MATCH_SIGMA_K * np.sqrt(0.01 / 0.04))
+    assert s[0] < s[1] < s[2] < s[3]  # lower and flatter peaks locate worse
+    assert s[4] == MATCH_SIGMA_MIN_PX  # a perfect correlation is still not exact
+    assert np.isinf(s[5]) and np.isinf(s[6])  # a profile that does not curve down locates nothing
+
+
+def _band_result(band, u, z, sigma_d):
+    from prismdepth.depth import BandResult
+
+    n = len(u)
+    xyz = np.column_stack([0.3 * u, np.zeros(n), z])
+    return BandResult(band, np.asarray(u, float), np.zeros(n), np.full(n, 40.0), xyz, 0.002 * z, n,
+                      np.asarray(sigma_d, float))
+
+
+def test_uncertain_band_points_are_not_fused_but_still_guard_edges():
+    from prismdepth.depth import fuse_results
+
+    u = np.arange(0.0, 200.0, 5.0)
+    z = np.full(u.size, 900.0)
+    sure = np.full(u.size, 0.1)
+    # Red is uncertain (sigma_d 1 px) and 5 % off where u >= 100: no fused point may take its depth there.
+    red_z = np.where(u >= 100, 945.0, 900.0)
+    per_band = {"green": _band_result("green", u, z, sure), "red": _band_result("red", u, red_z, np.full(u.size, 1.0)),
+                "blue": _band_result("blue", u, z, sure)}
+    prm = DepthParams(edge_guard=False, max_sigma_px=0.4)
+    fused = fuse_results(per_band, prm)
+    assert len(fused) == u.size and np.all(fused.n_bands == 2)  # green and blue; red left out everywhere
+    np.testing.assert_allclose(fused.xyz_mm[:, 2], 900.0)
+    # Without the threshold red is fused where it agrees (u < 100) and rejected as an outlier where it does not.
+    loose = fuse_results(per_band, DepthParams(edge_guard=False, max_sigma_px=None))
+    assert np.all(loose.n_bands[loose.u_px < 100] == 3)
+    # The guard still sees red's points: at u >= 100 green's points now have three of another depth (> 10 % off
+    # needs 990 mm, so make red's far side a real second surface).
+    per_band["red"] = _band_result("red", u, np.where(u >= 100, 1100.0, 900.0), np.full(u.size, 1.0))
+    guarded = fuse_results(per_band, DepthParams(edge_guard=True, max_sigma_px=0.4, edge_min_points=3))
+    unguarded = fuse_results(per_band, DepthParams(edge_guard=False, max_sigma_px=0.4))
+    assert len(unguarded) == u.size  # green and blue agree everywhere: only red's points can give an edge away
+    # Kept: the points with fewer than 3 of red's far points within 19 px (at u = 95: 100, 105 and 110).
+    np.testing.assert_array_equal(guarded.u_px, u[u <= 90])

@@ -87,11 +87,14 @@ def random_points(rng, n, integer=False):
 
 def assert_agrees_with_reference(src, dst, pts, curves, params, m, affine=None):
     for i in range(len(pts)):
-        u, v, t, score, ok = zncc_along_curve_reference(src, dst, pts[i], curves[i], params,
-                                                        None if affine is None else affine[i])
+        u, v, t, score, ok, curv = zncc_along_curve_reference(src, dst, pts[i], curves[i], params,
+                                                              None if affine is None else affine[i])
         assert m.ok[i] == ok, f"point {i}: kernel ok={m.ok[i]} (reason {m.reason[i]}), twin ok={ok}"
         np.testing.assert_allclose(m.score[i], score, atol=1e-4, err_msg=f"point {i}")
         np.testing.assert_allclose([m.u_px[i], m.v_px[i], m.t[i]], [u, v, t], atol=2e-3, err_msg=f"point {i}")
+        np.testing.assert_allclose(m.curvature[i], curv, atol=5e-4 / params.step_px**2, err_msg=f"point {i}")
+        if ok:
+            assert m.curvature[i] < 0, f"point {i}: an accepted match sits on a peak"
 
 
 # ---------------------------------------------------------------------------

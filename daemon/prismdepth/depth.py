@@ -28,11 +28,34 @@ from .match import (Matches, MatchParams, _share, finite_bbox, left_right_check,
                     select_points, texture_score)
 from .tables import Tables
 
-__all__ = ["DepthParams", "BandResult", "depth_band", "depth_cycle", "fuse_results", "match_points", "MATCH_SIGMA_PX"]
+__all__ = ["DepthParams", "BandResult", "depth_band", "depth_cycle", "fuse_results", "match_points",
+           "disparity_sigma_px", "MATCH_SIGMA_K"]
 
-#: 1-sigma disparity error of the matcher on textured surfaces, px (measured on
-#: the sim rig; see scripts/bench_accuracy.py). Used for the points' sigma_mm.
-MATCH_SIGMA_PX = 0.05
+#: How a match's correlation peak predicts its disparity error (see disparity_sigma_px). Measured on
+#: both bench rigs (scripts/bench_accuracy.py's renders, every band, true disparity from the renderer):
+#: 1.4826 x the median |disparity error| over the median predictor was 0.29-0.37 on the planes at 650
+#: and 1130 mm and on the low-texture plane, whose predictor and error are both 2-3x the textured planes'.
+MATCH_SIGMA_K = 0.33
+#: ... and no match is trusted to better than this, px (the predictor's 1 - rho -> 0 without noise).
+MATCH_SIGMA_MIN_PX = 0.01
+
+
+def disparity_sigma_px(score: NDArray, curvature: NDArray) -> NDArray[np.float64]:
+    """Expected 1-sigma disparity error of matches, px, from the shape of their correlation peak.
+
+    ``MATCH_SIGMA_K * sqrt((1 - rho) / -c)``, with ``rho`` the peak's ZNCC
+    (``Matches.score``) and ``c`` the profile's curvature there
+    (``Matches.curvature``, per px^2): a low peak on a flat profile is
+    located poorly, a high and sharp one well. The square root is the
+    Cramer-Rao form of a correlation peak's location error (noise variance
+    over curvature); the scale is measured (MATCH_SIGMA_K). At least
+    MATCH_SIGMA_MIN_PX; inf where the profile does not curve down.
+    """
+    rho = np.asarray(score, dtype=np.float64)
+    c = np.asarray(curvature, dtype=np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sigma = MATCH_SIGMA_K * np.sqrt(np.maximum(1.0 - rho, 0.0) / -c)
+    return np.where(c < 0, np.maximum(sigma, MATCH_SIGMA_MIN_PX), np.inf)
 
 
 @dataclass(frozen=True)
@@ -53,6 +76,11 @@ class DepthParams:
     #: search and the same accuracy, outliers and zero points outside the range on both benchmark rigs
     #: (scripts/bench_accuracy.py, every scene).
     lr_margin_px: float = 1.0
+    #: Band points whose expected disparity error (disparity_sigma_px: from the correlation peak's
+    #: height and sharpness) is larger than this, px, are left out of fusion; they stay evidence for
+    #: the depth-edge guard, which needs the far surface's points near an edge however poorly they
+    #: match. None: every point is fused (the uncertain ones weigh little).
+    max_sigma_px: float | None = 0.4
     lookup: str = "dense"  #: "dense" or "paper"
     fuse_radius_mm: float | None = None  #: None: 1.5 x the anchor band's median point spacing
     #: points must be confirmed by this many bands: a false match in one band
@@ -70,6 +98,8 @@ class DepthParams:
     def __post_init__(self):
         if not self.lr_margin_px >= 0:
             raise ValueError(f"DepthParams.lr_margin_px must be >= 0 px, got {self.lr_margin_px}")
+        if self.max_sigma_px is not None and not self.max_sigma_px > 0:
+            raise ValueError(f"DepthParams.max_sigma_px must be > 0 px or None, got {self.max_sigma_px}")
 
 
 @dataclass(frozen=True)
@@ -83,6 +113,8 @@ class BandResult:
     xyz_mm: NDArray[np.float64]
     sigma_mm: NDArray[np.float64]
     candidates: int  #: points selected before matching
+    #: (N,) each point's expected disparity error, px (disparity_sigma_px); None: not known
+    disparity_sigma_px: NDArray[np.float64] | None = None
 
 
 def _cell_mask(t: BandTables, shape: tuple[int, int]) -> NDArray[np.bool_]:
@@ -352,8 +384,8 @@ def match_points(t: BandTables, channel: NDArray[np.float32], pts: NDArray[np.fl
 
     Returns the forward :class:`~prismdepth.match.Matches` and which points
     passed every test, the left-right check included (unless
-    ``params.lr_check`` is off). The reverse search runs ``lr_margin_px``
-    past its curve. ``need(uv, pad_px)``, if given, is told which pixels each
+    ``params.lr_check`` is off).
+    The reverse search runs ``lr_margin_px`` past its curve. ``need(uv, pad_px)``, if given, is told which pixels each
     search reads before it runs (depth_band converts the channel lazily).
     """
     c = _band_cache(t, channel.shape, params, cache)
@@ -434,10 +466,12 @@ def _depth_band(tables: Tables, band: str, image: NDArray, params: DepthParams, 
     else:
         raise ValueError(f"lookup must be 'dense' or 'paper', not {params.lookup!r}")
     calib_rel = _calibration_sigma_rel(tables, band)
-    sigma = np.hypot(dz_dd * MATCH_SIGMA_PX, calib_rel * xyz[:, 2])
-    good = np.all(np.isfinite(xyz), axis=1)
-    sigma = np.where(np.isfinite(sigma), sigma, calib_rel * xyz[:, 2])
-    return BandResult(band, u[good], v[good], d[good], xyz[good], sigma[good], n_cand)
+    sigma_d = disparity_sigma_px(m.score[ok], m.curvature[ok])
+    sigma = np.hypot(dz_dd * sigma_d, calib_rel * xyz[:, 2])
+    # A profile that does not curve down at its best sample locates nothing (sigma_d inf): dropped.
+    good = np.all(np.isfinite(xyz), axis=1) & np.isfinite(sigma_d)
+    sigma = np.where(np.isfinite(sigma), sigma, calib_rel * xyz[:, 2])  # no slope at the table's edge
+    return BandResult(band, u[good], v[good], d[good], xyz[good], sigma[good], n_cand, sigma_d[good])
 
 
 def _calibration_sigma_rel(tables: Tables, band: str) -> float:
@@ -465,13 +499,21 @@ def fuse_results(per_band: dict[str, BandResult], params: DepthParams = DepthPar
     (:func:`prismdepth.edges.guard_depth_edges`).
     """
     order = [b for b in ("green", "red", "blue") if b in per_band]
-    pts = []
+    pts = []  # every band point: the edge guard's evidence
+    certain = []  # those certain enough to fuse
     for b in order:
         r = per_band[b]
         rel = np.where(r.xyz_mm[:, 2] > 0, r.sigma_mm / r.xyz_mm[:, 2], np.nan)
-        pts.append(BandPoints(b, r.u_px, r.v_px, r.xyz_mm, float(np.nanmedian(rel)) if rel.size else 0.002,
-                              sigma_mm=r.sigma_mm))
-    fused = fuse_bands(pts, radius_mm=params.fuse_radius_mm, min_bands=min(params.min_bands, len(pts)))
+        p = BandPoints(b, r.u_px, r.v_px, r.xyz_mm, float(np.nanmedian(rel)) if rel.size else 0.002,
+                       sigma_mm=r.sigma_mm)
+        pts.append(p)
+        if params.max_sigma_px is None or r.disparity_sigma_px is None:
+            certain.append(p)
+        else:
+            keep = r.disparity_sigma_px <= params.max_sigma_px
+            certain.append(BandPoints(b, r.u_px[keep], r.v_px[keep], r.xyz_mm[keep], p.sigma_rel,
+                                      sigma_mm=r.sigma_mm[keep]))
+    fused = fuse_bands(certain, radius_mm=params.fuse_radius_mm, min_bands=min(params.min_bands, len(certain)))
     if not params.edge_guard:
         return fused
     # Imported here: this function is the guard's one caller.

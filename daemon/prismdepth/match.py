@@ -388,6 +388,12 @@ class Matches:
         True where every test passed.
     reason : ndarray, shape (N,), int8, optional
         ``MATCH_*`` code: why the point was rejected (``MATCH_OK`` if not).
+    curvature : ndarray, shape (N,), float64, optional
+        Second difference of the ZNCC profile at its best sample, per px^2
+        of arc length (negative at a peak): how sharply the match is
+        located. With the peak's ZNCC it predicts the match's error (see
+        :func:`prismdepth.depth.disparity_sigma_px`). NaN for points
+        rejected before the sub-pixel stage.
     """
 
     u_px: NDArray[np.float64]
@@ -396,6 +402,7 @@ class Matches:
     score: NDArray[np.float32]
     ok: NDArray[np.bool_]
     reason: NDArray[np.int8] | None = None
+    curvature: NDArray[np.float64] | None = None
 
 
 @_nb.njit(cache=True, nogil=True, inline="always")
@@ -920,11 +927,11 @@ _BLOCK_MAX_ROWS = 16
 
 @_nb.njit(
     _nt.void(_F4_2D_RO, _F4_2D_RO, _F8_2D_RO, _F8_3D_RO, _F8_2D_RO, _F8_1D_RO, _F8_3D_RO, _I8_1D_RO,
-             _nt.float64[:, ::1], _nt.float32[::1], _nt.int8[::1]),
+             _nt.float64[:, ::1], _nt.float32[::1], _nt.int8[::1], _nt.float64[::1]),
     cache=True, nogil=True,
 )
 def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, boxes, box_org, out_uvt, out_score,
-                  out_reason):  # pragma: no cover - compiled
+                  out_reason, out_curv):  # pragma: no cover - compiled
     """ZNCC search along the curves for a chunk of points; see match_along_curves.
 
     ``src_affine`` (N, 4) maps a dst patch offset (dx, dy) to the src offset
@@ -932,7 +939,7 @@ def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, boxes, box_org, 
     ``prm`` = (radius_px, step_px, margin_px, min_zncc, uniqueness, refine_px);
     ``boxes`` (Hb, Wb, 6) are dst's box sums (_box_kernel) for windows with
     top-left ``box_org`` + (x, y); ``out_uvt`` (N, 3) gets (u, v, t),
-    ``out_score`` (N,) and ``out_reason`` (N,) the rest.
+    ``out_score`` (N,), ``out_reason`` (N,) and ``out_curv`` (N,) the rest.
 
     Each candidate's ZNCC comes from _zncc_fast (a block of integer-position
     correlations per point, _corr_rows, and the box sums); where those do not
@@ -980,6 +987,7 @@ def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, boxes, box_org, 
         out_uvt[i, 1] = np.nan
         out_uvt[i, 2] = np.nan
         out_score[i] = np.nan
+        out_curv[i] = np.nan
         pu = pts_uv[i, 0]
         pv = pts_uv[i, 1]
         curve = curves_uv[i]
@@ -1094,6 +1102,7 @@ def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, boxes, box_org, 
         f_m = prof[j_best - 1]
         f_p = prof[j_best + 1]
         curv = f_m - 2.0 * best + f_p
+        out_curv[i] = curv / (step * step)
         delta = 0.5 * (f_m - f_p) / curv if curv < 0.0 else 0.0
         delta = min(max(delta, -0.5), 0.5)
         s_peak = s_first + (j_best + delta) * step
@@ -1382,6 +1391,7 @@ def match_along_curves(src: NDArray[np.float32], dst: NDArray[np.float32], pts_u
     uvt = np.empty((n_pts, 3))
     score = np.empty(n_pts, dtype=np.float32)
     reason = np.empty(n_pts, dtype=np.int8)
+    curv = np.empty(n_pts)
     n_chunks = -(-n_pts // _CHUNK_PTS)
     n_chunks += n_chunks % 2 if n_chunks > 1 else 0
     bounds = np.linspace(0, n_pts, n_chunks + 1).astype(np.int64)
@@ -1390,11 +1400,11 @@ def match_along_curves(src: NDArray[np.float32], dst: NDArray[np.float32], pts_u
         lo, hi = bounds[k], bounds[k + 1]
         boxes, origin = dst_box_sums(dst, curves_uv[lo:hi], params.radius_px, params.margin_px, scratch=True)
         _match_kernel(src, dst, pts_uv[lo:hi], curves_uv[lo:hi], src_affine[lo:hi], prm, boxes, origin, uvt[lo:hi],
-                      score[lo:hi], reason[lo:hi])
+                      score[lo:hi], reason[lo:hi], curv[lo:hi])
 
     _share(run, n_chunks, threads)
     return Matches(u_px=uvt[:, 0].copy(), v_px=uvt[:, 1].copy(), t=uvt[:, 2].copy(), score=score,
-                   ok=reason == MATCH_OK, reason=reason)
+                   ok=reason == MATCH_OK, reason=reason, curvature=curv)
 
 
 def left_right_check(m: Matches, back: Matches, pts_uv: NDArray[np.float64], tol_px: float) -> NDArray[np.bool_]:
