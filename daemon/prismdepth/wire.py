@@ -81,7 +81,11 @@ class PointsMessage:
     u, v : (N,) float32
         Full-frame pixel coordinates (column, row) in the left half.
     x_mm, y_mm, z_mm : (N,) float32
-        The points in the camera frame, mm.
+        The points in the calibration frame of ``../shared/FORMATS.md``, mm:
+        X = 0 at the reference dot's column and growing to the right, Y = 0 at
+        its row and growing downward (as the scene is seen from the camera,
+        without the prism), Z the distance of the calibration board. Not a
+        pinhole camera frame: the model-free tables map straight to it.
     n_bands : (N,) uint8
         Bands fused into each point (1..3).
     sigma_mm : (N,) float32
