@@ -61,7 +61,8 @@ class ZenohSettings:
 
     ``connect`` and ``listen``, when not empty, replace the endpoints of
     ``config_file``; ``mode`` and ``multicast_scouting``, when not None,
-    replace its values. With no file, Zenoh's defaults apply (peer mode,
+    replace its values, and None leaves them to the file. With no file (or a
+    file that does not set them), Zenoh's defaults apply (peer mode,
     multicast scouting on).
     """
 
@@ -259,7 +260,8 @@ class Outlet:
     Parameters
     ----------
     session : zenoh.Session
-        Open session; ``close()`` closes it.
+        Open session, owned from here on: ``close()`` closes it, and so does a
+        constructor that fails for any reason.
     settings : ZenohSettings
         ``prefix``, ``device``, ``publish_bands``, ``skip_without_subscribers``.
     info : callable returning a dict, optional
@@ -268,13 +270,17 @@ class Outlet:
 
     def __init__(self, session: zenoh.Session, settings: ZenohSettings,
                  info: Callable[[], dict[str, Any]] | None = None):
-        self.keys = Keys(settings.prefix, settings.device)
-        self.settings = settings
         self._session = session
-        self._info = info
         self._lock = threading.Lock()
         self._closed = False
         self._declared: list[Any] = []
+        try:
+            self.keys = Keys(settings.prefix, settings.device)
+        except BaseException:
+            self.close()  # a bad prefix or device name: the session we were handed goes too
+            raise
+        self.settings = settings
+        self._info = info
         self._pubs: dict[str | None, zenoh.Publisher] = {}
         self._matching: dict[str | None, bool] = {}
         self._matching_listeners: dict[str | None, Any] = {}
@@ -300,11 +306,16 @@ class Outlet:
             self._declared.append(self._queryable)
             # Declared last, so that "alive" means every other key is in place.
             self._declared.append(session.liveliness().declare_token(self.keys.alive))
+            self._info_thread = threading.Thread(target=self._serve_info, name="prismdepth-info", daemon=True)
+            self._info_thread.start()
         except zenoh.ZError as exc:
             self.close()
             raise ZenohError(f"could not declare the keys under {self.keys.base}: {_clean(exc)}") from None
-        self._info_thread = threading.Thread(target=self._serve_info, name="prismdepth-info", daemon=True)
-        self._info_thread.start()
+        except BaseException:
+            # Any other failure (an unexpected type from zenoh, a thread that cannot start, a signal):
+            # the session was handed to us, so it must not outlive the half-built outlet.
+            self.close()
+            raise
 
     def _declare_points(self, band: str | None) -> None:
         pub = self._session.declare_publisher(self.keys.points(band), encoding=_POINTS_ENCODING,
@@ -762,6 +773,29 @@ def _frame_size_from_info(session: zenoh.Session, key: str, timeout_s: float) ->
     return None, None
 
 
+def _calibrated_z_range(info: dict[str, Any]) -> tuple[float, float] | None:
+    """The tables' calibrated distances from an ``info`` reply, or None.
+
+    ``tables.json`` stores ``z_mm`` as ``{"min": ..., "max": ..., "values": [...]}``
+    (what ``info`` forwards); a bare list of distances is accepted too.
+    """
+    z_cal = (info.get("tables") or {}).get("z_mm") if isinstance(info, dict) else None
+    try:
+        if isinstance(z_cal, dict):
+            lo, hi = z_cal.get("min"), z_cal.get("max")
+            if lo is None or hi is None:
+                values = [float(v) for v in z_cal.get("values") or []]
+                lo, hi = (min(values), max(values)) if values else (None, None)
+        elif isinstance(z_cal, list) and z_cal:
+            lo, hi = min(map(float, z_cal)), max(map(float, z_cal))
+        else:
+            return None
+        lo, hi = float(lo), float(hi)
+    except (TypeError, ValueError):
+        return None
+    return (lo, hi) if math.isfinite(lo) and math.isfinite(hi) and hi > lo else None
+
+
 def snapshot(settings: ZenohSettings, out: str | Path, *, device: str = "*", size: tuple[int, int] | None = None,
              z_range_mm: tuple[float, float] | None = None, timeout_s: float = 5.0) -> dict[str, Any]:
     """Wait for the next fused points message and draw it to the PNG ``out``; returns what was drawn.
@@ -802,9 +836,7 @@ def snapshot(settings: ZenohSettings, out: str | Path, *, device: str = "*", siz
         raise ZenohError(f"the frame size is not known: no usable reply from {info_key} (expected "
                          "tables.image.width/height); pass --size WIDTHxHEIGHT")
     if z_range_mm is None and info is not None:
-        z_cal = (info.get("tables") or {}).get("z_mm")
-        if isinstance(z_cal, list) and len(z_cal) >= 2:
-            z_range_mm = (float(min(z_cal)), float(max(z_cal)))
+        z_range_mm = _calibrated_z_range(info)
     title = f"{dev}  seq {msg.seq}  {msg.count} points  {'fused' if msg.fused else msg.band}"
     img = draw_points(msg, frame[0], frame[1], z_range_mm, title)
     try:
