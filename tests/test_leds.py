@@ -244,3 +244,34 @@ def test_a_band_reported_alone_was_the_only_pin_lit_throughout(mock_factory, seq
             probes = {t0, t1} | {t for ch in changes.values() for t, _ in ch if t0 <= t <= t1}
             assert {o for o in PINS for t in probes if pin_high(o, t)} <= set(lit)
         mock_factory.reset()
+
+
+class RecordingFactory(MockFactory):
+    """A real MockFactory that remembers being closed."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.closed = 0
+
+    def close(self):
+        self.closed += 1
+        super().close()
+
+
+def test_a_factory_the_leds_own_is_closed_with_them_and_a_shared_one_is_not():
+    # Regression: BandLeds.close() closed the LEDs but never the factory, so each daemon start or reload
+    # leaked the gpiochip handle an LGPIOFactory opens in its constructor.
+    owned = RecordingFactory()
+    leds = BandLeds(PINS, pin_factory=owned, close_pin_factory=True)
+    leds.light("red")
+    leds.close()
+    leds.close()
+    assert owned.closed == 1
+    shared = RecordingFactory()
+    BandLeds(PINS, pin_factory=shared).close()
+    assert shared.closed == 0
+    # A constructor that fails closes a factory it was given to own, too.
+    refused = RecordingFactory()
+    with pytest.raises(LedError, match="each band needs its own pin"):
+        BandLeds({"red": 17, "green": "GPIO17", "blue": 22}, pin_factory=refused, close_pin_factory=True)
+    assert refused.closed == 1

@@ -125,6 +125,11 @@ class BandLeds:
         False if the pin sinks the LED current (lit when low).
     pin_factory : gpiozero.Factory, optional
         From :func:`make_pin_factory`; None is gpiozero's default.
+    close_pin_factory : bool
+        Close ``pin_factory`` in :meth:`close` (and when this constructor
+        fails): whoever made a factory owns it, and an lgpio factory holds a
+        gpiochip handle from its construction on. Leave it False for a shared
+        factory, such as gpiozero's global default (``pin_factory=None``).
     bands : sequence of str
         The bands that must have a pin (default: red, green, blue).
     log_size : int
@@ -139,8 +144,14 @@ class BandLeds:
 
     def __init__(self, pins: Mapping[str, int | str], *, brightness: Mapping[str, float] | None = None,
                  pwm: bool = False, pwm_frequency_hz: float = 10_000.0, active_high: bool = True,
-                 pin_factory: Any = None, bands: Sequence[str] = BANDS, log_size: int = 4096) -> None:
-        self._check_args(pins, brightness, pwm, bands)
+                 pin_factory: Any = None, close_pin_factory: bool = False, bands: Sequence[str] = BANDS,
+                 log_size: int = 4096) -> None:
+        self._pin_factory = pin_factory if close_pin_factory else None
+        try:
+            self._check_args(pins, brightness, pwm, bands)
+        except LedError:
+            self._close_factory()
+            raise
         self.bands: tuple[str, ...] = tuple(bands)
         self.pwm = bool(pwm)
         self.active_high = bool(active_high)
@@ -164,6 +175,7 @@ class BandLeds:
             for dev in self.devices.values():
                 dev.close()
             self.devices = {}
+            self._close_factory()
             raise LedError(f"cannot drive the {band} LED on pin {pins[band]!r}: {type(exc).__name__}: {exc}; "
                            f"check [leds.pins] (BCM numbers, each pin once, not used by another program)") from None
         now = time.monotonic_ns()
@@ -357,7 +369,7 @@ class BandLeds:
         return self._closed
 
     def close(self) -> None:
-        """LEDs off and pins released; safe to call twice."""
+        """LEDs off and pins released (and the pin factory closed, if owned); safe to call twice."""
         with self._lock:
             if self._closed:
                 return
@@ -371,6 +383,12 @@ class BandLeds:
                 for dev in self.devices.values():
                     dev.close()
                 self._closed = True
+                self._close_factory()
+
+    def _close_factory(self) -> None:
+        factory, self._pin_factory = self._pin_factory, None
+        if factory is not None:
+            factory.close()  # releases what the factory itself opened (lgpio: the gpiochip handle)
 
     def __enter__(self) -> BandLeds:
         return self
