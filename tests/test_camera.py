@@ -73,7 +73,7 @@ def test_a_frame_lit_by_one_band_is_that_bands_render(rig, scene, leds, sim_cach
         assert isinstance(frame, CameraFrame) and frame.image.shape == (H, W, 3) and frame.image.dtype == np.uint8
         assert not frame.image.flags.writeable
         np.testing.assert_array_equal(frame.image, np.clip(np.rint(means["red"]), 0, 255).astype(np.uint8))
-        assert frame.exposure_us == 8000.0 and frame.readout_ns == 18_000_000
+        assert frame.exposure_us == 8000.0 and frame.readout_ns == 23_300_000  # IMX219_1232P_READOUT_US
         assert frame.frame_duration_us == pytest.approx(1e6 / 30, abs=1e-3)
         nxt = cam.read(2.0)
         assert nxt.t_ns - frame.t_ns == (nxt.seq - frame.seq) * cam.frame_ns
@@ -382,8 +382,8 @@ def test_picamera2_maps_metadata_and_releases_every_request():
     b = cam.read(1.0)
     assert (a.seq, b.seq) == (7, 9)
     assert a.t_ns == ts0 - 8_000_000  # SensorTimestamp is the readout start: exposure began earlier
-    assert a.exposure_us == 8000 and a.frame_duration_us == 33333 and a.readout_ns == 18_000_000
-    assert a.exposure_end_ns == a.t_ns + 18_000_000 + 8_000_000
+    assert a.exposure_us == 8000 and a.frame_duration_us == 33333 and a.readout_ns == 23_300_000
+    assert a.exposure_end_ns == a.t_ns + 23_300_000 + 8_000_000
     assert a.image.shape == (48, 64, 3) and int(a.image[0, 0, 0]) == ts0 % 251 and not a.image.flags.writeable
     assert cam.stats == {"frames": 2, "rejected_settings": 1, "timeouts": 0}
     assert "ExposureTime 9000 us (asked 8000)" in cam.last_mismatch

@@ -13,8 +13,14 @@ from prismdepth.errors import ConfigError
 
 
 def test_packaged_default_lists_every_key_with_the_schema_default():
-    data = tomllib.loads(default_config_text())
+    text = default_config_text()
+    data = tomllib.loads(text)
     schema = config_to_dict(DaemonConfig())
+    # TOML has no null: a key whose default is "not set" (None) is listed commented out.
+    unset = {(sec, key) for sec, keys in schema.items() for key, v in keys.items() if v is None}
+    for sec, key in unset:
+        assert f"\n# {key} = " in text.split(f"[{sec}]")[1].split("\n[")[0], f"[{sec}] {key} is not listed"
+        del schema[sec][key]
     assert data == schema, "data/daemon.toml and the schema in config.py disagree"
 
 
@@ -67,6 +73,12 @@ def test_a_frame_too_short_for_exposure_and_readout_is_refused():
     ("camera", "width", 10, "expected a value in 64..4656"),
     ("camera", "colour_gains", [1.0], "two positive numbers"),
     ("sync", "order", ["red", "red"], "each of red, green, blue at most once"),
+    # Regression: sorted()/set() of these raised a bare TypeError ("'<' not supported", "unhashable
+    # type: 'list'") with no file, section or key.
+    ("sync", "order", ["red", 1], "x.toml: [sync] order: expected each of red, green, blue at most once"),
+    ("sync", "order", [["red"]], "x.toml: [sync] order: expected each of red, green, blue at most once"),
+    ("zenoh", "mode", "pear", "expected one of '', 'peer', 'client', 'router'"),
+    ("zenoh", "multicast_scouting", "off", "[zenoh] multicast_scouting: expected true or false, found 'off'"),
     ("leds", "brightness", {"red": 1.5}, "brightness in (0, 1]"),
     ("leds", "pins", {"uv": 5}, "unknown band"),
     ("device", "name", "bot/1", "Zenoh key segment"),
@@ -119,3 +131,26 @@ def test_cli_config_check_and_default(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "prismdepth.cli", "config", "check", str(path)],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "[camera] backend" in bad.stderr and "webcam" in bad.stderr
+
+
+def test_a_bad_order_is_reported_with_the_other_problems(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text('[sync]\norder = ["red", ["green"]]\n[camera]\nwidth = 1\n')
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    msg = str(err.value)
+    assert "2 problem(s)" in msg and f"{path}: [sync] order: expected each of red, green, blue" in msg
+    assert "[camera] width" in msg
+
+
+def test_zenoh_mode_and_scouting_are_unset_unless_given():
+    # Regression: mode "peer" and multicast_scouting true were defaults, always passed as overrides, so
+    # a Zenoh JSON5 file could never set either. Now they override only where the config gives them.
+    cfg = load_config(None)
+    assert cfg.zenoh.mode == "" and cfg.zenoh.multicast_scouting is None
+    cfg = parse_config({"zenoh": {"mode": "client", "multicast_scouting": False}})
+    assert (cfg.zenoh.mode, cfg.zenoh.multicast_scouting) == ("client", False)
+    # An override keeps both as they are (None passes through the effective config).
+    again = apply_overrides(cfg, zenoh__connect=["tcp/127.0.0.1:7447"])
+    assert (again.zenoh.mode, again.zenoh.multicast_scouting) == ("client", False)
+    assert apply_overrides(load_config(None), device__name="b").zenoh.multicast_scouting is None

@@ -65,6 +65,15 @@ __all__ = [
 ]
 
 
+#: Rolling-shutter readout of the IMX219's 1640x1232 (2x2 binned) mode, first row to last, µs: the
+#: kernel driver (drivers/media/i2c/imx219.c) runs every mode at a 182.4 MHz pixel rate with a
+#: 3448-pixel line (IMX219_PIXEL_RATE, IMX219_PPL_DEFAULT), so a line takes 18.90 µs and 1231 line
+#: times are 23.27 ms, rounded up here (a longer readout only makes the band assignment stricter).
+#: The same figures give the 41.85 fps `rpicam-hello --list-cameras` reports for the mode
+#: (182.4e6 / (3448 x (1232 + 32 lines of minimum vertical blanking))). Not measured on a Pi: check it.
+IMX219_1232P_READOUT_US = 23300
+
+
 class CameraError(PrismDepthError, RuntimeError):
     """The camera cannot be opened, gave no frame in time, or gave frames that do not match its settings."""
 
@@ -220,7 +229,7 @@ class Picamera2Camera:
 
     def __init__(self, *, width: int = 1640, height: int = 1232, exposure_us: int = 8000,
                  analogue_gain: float = 2.0, colour_gains: Sequence[float] = (1.0, 1.0),
-                 frame_duration_us: int = 33333, readout_us: float = 18000.0, camera_num: int = 0,
+                 frame_duration_us: int = 33333, readout_us: float = IMX219_1232P_READOUT_US, camera_num: int = 0,
                  buffer_count: int = 4, exposure_tolerance_us: float = 100.0,
                  frame_duration_tolerance_us: float = 100.0, gain_tolerance: float = 0.05,
                  max_mismatched_frames: int = 30,
@@ -647,7 +656,7 @@ class SimCamera:
 
     def __init__(self, rig: Any, scene: Any, *, leds: Any, width: int | None = None, height: int | None = None,
                  fps: float = 30.0, frame_duration_us: float | None = None, exposure_us: float = 8000.0,
-                 readout_us: float = 18000.0, seed: int = 0, noise: bool = True,
+                 readout_us: float = IMX219_1232P_READOUT_US, seed: int = 0, noise: bool = True,
                  cache_dir: str | os.PathLike | None = None, buffer_count: int = 4, noise_fields: int = 4) -> None:
         from .rig import load_rig
         from .scene import load_scene

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import sys
+import types
 import typing
 from dataclasses import dataclass, field, fields
 from importlib import resources
@@ -59,7 +60,7 @@ class CameraSection:
     analogue_gain: float = _key(2.0, min=1.0, max=16.0)
     colour_gains: list = _list_key([1.0, 1.0])
     frame_duration_us: int = _key(33333, min=1000, max=10_000_000)
-    readout_us: int = _key(18000, min=0, max=1_000_000)
+    readout_us: int = _key(23300, min=0, max=1_000_000)  # camera.IMX219_1232P_READOUT_US
     camera_num: int = _key(0, min=0, max=7)
     buffer_count: int = _key(4, min=2, max=16)
 
@@ -127,11 +128,13 @@ class DepthSection:
 @dataclass(frozen=True)
 class ZenohSection:
     config_file: str = _key("")
-    mode: str = _key("peer", choices=("peer", "client", "router"))
+    # "" and None (an absent key) leave mode and scouting to config_file, else to Zenoh's defaults
+    # (peer, multicast scouting on): only keys that were given override a standard Zenoh file.
+    mode: str = _key("", choices=("", "peer", "client", "router"))
     connect: list = _list_key([])
     listen: list = _list_key([])
     prefix: str = _key("prismdepth")
-    multicast_scouting: bool = _key(True)
+    multicast_scouting: bool | None = _key(None)
 
 
 @dataclass(frozen=True)
@@ -161,6 +164,9 @@ _TYPE_NAMES = {bool: "true or false", int: "an integer", float: "a number", str:
 
 def _field_type(cls, name: str) -> type:
     hint = typing.get_type_hints(cls)[name]
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    if typing.get_origin(hint) in (typing.Union, types.UnionType) and len(args) == 1:
+        hint = args[0]  # `bool | None`: None means "not set" (an absent key; TOML has no null)
     return typing.get_origin(hint) or hint
 
 
@@ -208,6 +214,8 @@ def parse_config(data: dict[str, Any], path: str | None = None) -> DaemonConfig:
             value = raw[key]
             kind = _field_type(cls, key)
             meta = dict(f.metadata)
+            if value is None and f.default is None:
+                continue  # an unset optional key (apply_overrides passes the effective config through)
             if meta.get("bands"):
                 merged, band_problems = _check_band_map(key, value, getattr(defaults, key))
                 problems += [f"{where_file}: [{name}.{key}] {p}" for p in band_problems]
@@ -251,8 +259,11 @@ def _check_list(section: str, key: str, value: list, default: list, meta: dict) 
         if len(value) != 2 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0 for x in value):
             return f"expected two positive numbers [red_gain, blue_gain], found {value!r}"
     elif key == "order":
-        if sorted(value) != sorted(set(value)) or not value or any(v not in BANDS for v in value):
-            return f"expected each of red, green, blue at most once, found {value!r}"
+        # Types first: sorted() of mixed or unhashable items would raise instead of reporting.
+        if (not value or not all(isinstance(v, str) for v in value) or len(set(value)) != len(value)
+                or any(v not in BANDS for v in value)):
+            return f"expected each of red, green, blue at most once, such as [\"red\", \"green\", \"blue\"], " \
+                   f"found {value!r}"
     elif key in ("connect", "listen"):
         bad = [v for v in value if not isinstance(v, str) or "/" not in v]
         if bad:
