@@ -42,12 +42,20 @@ from .capture import BANDS
 from .errors import PrismDepthError
 from .leds import LedError
 
-__all__ = ["SyncError", "Assignment", "SyncCounters", "SwitchRecord", "BandScheduler", "check_image",
-           "channel_dominance"]
+__all__ = ["SyncError", "SwitchingFailed", "Assignment", "SyncCounters", "SwitchRecord", "BandScheduler",
+           "check_image", "channel_dominance"]
 
 
 class SyncError(PrismDepthError, RuntimeError):
     """The frames leave no time to switch the LEDs, or the scheduler is misused."""
+
+
+class SwitchingFailed(SyncError):
+    """The LED switching thread died (a pin error): no frame can be labelled any more.
+
+    Not recoverable in-process: the daemon stops with a non-zero exit and
+    systemd restarts it (``Restart=on-failure``).
+    """
 
 
 class Assignment(NamedTuple):
@@ -394,8 +402,8 @@ class BandScheduler:
     def process(self, frame: Any) -> Assignment:
         """observe + assign + (optionally) the image check, counted. Use the frame only if ``band`` is set."""
         if self._error is not None:
-            raise SyncError(f"the LED switching thread failed: {type(self._error).__name__}: "
-                            f"{self._error}") from self._error
+            raise SwitchingFailed(f"the LED switching thread failed: {type(self._error).__name__}: "
+                                  f"{self._error}; check the LED wiring and [leds] pins/pin_factory") from self._error
         self.observe(frame)
         a = self.assign(frame)
         if a.band is not None and self.image_check and not self.check_image(frame.image, a.band):

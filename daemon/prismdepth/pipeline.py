@@ -17,6 +17,12 @@ newest waiting frame unless another has waited half of ``max_cycle_ns``
 (``queue_take="newest"``; "oldest" is first in, first out): the frame that
 completes a fused message then waits for at most one worker.
 
+Nothing kills a thread silently: an exception in a worker's frame is
+counted (``worker_errors``, ``last_error``) and the worker goes on; what
+cannot recover (the LED switching thread failed, capture failing frame after
+frame, a thread that died) sets :attr:`Pipeline.fatal`, which the daemon polls
+to exit non-zero. A replay without loop sets :attr:`Pipeline.ended`.
+
 The pipeline knows nothing of Zenoh or systemd: it talks to an *outlet*
 (``wants_points(band)``, ``put_points(message, band)``) and a heartbeat
 callable, so tests can hand it a recording fake and the daemon the real ones.
@@ -80,9 +86,13 @@ class _DropOldestQueue:
         self._cond = threading.Condition()
         self._n = 0
         self.dropped = 0
+        #: clock time since which the queue has held items without a break (None while empty)
+        self.nonempty_since_ns: int | None = None
 
     def put(self, item, key=None) -> None:
         with self._cond:
+            if not self._items:
+                self.nonempty_since_ns = self._clock()
             for k in [k for k in self._items if k[0] == key and key is not None]:
                 del self._items[k]
                 self.dropped += 1
@@ -106,6 +116,8 @@ class _DropOldestQueue:
             else:
                 k = next(reversed(self._items))
             item = self._items.pop(k)[1]
+            if not self._items:
+                self.nonempty_since_ns = None
             self._cond.notify_all()
             return item
 
@@ -151,6 +163,7 @@ class PipelineStats:
     band_frames_done: dict[str, int] = field(default_factory=dict)
     band_points: dict[str, int] = field(default_factory=dict)
     stale_band_results: int = 0
+    capture_errors: int = 0
     worker_errors: int = 0
     fused_out: int = 0
     points_out: int = 0
@@ -245,8 +258,14 @@ class Pipeline:
         self._fused_t_ns: dict[str, int] = {}  # band -> t_ns of its frame in the last fused message
         self._seq = 0
         self._first_frame = threading.Event()
-        self._last_done = time.monotonic()
+        self._last_done_ns = time.monotonic_ns()
         self._first_points = threading.Event()
+        self._busy = 0  # workers on a band frame (under _fuse_lock)
+        #: why the pipeline cannot go on (a dead thread, the LED thread failed), or None; the daemon
+        #: polls it and exits non-zero, so systemd restarts it
+        self.fatal: str | None = None
+        #: set once a replay without loop has played its last frame (the run's natural end)
+        self.ended: str | None = None
 
     # -- life cycle ----------------------------------------------------------------
 
@@ -289,82 +308,156 @@ class Pipeline:
         """Why the workers look hung (frames waiting, none finished for ``after_s``), or None.
 
         The capture thread feeds the systemd watchdog only while this is None,
-        so a matcher stuck in a kernel gets the service restarted too.
+        so a matcher stuck in a kernel gets the service restarted too. The
+        clock starts at the later of the last finished band frame and the moment
+        the queue last went from empty to holding frames: workers idle for hours
+        while nobody subscribed have not stalled when the first frame then waits.
         """
-        if len(self._queue) == 0:
+        since_ns = self._queue.nonempty_since_ns
+        if since_ns is None or len(self._queue) == 0:
             return None
-        idle_s = time.monotonic() - self._last_done
+        idle_s = (time.monotonic_ns() - max(self._last_done_ns, since_ns)) / 1e9
         if idle_s > after_s:
             return f"{len(self._queue)} band frame(s) waiting and no worker finished one for {idle_s:.0f} s"
         return None
 
+    @property
+    def idle(self) -> bool:
+        """No band frame waiting and none being worked on."""
+        with self._fuse_lock:
+            return len(self._queue) == 0 and self._busy == 0
+
+    def _set_fatal(self, why: str) -> None:
+        if self.fatal is None:
+            self.fatal = why
+        self.stats.last_error = why
+
     # -- threads -------------------------------------------------------------------
 
+    #: Failed capture iterations in a row (not camera timeouts) after which the capture thread gives up.
+    MAX_CAPTURE_ERRORS_IN_A_ROW = 30
+
     def _capture_loop(self) -> None:
-        from .camera import CameraError
+        try:
+            self._capture_frames()
+        except BaseException as exc:  # noqa: BLE001  (the daemon must learn that capture is over)
+            self._set_fatal(f"the capture thread died: {type(exc).__name__}: {exc}")
+            log.exception("the capture thread died")
+        else:
+            if self.fatal is None and self.ended is None and not self._stop.is_set():
+                self._set_fatal("the capture thread ended unexpectedly")
+
+    def _capture_frames(self) -> None:
+        from .bandsync import SwitchingFailed
+        from .camera import CameraError, EndOfFrames
 
         st = self.stats
+        errors_in_a_row = 0
         while not self._stop.is_set():
-            if self.paced and not self._queue.wait_for_room(0.5):
-                continue
             try:
-                frame = self.camera.read(timeout_s=0.5)
-            except CameraError as exc:
+                if self.paced and not self._queue.wait_for_room(0.5):
+                    continue
+                try:
+                    frame = self.camera.read(timeout_s=0.5)
+                except EndOfFrames as exc:
+                    # A replay without loop is done: the end of the run, not a timeout to retry.
+                    self.ended = str(exc)
+                    log.info("%s; the pipeline finishes the frames it holds", exc)
+                    return
+                except CameraError as exc:
+                    if self._stop.is_set():
+                        break
+                    # No heartbeat: if the camera stays silent, the watchdog restarts us.
+                    st.camera_timeouts += 1
+                    st.last_error = f"camera: {exc}"
+                    log.warning("camera: %s", exc)
+                    continue
+                self._take_frame(frame)
+                errors_in_a_row = 0
+            except SwitchingFailed as exc:
+                # The LEDs no longer follow the frames: nothing can be labelled again in this process.
+                self._set_fatal(str(exc))
+                log.error("%s", exc)
+                return
+            except Exception as exc:  # noqa: BLE001  (counted; the daemon stops if it persists)
                 if self._stop.is_set():
                     break
-                # No heartbeat: if the camera stays silent, the watchdog restarts us.
-                st.camera_timeouts += 1
-                st.last_error = f"camera: {exc}"
-                log.warning("camera: %s", exc)
-                continue
-            t_read_ns = self.clock()
-            self.heartbeat()
-            self._first_frame.set()
-            st.frames_in += 1
-            self.delivery_ms.add((t_read_ns - frame.t_ns) / 1e6)
-            # observe (timing), assign (LED log: lit / mixed / dark) and the image check, counted there.
-            band = self.scheduler.process(frame).band
-            if band is None or band not in st.band_frames_in:
-                continue
-            st.band_frames_in[band] += 1
-            if not (self.outlet.wants_points(None) or (self.publish_bands and self.outlet.wants_points(band))):
-                st.skipped_no_subscriber += 1
-                continue
-            self._queue.put((frame, band, t_read_ns), key=band)
+                errors_in_a_row += 1
+                with self._fuse_lock:
+                    st.capture_errors += 1
+                st.last_error = f"capture: {type(exc).__name__}: {exc}"
+                if errors_in_a_row == 1:
+                    log.exception("capture: a frame failed")
+                if errors_in_a_row >= self.MAX_CAPTURE_ERRORS_IN_A_ROW:
+                    self._set_fatal(f"capture failed {errors_in_a_row} times in a row, last: "
+                                    f"{type(exc).__name__}: {exc}")
+                    log.error("%s", self.fatal)
+                    return
+
+    def _take_frame(self, frame) -> None:
+        st = self.stats
+        t_read_ns = self.clock()
+        self.heartbeat()
+        self._first_frame.set()
+        st.frames_in += 1
+        self.delivery_ms.add((t_read_ns - frame.t_ns) / 1e6)
+        # observe (timing), assign (LED log: lit / mixed / dark) and the image check, counted there.
+        band = self.scheduler.process(frame).band
+        if band is None or band not in st.band_frames_in:
+            return
+        st.band_frames_in[band] += 1
+        if not (self.outlet.wants_points(None) or (self.publish_bands and self.outlet.wants_points(band))):
+            st.skipped_no_subscriber += 1
+            return
+        self._queue.put((frame, band, t_read_ns), key=band)
 
     def _worker_loop(self) -> None:
-        st = self.stats
-        while not self._stop.is_set():
-            item = self._queue.get(timeout_s=0.2)
-            if item is None:
-                continue
-            frame, band, t_read_ns = item
-            self.queue_wait_ms.add((self.clock() - t_read_ns) / 1e6)
-            t0 = time.perf_counter()
-            try:
-                result = depth_band(self.tables, band, frame.image, self.params, self.cache,
-                                    threads=self.frame_threads)
-            except Exception as exc:  # noqa: BLE001  (one bad frame must not stop the daemon)
+        try:
+            while not self._stop.is_set():
+                item = self._queue.get(timeout_s=0.2)
+                if item is None:
+                    continue
                 with self._fuse_lock:
-                    st.worker_errors += 1
-                st.last_error = f"depth {band}: {exc!r}"
-                log.exception("depth of a %s frame failed", band)
-                continue
-            self.band_ms.add(1000 * (time.perf_counter() - t0))
-            self._last_done = time.monotonic()
-            with self._fuse_lock:  # two workers count at once: += on a dict entry is not atomic
-                st.band_frames_done[band] += 1
-                st.band_points[band] += int(result.u_px.size)
-            if self.publish_bands and self.outlet.wants_points(band):
-                self.outlet.put_points(band_message(frame.seq, frame.t_ns, band, result), band)
-            self._offer(band, frame.t_ns, result)
+                    self._busy += 1
+                try:
+                    self._work(*item)
+                except Exception as exc:  # noqa: BLE001  (one bad frame must not stop the daemon)
+                    with self._fuse_lock:
+                        self.stats.worker_errors += 1
+                        n = self.stats.worker_errors
+                    self.stats.last_error = f"worker ({item[1]} frame): {type(exc).__name__}: {exc}"
+                    if n & (n - 1) == 0:  # the 1st, 2nd, 4th, 8th ...: a persistent error does not flood the log
+                        log.exception("a %s frame failed (worker error %d)", item[1], n)
+                finally:
+                    with self._fuse_lock:
+                        self._busy -= 1
+        except BaseException as exc:  # noqa: BLE001  (outside a frame: the worker itself is gone)
+            self._set_fatal(f"{threading.current_thread().name} died: {type(exc).__name__}: {exc}")
+            log.exception("a worker died")
+
+    def _work(self, frame, band: str, t_read_ns: int) -> None:
+        st = self.stats
+        self.queue_wait_ms.add((self.clock() - t_read_ns) / 1e6)
+        t0 = time.perf_counter()
+        result = depth_band(self.tables, band, frame.image, self.params, self.cache, threads=self.frame_threads)
+        self.band_ms.add(1000 * (time.perf_counter() - t0))
+        self._last_done_ns = time.monotonic_ns()
+        with self._fuse_lock:  # two workers count at once: += on a dict entry is not atomic
+            st.band_frames_done[band] += 1
+            st.band_points[band] += int(result.u_px.size)
+        if self.publish_bands and self.outlet.wants_points(band):
+            self.outlet.put_points(band_message(frame.seq, frame.t_ns, band, result), band)
+        self._offer(band, frame.t_ns, result)
 
     def _offer(self, band: str, t_ns: int, result: BandResult) -> None:
         """Keep the newest result per band; fuse once every band has one inside ``max_cycle_ns``."""
         with self._fuse_lock:
             prev = self._newest.get(band)
-            if prev is not None and prev[0] > t_ns:
-                self.stats.stale_band_results += 1  # a slower worker finished an older frame
+            fused_t_ns = self._fused_t_ns.get(band)
+            if (prev is not None and prev[0] > t_ns) or (fused_t_ns is not None and t_ns <= fused_t_ns):
+                # A slower worker finished an older frame: older than the one waiting, or than the one
+                # already fused (it must not be fused with the other bands' newer frames).
+                self.stats.stale_band_results += 1
                 return
             self._newest[band] = (t_ns, result)
             if len(self._newest) < len(self.bands):
@@ -377,7 +470,9 @@ class Pipeline:
                     if newest - self._newest[b][0] > self.max_cycle_ns:
                         del self._newest[b]
                 return
-            group = {b: self._newest.pop(b)[1] for b in self.bands}
+            group = {}
+            for b in self.bands:
+                self._fused_t_ns[b], group[b] = self._newest.pop(b)
             t_latest = max(times)
         t0 = time.perf_counter()
         fused = fuse_results(group, self.params)
@@ -417,6 +512,7 @@ class Pipeline:
             "skipped_no_subscriber": st.skipped_no_subscriber,
             "stale_band_results": st.stale_band_results,
             "camera_timeouts": st.camera_timeouts,
+            "capture_errors": st.capture_errors,
             "worker_errors": st.worker_errors,
             "last_error": st.last_error,
             "sync": sched.as_dict() if sched is not None else None,
