@@ -20,7 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from conftest import HALF, wait_for, z_errors
+import pytest
+from gpiozero.pins.mock import MockFactory, MockPin
+
+from conftest import HALF, SMALL, wait_for, z_errors
 from prismdepth.config import load_config
 from prismdepth.daemon import Daemon
 from prismdepth.wire import decode_points
@@ -160,6 +163,11 @@ def test_subprocess_publishes_right_points_and_stops_cleanly_on_sigterm(small_ca
         assert st["sync"]["rejected_mixed"] <= max(2, 0.05 * st["sync"]["frames_seen"]), st["sync"]
         assert st["sync"]["image_check_failures"] == 0
         assert st["tables"]["id"] == small_calibration.tables.table_id
+        # The outlet's and the camera's own counters reach the status too (they never did).
+        assert st["zenoh"]["points_sent"]["fused"] >= 1 and st["zenoh"]["subscribed"]["fused"] is True
+        assert st["zenoh"]["put_errors"] == 0 and "last_error" in st["zenoh"]
+        assert st["camera"]["frames"] >= st["frames_in"] > 0
+        assert {"lost_late", "dropped_full"} <= set(st["camera"])
         for (msg, attachment), t_rx in zip(sub.points[-3:], sub.received_ns[-3:]):
             assert msg.band is None and attachment
             assert 0 < (t_rx - msg.t_ns) / 1e6 < 5000  # same host, same monotonic clock
@@ -366,3 +374,246 @@ def test_reload_watchdog_feeding_stops_at_its_limit(tmp_path, caplog):
             assert not feeders()
     finally:
         notify.close()
+
+
+# -- the review's findings: each test fails on the code before its fix ---------------------------------
+
+
+class RecordingFactory(MockFactory):
+    """A real MockFactory that remembers being closed (an lgpio factory holds a gpiochip handle)."""
+
+    made: list = []
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.closed = False
+        RecordingFactory.made.append(self)
+
+    def close(self):
+        self.closed = True
+        super().close()
+
+
+class BreakablePin(MockPin):
+    """A MockPin whose writes fail once ``broken`` is set, as an lgpio pin does when its chip goes away."""
+
+    broken = threading.Event()
+
+    def _set_state(self, value):
+        if BreakablePin.broken.is_set():
+            raise OSError(5, "GPIO chip went away")
+        super()._set_state(value)
+
+
+@pytest.fixture
+def recorded_factories(monkeypatch):
+    """Every pin factory the daemon makes is a RecordingFactory of BreakablePin pins."""
+    from prismdepth import leds
+
+    real = leds.make_pin_factory
+    RecordingFactory.made = []
+    BreakablePin.broken.clear()
+
+    def make_pin_factory(name, *, pwm=False):
+        return RecordingFactory(pin_class=BreakablePin) if name == "mock" else real(name, pwm=pwm)
+
+    monkeypatch.setattr(leds, "make_pin_factory", make_pin_factory)
+    yield RecordingFactory.made
+    BreakablePin.broken.clear()
+
+
+def _run_in_thread(daemon: Daemon):
+    result: dict = {}
+    runner = threading.Thread(target=lambda: result.update(rc=daemon.run()), daemon=True)
+    runner.start()
+    return runner, result
+
+
+def _running(daemon: Daemon) -> bool:
+    parts = daemon._parts
+    return parts is not None and parts.pipeline is not None and parts.pipeline.stats.frames_in > 0
+
+
+def test_a_failed_led_thread_stops_the_daemon_with_exit_1(small_calibration, sim_cache, tmp_path, monkeypatch,
+                                                          recorded_factories, caplog):
+    # Regression: the capture thread died of the LED thread's SyncError, while status went on with frozen
+    # counters and the alive token stayed up; nothing but a systemd watchdog (not under --sim) noticed.
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+    cfg = load_config(write_config(tmp_path / "d.toml", tables=small_calibration.tables_dir, sim_cache=sim_cache,
+                                   port=_free_port()))
+    daemon = Daemon(cfg)
+    with caplog.at_level("INFO", logger="prismdepth"):
+        runner, result = _run_in_thread(daemon)
+        try:
+            assert wait_for(lambda: _running(daemon), 240)
+            BreakablePin.broken.set()
+            runner.join(60)
+        finally:
+            daemon.request_stop()
+            runner.join(10)
+    assert result.get("rc") == 1, caplog.text
+    assert "stopping: the LED switching thread failed: OSError" in caplog.text and "systemd restarts" in caplog.text
+    # The factory the daemon made for its LEDs is closed with them (finding 12).
+    assert len(recorded_factories) == 1 and recorded_factories[0].closed
+
+
+def test_the_shared_default_pin_factory_is_left_open(small_calibration, sim_cache, tmp_path, monkeypatch):
+    # [leds] pin_factory = "default" is gpiozero's global factory: the daemon did not make it, so it must
+    # not close it (other devices of the process use it).
+    from gpiozero import Device
+
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+    shared = RecordingFactory()
+    monkeypatch.setattr(Device, "pin_factory", shared)
+    config = write_config(tmp_path / "d.toml", tables=small_calibration.tables_dir, sim_cache=sim_cache,
+                          port=_free_port())
+    config.write_text(config.read_text().replace('pin_factory = "mock"', 'pin_factory = "default"'))
+    daemon = Daemon(load_config(config), duration_s=0.5)
+    assert daemon.run() == 0
+    assert not shared.closed
+    shared.reset()
+
+
+def test_sighup_refuses_what_cannot_work_before_tearing_the_pipeline_down(small_calibration, tables_copy,
+                                                                          sim_cache, tmp_path, monkeypatch,
+                                                                          recorded_factories, caplog):
+    # Regression: a reload closed the running pipeline first and only then found a frame size the tables
+    # do not fit, a [sync] band the tables lack or a bad Zenoh config file: the sensor went down.
+    import json as json_
+
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+    meta = json_.loads((tables_copy / "tables.json").read_text())
+    meta["bands"] = ["red", "green"]  # a set without blue
+    (tables_copy / "tables.json").write_text(json_.dumps(meta))
+    port = _free_port()
+    config = write_config(tmp_path / "d.toml", tables=small_calibration.tables_dir, sim_cache=sim_cache, port=port)
+    good = config.read_text()
+    bad = {
+        "the [camera] width x height is 328x246": good.replace(f"width = {HALF[0]}\nheight = {HALF[1]}",
+                                                                f"width = {SMALL[0]}\nheight = {SMALL[1]}"),
+        "[sync] order cycles blue but the tables": good.replace(str(small_calibration.tables_dir), str(tables_copy)),
+        "missing.json5: no such Zenoh config file": good.replace("[zenoh]\n", f'[zenoh]\nconfig_file = '
+                                                                 f'"{tmp_path / "missing.json5"}"\n'),
+    }
+    daemon = Daemon(load_config(config), config_path=str(config))
+    with caplog.at_level("INFO", logger="prismdepth"):
+        runner, result = _run_in_thread(daemon)
+        try:
+            assert wait_for(lambda: _running(daemon), 240)
+            parts = daemon._parts
+            for i, (needle, text) in enumerate(bad.items(), start=1):
+                config.write_text(text)
+                daemon.request_reload()
+                assert wait_for(lambda: caplog.text.count("keeping the running config") == i, 60), caplog.text
+                assert needle in caplog.text.split("keeping the running config")[-1], (needle, caplog.text)
+                assert daemon._parts is parts and runner.is_alive()
+                frames = parts.pipeline.stats.frames_in
+                assert wait_for(lambda: parts.pipeline.stats.frames_in > frames, 10)  # still capturing
+            assert daemon.reloads == 0 and len(recorded_factories) == 1
+            # A good config still reloads: the old LEDs' factory is closed, not leaked (finding 12).
+            config.write_text(good.replace('name = "testbot"', 'name = "renamed"'))
+            daemon.request_reload()
+            assert wait_for(lambda: daemon.reloads == 1, 120), caplog.text
+            assert len(recorded_factories) == 2 and recorded_factories[0].closed
+            assert not recorded_factories[1].closed
+        finally:
+            daemon.request_stop()
+            runner.join(10)
+    assert result.get("rc") == 0 and recorded_factories[1].closed
+
+
+def test_sigterm_during_a_reload_abandons_it_and_stops(small_calibration, sim_cache, tmp_path, monkeypatch,
+                                                      caplog):
+    # Regression: a SIGTERM during SIGHUP's reload only set a flag, read once the whole reload (tables,
+    # warm-up, camera, Zenoh, first frame: many seconds) was done, past the 2 s the spec gives a stop.
+    # The daemon runs in the main thread here, so the real signal handler interrupts the held warm-up.
+    from prismdepth import pipeline
+    from prismdepth.sdnotify import Notifier
+
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+    real_warm_up = pipeline.warm_up
+    warm_ups, reload_held, release = [], threading.Event(), threading.Event()
+
+    def warm_up(*args, **kwargs):
+        warm_ups.append(1)
+        if len(warm_ups) > 1:  # the reload's, not the start's
+            reload_held.set()
+            release.wait(120)
+        return real_warm_up(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "warm_up", warm_up)
+    config = write_config(tmp_path / "d.toml", tables=small_calibration.tables_dir, sim_cache=sim_cache,
+                          port=_free_port())
+    notify = NotifySocket(tmp_path / "notify.sock")
+    daemon = Daemon(load_config(config), config_path=str(config), notifier=Notifier(notify.path))
+
+    def drive():
+        if notify.wait_for("READY=1", 240):
+            daemon.request_reload()
+            if reload_held.wait(60):
+                os.kill(os.getpid(), signal.SIGTERM)
+                return
+        daemon.request_stop()  # start-up or the reload never got that far: end the test's daemon anyway
+
+    previous = signal.signal(signal.SIGTERM, daemon.request_stop)
+    driver = threading.Thread(target=drive, daemon=True)
+    try:
+        with caplog.at_level("INFO", logger="prismdepth"):
+            driver.start()
+            rc = daemon.run()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        release.set()
+        driver.join(10)
+        msgs = notify.drain()
+        notify.close()
+    assert reload_held.is_set(), caplog.text
+    assert rc == 0 and daemon.reloads == 0
+    assert "the reload was abandoned: a stop was requested" in caplog.text
+    reloading = [i for i, m in enumerate(msgs) if "RELOADING=1" in m]
+    assert reloading and not any("READY=1" in m for m in msgs[reloading[0]:]), msgs
+    assert any("STOPPING=1" in m for m in msgs[reloading[0]:])
+    assert daemon._parts is None or not daemon._parts.closers  # everything closed
+
+
+def test_a_replay_without_loop_ends_the_run_with_exit_0(small_calibration, small_scene, tmp_path):
+    # Regression: at the end of a replay with loop = false the capture loop retried at once, for ever,
+    # logging a camera warning each time; the daemon never exited.
+    config = write_config(tmp_path / "d.toml", tables=small_calibration.tables_dir, sim_cache=tmp_path,
+                          port=_free_port(), extra=f'[replay]\ncaptures = "{small_scene.captures}"\nfps = 0.0\n'
+                                                   "loop = false\n")
+    config.write_text(config.read_text().replace('backend = "sim"', 'backend = "replay"'))
+    notify = NotifySocket(tmp_path / "n.sock")
+    rc, err, msgs = _run_to_exit(config, tmp_path, notify, timeout_s=180)
+    notify.close()
+    assert rc == 0, err
+    assert err.count("finished after 3 frames") == 2, err  # the pipeline's line and the daemon's, once each
+    assert "WARNING prismdepth.pipeline: camera" not in err
+    assert any("READY=1" in m for m in msgs) and any("STOPPING=1" in m for m in msgs)
+
+
+@pytest.fixture(scope="module")
+def small_replay(tmp_path_factory, rig):
+    """One R/G/B cycle of the default scene at 328x246, a size the half-size tables were not built for."""
+    from prismdepth.scene import load_scene
+    from prismdepth.simulate import simulate_scene
+
+    root = tmp_path_factory.mktemp("small-replay")
+    simulate_scene(rig, load_scene("default"), root / "scene", width=SMALL[0], height=SMALL[1], seed=5,
+                   truth=False, progress=None)
+    return root / "scene"
+
+
+def test_a_replay_of_another_size_than_the_tables_exits_2_before_ready(small_calibration, small_replay, tmp_path):
+    # Regression: the frame-size check used [camera] width/height, never the replay set's own size, so a
+    # 328x246 replay against 820x616 tables passed it and the daemon published nonsense.
+    config = write_config(tmp_path / "d.toml", tables=small_calibration.tables_dir, sim_cache=tmp_path,
+                          port=_free_port(), extra=f'[replay]\ncaptures = "{small_replay}"\n')
+    config.write_text(config.read_text().replace('backend = "sim"', 'backend = "replay"'))
+    notify = NotifySocket(tmp_path / "n.sock")
+    rc, err, msgs = _run_to_exit(config, tmp_path, notify)
+    notify.close()
+    assert rc == 2, err
+    assert f"built for {HALF[0]}x{HALF[1]} frames but the replay set {small_replay} is {SMALL[0]}x{SMALL[1]}" in err
+    assert "recalibrate at this size" in err
+    assert not any("READY=1" in m for m in msgs)

@@ -10,6 +10,7 @@ import threading
 
 import numpy as np
 import pytest
+from gpiozero.pins.mock import MockFactory, MockPin
 
 from conftest import HALF, wait_for, z_errors
 from prismdepth.bandsync import BandScheduler
@@ -204,3 +205,183 @@ def test_queue_takes_oldest_or_newest_and_never_starves_a_band():
         _DropOldestQueue(3, take="newest")
     with pytest.raises(ValueError, match="take must be 'oldest' or 'newest'"):
         _DropOldestQueue(3, take="lifo")
+
+
+class FailingOutlet(RecordingOutlet):
+    """Refuses the first ``failures`` puts, as an outlet whose network call raises would."""
+
+    def __init__(self, failures: int):
+        super().__init__()
+        self.failures = failures
+
+    def put_points(self, message, band=None):
+        with self.lock:
+            if self.failures > 0:
+                self.failures -= 1
+                raise RuntimeError("put refused")
+        super().put_points(message, band)
+
+
+def test_a_worker_error_after_depth_is_counted_and_the_workers_go_on(small_calibration, small_scene, warm_cache):
+    # Regression: only depth_band was inside the worker's try; an exception from put_points (or the
+    # fusion, or nearest_object) ended the worker thread silently, and the daemon still looked healthy.
+    outlet = FailingOutlet(failures=2)
+    camera = ReplayCamera(small_scene.captures, fps=None, loop=True)
+    pipe = Pipeline(camera=camera, scheduler=BandScheduler(None), tables=small_calibration.tables, outlet=outlet,
+                    workers=1, cache=warm_cache)
+    pipe.start()
+    try:
+        assert wait_for(lambda: len(outlet.messages) >= 2, 60), pipe.status()
+    finally:
+        pipe.stop()
+    st = pipe.status()
+    assert st["worker_errors"] == 2 and "RuntimeError: put refused" in st["last_error"]
+    assert pipe.fatal is None
+
+
+class FailingPin(MockPin):
+    """A MockPin whose writes fail once ``broken`` is set, as an lgpio pin does when its chip goes away."""
+
+    broken = threading.Event()
+
+    def _set_state(self, value):
+        if FailingPin.broken.is_set():
+            raise OSError(5, "GPIO chip went away")
+        super()._set_state(value)
+
+
+def test_a_failed_led_thread_is_fatal_for_the_pipeline(small_calibration, warm_cache, sim_cache):
+    # Regression: the SyncError that process() raises once the LED thread failed killed the capture
+    # thread silently: counters froze and nothing told the daemon.
+    FailingPin.broken.clear()
+    leds = BandLeds({"red": 17, "green": 27, "blue": 22}, pin_factory=MockFactory(pin_class=FailingPin))
+    camera = SimCamera("default", "default", leds=leds, width=HALF[0], height=HALF[1], frame_duration_us=50000,
+                       exposure_us=8000, readout_us=18000, cache_dir=sim_cache)
+    scheduler = BandScheduler(leds, guard_us=1000)
+    pipe = Pipeline(camera=camera, scheduler=scheduler, tables=small_calibration.tables, outlet=RecordingOutlet(),
+                    cache=warm_cache)
+    try:
+        scheduler.start()
+        pipe.start()
+        assert wait_for(lambda: pipe.stats.frames_in >= 3, 60)
+        FailingPin.broken.set()
+        assert wait_for(lambda: pipe.fatal is not None, 30), pipe.status()
+        capture = next(t for t in pipe._threads if t.name == "prismdepth-capture")
+        assert wait_for(lambda: not capture.is_alive(), 10)
+    finally:
+        FailingPin.broken.clear()
+        pipe.stop()
+        scheduler.close()
+        leds.close()
+    assert "the LED switching thread failed: OSError" in pipe.fatal and "[leds]" in pipe.fatal
+    assert pipe.status()["last_error"] == pipe.fatal
+
+
+def test_a_replay_without_loop_ends_the_pipeline_instead_of_retrying(small_calibration, small_scene, warm_cache):
+    # Regression: EndOfFrames is a CameraError, so the capture loop counted a camera timeout, logged a
+    # warning and read again at once, for ever (a full core, thousands of warnings a second).
+    outlet = RecordingOutlet()
+    camera = ReplayCamera(small_scene.captures, fps=None, loop=False)
+    pipe = Pipeline(camera=camera, scheduler=BandScheduler(None), tables=small_calibration.tables, outlet=outlet,
+                    cache=warm_cache)
+    pipe.start()
+    try:
+        assert wait_for(lambda: pipe.ended is not None and pipe.idle, 60), pipe.status()
+        capture = next(t for t in pipe._threads if t.name == "prismdepth-capture")
+        assert wait_for(lambda: not capture.is_alive(), 10)
+    finally:
+        pipe.stop()
+    st = pipe.status()
+    assert "finished after 3 frames" in pipe.ended and pipe.fatal is None
+    assert st["camera_timeouts"] == 0 and st["frames_in"] == 3
+    assert [m.seq for b, m in outlet.messages if b is None] == [1]  # the one cycle, fused
+
+
+def test_a_result_older_than_the_fused_one_is_not_fused_with_newer_bands(small_calibration, small_scene,
+                                                                       warm_cache):
+    # Regression: _fused_t_ns was never used. After a fusion took every band, a slower worker's older
+    # red result was accepted and fused with the next green and blue.
+    from prismdepth.depth import depth_band
+
+    cs = read_capture_set(small_scene.captures)
+    images = {b: cs.load_image(e[0]) for b, e in next(iter(cs.scene_cycles().values())).items()}
+    results = {b: depth_band(small_calibration.tables, b, images[b], DepthParams(), warm_cache) for b in images}
+    outlet = RecordingOutlet()
+    pipe = Pipeline(camera=ReplayCamera(small_scene.captures, fps=None), scheduler=BandScheduler(None),
+                    tables=small_calibration.tables, outlet=outlet, cache=warm_cache)
+    ms = 1_000_000
+    for band, t_ns in (("red", 100 * ms), ("green", 110 * ms), ("blue", 120 * ms)):
+        pipe._offer(band, t_ns, results[band])
+    assert len(outlet.messages) == 1
+    pipe._offer("red", 90 * ms, results["red"])  # finished late by a slower worker: older than the fused red
+    pipe._offer("green", 140 * ms, results["green"])
+    pipe._offer("blue", 150 * ms, results["blue"])
+    assert len(outlet.messages) == 1 and pipe.stats.stale_band_results == 1
+    pipe._offer("red", 130 * ms, results["red"])  # the next red completes the next cycle
+    assert len(outlet.messages) == 2 and outlet.messages[-1][1].t_ns == 150 * ms
+
+
+def test_idle_workers_are_no_stall_when_a_subscriber_appears(small_calibration, small_scene, warm_cache,
+                                                             monkeypatch, caplog):
+    # Regression: the stall clock only moved when a worker finished. After a long time without
+    # subscribers, the first frame queued for a new one read as "no worker finished one for N s": a
+    # watchdog ping skipped and _stall_logged set for good, so a real stall later went unlogged.
+    import time
+
+    import prismdepth.pipeline as pipeline_module
+    from prismdepth.config import load_config
+    from prismdepth.daemon import Daemon, _Parts
+
+    real_depth_band = pipeline_module.depth_band
+    hold, release = threading.Event(), threading.Event()
+
+    def held_depth_band(*args, **kwargs):
+        if hold.is_set():
+            release.wait(60)  # a kernel that hangs until the test lets it go
+        return real_depth_band(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline_module, "depth_band", held_depth_band)
+    outlet = RecordingOutlet(subscribed=False)
+    camera = ReplayCamera(small_scene.captures, fps=100.0, loop=True)
+    pipe = Pipeline(camera=camera, scheduler=BandScheduler(None), tables=small_calibration.tables, outlet=outlet,
+                    workers=1, cache=warm_cache)
+    daemon = Daemon(load_config(None))
+    daemon.stall_after_s = 2.0
+    daemon._parts = _Parts(daemon.cfg, small_calibration.tables, pipeline=pipe)
+
+    def heartbeat():
+        daemon._last_watchdog = 0.0  # not rate-limited here
+        daemon._heartbeat()
+
+    after_s = daemon.stall_after_s
+    t0 = time.monotonic()
+    pipe.start()
+    try:
+        # Nobody subscribes for longer than the stall limit: the workers idle, nothing is queued.
+        assert wait_for(lambda: pipe.stats.skipped_no_subscriber >= 6 and time.monotonic() - t0 > after_s + 0.5,
+                        30)
+        hold.set()
+        outlet.subscribed = True
+        assert wait_for(lambda: len(pipe._queue) > 0, 10)
+        assert pipe.stalled(after_s=after_s) is None  # it has just started waiting
+        # A worker that really hangs is still reported, once, and again after it recovered.
+        with caplog.at_level("INFO", logger="prismdepth"):
+            assert wait_for(lambda: pipe.stalled(after_s=after_s) is not None, 30)
+            heartbeat()
+            heartbeat()
+            assert caplog.text.count("not feeding the watchdog") == 1
+            hold.clear()
+            release.set()
+            assert wait_for(lambda: len(outlet.messages) >= 1, 60)
+            assert wait_for(lambda: pipe.stalled(after_s=after_s) is None, 10)
+            heartbeat()
+            assert "feeding the watchdog" in caplog.text and not daemon._stall_logged
+            release.clear()
+            hold.set()
+            assert wait_for(lambda: pipe.stalled(after_s=after_s) is not None, 30)
+            heartbeat()
+            assert caplog.text.count("not feeding the watchdog") == 2
+    finally:
+        hold.clear()
+        release.set()
+        pipe.stop()

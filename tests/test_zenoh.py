@@ -27,10 +27,14 @@ from conftest import wait_for
 from prismdepth.cli import main
 from prismdepth.errors import ZenohError
 from prismdepth.wire import PointsMessage, decode_attachment, decode_points
-from prismdepth.zenoh_io import REORDER_WINDOW, Keys, Outlet, ZenohSettings, _Stream, open_session, snapshot
+from prismdepth.zenoh_io import (REORDER_WINDOW, Keys, Outlet, ZenohSettings, _Stream, open_session, snapshot,
+                                 zenoh_config)
 
 REPO = Path(__file__).resolve().parents[1]
-INFO = {"version": "test", "tables": {"image": {"width": 820, "height": 616}, "z_mm": [600.0, 1200.0]},
+# "z_mm" as tables.json stores it and the daemon's info forwards it (a dict, not a list: snapshot read a
+# list only, so its colour scale always fell back to the points' own range).
+INFO = {"version": "test", "tables": {"image": {"width": 820, "height": 616},
+                                      "z_mm": {"min": 600.0, "max": 1200.0, "values": [600.0, 900.0, 1200.0]}},
         "config": {"device": {"name": "t"}}}
 
 
@@ -562,6 +566,39 @@ def test_config_file_and_its_errors(tmp_path, endpoint, device):
     bad.write_text("{ mode: 'pear' }")
     with pytest.raises(ZenohError, match=r"not a valid Zenoh config: .*unknown variant `pear`"):
         open_session(ZenohSettings(config_file=bad))
+
+
+def test_a_zenoh_config_file_sets_mode_and_scouting_unless_the_daemon_config_does(tmp_path):
+    # Regression: [zenoh] mode ("peer") and multicast_scouting (true) were always passed as overrides, so
+    # a file's mode "client" and scouting.multicast.enabled false came out as peer with multicast on.
+    from prismdepth.config import parse_config
+    from prismdepth.daemon import zenoh_settings
+
+    f = tmp_path / "zenoh.json5"
+    f.write_text('{ mode: "client", scouting: { multicast: { enabled: false } } }')
+
+    def effective(**zenoh_keys):
+        conf = zenoh_config(zenoh_settings(parse_config({"zenoh": {"config_file": str(f), **zenoh_keys}})))
+        return json.loads(conf.get_json("mode")), json.loads(conf.get_json("scouting/multicast/enabled"))
+
+    assert effective() == ("client", False)
+    assert effective(mode="peer", multicast_scouting=True) == ("peer", True)  # given keys still override
+    assert effective(mode="router") == ("router", False)
+    # No file: nothing set, Zenoh's defaults (null = peer mode, multicast on).
+    conf = zenoh_config(zenoh_settings(parse_config({})))
+    assert (conf.get_json("mode"), conf.get_json("scouting/multicast/enabled")) == ("null", "null")
+
+
+def test_an_outlet_that_cannot_be_built_closes_the_session_it_was_given(endpoint):
+    # Regression: a bad prefix or device name raised before the declarations' try, and the session the
+    # outlet owns was left open.
+    session = open_session(ZenohSettings(listen=[endpoint], multicast_scouting=False))
+    try:
+        with pytest.raises(ZenohError, match=r"zenoh prefix 'a//b': expected one or more non-empty key chunks"):
+            Outlet(session, ZenohSettings(prefix="a//b", device="cam"))
+        assert session.is_closed()
+    finally:
+        session.close()
 
 
 def test_bad_endpoints_and_names(endpoint):

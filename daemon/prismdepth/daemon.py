@@ -12,9 +12,16 @@ pipeline is closed, kernels warmed and the camera restarted for the new one), so
 a thread feeds it then, for at most ``RELOAD_WATCHDOG_LIMIT_S``.
 
 Signals: SIGTERM and SIGINT stop within about 2 s (LEDs off, Zenoh closed,
-exit 0). SIGHUP re-reads the config file: a new config that does not parse,
-or whose tables do not load, is logged and the running one kept; a good one
-replaces the running pipeline (RELOADING=1 ... READY=1).
+exit 0), also during start-up and during a reload (which is then abandoned).
+SIGHUP re-reads the config file: a new config that does not parse, whose
+tables do not load, or that does not fit them or Zenoh (frame size, bands,
+the Zenoh config file) is logged and the running one kept; a good one replaces
+the running pipeline (RELOADING=1 ... READY=1).
+
+The run ends with exit 0 on SIGTERM/SIGINT, at ``--duration`` and when a
+replay without ``loop`` has played its last frame; with exit 1 when the
+pipeline cannot go on (the capture thread or a worker died, the LED switching
+thread failed), so that systemd's ``Restart=on-failure`` restarts it.
 """
 
 from __future__ import annotations
@@ -33,11 +40,12 @@ from typing import Any, Callable, Iterator
 from . import __version__
 from .config import DaemonConfig, apply_overrides, config_to_dict, load_config
 from .depth import DepthParams
-from .errors import PrismDepthError
+from .errors import ConfigError, PrismDepthError
 from .tables import Tables, load_tables
 from .wire import FORMAT as WIRE_FORMAT
 
-__all__ = ["Daemon", "run", "open_daemon_camera", "sim_tables_dir", "read_cpu_temperature_c", "read_throttled"]
+__all__ = ["Daemon", "run", "open_daemon_camera", "zenoh_settings", "check_config_fits", "sim_tables_dir",
+           "read_cpu_temperature_c", "read_throttled"]
 
 log = logging.getLogger("prismdepth")
 
@@ -156,8 +164,58 @@ def open_daemon_camera(cfg: DaemonConfig, leds, scene=None):
                        camera_num=cam.camera_num, buffer_count=cam.buffer_count)
 
 
+def zenoh_settings(cfg: DaemonConfig):
+    """The :class:`~prismdepth.zenoh_io.ZenohSettings` of ``[zenoh]`` and ``[pipeline]``.
+
+    ``mode = ""`` and an absent ``multicast_scouting`` are left to the Zenoh
+    config file (or Zenoh's defaults): only keys that were given override it.
+    """
+    from .zenoh_io import ZenohSettings
+
+    z = cfg.zenoh
+    return ZenohSettings(config_file=Path(z.config_file) if z.config_file else None, mode=z.mode or None,
+                         connect=list(z.connect), listen=list(z.listen), prefix=z.prefix, device=cfg.device.name,
+                         publish_bands=cfg.pipeline.publish_bands,
+                         skip_without_subscribers=cfg.pipeline.skip_without_subscribers,
+                         multicast_scouting=z.multicast_scouting, publish_nearest=cfg.pipeline.publish_nearest)
+
+
+def check_config_fits(cfg: DaemonConfig, tables: Tables) -> None:
+    """What would fail only once the hardware is opened, checked without opening anything.
+
+    The configured frame size against the tables (a replay's own size, from its
+    ``capture.json``), the ``[sync] order`` bands against the tables' bands, and
+    the Zenoh config (the JSON5 file parsed, no session opened). A reload runs
+    this before it tears the running pipeline down.
+
+    Raises
+    ------
+    TablesError, ConfigError, ZenohError, CameraError
+    """
+    from .zenoh_io import zenoh_config
+
+    if cfg.camera.backend == "replay":
+        from .camera import CameraError
+        from .capture import read_capture_set
+        from .errors import CaptureError
+
+        try:
+            cs = read_capture_set(cfg.replay.captures)
+        except CaptureError as exc:
+            raise CameraError(f"cannot replay {cfg.replay.captures}: {exc}") from None
+        tables.check_frame_size(cs.width, cs.height, f"the replay set {cfg.replay.captures}")
+    else:
+        tables.check_frame_size(cfg.camera.width, cfg.camera.height, "the [camera] width x height")
+    missing = [b for b in cfg.sync.order if b not in tables.bands]
+    if missing:
+        raise ConfigError(f"[sync] order cycles {', '.join(missing)} but the tables in {tables.root} hold only "
+                          f"{', '.join(tables.bands)}; remove {', '.join(missing)} from [sync] order or "
+                          "calibrate with every band", path=cfg.source)
+    zenoh_config(zenoh_settings(cfg))
+
+
 class StartupInterrupted(Exception):
-    """SIGTERM or SIGINT arrived before the daemon was ready."""
+    """SIGTERM or SIGINT arrived before the daemon was ready, or during a reload."""
 
 
 @dataclass
@@ -185,6 +243,9 @@ class _Parts:
 class Daemon:
     """The service: see the module docstring. ``run()`` returns the exit status."""
 
+    #: Frames waiting and no band frame finished for this long, s: the watchdog goes unfed.
+    stall_after_s = 10.0
+
     def __init__(self, cfg: DaemonConfig, *, config_path: str | None = None, overrides: dict | None = None,
                  duration_s: float | None = None, notifier=None):
         from .sdnotify import Notifier
@@ -203,44 +264,51 @@ class Daemon:
         self.first_points_s: float | None = None
         self._last_watchdog = 0.0
         self._ready = False
+        self._reloading = False
         self._stall_logged = False
         self._cpu0 = (time.monotonic(), os.times())
         self._rate0: tuple[float, int, int] | None = None
 
     # -- building and tearing down one configuration ---------------------------------
 
+    def _check_stop(self) -> None:
+        """Between the steps of a start or a reload: a stop requested meanwhile ends it here."""
+        if self._stop.is_set():
+            raise StartupInterrupted("stop requested")
+
     def _open(self, cfg: DaemonConfig, tables: Tables) -> _Parts:
         from .bandsync import BandScheduler
         from .leds import BandLeds, make_pin_factory
         from .pipeline import Pipeline, warm_up
-        from .zenoh_io import Outlet, ZenohSettings, open_session
+        from .zenoh_io import Outlet, open_session
 
         parts = _Parts(cfg, tables)
         try:
             cam = cfg.camera
-            tables.check_frame_size(cam.width, cam.height, "the camera's configured frame")
+            check_config_fits(cfg, tables)
             params = depth_params(cfg)
             cache: dict = {}
             self.notifier.status("compiling kernels and filling caches")
             log.info("warm-up (numba JIT or its cache) took %.2f s", warm_up(tables, params, cache))
+            self._check_stop()
             bands = tuple(cfg.sync.order)
             if cam.backend != "replay":
+                factory = make_pin_factory(cfg.leds.pin_factory, pwm=cfg.leds.pwm)
+                # A factory made here (lgpio opens a gpiochip handle) is ours to close, with the LEDs;
+                # "default" (None) is gpiozero's shared one, which must stay open.
                 parts.leds = BandLeds(cfg.leds.pins, brightness=cfg.leds.brightness, pwm=cfg.leds.pwm,
-                                      active_high=cfg.leds.active_high,
-                                      pin_factory=make_pin_factory(cfg.leds.pin_factory, pwm=cfg.leds.pwm))
+                                      active_high=cfg.leds.active_high, pin_factory=factory,
+                                      close_pin_factory=factory is not None)
                 parts.closers.append(parts.leds.close)
             parts.camera = open_daemon_camera(cfg, parts.leds)
             parts.closers.append(parts.camera.close)
+            # Every backend knows its real frame size; a replay set's is its own, not [camera]'s.
+            tables.check_frame_size(parts.camera.width, parts.camera.height, f"the {cam.backend} camera's frame")
             parts.scheduler = BandScheduler(parts.leds, order=bands, guard_us=cfg.sync.guard_us,
                                             image_check=cfg.sync.image_check)
             parts.closers.append(parts.scheduler.close)
-            z = cfg.zenoh
-            settings = ZenohSettings(config_file=Path(z.config_file) if z.config_file else None, mode=z.mode,
-                                     connect=list(z.connect), listen=list(z.listen), prefix=z.prefix,
-                                     device=cfg.device.name, publish_bands=cfg.pipeline.publish_bands,
-                                     skip_without_subscribers=cfg.pipeline.skip_without_subscribers,
-                                     multicast_scouting=z.multicast_scouting,
-                                     publish_nearest=cfg.pipeline.publish_nearest)
+            self._check_stop()
+            settings = zenoh_settings(cfg)
             # The outlet owns the session (its close() closes it; so does a failed init).
             parts.outlet = Outlet(open_session(settings), settings, info=self.info)
             parts.closers.append(parts.outlet.close)
@@ -259,10 +327,16 @@ class Daemon:
                 parts.scheduler.start()  # lights the first band; switches once frames show the timing
             parts.pipeline.start()
             parts.closers.append(parts.pipeline.stop)
-            if not parts.pipeline.wait_first_frame(FIRST_FRAME_TIMEOUT_S):
-                raise PrismDepthError(f"the {cam.backend} camera started but delivered no frame within "
-                                      f"{FIRST_FRAME_TIMEOUT_S:.0f} s; check the camera cable and "
-                                      "`rpicam-hello --list-cameras`")
+            deadline = time.monotonic() + FIRST_FRAME_TIMEOUT_S
+            while not parts.pipeline.wait_first_frame(min(0.1, max(0.0, deadline - time.monotonic()))):
+                self._check_stop()
+                if parts.pipeline.ended is not None or parts.pipeline.fatal is not None:
+                    raise PrismDepthError(f"the {cam.backend} camera delivered no frame: "
+                                          f"{parts.pipeline.ended or parts.pipeline.fatal}")
+                if time.monotonic() >= deadline:
+                    raise PrismDepthError(f"the {cam.backend} camera started but delivered no frame within "
+                                          f"{FIRST_FRAME_TIMEOUT_S:.0f} s; check the camera cable and "
+                                          "`rpicam-hello --list-cameras`")
         except BaseException:
             parts.close()
             raise
@@ -279,9 +353,12 @@ class Daemon:
             return
         self._last_watchdog = now
         parts = self._parts
-        stall = parts.pipeline.stalled() if parts is not None and parts.pipeline is not None else None
+        stall = parts.pipeline.stalled(self.stall_after_s) if parts is not None and parts.pipeline is not None else None
         if stall is None:
             self.notifier.watchdog()
+            if self._stall_logged:
+                self._stall_logged = False  # so that a later stall is logged again
+                log.info("the workers finish band frames again: feeding the watchdog")
         elif not self._stall_logged:
             self._stall_logged = True
             log.error("not feeding the watchdog: %s", stall)
@@ -317,24 +394,34 @@ class Daemon:
             "tables": {"id": parts.tables.table_id, "tables_json_sha256": parts.tables.meta.get("_sha256")}
             if parts else None,
             "first_points_s": self.first_points_s,
+            # The outlet's counters (puts refused by Zenoh, messages sent per key, who subscribes) and the
+            # camera backend's own (picamera2: rejected_settings, timeouts; sim: lost_late, dropped_full).
+            "zenoh": parts.outlet.stats() if parts and parts.outlet else None,
+            "camera": dict(getattr(parts.camera, "stats", {}) or {}) if parts and parts.camera else None,
         }
 
     # -- the service -----------------------------------------------------------------
 
     def request_stop(self, *_args) -> None:
         self._stop.set()
-        if not self._ready and _args:
-            # A signal during start-up (tables, JIT, a first sim render can take a minute): abort it
-            # now rather than after READY; _open closes what it had opened.
-            raise StartupInterrupted("stopped by a signal during start-up")
+        if _args and (not self._ready or self._reloading):
+            # A signal during start-up or a reload (tables, JIT, a first sim render can take a minute):
+            # abort it now rather than once it is done; _open closes what it had opened.
+            raise StartupInterrupted("stopped by a signal during " + ("a reload" if self._ready else "start-up"))
 
     def request_reload(self, *_args) -> None:
         self._reload.set()
 
     def run(self) -> int:
+        """Run until stopped; the exit status (0: stopped or done, 1: the pipeline failed)."""
         self.restarts = _count_start()
-        tables = load_tables(self.cfg.tables.dir)  # TablesError: caller exits 2 before READY
-        self._parts = self._open(self.cfg, tables)
+        try:
+            tables = load_tables(self.cfg.tables.dir)  # TablesError: caller exits 2 before READY
+            self._check_stop()
+            self._parts = self._open(self.cfg, tables)
+        except StartupInterrupted:
+            log.info("stopped during start-up; nothing was left running")
+            return 0
         self._ready = True
         if self._stop.is_set():
             self._parts.close()
@@ -344,12 +431,21 @@ class Daemon:
                  tables.table_id, self.cfg.camera.backend)
         deadline = None if self.duration_s is None else time.monotonic() + self.duration_s
         next_status = time.monotonic()
+        rc = 0
         try:
             while not self._stop.is_set():
                 now = time.monotonic()
                 if deadline is not None and now >= deadline:
                     break
-                if self.first_points_s is None and self._parts.pipeline.published:
+                pipeline = self._parts.pipeline
+                if pipeline.fatal is not None:
+                    log.error("stopping: %s (exit 1, so that systemd restarts the daemon)", pipeline.fatal)
+                    rc = 1
+                    break
+                if pipeline.ended is not None and pipeline.idle:
+                    log.info("stopping: %s", pipeline.ended)
+                    break
+                if self.first_points_s is None and pipeline.published:
                     self.first_points_s = round(now - self._t_start, 3)
                     log.info("first points published %.2f s after start", self.first_points_s)
                 if now >= next_status:
@@ -358,6 +454,8 @@ class Daemon:
                 if self._reload.is_set():
                     self._reload.clear()
                     self._do_reload()
+                    if self._parts is None:  # stopped during the reload
+                        break
                 wake = min(next_status, deadline if deadline is not None else next_status)
                 self._stop.wait(max(0.0, min(0.1, wake - time.monotonic())))
         finally:
@@ -366,27 +464,42 @@ class Daemon:
             if self._parts is not None:
                 self._parts.close()
             log.info("stopped in %.2f s", time.monotonic() - t0)
-        return 0
+        return rc
 
     def _do_reload(self) -> None:
         if self.config_path is None:
             log.warning("SIGHUP: no config file to reload (started without --config)")
             return
+        self._reloading = True
         try:
-            cfg = apply_overrides(load_config(self.config_path), **self.overrides)
-            tables = load_tables(cfg.tables.dir)
-        except PrismDepthError as exc:
-            log.error("SIGHUP: keeping the running config; the new one is refused: %s", exc)
+            try:
+                cfg = apply_overrides(load_config(self.config_path), **self.overrides)
+                tables = load_tables(cfg.tables.dir)
+                # Everything that could fail only once the hardware is opened, checked while the running
+                # pipeline still runs: a config that cannot work must not take a working sensor down.
+                check_config_fits(cfg, tables)
+            except PrismDepthError as exc:
+                log.error("SIGHUP: keeping the running config; the new one is refused: %s", exc)
+                return
+            self._check_stop()
+            self.notifier.reloading()
+            log.info("SIGHUP: reloading %s", self.config_path)
+            # From here until the new pipeline runs, no frame feeds the watchdog, which systemd keeps armed
+            # through a reload; the warm-up alone can outlast WatchdogSec= with a cold numba cache.
+            with _watchdog_fed(self.notifier, RELOAD_WATCHDOG_LIMIT_S, "reload"):
+                self._parts.close()
+                self._parts = None
+                self.cfg = cfg
+                self._check_stop()
+                self._parts = self._open(cfg, tables)  # a failure here ends the run: systemd restarts us
+        except StartupInterrupted:
+            # SIGTERM mid-reload: the spec's 2 s hold during a reload too; _open closed what it had opened.
+            # run()'s finally closes whatever of the old parts is still open.
+            log.info("SIGHUP: the reload was abandoned: a stop was requested")
+            self._stop.set()
             return
-        self.notifier.reloading()
-        log.info("SIGHUP: reloading %s", self.config_path)
-        # From here until the new pipeline runs, no frame feeds the watchdog, which systemd keeps armed
-        # through a reload; the warm-up alone can outlast WatchdogSec= with a cold numba cache.
-        with _watchdog_fed(self.notifier, RELOAD_WATCHDOG_LIMIT_S, "reload"):
-            self._parts.close()
-            self._parts = None
-            self.cfg = cfg
-            self._parts = self._open(cfg, tables)  # a failure here ends the run: systemd restarts us
+        finally:
+            self._reloading = False
         self.reloads += 1
         self.notifier.ready(status="reloaded")
 
