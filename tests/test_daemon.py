@@ -41,6 +41,10 @@ def _free_port() -> int:
 
 def write_config(path: Path, *, tables: Path, sim_cache: Path, port: int, device: str = "testbot",
                  extra: str = "") -> Path:
+    # readout_us: the old 18 ms, not the IMX219 1232p mode's 23.3 ms (the default). With 8 ms exposure at
+    # 30 fps that leaves the LEDs 7.3 ms to switch in instead of 2 ms, which this loaded 2-core machine,
+    # without SCHED_FIFO, misses often enough to mix ~10 % of the frames. These tests are about the daemon
+    # end to end; switching in a tight gap is test_bandsync's subject.
     path.write_text(f"""
 [device]
 name = "{device}"
@@ -48,6 +52,7 @@ name = "{device}"
 backend = "sim"
 width = {HALF[0]}
 height = {HALF[1]}
+readout_us = 18000
 [sim]
 cache_dir = "{sim_cache}"
 [leds]
