@@ -75,6 +75,45 @@ def test_lattice_bicubic_invert_round_trip(r, c):
     assert rb[0] == pytest.approx(r, abs=1e-5) and cb[0] == pytest.approx(c, abs=1e-5)
 
 
+def test_invert_finds_points_in_a_complete_quad_beside_missing_rows():
+    # Regression (review finding 1): Newton started at the nearest dot, and floor() always took the
+    # quad to that dot's lower right; with rows 7-9 missing, (5.8, 3.3) starts at dot (6, 3), whose
+    # lower-right quad has missing corners, and came back NaN although its own quad (5, 3) is complete.
+    lat = _curved_lattice(rows=10, cols=10)
+    lat[7:] = np.nan
+    for r in (5.8, 5.2, 5.999):
+        uv = bilinear(lat, np.array([r]), np.array([3.3]))
+        rb, cb = invert(lat, uv)
+        assert rb[0] == pytest.approx(r, abs=1e-9) and cb[0] == pytest.approx(3.3, abs=1e-9)
+        uvc = bicubic(lat, np.array([r]), np.array([3.3]))
+        rc, cc = invert_cubic(lat, uvc)
+        assert rc[0] == pytest.approx(r, abs=1e-6) and cc[0] == pytest.approx(3.3, abs=1e-6)
+    # The edge shared with the incomplete quad below belongs to the complete quad above.
+    assert np.isfinite(bilinear(lat, np.array([6.0]), np.array([3.3]))).all()
+    # Still nothing inside the quads that miss a corner.
+    uv = _curved_lattice(rows=10, cols=10)[7, 3][None, :]
+    assert np.isnan(invert(lat, uv + [0.0, -5.0])[0]).all()
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(0.05, 0.3))
+def test_invert_finds_every_point_inside_a_complete_quad(seed, drop_fraction):
+    # Missing dots anywhere: a point inside any quad whose four dots exist must invert exactly,
+    # whichever dot Newton starts from.
+    rng = np.random.default_rng(seed)
+    lat = _curved_lattice(bend=0.002)
+    lat[rng.random(lat.shape[:2]) < drop_fraction] = np.nan
+    ok = np.isfinite(lat[..., 0])
+    quads = np.argwhere(ok[:-1, :-1] & ok[1:, :-1] & ok[:-1, 1:] & ok[1:, 1:])
+    assume(len(quads) > 0)
+    pick = quads[rng.integers(0, len(quads), 200)]
+    r = pick[:, 0] + rng.uniform(0.001, 0.999, 200)
+    c = pick[:, 1] + rng.uniform(0.001, 0.999, 200)
+    rb, cb = invert(lat, bilinear(lat, r, c))
+    np.testing.assert_allclose(rb, r, atol=1e-7)
+    np.testing.assert_allclose(cb, c, atol=1e-7)
+
+
 def test_lattice_never_extrapolates():
     lat = _curved_lattice()
     r, c = invert(lat, np.array([[0.0, 0.0], [5000.0, 80.0]]))

@@ -24,12 +24,61 @@ def bilinear(lattice: NDArray[np.float64], r: NDArray[np.float64], c: NDArray[np
     ok = np.isfinite(r) & np.isfinite(c) & (r >= 0) & (r <= rows - 1) & (c >= 0) & (c <= cols - 1)
     i = np.minimum(np.floor(r[ok]).astype(np.int64), rows - 2)
     j = np.minimum(np.floor(c[ok]).astype(np.int64), cols - 2)
-    fr = (r[ok] - i)[:, None]
-    fc = (c[ok] - j)[:, None]
-    v = ((lattice[i, j] * (1 - fc) + lattice[i, j + 1] * fc) * (1 - fr)
-         + (lattice[i + 1, j] * (1 - fc) + lattice[i + 1, j + 1] * fc) * fr)
+    v = _quad_value(lattice, i, j, r[ok], c[ok])
+    # On a quad's edge (an integer index) the quads on both sides give the same
+    # value: where the one floor() picks has a missing corner, take the other.
+    for di, dj in ((1, 0), (0, 1), (1, 1)):
+        redo = np.flatnonzero(~np.isfinite(v[:, 0]) & ((i == r[ok]) if di else True)
+                              & ((j == c[ok]) if dj else True) & (i - di >= 0) & (j - dj >= 0))
+        if redo.size:
+            v[redo] = _quad_value(lattice, i[redo] - di, j[redo] - dj, r[ok][redo], c[ok][redo])
     out[ok] = v
     return out
+
+
+def _quad_value(lattice, i, j, r, c):
+    """Bilinear value (N, D) of quad (i, j) at (r, c), extrapolated if (r, c) lies outside it."""
+    fr = (r - i)[:, None]
+    fc = (c - j)[:, None]
+    return ((lattice[i, j] * (1 - fc) + lattice[i, j + 1] * fc) * (1 - fr)
+            + (lattice[i + 1, j] * (1 - fc) + lattice[i + 1, j + 1] * fc) * fr)
+
+
+#: Quad offsets searched around an iterate whose own quad has a missing corner.
+_NEIGHBOURS = np.array([(di, dj) for di in (-1, 0, 1) for dj in (-1, 0, 1) if (di, dj) != (0, 0)])
+
+
+def _complete_quad_near(complete: NDArray[np.bool_], r: NDArray[np.float64], c: NDArray[np.float64]
+                        ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.bool_]]:
+    """The quad (i, j) to linearise at for iterates (r, c), and whether it is complete.
+
+    The quad that contains (r, c) if it is complete; else the complete one of
+    its 8 neighbours nearest to (r, c) (distance from the point to the quad's
+    square in index space). Without the second step, an iterate starting on
+    a node beside a missing dot picks the quad to the node's lower right by
+    floor() and stays NaN, although the point lies in a complete quad above
+    or to the left.
+    """
+    qr, qc = complete.shape
+    i = np.clip(np.floor(np.nan_to_num(r)).astype(np.int64), 0, qr - 1)
+    j = np.clip(np.floor(np.nan_to_num(c)).astype(np.int64), 0, qc - 1)
+    ok = complete[i, j]
+    miss = np.flatnonzero(~ok)
+    if miss.size:
+        ci = i[miss, None] + _NEIGHBOURS[None, :, 0]
+        cj = j[miss, None] + _NEIGHBOURS[None, :, 1]
+        inside = (ci >= 0) & (ci < qr) & (cj >= 0) & (cj < qc)
+        usable = inside & complete[np.clip(ci, 0, qr - 1), np.clip(cj, 0, qc - 1)]
+        rr, cc = r[miss, None], c[miss, None]
+        dr = np.maximum(np.maximum(ci - rr, rr - (ci + 1)), 0.0)
+        dc = np.maximum(np.maximum(cj - cc, cc - (cj + 1)), 0.0)
+        dist = np.where(usable, dr * dr + dc * dc, np.inf)
+        best = np.argmin(dist, axis=1)
+        found = np.isfinite(dist[np.arange(miss.size), best])
+        i[miss[found]] = ci[found, best[found]]
+        j[miss[found]] = cj[found, best[found]]
+        ok[miss[found]] = True
+    return i, j, ok
 
 
 def invert(lattice: NDArray[np.float64], uv: NDArray[np.float64], iterations: int = 12,
@@ -38,7 +87,9 @@ def invert(lattice: NDArray[np.float64], uv: NDArray[np.float64], iterations: in
 
     NaN where the point lies outside the lattice's quads (or in a quad with a
     missing corner): no extrapolation, so nothing outside the calibrated
-    region gets an index.
+    region gets an index. Newton starts at the nearest dot and linearises at
+    the complete quad holding (or nearest to) each iterate, so a point in a
+    complete quad is found even when the start's own quad misses a corner.
     """
     rows, cols = lattice.shape[:2]
     n = uv.shape[0]
@@ -55,14 +106,18 @@ def invert(lattice: NDArray[np.float64], uv: NDArray[np.float64], iterations: in
         k = np.argmin(d2, axis=1)
         r[s:s + 4096] = nodes[k, 0]
         c[s:s + 4096] = nodes[k, 1]
+    complete = valid[:-1, :-1] & valid[1:, :-1] & valid[:-1, 1:] & valid[1:, 1:]
     active = np.ones(n, dtype=bool)
     for _ in range(iterations):
         idx = np.flatnonzero(active)
         if idx.size == 0:
             break
         ri, ci = r[idx], c[idx]
-        i = np.clip(np.floor(np.nan_to_num(ri)).astype(np.int64), 0, rows - 2)
-        j = np.clip(np.floor(np.nan_to_num(ci)).astype(np.int64), 0, cols - 2)
+        # Linearise at a complete quad: the one holding the iterate, else the
+        # nearest complete neighbour (its bilinear map extrapolated a little),
+        # so that a start beside a missing dot still walks into the right quad.
+        i, j, usable = _complete_quad_near(complete, ri, ci)
+        active[idx[~usable]] = False  # no complete quad anywhere near: stays unsolved
         fr = (ri - i)[:, None]
         fc = (ci - j)[:, None]
         p00, p01 = lattice[i, j], lattice[i, j + 1]
