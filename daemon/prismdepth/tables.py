@@ -28,6 +28,7 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import json
+import math
 import os
 import shutil
 from dataclasses import dataclass
@@ -51,6 +52,22 @@ __all__ = ["FORMAT", "Tables", "write_tables", "load_tables"]
 
 FORMAT = "prismdepth.tables/1"
 _PER_BAND = ("epi", "epi_back", "disp0", "off_max", "xyz", "samples", "lattice_left", "lattice_right")
+#: The dtype each file must hold (by the part of its name after ``<band>_``), whatever tables.json says.
+_REQUIRED_DTYPE = {"cz": np.dtype(np.float64), "epi": np.dtype(np.float32), "epi_back": np.dtype(np.float32),
+                   "disp0": np.dtype(np.float32), "off_max": np.dtype(np.float32), "xyz": np.dtype(np.float32),
+                   "samples": np.dtype(np.float64), "lattice_left": np.dtype(np.float64),
+                   "lattice_right": np.dtype(np.float64)}
+#: Columns of ``<band>_samples.npy``: row, col, z, x, y, u_l, v_l, u_r, v_r.
+SAMPLE_COLUMNS = 9
+
+
+def _kind_of(name: str) -> str | None:
+    """``xyz`` for ``green_xyz.npy``, ``cz`` for ``cz.npy``; None for a name outside the format."""
+    stem = name[:-4] if name.endswith(".npy") else name
+    if stem == "cz":
+        return "cz"
+    band, _, kind = stem.partition("_")
+    return kind if band in BANDS and kind in _PER_BAND else None
 
 
 @dataclass(frozen=True)
@@ -199,6 +216,7 @@ def load_tables(path: str | Path, *, verify_hashes: bool = True) -> Tables:
         target = Target.from_json(meta["target"])
         files = dict(meta["files"])
         band_meta = dict(meta["band_tables"])
+        z_values = np.asarray(meta["z_mm"]["values"], dtype=np.float64)
     except (KeyError, TypeError, ValueError) as exc:
         raise TablesError(f"missing or malformed key ({exc}); recalibrate to rebuild it", path=str(meta_path)) from None
     bad_bands = [b for b in bands if b not in BANDS]
@@ -213,8 +231,21 @@ def load_tables(path: str | Path, *, verify_hashes: bool = True) -> Tables:
             continue
         try:
             arr = np.load(p, mmap_mode="r", allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            problems.append(f"{name}: not a readable .npy file ({exc})")
+        except Exception as exc:  # noqa: BLE001 - EOFError (0 bytes), OSError, ValueError, ...: all mean the same
+            problems.append(f"{name}: not a readable .npy file ({type(exc).__name__}: {exc or 'empty file'}); "
+                            f"expected a .npy array as tables.json lists it")
+            continue
+        if not isinstance(arr, np.ndarray):
+            # An .npz (or any zip) saved under the .npy name loads as an NpzFile.
+            kind = type(arr).__name__
+            if hasattr(arr, "close"):
+                arr.close()
+            problems.append(f"{name}: expected a .npy array, found a {kind} (an .npz archive under a .npy name?)")
+            continue
+        want = _REQUIRED_DTYPE.get(_kind_of(name))
+        if want is not None and arr.dtype != want:
+            problems.append(f"{name}: expected dtype {want}, found {arr.dtype} (prismdepth.tables/1 fixes each "
+                            f"file's dtype: the lookups read the tables in place, a copy per lookup otherwise)")
             continue
         if list(arr.shape) != list(spec.get("shape", [])) or str(arr.dtype) != spec.get("dtype"):
             problems.append(f"{name}: tables.json says {spec.get('dtype')} {spec.get('shape')}, "
@@ -239,11 +270,33 @@ def load_tables(path: str | Path, *, verify_hashes: bool = True) -> Tables:
         back = _grid_from(bm.get("back_grid"), f"band_tables.{band}.back_grid", problems)
         if grid is None or back is None:
             continue
-        z = np.asarray(bm.get("z_mm", []), dtype=np.float64)
+        step, sign = bm.get("disp_step_px"), bm.get("disp_sign")
+        where = f"tables.json: band_tables.{band}"
+        if not isinstance(step, (int, float)) or isinstance(step, bool) or not (math.isfinite(step) and step > 0):
+            problems.append(f"{where}.disp_step_px: expected the depth table's disparity step, a finite number "
+                            f"> 0 px, found {step!r}" + (" (missing)" if "disp_step_px" not in bm else ""))
+            continue
+        if sign not in (1, -1, 1.0, -1.0) or isinstance(sign, bool):
+            problems.append(f"{where}.disp_sign: expected +1 or -1 (whether disparity grows with z), found "
+                            f"{sign!r}" + (" (missing)" if "disp_sign" not in bm else ""))
+            continue
+        try:
+            z = np.asarray(bm.get("z_mm", []), dtype=np.float64)
+        except (TypeError, ValueError):
+            problems.append(f"{where}.z_mm: expected a list of distances in mm, found {bm.get('z_mm')!r}")
+            continue
+        cz = np.asarray(arrays["cz.npy"])
+        if z.shape != cz.shape or not np.array_equal(z, cz):
+            problems.append(f"{where}.z_mm: expected the distances of cz.npy {cz.tolist()}, found {z.tolist()}")
+            continue
+        if z.shape != z_values.shape or not np.array_equal(z, z_values):
+            problems.append(f"{where}.z_mm: expected the set's z_mm.values {z_values.tolist()}, found {z.tolist()}")
+            continue
         epi, epi_back = arrays[f"{band}_epi.npy"], arrays[f"{band}_epi_back.npy"]
         disp0, xyz = arrays[f"{band}_disp0.npy"], arrays[f"{band}_xyz.npy"]
         off_max = arrays[f"{band}_off_max.npy"]
         lat_l, lat_r = arrays[f"{band}_lattice_left.npy"], arrays[f"{band}_lattice_right.npy"]
+        samples_arr = arrays[f"{band}_samples.npy"]
         checks = [
             (epi.shape == (z.size, grid.nv, grid.nu, 2), f"{band}_epi.npy", f"(K={z.size}, {grid.nv}, {grid.nu}, 2)", epi.shape),
             (epi_back.shape == (z.size, back.nv, back.nu, 2), f"{band}_epi_back.npy",
@@ -255,15 +308,26 @@ def load_tables(path: str | Path, *, verify_hashes: bool = True) -> Tables:
             (lat_l.shape == (z.size, target.rows, target.cols, 2) and lat_r.shape == lat_l.shape,
              f"{band}_lattice_*.npy", f"(K={z.size}, {target.rows}, {target.cols}, 2)", lat_l.shape),
             (z.size >= 2 and bool(np.all(np.diff(z) > 0)), "tables.json", "z_mm ascending, 2 or more", z.tolist()),
+            (samples_arr.ndim == 2 and samples_arr.shape[1] == SAMPLE_COLUMNS, f"{band}_samples.npy",
+             f"(M, {SAMPLE_COLUMNS}): row, col, z, x, y, u_l, v_l, u_r, v_r", samples_arr.shape),
         ]
         bad = [f"{f}: expected shape {e}, found {tuple(found) if not isinstance(found, list) else found}"
                for ok, f, e, found in checks if not ok]
         if bad:
             problems.extend(bad)
             continue
-        band_tables[band] = BandTables(band, z, grid, epi, back, epi_back, disp0, off_max,
-                                       float(bm.get("disp_step_px", 0.1)),
-                                       float(bm.get("disp_sign", 1.0)), xyz, arrays[f"{band}_samples.npy"])
+        # The depth table must reach the largest offset off_max allows, in steps of disp_step_px: a
+        # wrong step (e.g. 0.1 for a set built at 0.5) would put every lookup at the wrong depth.
+        reach = (xyz.shape[0] - 1) * float(step)
+        with np.errstate(all="ignore"):
+            top = float(np.nanmax(off_max)) if np.isfinite(off_max).any() else 0.0
+        if not top <= reach + 1e-3 * float(step):
+            problems.append(f"{band}_xyz.npy: holds {xyz.shape[0]} disparity steps of disp_step_px = {step:g} px "
+                            f"(offsets up to {reach:.3g} px), but {band}_off_max.npy reaches {top:.3g} px: "
+                            f"disp_step_px in tables.json does not match the table")
+            continue
+        band_tables[band] = BandTables(band, z, grid, epi, back, epi_back, disp0, off_max, float(step),
+                                       float(sign), xyz, samples_arr)
         band_samples[band] = BandSamples(band, z, np.asarray(lat_l), np.asarray(lat_r))
     if problems:
         raise TablesError(f"{len(problems)} problem(s) in the table set; recalibrate to rebuild it:\n  "
