@@ -735,3 +735,31 @@ def test_target_dot_xy_mm(target: Target, data: st.DataObject) -> None:
     assert isinstance(x, float) and isinstance(y, float)
     assert (x, y) == (x_mm[row, col], y_mm[row, col])  # scalar and array agree exactly
     assert (x, y) == ((col - target.ref_col) * target.pitch_mm, (row - target.ref_row) * target.pitch_mm)
+
+
+def _fake_depth(images: dict) -> Any:
+    from types import SimpleNamespace
+
+    n = 2
+    return SimpleNamespace(u_px=np.zeros(n), v_px=np.zeros(n), xyz_mm=np.full((n, 3), 700.0),
+                           n_bands=np.full(n, len(images)), sigma_mm=np.ones(n))
+
+
+def test_depth_file_refuses_a_seq_beyond_int32_and_counts_extra_frames(tmp_path: Path, rng: np.random.Generator
+                                                                       ) -> None:
+    # Review finding 12: write_cycles cast seq to int32 unchecked (2**31 would wrap to -2**31) and silently
+    # used only the first frame of a band in a cycle.
+    from prismdepth.depthfile import write_cycles
+
+    frames = [(FrameEntry(f"{b}{k}.png", b, seq=3), _image(rng)) for b in BANDS for k in range(2)]
+    cs = write_capture_set(tmp_path / "s", width=W, height=H, frames=frames)
+    seen: list[dict] = []
+    summary = write_cycles(cs, tmp_path / "d.npz", lambda imgs: seen.append(imgs) or _fake_depth(imgs))
+    assert summary == {"points": 2, "cycles": 1, "ignored_frames": 3}
+    assert np.array_equal(seen[0]["red"], cs.load_image(cs.scene_cycles()[3]["red"][0]))  # the first listed
+    big = [(FrameEntry(f"{b}.png", b, seq=2**31), _image(rng)) for b in BANDS]
+    cs = write_capture_set(tmp_path / "big", width=W, height=H, frames=big)
+    with pytest.raises(CaptureError, match=r"seq 2147483648 does not fit the depth file's int32 seq "
+                                           r"\(-2147483648\.\.2147483647\); renumber the scene frames"):
+        write_cycles(cs, tmp_path / "big.npz", _fake_depth)
+    assert not (tmp_path / "big.npz").exists()

@@ -48,11 +48,22 @@ def write_cycles(cs, out: str | Path, depth_of_cycle: Callable[[dict[str, np.nda
     ``depth_of_cycle`` returns the cycle's points (``u_px``, ``v_px``,
     ``xyz_mm``, ``n_bands``, ``sigma_mm``, as :class:`~prismdepth.fuse.FusedPoints`);
     every depth method (``prismdepth depth`` and its ``--method`` baselines) shares this loop.
+
+    A cycle is one R/G/B triple: where a ``seq`` holds several frames of one band,
+    the first listed in ``capture.json`` is used and the others are counted in the
+    returned ``ignored_frames``. ``seq`` is stored as int32 (FORMATS.md), so a
+    ``seq`` outside its range is refused rather than wrapped.
     """
     cycles = cs.scene_cycles()
     if not cycles:
         raise CaptureError(f"{cs.root}: no scene frames (frames with seq); depth needs a scene capture set, "
                            f"not a calibration set")
+    i32 = np.iinfo(np.int32)
+    too_big = [s for s in cycles if not i32.min <= s <= i32.max]
+    if too_big:
+        raise CaptureError(f"{cs.root}: seq {too_big[0]} does not fit the depth file's int32 seq "
+                           f"({i32.min}..{i32.max}); renumber the scene frames")
+    ignored = sum(len(entries) - 1 for frames in cycles.values() for entries in frames.values())
     cols: dict[str, list[np.ndarray]] = {k: [] for k in DEPTH_KEYS}
     for seq, frames in sorted(cycles.items()):
         p = depth_of_cycle({band: cs.load_image(entries[0]) for band, entries in frames.items()})
@@ -63,7 +74,7 @@ def write_cycles(cs, out: str | Path, depth_of_cycle: Callable[[dict[str, np.nda
             cols[k].append(v)
     arrays = {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()}
     save_depth(out, arrays)
-    return {"points": int(arrays["seq"].size), "cycles": len(cycles)}
+    return {"points": int(arrays["seq"].size), "cycles": len(cycles), "ignored_frames": ignored}
 
 
 def depth_capture_set(tables_dir: str | Path, captures: str | Path, out: str | Path,
