@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -320,10 +321,10 @@ def test_an_interrupted_calibration_keeps_the_good_tables(small_calibration, tab
 
     monkeypatch.setattr(tables_mod.np, "save", failing_save)
     with pytest.raises(OSError, match="No space left"):
-        run_calibration(small_calibration.captures, tables_copy, progress=None, plots=False)
+        run_calibration(small_calibration.captures, tables_copy, progress=None, plots=False, overwrite=True)
     assert (tables_copy / "tables.json").read_bytes() == before
     load_tables(tables_copy)
-    assert not [p for p in tables_copy.parent.iterdir() if p.name.startswith(".tables.tmp")]
+    assert not [p for p in tables_copy.parent.iterdir() if p.name.startswith(".")]  # no temp, no staging
 
 
 def _subset(small_calibration, tmp_path, keep, edit=None, name="subset"):
@@ -367,8 +368,10 @@ def test_no_reference_dot(small_calibration, tmp_path, rig):
         return img
 
     cs = _subset(small_calibration, tmp_path, lambda e: True, edit=blacken)
-    with pytest.raises(CalibrationError, match="z=900 mm red: no reference dot .* in the left half"):
+    with pytest.raises(CalibrationError, match="z=900 mm red: no reference dot .* in the left half") as info:
         collect_samples(cs)
+    # Review finding 12: detection never reads target.reference; the message no longer points there.
+    assert "target.reference" not in str(info.value) and "inner dot is not washed out" in str(info.value)
 
 
 def test_a_blank_frame_is_refused(small_calibration, tmp_path):
@@ -393,3 +396,244 @@ def test_build_refuses_a_single_distance(green):
     one = samples.without(0).without(0).without(0).without(0)
     with pytest.raises(CalibrationError, match="need samples at 2 or more distances, found 1"):
         build_band_tables(one, target)
+
+
+# -- run_calibration: destination, quality gate, steps, strict JSON, plots -----------------------------------
+
+
+@pytest.fixture
+def detected(small_calibration, monkeypatch):
+    """run_calibration with the small calibration's detection stage replayed (its lattices, its dot counts).
+
+    Detection is the slow part and is tested above; what follows it (steps, building, checks, staging,
+    swap, report) runs for real on real files.
+    """
+    from prismdepth import calibrate as calibrate_mod
+
+    samples = small_calibration.tables.samples
+    dots = small_calibration.report["dots"]
+    calls = []
+
+    def replay(cs, focal_px_hint=None, progress=None):
+        calls.append(focal_px_hint)
+        return dict(samples), {"dots": dots}
+
+    monkeypatch.setattr(calibrate_mod, "collect_samples", replay)
+    return calls
+
+
+def _hidden(dest):
+    return [p.name for p in dest.parent.iterdir() if p.name.startswith(".")]
+
+
+def test_an_existing_set_is_replaced_only_with_overwrite(small_calibration, tables_copy, detected):
+    # Regression (review finding 4): write_tables defaulted to overwrite=True, so any run replaced a good set;
+    # now the refusal comes before any work, names the parameter and the flag, and changes nothing.
+    from prismdepth.calibrate import run_calibration
+
+    before = (tables_copy / "tables.json").read_bytes()
+    with pytest.raises(TablesError, match=r"already holds a table set; expected a new directory, or overwrite=True "
+                                          r"to replace it \(command line: prismdepth calibrate --overwrite\); "
+                                          r"nothing was changed"):
+        run_calibration(small_calibration.captures, tables_copy, progress=None, plots=False)
+    assert detected == [] and (tables_copy / "tables.json").read_bytes() == before
+    tables, report = run_calibration(small_calibration.captures, tables_copy, progress=None, plots=False,
+                                     overwrite=True)
+    assert (tables_copy / "tables.json").read_bytes() != before  # a new creation time at least
+    assert tables.root == tables_copy and report["tables"] == str(tables_copy)
+    assert (tables_copy / "report.json").is_file() and not _hidden(tables_copy)
+    (tables_copy.parent / "other").mkdir()
+    (tables_copy.parent / "other" / "notes.txt").write_text("mine")
+    with pytest.raises(TablesError, match="exists and is not a table set"):
+        run_calibration(small_calibration.captures, tables_copy.parent / "other", progress=None, overwrite=True)
+
+
+def test_tables_that_fail_the_checks_never_replace_a_good_set(small_calibration, tables_copy, detected,
+                                                              monkeypatch):
+    # Regression (review finding 4): there was no quality gate, so a run that calibrated nothing wrote
+    # all-NaN tables over a good set. Here the build of every band is made to calibrate no grid node.
+    import dataclasses
+
+    from prismdepth import calibrate as calibrate_mod
+    from prismdepth.calibrate import run_calibration
+
+    before = (tables_copy / "tables.json").read_bytes()
+    with pytest.raises(CalibrationError, match=r"(?s)not installed \(the table set there is untouched\).*green at 900 mm: "
+                                               r"leave-one-distance-out median \|dZ\|/Z 0\.\d\d %, expected at most"):
+        run_calibration(small_calibration.captures, tables_copy, progress=None, plots=False, overwrite=True,
+                        max_loo_median_rel=1e-9)
+    real_build = calibrate_mod.build_band_tables
+
+    def nothing_calibrated(*a, **k):
+        t = real_build(*a, **k)
+        return dataclasses.replace(t, disp0=np.full_like(t.disp0, np.nan))
+
+    monkeypatch.setattr(calibrate_mod, "build_band_tables", nothing_calibrated)
+    with pytest.raises(CalibrationError, match=r"green: 0\.0% of the table grid calibrated, expected at least 1%"):
+        run_calibration(small_calibration.captures, tables_copy, progress=None, plots=False, overwrite=True)
+    assert (tables_copy / "tables.json").read_bytes() == before and not _hidden(tables_copy)
+    load_tables(tables_copy)
+
+
+def test_tables_and_report_are_strict_json_with_null_for_nan(small_calibration, tables_copy):
+    # Regression (review finding 7): both files were written with allow_nan=True; the end distances'
+    # leave-one-out rows always hold NaN, so the files held bare NaN tokens (invalid JSON elsewhere).
+    def refuse(token):
+        raise ValueError(f"bare {token} in JSON")
+
+    for name, rows_of in (("tables.json", lambda d: d["quality"]["leave_one_distance_out"]),
+                          ("report.json", lambda d: d["leave_one_distance_out"])):
+        doc = json.loads((small_calibration.tables_dir / name).read_text(), parse_constant=refuse)
+        assert [r["median_rel"] for r in rows_of(doc) if r["z_mm"] == CALIB_Z[0]] == [None, None, None]
+    # Read back, null is NaN again; and a set written before (bare NaN) still loads the same way.
+    rows = load_tables(small_calibration.tables_dir).meta["quality"]["leave_one_distance_out"]
+    assert all(math.isnan(r["median_rel"]) for r in rows if r["z_mm"] == CALIB_Z[0])
+    p = tables_copy / "tables.json"
+    p.write_text(json.dumps(_with_nan(json.loads(p.read_text())), allow_nan=True))
+    assert "NaN" in p.read_text()
+    rows = load_tables(tables_copy).meta["quality"]["leave_one_distance_out"]
+    assert all(math.isnan(r["median_rel"]) for r in rows if r["z_mm"] == CALIB_Z[0])
+
+
+def _with_nan(meta):
+    for r in meta["quality"]["leave_one_distance_out"]:
+        for k, v in r.items():
+            if v is None:
+                r[k] = float("nan")
+    return meta
+
+
+@pytest.mark.parametrize(("flag", "value", "match"), [
+    ("--disp-step", "0", r"disp_step_px \(--disp-step\): expected a finite number of px >= 0\.01, found 0\.0"),
+    ("--disp-step", "-0.5", r"disp_step_px \(--disp-step\): expected .* found -0\.5"),
+    ("--disp-step", "0.0001", r"disp_step_px \(--disp-step\): expected .* >= 0\.01, found 0\.0001"),
+    ("--grid-step", "0", r"grid_step_px \(--grid-step\): expected a finite number of px >= 1, found 0\.0"),
+    ("--grid-step", "nan", r"grid_step_px \(--grid-step\): expected .* found nan"),
+])
+def test_bad_table_steps_are_refused_before_detection(small_calibration, tmp_path, flag, value, match):
+    # Regression (review finding 8): the steps reached the table builder unchecked, after minutes of
+    # detection: disp step 0 -> ZeroDivisionError, grid step 0 -> ValueError (NaN to int), -0.5 -> negative
+    # dimensions. Now the CLI reports them at once, as its own error, and writes nothing.
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
+    run = subprocess.run([sys.executable, "-m", "prismdepth.cli", "calibrate", "--captures",
+                          str(small_calibration.captures), "--out", str(tmp_path / "t"), flag, value, "--no-plots"],
+                         capture_output=True, text=True, timeout=300, env=env)
+    assert run.returncode == 2, run.stderr
+    assert re.search("prismdepth calibrate: error: " + match, run.stderr), run.stderr
+    assert "Traceback" not in run.stderr and "calibrating from" not in run.stderr  # no detection started
+    assert not (tmp_path / "t").exists()
+
+
+def test_a_table_too_large_is_refused_before_it_is_built(small_calibration, tmp_path, detected, monkeypatch):
+    from prismdepth import calibrate as calibrate_mod
+    from prismdepth.calibrate import run_calibration
+
+    monkeypatch.setattr(calibrate_mod, "build_band_tables", lambda *a, **k: pytest.fail("built anyway"))
+    with pytest.raises(CalibrationError, match=r"red: grid step 1 px and disparity step 0\.01 px would make a depth "
+                                               r"table of [\d,]+ MiB; expected at most 1,024 MiB per band"):
+        run_calibration(small_calibration.captures, tmp_path / "t", grid_step_px=1.0, disp_step_px=0.01,
+                        progress=None, plots=False)
+    assert not (tmp_path / "t").exists()
+
+
+@pytest.mark.parametrize("ref_row", [0, 1, 29, 30])
+def test_plots_with_the_reference_dot_near_the_board_edge(small_calibration, tmp_path, ref_row):
+    # Regression (review finding 9): the Figure-20 plot read rows ref_row +- 2 unchecked: ref_row >= rows - 2
+    # raised IndexError after the tables were installed (report.json never written), ref_row <= 1 wrapped
+    # round to a dot on the other side of the board.
+    import dataclasses
+
+    pytest.importorskip("matplotlib")
+    from prismdepth.calibrate import _plots
+
+    cs = read_capture_set(small_calibration.captures)
+    cs = dataclasses.replace(cs, target=dataclasses.replace(cs.target, ref_row=ref_row))
+    rows = small_calibration.report["leave_one_distance_out"]
+    assert _plots(tmp_path, cs, small_calibration.tables.samples, rows) == [
+        "disparity_vs_distance.png", "coverage.png", "leave_one_out.png"]
+
+
+def test_a_failing_plot_costs_neither_the_tables_nor_the_report(small_calibration, tmp_path, detected,
+                                                                monkeypatch):
+    from prismdepth import calibrate as calibrate_mod
+    from prismdepth.calibrate import run_calibration
+
+    def broken(*a, **k):
+        raise IndexError("index 31 is out of bounds for axis 1 with size 31")
+
+    monkeypatch.setattr(calibrate_mod, "_plots", broken)
+    tables, report = run_calibration(small_calibration.captures, tmp_path / "t", progress=None, plots=True)
+    on_disk = json.loads((tmp_path / "t" / "report.json").read_text())
+    assert on_disk["plots"] == [] and on_disk["plots_error"].startswith("IndexError: index 31")
+    assert on_disk["table_id"] == tables.table_id
+
+
+# -- detection: dot size from the focal-length hint, the reference dot, the declared grid, messages ----------
+
+
+def test_dots_larger_than_the_focal_hint_allows_are_reported_with_their_size(small_calibration, detected, tmp_path):
+    # Regression (review finding 5): the hint 0.83 x width bounds the dot size; through a lens narrower
+    # than ~34 degrees every dot was rejected and the message blamed target.reference. A hint a third of
+    # the truth is the same situation on these frames.
+    from prismdepth.calibrate import run_calibration
+
+    cs = read_capture_set(small_calibration.captures)
+    channel = band_channel(cs.load_image(cs.calibration_frames(z_mm=600.0, band="green")[0]), "green")
+    f = 0.83 * HALF[0]
+    with pytest.raises(CalibrationError, match=r"z=600: the left half has \d+ dots of the expected size \(at most "
+                                               r"5\.7 px across: 10 mm dots at 600 mm with a focal length of 227 px\), "
+                                               r"but \d+ dot-like blobs of \d+\.\d px .*pass its focal length in "
+                                               r"pixels at this frame size, focal_px_hint .*--focal-px; about \d+ px"):
+        measure_frame(channel, cs.target, f / 3, 600.0, where="z=600")
+    assert measure_frame(channel, cs.target, f, 600.0).dots_left > 60
+    # run_calibration hands the hint to detection (livecalib passes its rig's focal length through it).
+    run_calibration(small_calibration.captures, tmp_path / "t", focal_px_hint=1234.0, progress=None, plots=False)
+    assert detected == [1234.0]
+
+
+def _paint_inner_dot(rig, e, img, y_mm):
+    camera = rig.pinhole(*HALF)
+    img = img.copy()
+    for half in (-1, 1):
+        u, v = np.rint(project_points(rig, camera, np.array([[0.0, y_mm, e.z_mm]]), rig.leds[e.band].centre_nm,
+                                      half)[0]).astype(int)
+        white = img[v - 8:v + 9, u - 8:u + 9].reshape(-1, 3).max(axis=0)
+        img[v - 2:v + 3, u - 2:u + 3] = white  # a 5-px inner dot, as the reference has at 600 mm
+    return img
+
+
+def test_two_reference_candidates_are_refused(small_calibration, tmp_path, rig):
+    # Regression (review finding 11): the reference was the blob with the largest hole, however close the
+    # runner-up; a second dot with a white mark (glare, a print flaw) could index the whole grid from it.
+    cs = _subset(small_calibration, tmp_path, lambda e: e.z_mm == 900.0 or e.z_mm in (600.0, 1200.0),
+                 edit=lambda e, img: _paint_inner_dot(rig, e, img, 40.0) if e.z_mm == 600.0 else img)
+    with pytest.raises(CalibrationError, match=r"z=600 mm red: 2 dots in the left half look like the reference dot "
+                                               r"\(a hole of \d+% and \d+% of their area\): .*expected one clearly"):
+        collect_samples(cs)
+
+
+def test_a_target_smaller_than_the_board_is_refused(small_calibration, tmp_path):
+    # Regression (review finding 11): dots linked outside the declared rows x cols were dropped silently.
+    import dataclasses
+
+    cs = read_capture_set(small_calibration.captures)
+    small = dataclasses.replace(cs.target, rows=15, ref_row=7)
+    frames = [(FrameEntry(e.file, e.band, z_mm=e.z_mm), cs.load_image(e)) for e in cs.frames if e.z_mm <= 900.0]
+    write_capture_set(tmp_path / "s", width=cs.width, height=cs.height, frames=frames, target=small)
+    with pytest.raises(CalibrationError, match=r"z=600 mm red: \d+ of the \d+ dots linked in the left half fall "
+                                               r"outside the declared 15 x 21 grid \(they reach rows -\d+\.\.\d+, .*"
+                                               r"check its rows, cols and reference row/col"):
+        collect_samples(read_capture_set(tmp_path / "s"))
+
+
+def test_a_whole_band_missing_is_named_as_such(small_calibration, tmp_path):
+    # Review finding 12: with no blue frame at all, the message listed every distance and suggested
+    # dropping a distance.
+    cs = _subset(small_calibration, tmp_path, lambda e: e.band != "blue")
+    with pytest.raises(CalibrationError, match=r"band blue: no frames; expected a frame lit by each of red, green, "
+                                               r"blue at every distance"):
+        collect_samples(cs)

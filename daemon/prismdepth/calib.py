@@ -21,6 +21,7 @@ distances or the dots' quads the tables hold NaN.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,11 +30,11 @@ from numpy.typing import NDArray
 from .capture import BANDS, CaptureSet, Target
 from .dots import detect_dots, find_split
 from .errors import CalibrationError
-from .grid import centroid_bias_correction, lattice_from_links, link_grid
+from .grid import UNLINKED, centroid_bias_correction, lattice_from_links, link_grid, outside_grid
 from .lattice import bicubic, bilinear, fill_small_holes, invert, invert_cubic, smooth
 
-__all__ = ["FrameLattices", "BandSamples", "BandTables", "measure_frame", "collect_samples",
-           "build_band_tables", "leave_one_distance_out", "dense_lookup_numpy", "paper_lookup"]
+__all__ = ["FrameLattices", "BandSamples", "BandTables", "measure_frame", "collect_samples", "check_steps",
+           "check_table_size", "table_bytes", "build_band_tables", "leave_one_distance_out", "dense_lookup_numpy", "paper_lookup"]
 
 #: Band -> colour channel of an RGB frame: the LED of BANDS[i] lights channel i.
 CHANNEL = {band: i for i, band in enumerate(BANDS)}
@@ -42,6 +43,62 @@ CHANNEL = {band: i for i, band in enumerate(BANDS)}
 END_TOLERANCE_PX = 0.02
 #: Fewer dots seen by both halves than this at one (z, band) and calibration stops.
 MIN_SHARED_DOTS = 12
+#: The reference dot's hole fraction must beat every other dot's by this factor (1/REFERENCE_MARGIN).
+REFERENCE_MARGIN = 0.5
+#: Smallest pixel grid step of the dense tables: below one pixel the bilinear reads gain nothing.
+MIN_GRID_STEP_PX = 1.0
+#: Smallest disparity step of the depth table: the calibration's own disparity noise is ~0.03 px.
+MIN_DISP_STEP_PX = 0.01
+#: Largest depth table (one band's ``xyz.npy``) calibration builds; the default steps give ~30 MB at 1640x1232.
+MAX_TABLE_BYTES = 1 << 30
+
+
+def check_steps(grid_step_px: float, disp_step_px: float) -> None:
+    """Refuse table steps that cannot build a table (0, negative, NaN) or make it absurdly fine.
+
+    Raises
+    ------
+    CalibrationError
+        Naming the parameter (and its command-line option), what was expected and what was found.
+    """
+    for name, flag, value, low, default in (("grid_step_px", "--grid-step", grid_step_px, MIN_GRID_STEP_PX, 4.0),
+                                            ("disp_step_px", "--disp-step", disp_step_px, MIN_DISP_STEP_PX, 0.1)):
+        try:
+            ok = math.isfinite(float(value)) and float(value) >= low
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise CalibrationError(f"{name} ({flag}): expected a finite number of px >= {low:g}, found {value!r}; "
+                                   f"the default is {default:g}")
+
+
+def table_bytes(samples: "BandSamples", grid_step_px: float, disp_step_px: float) -> int:
+    """Size in bytes of the depth table ``xyz`` that :func:`build_band_tables` would build from ``samples``.
+
+    From the shared dots alone (the grid over their bounding box, the largest
+    disparity change between z_min and z_max): cheap, before anything is built.
+    """
+    shared = samples.shared
+    left = np.where(shared[..., None], samples.left, np.nan)
+    if not shared.any():
+        return 0
+    grid = _grid_over(left, grid_step_px)
+    disp = np.where(shared, samples.right[..., 0] - samples.left[..., 0], np.nan)
+    with np.errstate(invalid="ignore"):
+        span = np.nanmax(np.abs(disp - disp[:1])) if np.isfinite(disp[1:] - disp[:1]).any() else 0.0
+    j = int(np.ceil(float(span) / disp_step_px)) + 2
+    return j * grid.nv * grid.nu * 3 * 4
+
+
+def check_table_size(samples: "BandSamples", grid_step_px: float, disp_step_px: float,
+                     limit_bytes: int = MAX_TABLE_BYTES) -> None:
+    """Refuse steps that would make one band's depth table larger than ``limit_bytes``."""
+    n = table_bytes(samples, grid_step_px, disp_step_px)
+    if n > limit_bytes:
+        raise CalibrationError(
+            f"{samples.band}: grid step {grid_step_px:g} px and disparity step {disp_step_px:g} px would make a "
+            f"depth table of {n / 2**20:,.0f} MiB; expected at most {limit_bytes / 2**20:,.0f} MiB per band; "
+            f"use a coarser --grid-step or --disp-step (defaults 4 and 0.1)")
 
 
 @dataclass(frozen=True)
@@ -81,13 +138,35 @@ def measure_frame(channel: NDArray[np.float32], target: Target, focal_px_hint: f
     for name, cols in (("left", (0, first)), ("right", (last + 1, channel.shape[1]))):
         dots = detect_dots(channel, cols, max_dot_px)
         counts.append(len(dots))
+        if dots.reference < 0 or len(dots) < MIN_SHARED_DOTS:
+            _explain_dot_size(channel, cols, dots, target, focal_px_hint, z_mm, max_dot_px, name, where)
         if dots.reference < 0:
             raise CalibrationError(
                 f"{where}: no reference dot (the dot with a white inner dot) found in the {name} half "
-                f"among {len(dots)} dots; check that the board's centre is in view of both halves "
-                f"and lit, and that target.reference in capture.json names the right dot"
+                f"among {len(dots)} dots; expected one dot with a hole; check that the board's centre is in "
+                f"view of both halves, lit and in focus, and that its inner dot is not washed out or covered"
             )
+        cand = dots.reference_candidates()
+        if cand.size > 1 and dots.hole_fraction[cand[1]] > REFERENCE_MARGIN * dots.hole_fraction[cand[0]]:
+            seen = ", ".join(f"({dots.uv_px[k, 0]:.0f}, {dots.uv_px[k, 1]:.0f}) px with "
+                             f"{dots.hole_fraction[k]:.0%}" for k in cand[:4])
+            raise CalibrationError(
+                f"{where}: {cand.size} dots in the {name} half look like the reference dot (a hole of "
+                f"{dots.hole_fraction[cand[0]]:.0%} and {dots.hole_fraction[cand[1]]:.0%} of their area): {seen}; "
+                f"expected one clearly (the next best below {REFERENCE_MARGIN:.0%} of it); clean or cover the "
+                f"other marks (glare or a print flaw inside a dot reads as an inner dot)")
         links = link_grid(dots.uv_px, dots.reference)
+        outside = outside_grid(links, target.ref_row, target.ref_col, target.rows, target.cols)
+        linked = int((links[:, 0] != UNLINKED).sum())
+        if outside.sum() > max(3, 0.05 * linked):
+            rr = links[links[:, 0] != UNLINKED, 0] + target.ref_row
+            cc = links[links[:, 0] != UNLINKED, 1] + target.ref_col
+            raise CalibrationError(
+                f"{where}: {int(outside.sum())} of the {linked} dots linked in the {name} half fall outside the "
+                f"declared {target.rows} x {target.cols} grid (they reach rows {rr.min()}..{rr.max()}, "
+                f"cols {cc.min()}..{cc.max()} counted from the reference dot at row {target.ref_row}, col "
+                f"{target.ref_col}); expected the target in capture.json to describe the board: check its rows, "
+                f"cols and reference row/col")
         lattice = lattice_from_links(dots.uv_px, links, target.ref_row, target.ref_col, target.rows, target.cols)
         out.append(centroid_bias_correction(lattice, target.pitch_mm, 0.5 * target.dot_diameter_mm))
     lat = FrameLattices(out[0], out[1], split, counts[0], counts[1])
@@ -98,6 +177,29 @@ def measure_frame(channel: NDArray[np.float32], target: Target, focal_px_hint: f
             f"is the board in the binocular region and the whole frame in focus?"
         )
     return lat
+
+
+def _explain_dot_size(channel, cols, dots, target: Target, focal_px_hint: float, z_mm: float, max_dot_px: float,
+                      name: str, where: str) -> None:
+    """Raise with the blob sizes actually found when the dots are larger than ``focal_px_hint`` allows.
+
+    The hint bounds the dot size searched for (the white-level closing and the
+    size filter): a lens narrower than the hint assumes makes every dot "too
+    big", and the frame looks like one without dots.
+    """
+    wide = detect_dots(channel, cols, 4.0 * max_dot_px)
+    if len(wide) < max(MIN_SHARED_DOTS, 2 * len(dots)):
+        return
+    diam = wide.diameter_px
+    if not np.median(diam) > 0.8 * max_dot_px:
+        return
+    suggest = float(np.median(diam)) * z_mm / target.dot_diameter_mm
+    raise CalibrationError(
+        f"{where}: the {name} half has {len(dots)} dots of the expected size (at most {max_dot_px:.1f} px across: "
+        f"{target.dot_diameter_mm:g} mm dots at {z_mm:g} mm with a focal length of {focal_px_hint:.0f} px), but "
+        f"{len(wide)} dot-like blobs of {np.median(diam):.1f} px (from {diam.min():.1f} to {diam.max():.1f} px); "
+        f"the lens is narrower than assumed: pass its focal length in pixels at this frame size, "
+        f"focal_px_hint (command line: prismdepth calibrate --focal-px; about {suggest:.0f} px for these dots)")
 
 
 @dataclass(frozen=True)
@@ -143,6 +245,10 @@ def collect_samples(cs: CaptureSet, focal_px_hint: float | None = None,
     if len(zs) < 3:
         raise CalibrationError(f"{cs.root}: {len(zs)} calibration distance(s) {list(zs)}; need at least 3 "
                                f"(e.g. 600:1200:100) so depths between them can be interpolated")
+    no_band = [b for b in BANDS if not cs.calibration_frames(band=b)]
+    if no_band:
+        raise CalibrationError(f"{cs.root}: band {', '.join(no_band)}: no frames; expected a frame lit by each of "
+                               f"{', '.join(BANDS)} at every distance; capture the {' and '.join(no_band)} frames")
     missing = [(z, b) for z in zs for b in BANDS if not cs.calibration_frames(z_mm=z, band=b)]
     if missing:
         listed = ", ".join(f"z={z:g} {b}" for z, b in missing[:8])
@@ -295,6 +401,7 @@ def build_band_tables(samples: BandSamples, target: Target, grid_step_px: float 
     K = samples.z_mm.size
     if K < 2:
         raise CalibrationError(f"{samples.band}: need samples at 2 or more distances, found {K}")
+    check_steps(grid_step_px, disp_step_px)
     left = np.stack([_shared_only(samples.left[k], samples.right[k]) for k in range(K)])
     right = np.stack([_shared_only(samples.right[k], samples.left[k]) for k in range(K)])
     grid = _grid_over(left, grid_step_px)

@@ -23,6 +23,9 @@ from numpy.typing import NDArray
 
 __all__ = ["Dots", "find_split", "detect_dots"]
 
+#: A blob whose hole covers this fraction of its filled area may be the reference dot.
+HOLE_FRACTION_MIN, HOLE_FRACTION_MAX = 0.08, 0.6
+
 
 @dataclass(frozen=True)
 class Dots:
@@ -36,11 +39,28 @@ class Dots:
         Area of each dot's thresholded blob.
     reference : int
         Index of the reference dot (the one with a white inner dot), -1 if none.
+    hole_fraction : ndarray, shape (N,), float64
+        Area of each blob's hole over its filled area: ~0.25 for the reference dot
+        (a 5 mm inner dot in a 10 mm dot), 0 for the others.
     """
 
     uv_px: NDArray[np.float64]
     area_px: NDArray[np.float64]
     reference: int
+    hole_fraction: NDArray[np.float64] | None = None
+
+    @property
+    def diameter_px(self) -> NDArray[np.float64]:
+        """Diameter of a disc of each dot's (filled) area."""
+        return np.sqrt(4.0 * self.area_px / np.pi)
+
+    def reference_candidates(self) -> NDArray[np.int64]:
+        """Indices of the dots that could be the reference dot, best (largest hole fraction) first."""
+        if self.hole_fraction is None:
+            return np.array([self.reference] if self.reference >= 0 else [], dtype=np.int64)
+        hf = self.hole_fraction
+        cand = np.flatnonzero((hf > HOLE_FRACTION_MIN) & (hf < HOLE_FRACTION_MAX))
+        return cand[np.argsort(-hf[cand], kind="stable")]
 
     def __len__(self) -> int:
         return int(self.uv_px.shape[0])
@@ -130,7 +150,7 @@ def detect_dots(channel: NDArray, columns: tuple[int, int], max_dot_px: float,
     binary = ((norm < 0.5) & valid).astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8)
     if n <= 1:
-        return Dots(np.zeros((0, 2)), np.zeros(0), -1)
+        return Dots(np.zeros((0, 2)), np.zeros(0), -1, np.zeros(0))
     area = stats[1:, cv2.CC_STAT_AREA].astype(np.float64)
     bw = stats[1:, cv2.CC_STAT_WIDTH]
     bh = stats[1:, cv2.CC_STAT_HEIGHT]
@@ -171,9 +191,9 @@ def detect_dots(channel: NDArray, columns: tuple[int, int], max_dot_px: float,
         s = wgt.sum()
         uv[j] = (wgt * uu).sum() / s + c0, (wgt * vv).sum() / s
     hole_frac = holes[idx] / np.maximum(filled_area[idx], 1)
-    candidates = np.flatnonzero((hole_frac > 0.08) & (hole_frac < 0.6))
+    candidates = np.flatnonzero((hole_frac > HOLE_FRACTION_MIN) & (hole_frac < HOLE_FRACTION_MAX))
     reference = int(candidates[np.argmax(hole_frac[candidates])]) if candidates.size else -1
-    return Dots(uv, filled_area[idx], reference)
+    return Dots(uv, filled_area[idx], reference, hole_frac)
 
 
 def _fill_holes(mask: NDArray[np.bool_]) -> NDArray[np.bool_]:

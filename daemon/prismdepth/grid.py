@@ -16,7 +16,7 @@ import heapq
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["UNLINKED", "link_grid", "lattice_from_links", "centroid_bias_correction"]
+__all__ = ["UNLINKED", "link_grid", "lattice_from_links", "outside_grid", "centroid_bias_correction"]
 
 #: Index value of a dot that could not be linked to the grid.
 UNLINKED = np.iinfo(np.int32).min
@@ -130,7 +130,11 @@ def _consistent(uv_px: NDArray[np.float64], owner: dict, key: tuple[int, int], j
 
 def lattice_from_links(uv_px: NDArray[np.float64], links: NDArray[np.int32], ref_row: int, ref_col: int,
                        rows: int, cols: int) -> NDArray[np.float64]:
-    """Scatter linked dots into a (rows, cols, 2) lattice of centres (NaN where no dot)."""
+    """Scatter linked dots into a (rows, cols, 2) lattice of centres (NaN where no dot).
+
+    Dots linked outside ``rows x cols`` are left out; :func:`outside_grid` says
+    which, so that calibration can refuse a target that does not describe the board.
+    """
     lattice = np.full((rows, cols, 2), np.nan)
     ok = links[:, 0] != UNLINKED
     r = links[ok, 0] + ref_row
@@ -138,6 +142,14 @@ def lattice_from_links(uv_px: NDArray[np.float64], links: NDArray[np.int32], ref
     inside = (r >= 0) & (r < rows) & (c >= 0) & (c < cols)
     lattice[r[inside], c[inside]] = uv_px[ok][inside]
     return lattice
+
+
+def outside_grid(links: NDArray[np.int32], ref_row: int, ref_col: int, rows: int, cols: int) -> NDArray[np.bool_]:
+    """(N,) True for dots linked to the grid at an index outside ``rows x cols`` (which the lattice drops)."""
+    ok = links[:, 0] != UNLINKED
+    r = links[:, 0].astype(np.int64) + ref_row
+    c = links[:, 1].astype(np.int64) + ref_col
+    return ok & ~((r >= 0) & (r < rows) & (c >= 0) & (c < cols))
 
 
 def _shifted(a: NDArray[np.float64], axis: int, k: int) -> NDArray[np.float64]:

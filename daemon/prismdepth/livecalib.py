@@ -20,7 +20,6 @@ or poor calibration never replaces a good table set.
 from __future__ import annotations
 
 import select
-import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -30,7 +29,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .calib import band_channel, measure_frame
-from .capture import BANDS, CaptureWriter, Target, _swap_into_place
+from .capture import BANDS, CaptureWriter, Target
 from .dots import detect_dots, find_split
 from .errors import CalibrationError, PrismDepthError
 
@@ -160,7 +159,6 @@ class LiveCalibration:
 
     def run(self):
         from .calibrate import format_loo, run_calibration
-        from .tables import load_tables
 
         self.leds.off()
         self.camera.start()
@@ -178,31 +176,18 @@ class LiveCalibration:
             self.leds.off()
             self.camera.stop()
         self.say(f"capture set saved: {self.captures}")
-        staging = self.out.with_name(f".{self.out.name}.staging")
-        shutil.rmtree(staging, ignore_errors=True)
+        # run_calibration stages, loads back, checks (here against the live bound) and only then swaps in.
         try:
-            tables, report = run_calibration(self.captures, staging, grid_step_px=self.grid_step_px,
-                                             disp_step_px=self.disp_step_px, plots=True, progress=self.say)
-            load_tables(staging)  # hashes, shapes, dtypes: what the daemon will check at start
-            worst = _worst_loo(report["leave_one_distance_out"])
-            if not worst < self.max_loo:
-                raise CalibrationError(
-                    f"leave-one-distance-out median error {100 * worst:.2f} % exceeds {100 * self.max_loo:.2f} %; "
-                    f"the tables were not installed (the old set at {self.out} is untouched). "
-                    f"Check focus, lighting and that the board was flat and at the stated distances")
-            self.out.parent.mkdir(parents=True, exist_ok=True)
-            _swap_into_place(staging, self.out)
-        finally:
-            shutil.rmtree(staging, ignore_errors=True)
-        tables = load_tables(self.out)
+            tables, report = run_calibration(self.captures, self.out, grid_step_px=self.grid_step_px,
+                                             disp_step_px=self.disp_step_px, plots=True, progress=self.say,
+                                             overwrite=True, focal_px_hint=self.focal_px_hint,
+                                             max_loo_median_rel=self.max_loo)
+        except CalibrationError as exc:
+            raise CalibrationError(f"{exc}\n(the capture set is kept at {self.captures}: recalibrate from it with "
+                                   f"prismdepth calibrate --captures {self.captures} --out {self.out})") from None
         self.say(format_loo(report["leave_one_distance_out"]))
         self.say(f"tables installed: {self.out} ({tables.table_id})")
         return tables, report
-
-
-def _worst_loo(rows: list[dict]) -> float:
-    vals = [r["median_rel"] for r in rows if r.get("points") and np.isfinite(r.get("median_rel", np.nan))]
-    return float(max(vals)) if vals else float("nan")
 
 
 def run_live(args) -> int:

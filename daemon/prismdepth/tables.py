@@ -48,7 +48,7 @@ from .capture import (
 )
 from .errors import TablesError
 
-__all__ = ["FORMAT", "Tables", "write_tables", "load_tables"]
+__all__ = ["FORMAT", "Tables", "write_tables", "load_tables", "check_destination", "json_text"]
 
 FORMAT = "prismdepth.tables/1"
 _PER_BAND = ("epi", "epi_back", "disp0", "off_max", "xyz", "samples", "lattice_left", "lattice_right")
@@ -104,20 +104,57 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def json_text(obj: Any) -> str:
+    """``obj`` as strict JSON (indented): NaN and infinities become ``null``.
+
+    ``json.dumps`` would write bare ``NaN`` tokens (the leave-one-distance-out
+    rows of the end distances always hold NaN), which JavaScript, Go and Rust
+    parsers refuse. :func:`load_tables` reads ``null`` in ``quality`` back as NaN.
+    """
+    return json.dumps(_null_for_nan(obj), indent=2, allow_nan=False) + "\n"
+
+
+def _null_for_nan(obj: Any) -> Any:
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, np.floating):
+        return _null_for_nan(float(obj))
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, dict):
+        return {k: _null_for_nan(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_null_for_nan(v) for v in obj]
+    return obj
+
+
+def _nan_for_null(obj: Any) -> Any:
+    """The inverse inside ``quality``: every ``null`` there was a NaN figure."""
+    if obj is None:
+        return math.nan
+    if isinstance(obj, dict):
+        return {k: _nan_for_null(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_nan_for_null(v) for v in obj]
+    return obj
+
+
 def _grid_json(g: GridSpec) -> dict[str, Any]:
     return {"u0": g.u0, "v0": g.v0, "step": g.step, "nu": g.nu, "nv": g.nv}
 
 
 def write_tables(path: str | Path, *, width: int, height: int, target: Target, tables: dict[str, BandTables],
                  samples: dict[str, BandSamples], source: dict[str, Any], quality: dict[str, Any],
-                 overwrite: bool = True) -> Path:
-    """Write a table set atomically; returns the path of its ``tables.json``."""
+                 overwrite: bool = False) -> Path:
+    """Write a table set atomically; returns the path of its ``tables.json``.
+
+    An existing table set at ``path`` is replaced only with ``overwrite=True``;
+    anything else there (a directory without ``tables.json``) never is.
+    :func:`prismdepth.calibrate.run_calibration` writes into a fresh staging
+    directory and checks it before it swaps it into place.
+    """
     dest = Path(os.path.abspath(path))
-    if dest.exists() and not overwrite:
-        raise TablesError("already exists; pass --overwrite to replace it", path=str(dest))
-    if dest.exists() and not (dest / "tables.json").is_file():
-        raise TablesError("exists and is not a table set (no tables.json); refusing to replace it; "
-                          "choose another --out or remove it yourself", path=str(dest))
+    check_destination(dest, overwrite)
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = _make_temp_dir(dest)
     try:
@@ -164,13 +201,31 @@ def write_tables(path: str | Path, *, width: int, height: int, target: Target, t
             "source": source,
             "quality": quality,
         }
-        _write_synced(tmp / "tables.json", (json.dumps(meta, indent=2, allow_nan=True) + "\n").encode())
+        _write_synced(tmp / "tables.json", json_text(meta).encode())
         _fsync_dir(tmp)  # the names inside it, then the rename in the parent (_swap_into_place)
         _swap_into_place(tmp, dest)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return dest / "tables.json"
+
+
+def check_destination(dest: Path, overwrite: bool) -> None:
+    """Refuse to write a table set at ``dest`` when that would lose something.
+
+    A new path or an empty directory is fine; an existing table set only with
+    ``overwrite``; anything else never.
+    """
+    if not (dest.exists() or dest.is_symlink()):
+        return
+    if dest.is_dir() and not any(dest.iterdir()):
+        return
+    if not (dest / "tables.json").is_file():
+        raise TablesError("exists and is not a table set (no tables.json); expected a new or empty directory or "
+                          "a table set to replace; choose another --out or remove it yourself", path=str(dest))
+    if not overwrite:
+        raise TablesError("already holds a table set; expected a new directory, or overwrite=True to replace it "
+                          "(command line: prismdepth calibrate --overwrite); nothing was changed", path=str(dest))
 
 
 def _grid_from(d: Any, where: str, problems: list[str]) -> GridSpec | None:
@@ -209,6 +264,9 @@ def load_tables(path: str | Path, *, verify_hashes: bool = True) -> Tables:
         found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
         raise TablesError(f"expected format {FORMAT!r}, found {found!r}", path=str(meta_path))
     meta["_sha256"] = hashlib.sha256(raw).hexdigest()
+    if isinstance(meta.get("quality"), dict):
+        # Sets written since the figures are strict JSON hold null for NaN; older ones bare NaN (both load).
+        meta["quality"] = _nan_for_null(meta["quality"])
     problems: list[str] = []
     try:
         width, height = int(meta["image"]["width"]), int(meta["image"]["height"])
