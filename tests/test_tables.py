@@ -22,11 +22,11 @@ from prismdepth.errors import TablesError
 from prismdepth.tables import load_tables, write_tables
 
 
-def _rewrite(src: Path, dest: Path) -> Path:
+def _rewrite(src: Path, dest: Path, overwrite: bool = False) -> Path:
     """Write the set at ``src`` again, to ``dest``, as calibration would."""
     t = load_tables(src)
     return write_tables(dest, width=t.width, height=t.height, target=t.target, tables=t.bands, samples=t.samples,
-                        source=t.meta["source"], quality=t.meta.get("quality", {}))
+                        source=t.meta["source"], quality=t.meta.get("quality", {}), overwrite=overwrite)
 
 
 def _path_of(fd: int) -> str:
@@ -78,10 +78,14 @@ def test_every_file_and_both_directories_are_synced_around_the_rename(tables_cop
 
 
 def test_replacing_a_set_syncs_the_swap_too(tables_copy, tmp_path, disk_log):
-    dest = tmp_path / "tables"
-    _rewrite(tables_copy, dest)
+    dest = tmp_path / "tables"  # the copy itself
+    _rewrite(tables_copy, dest, overwrite=True)
     disk_log.clear()
-    _rewrite(tables_copy, dest)  # over the set just written: old aside, new in, old deleted
+    # Review finding 4: write_tables used to replace a set by default.
+    with pytest.raises(TablesError, match="already holds a table set; expected a new directory, or overwrite=True"):
+        _rewrite(tables_copy, dest)
+    assert not [e for e in disk_log if e[0] == "rename"]
+    _rewrite(tables_copy, dest, overwrite=True)  # over the set just written: old aside, new in, old deleted
     i_in = next(i for i, e in enumerate(disk_log) if e[0] == "rename" and e[2] == str(dest))
     assert ("fsync", str(dest.parent)) in disk_log[i_in + 1:]
     assert not [p for p in dest.parent.iterdir() if p.name.startswith(".tables.")]
@@ -91,8 +95,8 @@ def test_replacing_a_set_syncs_the_swap_too(tables_copy, tmp_path, disk_log):
 def test_a_failed_fsync_fails_the_write_and_keeps_the_old_set(tables_copy, tmp_path, monkeypatch):
     # A disk that cannot make the new tables durable must not get them installed: the write fails
     # (EIO) before the rename, the old set stays whole, and no temporary directory is left.
-    dest = tmp_path / "tables"
-    _rewrite(tables_copy, dest)
+    dest = tmp_path / "tables"  # the copy itself
+    _rewrite(tables_copy, dest, overwrite=True)
     before = (dest / "tables.json").read_bytes()
     real_fsync = os.fsync
 
@@ -103,7 +107,7 @@ def test_a_failed_fsync_fails_the_write_and_keeps_the_old_set(tables_copy, tmp_p
 
     monkeypatch.setattr(tables_mod.os, "fsync", fsync)
     with pytest.raises(OSError, match="Input/output error"):
-        _rewrite(tables_copy, dest)
+        _rewrite(tables_copy, dest, overwrite=True)
     assert (dest / "tables.json").read_bytes() == before
     load_tables(dest)
     assert not [p for p in dest.parent.iterdir() if p.name.startswith(".tables.")]
