@@ -112,7 +112,7 @@ def run(rig_name: str, work: Path, size: tuple[int, int] | None, log, baselines:
     tables_dir = root / "tables"
     if not (tables_dir / "tables.json").exists() or (tables_dir / "tables.json").stat().st_mtime < (cal / "capture.json").stat().st_mtime:
         log(f"[{rig_name}] calibrating ...")
-        run_calibration(cal, tables_dir, progress=None, plots=False)
+        run_calibration(cal, tables_dir, progress=None, plots=False, overwrite=True)  # stale: the renders are newer
     tables = load_tables(tables_dir)
     rows = []
     cache: dict = {}

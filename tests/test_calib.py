@@ -637,3 +637,19 @@ def test_a_whole_band_missing_is_named_as_such(small_calibration, tmp_path):
     with pytest.raises(CalibrationError, match=r"band blue: no frames; expected a frame lit by each of red, green, "
                                                r"blue at every distance"):
         collect_samples(cs)
+
+
+def test_calibrate_cli_replaces_a_set_only_with_overwrite(small_calibration, tables_copy, capsys):
+    from prismdepth.cli import main
+
+    before = (tables_copy / "tables.json").read_bytes()
+    args = ["calibrate", "--captures", str(small_calibration.captures), "--out", str(tables_copy), "--no-plots"]
+    assert main(args) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert (tables_copy / "tables.json").read_bytes() == before  # refused before any work: the set is untouched
+    assert main(args + ["--overwrite", "--focal-px", "680"]) == 0
+    assert "wrote tables" in capsys.readouterr().out
+    assert load_tables(tables_copy).table_id
+    with pytest.raises(SystemExit):
+        main(args + ["--overwrite", "--focal-px", "-3"])
+    assert "expected a positive, finite number" in capsys.readouterr().err

@@ -45,6 +45,16 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive, finite number, got {text!r}")
+    return value
+
+
 def _z_list(text: str) -> list[float]:
     from .simulate import parse_z_list
 
@@ -130,6 +140,11 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--grid-step", type=float, default=4.0, help="pixel grid step of the dense tables (default 4)")
     c.add_argument("--disp-step", type=float, default=0.1, help="disparity step of the depth table, px (default 0.1)")
     c.add_argument("--no-plots", action="store_true", help="write report.json only")
+    c.add_argument("--overwrite", action="store_true",
+                   help="replace the table set already at --out (it is kept until the new one has passed its checks)")
+    c.add_argument("--focal-px", type=_positive_float,
+                   help="the lens's focal length, px, if far from the default guess (0.83 x image width): it sets "
+                        "the largest dot size detection accepts")
     c.add_argument("--method", default="model-free",
                    help="model-free (default; also the tables angle-per-pixel uses) or virtual-stereo, or the "
                         "exact method --correct fits for (see prismdepth.methods.METHODS)")
@@ -257,10 +272,12 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         from .methods import calibrate_method
 
         print(calibrate_method(args.method, args.captures, args.out, posed=args.posed, correct=args.correct,
-                               grid_step_px=args.grid_step, disp_step_px=args.disp_step))
+                               grid_step_px=args.grid_step, disp_step_px=args.disp_step,
+                               overwrite=args.overwrite, focal_px_hint=args.focal_px))
         return 0
     tables, report = run_calibration(args.captures, args.out, grid_step_px=args.grid_step,
-                                     disp_step_px=args.disp_step, plots=not args.no_plots)
+                                     disp_step_px=args.disp_step, plots=not args.no_plots,
+                                     overwrite=args.overwrite, focal_px_hint=args.focal_px)
     print(format_loo(report["leave_one_distance_out"]))
     print(f"wrote tables {args.out} (id {tables.table_id}, bands {', '.join(tables.bands)}) "
           f"and report.json{' with ' + ', '.join(report['plots']) if report['plots'] else ''} "
