@@ -358,3 +358,10 @@ def test_uncertain_band_points_are_not_fused_but_still_guard_edges():
     assert len(unguarded) == u.size  # green and blue agree everywhere: only red's points can give an edge away
     # Kept: the points with fewer than 3 of red's far points within 19 px (at u = 95: 100, 105 and 110).
     np.testing.assert_array_equal(guarded.u_px, u[u <= 90])
+
+
+def test_a_band_result_with_arrays_of_different_lengths_is_refused():
+    from prismdepth.depth import BandResult
+
+    with pytest.raises(ValueError, match=r"u_px has 3; got disparity_sigma_px 2 \(filter them all"):
+        BandResult("red", np.zeros(3), np.zeros(3), np.zeros(3), np.zeros((3, 3)), np.ones(3), 3, np.ones(2))

@@ -116,6 +116,15 @@ class BandResult:
     #: (N,) each point's expected disparity error, px (disparity_sigma_px); None: not known
     disparity_sigma_px: NDArray[np.float64] | None = None
 
+    def __post_init__(self):
+        n = np.shape(self.u_px)[0]
+        fields = {"v_px": self.v_px, "disparity_px": self.disparity_px, "xyz_mm": self.xyz_mm,
+                  "sigma_mm": self.sigma_mm, "disparity_sigma_px": self.disparity_sigma_px}
+        bad = [f"{k} {np.shape(v)[0]}" for k, v in fields.items() if v is not None and np.shape(v)[0] != n]
+        if bad:
+            raise ValueError(f"BandResult({self.band!r}): every array needs one row per point, u_px has {n}; "
+                             f"got {', '.join(bad)} (filter them all with the same mask)")
+
 
 def _cell_mask(t: BandTables, shape: tuple[int, int]) -> NDArray[np.bool_]:
     """Pixels of the frame whose four surrounding grid nodes are all calibrated."""
