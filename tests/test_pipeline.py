@@ -83,6 +83,25 @@ def test_replayed_cycles_give_fused_points_that_match_the_truth(small_calibratio
         assert 0 <= status[part]["p50"] <= status[part]["p99"], (part, status[part])
 
 
+def test_a_paced_replay_serves_every_band(small_calibration, small_scene, warm_cache):
+    # Regression: newest first starved two bands of a replay "as fast as possible" (paced): the slot a
+    # worker took was refilled at once with the next band's frame, again the newest. Paced frames are not
+    # real time, so the pipeline takes them first in, first out.
+    outlet = RecordingOutlet()
+    camera = ReplayCamera(small_scene.captures, fps=None, loop=True)
+    pipe = Pipeline(camera=camera, scheduler=BandScheduler(None), tables=small_calibration.tables, outlet=outlet,
+                    workers=2, queue_frames=3, queue_take="newest", paced=True, cache=warm_cache)
+    assert pipe.queue_take == "oldest"
+    pipe.start()
+    try:
+        assert wait_for(lambda: len(outlet.messages) >= 4, 90), pipe.status()
+    finally:
+        pipe.stop()
+    done = pipe.status()["band_frames_done"]
+    assert max(done.values()) - min(done.values()) <= 2, done
+    assert pipe.status()["dropped_queue"] == 0  # paced: the camera waits for room
+
+
 def test_falling_behind_drops_the_oldest_frames_and_never_grows(small_calibration, small_scene, warm_cache):
     outlet = RecordingOutlet()
     camera = ReplayCamera(small_scene.captures, fps=None, loop=True)

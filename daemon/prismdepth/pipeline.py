@@ -247,8 +247,14 @@ class Pipeline:
         self.fuse_ms = _Percentiles()
         # Newest first: a frame waits for at most one worker to finish, unless another band's frame
         # has waited half a cycle; then that one goes, so the three bands of a fused message
-        # stay within max_cycle_ns of each other and none starves.
-        self._queue = _DropOldestQueue(queue_frames, queue_take, max_cycle_ns // 2 if queue_take == "newest" else None)
+        # stay within max_cycle_ns of each other and none starves. Not when paced: a replay as
+        # fast as possible refills the slot just taken at once, with the next band, which is then
+        # the newest again; the other bands waited their half cycle each, and fused messages
+        # stopped (bench-a flat out: bands done 15 / 21 / 93, 2 fused messages in 9 s). Paced
+        # frames are not real time, so first in, first out loses nothing.
+        self.queue_take = "oldest" if paced else queue_take
+        self._queue = _DropOldestQueue(queue_frames, self.queue_take,
+                                       max_cycle_ns // 2 if self.queue_take == "newest" else None)
         self._n_workers = workers
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
