@@ -465,7 +465,7 @@ def test_correlation_block_matches_reference(rng, n_rows, n_vec):
 def test_threads_give_the_same_matches(rng, scene, monkeypatch):
     import prismdepth.match
 
-    monkeypatch.setattr(prismdepth.match, "_CHUNK_PTS", 70)  # 9 -> 10 chunks (an even number), each with its own box sums
+    monkeypatch.setattr(prismdepth.match, "_CHUNK_PTS", 70)  # 9 -> 10 chunks (even), each with its own box sums
     src, dst = scene
     pts = random_points(rng, 600)
     curves = curves_through(true_match(pts), rng.uniform(0.2, 3.8, len(pts)))

@@ -11,7 +11,6 @@ to prove it validates, and only then swap it into place.
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import os
 import shutil
