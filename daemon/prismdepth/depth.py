@@ -393,9 +393,10 @@ def match_points(t: BandTables, channel: NDArray[np.float32], pts: NDArray[np.fl
 
     Returns the forward :class:`~prismdepth.match.Matches` and which points
     passed every test, the left-right check included (unless
-    ``params.lr_check`` is off).
-    The reverse search runs ``lr_margin_px`` past its curve. ``need(uv, pad_px)``, if given, is told which pixels each
-    search reads before it runs (depth_band converts the channel lazily).
+    ``params.lr_check`` is off). The reverse search runs ``lr_margin_px``
+    past its curve. ``need(uv, pad_px)``, if given, is told which pixels
+    each search reads before it runs (depth_band converts the channel
+    lazily).
     """
     c = _band_cache(t, channel.shape, params, cache)
     r = params.match.radius_px
