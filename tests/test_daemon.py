@@ -145,6 +145,24 @@ def _log(proc) -> str:
     return proc.log_path.read_text()
 
 
+
+def _hold_the_reloads_warm_up(monkeypatch, timeout_s: float) -> tuple[threading.Event, threading.Event]:
+    """Make the second warm-up (a reload's, not the start's) wait: returns (held, release) events."""
+    from prismdepth import pipeline
+
+    real_warm_up = pipeline.warm_up
+    warm_ups, held, release = [], threading.Event(), threading.Event()
+
+    def warm_up(*args, **kwargs):
+        warm_ups.append(1)
+        if len(warm_ups) > 1:
+            held.set()
+            release.wait(timeout_s)
+        return real_warm_up(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "warm_up", warm_up)
+    return held, release
+
 def test_subprocess_publishes_right_points_and_stops_cleanly_on_sigterm(small_calibration, small_scene, sim_cache,
                                                                         tmp_path):
     port = _free_port()
@@ -313,21 +331,10 @@ def test_the_watchdog_is_fed_while_a_reload_outlasts_it(small_calibration, sim_c
     # and a reload closes that loop until the new pipeline runs: a warm-up longer than WatchdogSec=
     # (a cold numba cache on a Pi) got the daemon killed mid-reload. The reload's warm-up is held here
     # until the notify socket has seen WATCHDOG=1 over more than a whole WatchdogSec (1 s).
-    from prismdepth import pipeline
     from prismdepth.sdnotify import Notifier
 
     monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
-    real_warm_up = pipeline.warm_up
-    warm_ups, reload_held, release = [], threading.Event(), threading.Event()
-
-    def warm_up(*args, **kwargs):
-        warm_ups.append(1)
-        if len(warm_ups) > 1:  # the reload's, not the start's
-            reload_held.set()
-            release.wait(60)
-        return real_warm_up(*args, **kwargs)
-
-    monkeypatch.setattr(pipeline, "warm_up", warm_up)
+    reload_held, release = _hold_the_reloads_warm_up(monkeypatch, 60)
     port = _free_port()
     config = write_config(tmp_path / "d.toml", tables=small_calibration.tables_dir, sim_cache=sim_cache, port=port)
     notify = NotifySocket(tmp_path / "notify.sock")
@@ -532,21 +539,10 @@ def test_sigterm_during_a_reload_abandons_it_and_stops(small_calibration, sim_ca
     # Regression: a SIGTERM during SIGHUP's reload only set a flag, read once the whole reload (tables,
     # warm-up, camera, Zenoh, first frame: many seconds) was done, past the 2 s the spec gives a stop.
     # The daemon runs in the main thread here, so the real signal handler interrupts the held warm-up.
-    from prismdepth import pipeline
     from prismdepth.sdnotify import Notifier
 
     monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
-    real_warm_up = pipeline.warm_up
-    warm_ups, reload_held, release = [], threading.Event(), threading.Event()
-
-    def warm_up(*args, **kwargs):
-        warm_ups.append(1)
-        if len(warm_ups) > 1:  # the reload's, not the start's
-            reload_held.set()
-            release.wait(120)
-        return real_warm_up(*args, **kwargs)
-
-    monkeypatch.setattr(pipeline, "warm_up", warm_up)
+    reload_held, release = _hold_the_reloads_warm_up(monkeypatch, 120)
     config = write_config(tmp_path / "d.toml", tables=small_calibration.tables_dir, sim_cache=sim_cache,
                           port=_free_port())
     notify = NotifySocket(tmp_path / "notify.sock")
