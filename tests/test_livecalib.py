@@ -73,3 +73,35 @@ def test_live_calibration_refuses_too_few_distances(tmp_path):
     with pytest.raises(Exception, match="3 or more distances"):
         LiveCalibration(camera=None, leds=None, target=DEFAULT_TARGET, z_mm=[600.0, 1200.0], out=tmp_path / "t",
                         captures=tmp_path / "c")
+
+
+def test_the_pin_factory_live_calibration_made_is_closed_even_when_the_camera_fails(tmp_path, monkeypatch):
+    # Regression (review): an lgpio factory opens a gpiochip handle when made; live calibration never closed it.
+    import argparse
+
+    from gpiozero.pins.mock import MockFactory
+
+    import prismdepth.daemon
+    import prismdepth.leds
+    from prismdepth.camera import CameraError
+
+    closed = []
+
+    class RecordingFactory(MockFactory):
+        def close(self):
+            closed.append(True)
+            super().close()
+
+    monkeypatch.setattr(prismdepth.leds, "make_pin_factory", lambda name, pwm=False: RecordingFactory())
+
+    def no_camera(*args, **kwargs):
+        raise CameraError("no camera here (test)")
+
+    monkeypatch.setattr(prismdepth.daemon, "open_daemon_camera", no_camera)
+    args = argparse.Namespace(z=[600.0, 900.0, 1200.0], config=None, sim=True, yes=True, out=str(tmp_path / "t"),
+                              captures=None, frames=1)
+    from prismdepth.livecalib import run_live
+
+    with pytest.raises(CameraError, match="no camera here"):
+        run_live(args)
+    assert closed == [True]

@@ -216,8 +216,11 @@ def run_live(args) -> int:
     rig = load_rig(cfg.sim.rig)
     focal_px = rig.camera.focal_length_px * cfg.camera.width / rig.camera.width
     target = DEFAULT_TARGET
+    factory = make_pin_factory(cfg.leds.pin_factory, pwm=cfg.leds.pwm)
+    # A factory made here (lgpio opens a gpiochip handle) is closed with the LEDs, as the daemon's;
+    # "default" (None) is gpiozero's shared one, which must stay open.
     leds = BandLeds(cfg.leds.pins, brightness=cfg.leds.brightness, pwm=cfg.leds.pwm,
-                    active_high=cfg.leds.active_high, pin_factory=make_pin_factory(cfg.leds.pin_factory, pwm=cfg.leds.pwm))
+                    active_high=cfg.leds.active_high, pin_factory=factory, close_pin_factory=factory is not None)
     try:
         camera = open_daemon_camera(cfg, leds, scene=calibration_scene(target, args.z[0]))
         place = None
