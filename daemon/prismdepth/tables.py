@@ -46,6 +46,7 @@ from .capture import (
     _swap_into_place,
     _write_synced,
 )
+from ._json import plain
 from .errors import TablesError
 
 __all__ = ["FORMAT", "Tables", "write_tables", "load_tables", "check_destination", "json_text"]
@@ -111,21 +112,7 @@ def json_text(obj: Any) -> str:
     rows of the end distances always hold NaN), which JavaScript, Go and Rust
     parsers refuse. :func:`load_tables` reads ``null`` in ``quality`` back as NaN.
     """
-    return json.dumps(_null_for_nan(obj), indent=2, allow_nan=False) + "\n"
-
-
-def _null_for_nan(obj: Any) -> Any:
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, np.floating):
-        return _null_for_nan(float(obj))
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, dict):
-        return {k: _null_for_nan(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_null_for_nan(v) for v in obj]
-    return obj
+    return json.dumps(plain(obj), indent=2, allow_nan=False) + "\n"
 
 
 def _nan_for_null(obj: Any) -> Any:

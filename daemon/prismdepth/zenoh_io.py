@@ -41,6 +41,7 @@ from typing import Any, Callable, TextIO
 import numpy as np
 import zenoh
 
+from ._json import plain as _plain
 from .errors import WireError, ZenohError
 from .wire import FORMAT, PointsMessage, decode_attachment, decode_points, encode_attachment, encode_points
 
@@ -222,26 +223,6 @@ def open_session(settings: ZenohSettings) -> zenoh.Session:
         raise ZenohError(f"could not open a Zenoh session{src} ({'; '.join(where) or 'default endpoints'}): "
                          f"{_clean(exc)}; check the endpoints (is the port already in use, the address this "
                          "host's, the router running?)") from None
-
-
-def _plain(obj: Any) -> Any:
-    """``obj`` with numpy scalars and arrays as Python numbers and lists, paths as text, non-finite floats as None.
-
-    Strict JSON has no NaN/Infinity (browsers and jq reject them): unknown values travel as null.
-    """
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    elif isinstance(obj, np.ndarray):
-        obj = obj.tolist()
-    elif isinstance(obj, Path):
-        return str(obj)
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    return obj
 
 
 def to_json(obj: Any) -> str:
