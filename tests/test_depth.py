@@ -365,3 +365,7 @@ def test_a_band_result_with_arrays_of_different_lengths_is_refused():
 
     with pytest.raises(ValueError, match=r"u_px has 3; got disparity_sigma_px 2 \(filter them all"):
         BandResult("red", np.zeros(3), np.zeros(3), np.zeros(3), np.zeros((3, 3)), np.ones(3), 3, np.ones(2))
+    r = BandResult("red", np.arange(3.0), np.zeros(3), np.zeros(3), np.zeros((3, 3)), np.ones(3), 3, np.arange(3.0))
+    kept = r.select(np.array([True, False, True]))
+    assert kept.u_px.tolist() == [0.0, 2.0] and kept.disparity_sigma_px.tolist() == [0.0, 2.0]
+    assert kept.candidates == 3 and kept.xyz_mm.shape == (2, 3)

@@ -125,6 +125,13 @@ class BandResult:
             raise ValueError(f"BandResult({self.band!r}): every array needs one row per point, u_px has {n}; "
                              f"got {', '.join(bad)} (filter them all with the same mask)")
 
+    def select(self, keep: NDArray[np.bool_]) -> BandResult:
+        """The points where ``keep`` (N,) is true, every per-point array filtered alike."""
+        keep = np.asarray(keep, dtype=bool)
+        return replace(self, u_px=self.u_px[keep], v_px=self.v_px[keep], disparity_px=self.disparity_px[keep],
+                       xyz_mm=self.xyz_mm[keep], sigma_mm=self.sigma_mm[keep],
+                       disparity_sigma_px=None if self.disparity_sigma_px is None else self.disparity_sigma_px[keep])
+
 
 def _cell_mask(t: BandTables, shape: tuple[int, int]) -> NDArray[np.bool_]:
     """Pixels of the frame whose four surrounding grid nodes are all calibrated."""

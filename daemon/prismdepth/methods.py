@@ -125,9 +125,7 @@ def depth_method(method: str, calib: Any, images: dict[str, NDArray], cache: dic
         xyz = triangulate(models[band], r.u_px, r.v_px, r.u_px + r.disparity_px)
         ok = np.all(np.isfinite(xyz), axis=1) & (xyz[:, 2] > 0)
         sig = models[band].fit_rms_rel * np.abs(xyz[:, 2])
-        per_band[band] = replace(r, u_px=r.u_px[ok], v_px=r.v_px[ok], disparity_px=r.disparity_px[ok],
-                                 xyz_mm=xyz[ok], sigma_mm=sig[ok],
-                                 disparity_sigma_px=None if r.disparity_sigma_px is None else r.disparity_sigma_px[ok])
+        per_band[band] = replace(r.select(ok), xyz_mm=xyz[ok], sigma_mm=sig[ok])
     fused = fuse_results(per_band, prm)
     return MethodPoints(fused.u_px, fused.v_px, fused.xyz_mm, fused.n_bands, fused.sigma_mm,
                         _anchor_bands(fused, images))
