@@ -10,6 +10,7 @@ import pytest
 from prismdepth.config import (DaemonConfig, apply_overrides, config_to_dict, default_config_text, load_config,
                                parse_config, tomllib)
 from prismdepth.errors import ConfigError
+from prismdepth.depth import DepthParams
 
 
 def test_packaged_default_lists_every_key_with_the_schema_default():
@@ -85,6 +86,9 @@ def test_a_frame_too_short_for_exposure_and_readout_is_refused():
     ("pipeline", "workers", True, "expected an integer, found True"),
     ("camera", "backend", "replay", "the replay backend needs a capture set"),
     ("depth", "edge_tol_rel", 0.0, "expected a value in 0.01..1"),
+    ("depth", "patch_radius_px", 1, "[depth] patch_radius_px: expected a value in 2..15"),
+    ("depth", "min_zncc", 1.5, "[depth] min_zncc: expected a value in 0.0..1.0, found 1.5"),
+    ("depth", "max_disparity_sigma_px", -0.1, "[depth] max_disparity_sigma_px"),
 ])
 def test_bad_values(section, key, value, needle):
     with pytest.raises(ConfigError, match=None) as err:
@@ -99,6 +103,23 @@ def test_depth_section_reaches_the_depth_params():
     p = depth_params(cfg)
     assert (p.cell_px, p.edge_guard, p.edge_tol_rel, p.lr_check) == (6, False, 0.2, False)
     assert depth_params(load_config(None)).edge_guard is True  # on by default, as offline
+
+
+def test_default_depth_section_gives_the_offline_defaults():
+    # The daemon and `prismdepth depth` / the benchmarks must match points the same way unless told otherwise.
+    from prismdepth.daemon import depth_params
+
+    assert depth_params(load_config(None)) == DepthParams()
+    assert depth_params(parse_config({})) == DepthParams()
+
+
+def test_matcher_keys_reach_the_match_params():
+    from prismdepth.daemon import depth_params
+
+    p = depth_params(parse_config({"depth": {"patch_radius_px": 4, "min_zncc": 0.7, "max_disparity_sigma_px": 0.25}}))
+    assert (p.match.radius_px, p.match.min_zncc, p.max_sigma_px) == (4, 0.7, 0.25)
+    assert p.match.margin_px == DepthParams().match.margin_px  # the rest of the matcher keeps its defaults
+    assert depth_params(parse_config({"depth": {"max_disparity_sigma_px": 0}})).max_sigma_px is None  # 0: no limit
 
 
 def test_overrides_go_through_the_same_checks():

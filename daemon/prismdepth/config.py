@@ -121,6 +121,9 @@ class DepthSection:
     min_score: float = _key(0.02, min=0.0)
     min_bands: int = _key(2, min=1, max=3)
     lr_check: bool = _key(True)
+    patch_radius_px: int = _key(6, min=2, max=15)
+    min_zncc: float = _key(0.8, min=0.0, max=1.0)
+    max_disparity_sigma_px: float = _key(0.4, min=0.0, max=100.0)  # 0: every matched point is fused
     edge_guard: bool = _key(True)
     edge_tol_rel: float = _key(0.10, min=0.01, max=1.0)
 
@@ -245,7 +248,8 @@ def _check_band_map(key: str, value: Any, default: dict) -> tuple[dict, list[str
     for band, v in value.items():
         if band not in BANDS:
             problems.append(f"{band}: unknown band; expected red, green or blue")
-        elif key == "pins" and not (isinstance(v, str) and v or isinstance(v, int) and not isinstance(v, bool) and v >= 0):
+        elif key == "pins" and not (isinstance(v, str) and v
+                                    or isinstance(v, int) and not isinstance(v, bool) and v >= 0):
             problems.append(f"{band}: expected a GPIO number (BCM) or a pin name like \"GPIO17\", found {v!r}")
         elif key == "brightness" and not (isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v <= 1):
             problems.append(f"{band}: expected a brightness in (0, 1], found {v!r}")

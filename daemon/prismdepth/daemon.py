@@ -33,7 +33,7 @@ import os
 import signal
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -120,7 +120,10 @@ def _count_start() -> int:
 
 def depth_params(cfg: DaemonConfig) -> DepthParams:
     d = cfg.depth
+    base = DepthParams()
     return DepthParams(cell_px=d.cell_px, min_score=d.min_score, min_bands=d.min_bands, lr_check=d.lr_check,
+                       match=replace(base.match, radius_px=d.patch_radius_px, min_zncc=d.min_zncc),
+                       max_sigma_px=d.max_disparity_sigma_px or None,
                        edge_guard=d.edge_guard, edge_tol_rel=d.edge_tol_rel)
 
 
