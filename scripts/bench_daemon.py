@@ -139,8 +139,10 @@ def _spawn(cmd: list[str], env: dict, log_path: Path) -> subprocess.Popen:
 
 
 def _config(path: Path, *, captures: Path, tables: Path, fps: float, endpoint: str, device: str,
-            workers: int = 2, frame_threads: int = 1, queue_frames: int = 3, queue_take: str = "newest") -> None:
-    path.write_text(f"""
+            workers: int = 2, frame_threads: int = 1, queue_frames: int = 3, queue_take: str = "newest",
+            lr_check: bool | None = None) -> None:
+    depth = "" if lr_check is None else f"[depth]\nlr_check = {'true' if lr_check else 'false'}\n"
+    path.write_text(depth + f"""
 [device]
 name = "{device}"
 [camera]
@@ -168,13 +170,15 @@ interval_s = 1.0
 
 def _run_mode(args, name: str, fps: float, numba_cache: Path, seconds: float, warmup_s: float,
               workers: int = 2, frame_threads: int = 1, queue_frames: int = 3, queue_take: str = "newest") -> dict:
+    lr_check = {"on": True, "off": False}.get(args.lr_check)
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     device = f"bench{port}"
     with tempfile.TemporaryDirectory() as tmp:
         cfg = Path(tmp) / "daemon.toml"
         _config(cfg, captures=args.captures, tables=args.tables, fps=fps, endpoint=endpoint, device=device,
-                workers=workers, frame_threads=frame_threads, queue_frames=queue_frames, queue_take=queue_take)
+                workers=workers, frame_threads=frame_threads, queue_frames=queue_frames, queue_take=queue_take,
+                lr_check=lr_check)
         env = {**os.environ, "NUMBA_CACHE_DIR": str(numba_cache), "XDG_STATE_HOME": tmp}
         t_spawn = time.monotonic()
         log_path = Path(tmp) / "daemon.log"
@@ -201,7 +205,7 @@ def _run_mode(args, name: str, fps: float, numba_cache: Path, seconds: float, wa
     done1 = sum(s1["band_frames_done"].values())
     return {
         "mode": name, "replay_fps": fps or None, "workers": workers, "frame_threads": frame_threads,
-        "queue_frames": queue_frames, "queue_take": queue_take,
+        "queue_frames": queue_frames, "queue_take": queue_take, "lr_check": args.lr_check,
         "seconds": round(dt, 1),
         "band_frames_per_s": round((done1 - done0) / dt, 2),
         "frames_in_per_s": round((s1["frames_in"] - s0["frames_in"]) / dt, 2),
@@ -228,6 +232,10 @@ def main(argv=None) -> int:
     parser.add_argument("--scene", default="sphere-box-wall")
     parser.add_argument("--seconds", type=float, default=20.0, help="measured seconds per mode")
     parser.add_argument("--warmup", type=float, default=5.0, help="seconds after the first points before measuring")
+    parser.add_argument("--lr-check", choices=("default", "on", "off"), default="default",
+                        help="[depth] lr_check of the daemon (default: the packaged config's)")
+    parser.add_argument("--rows", choices=("all", "default"), default="all",
+                        help="default: only the 30 fps and flat-out rows of the default layout and queue")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     root = Path(args.work) / args.rig
@@ -240,6 +248,11 @@ def main(argv=None) -> int:
         bench_accuracy.run(args.rig, Path(args.work), None, lambda m: print(m, file=sys.stderr))
     rows = []
     with tempfile.TemporaryDirectory() as cold:
+        if args.rows == "default":
+            _run_mode(args, "warm-up", 30.0, Path(cold), 1.0, 1.0)  # fills the numba cache
+            rows.append(_run_mode(args, "30fps", 30.0, Path(cold), args.seconds, args.warmup))
+            rows.append(_run_mode(args, "max", 0.0, Path(cold), args.seconds, args.warmup))
+            return _report(args, rows)
         cold_row = _run_mode(args, "startup-cold-cache", 30.0, Path(cold), 3.0, 1.0)
         warm_row = _run_mode(args, "startup-warm-cache", 30.0, Path(cold), 3.0, 1.0)
         rows.append({"mode": "startup", "first_points_cold_s": cold_row["first_points_s"],
@@ -253,6 +266,10 @@ def main(argv=None) -> int:
                                   queue_take="oldest"))
             rows.append(_run_mode(args, "30fps", 30.0, Path(cold), args.seconds, args.warmup, workers, threads,
                                   queue_frames=1, queue_take="oldest"))
+    return _report(args, rows)
+
+
+def _report(args, rows: list[dict]) -> int:
     machine = {"machine": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version(),
                "image": "1640x1232", "rig": args.rig, "scene": args.scene}
     if args.json:
