@@ -164,18 +164,18 @@ def _bilinear_kernel(table, grid, uv, out):  # pragma: no cover - compiled
         fu = (uv[n, 0] - grid[0]) / grid[2]
         fv = (uv[n, 1] - grid[1]) / grid[2]
         if not (fu >= 0.0 and fv >= 0.0 and fu <= nu - 1 and fv <= nv - 1):
-            for l in range(n_layers):
+            for layer in range(n_layers):
                 for c in range(n_dim):
-                    out[n, l, c] = math.nan
+                    out[n, layer, c] = math.nan
             continue
         i = min(int(math.floor(fv)), nv - 2)
         j = min(int(math.floor(fu)), nu - 2)
         wv = fv - i
         wu = fu - j
-        for l in range(n_layers):
+        for layer in range(n_layers):
             for c in range(n_dim):
-                out[n, l, c] = ((table[l, i, j, c] * (1 - wu) + table[l, i, j + 1, c] * wu) * (1 - wv)
-                                + (table[l, i + 1, j, c] * (1 - wu) + table[l, i + 1, j + 1, c] * wu) * wv)
+                out[n, layer, c] = ((table[layer, i, j, c] * (1 - wu) + table[layer, i, j + 1, c] * wu) * (1 - wv)
+                                    + (table[layer, i + 1, j, c] * (1 - wu) + table[layer, i + 1, j + 1, c] * wu) * wv)
 
 
 def _sample(table: NDArray[np.float64], grid, uv: NDArray[np.float64]) -> NDArray[np.float64]:
