@@ -308,7 +308,10 @@ def main(argv=None) -> int:
         _selected(only)
     except ValueError as exc:
         parser.error(f"--scenes: {exc}")
-    log = (lambda m: print(m, file=sys.stderr, flush=True))
+
+    def log(m):
+        print(m, file=sys.stderr, flush=True)
+
     rows = []
     for rig in args.rigs.split(","):
         rows += run(rig, Path(args.work), size, log, methods, only,
