@@ -33,7 +33,8 @@ model-free rows of the first table only (``DepthParams.edge_guard`` and
 ``edge_radius_px``), and ``--min-zncc Z`` their matcher's threshold
 (``MatchParams.min_zncc``); the ``--methods`` rows always use the defaults.
 
-    python scripts/bench_accuracy.py [--rigs bench-a,bench-b] [--scenes S,...] [--size 1640x1232] [--methods all|none|M,...] [--json|--markdown]
+    python scripts/bench_accuracy.py [--rigs bench-a,bench-b] [--scenes S,...] [--size 1640x1232]
+                                     [--methods all|none|M,...] [--json|--markdown]
     python scripts/bench_accuracy.py --from-json out/a.json,out/b.json --markdown
 """
 
@@ -110,7 +111,8 @@ def run(rig_name: str, work: Path, size: tuple[int, int] | None, log, baselines:
         log(f"[{rig_name}] simulating the calibration set ...")
         simulate_calibration(rig, CAL_Z, cal, width=w, height=h, seed=101, overwrite=True, progress=None)
     tables_dir = root / "tables"
-    if not (tables_dir / "tables.json").exists() or (tables_dir / "tables.json").stat().st_mtime < (cal / "capture.json").stat().st_mtime:
+    if (not (tables_dir / "tables.json").exists()
+            or (tables_dir / "tables.json").stat().st_mtime < (cal / "capture.json").stat().st_mtime):
         log(f"[{rig_name}] calibrating ...")
         run_calibration(cal, tables_dir, progress=None, plots=False, overwrite=True)  # stale: the renders are newer
     tables = load_tables(tables_dir)
@@ -137,14 +139,16 @@ def run(rig_name: str, work: Path, size: tuple[int, int] | None, log, baselines:
                 zt = truth[band][r.v_px.astype(int), r.u_px.astype(int), 2]
                 rel = np.abs(r.xyz_mm[:, 2] - zt) / zt if kind == "inside" else np.full(len(r.u_px), np.inf)
                 rows.append({"rig": rig_name, "scene": name, "kind": kind, "band": band, "lookup": lookup,
-                             "method": f"model-free-{lookup}", **_score(rel[np.isfinite(zt)] if kind == "inside" else rel)})
+                             "method": f"model-free-{lookup}",
+                             **_score(rel[np.isfinite(zt)] if kind == "inside" else rel)})
             zt = np.full(len(fused), np.nan)
             for i, band in enumerate(order):
                 sel = fused.source == i
                 zt[sel] = truth[band][fused.v_px[sel].astype(int), fused.u_px[sel].astype(int), 2]
             rel = np.abs(fused.xyz_mm[:, 2] - zt) / zt
             row = {"rig": rig_name, "scene": name, "kind": kind, "band": "fused", "lookup": lookup,
-                   "method": f"model-free-{lookup}", **_score(rel[np.isfinite(rel)] if kind == "inside" else np.full(len(fused), np.inf)),
+                   "method": f"model-free-{lookup}",
+                   **_score(rel[np.isfinite(rel)] if kind == "inside" else np.full(len(fused), np.inf)),
                    "cycle_ms": ms, "edge_guard": prm.edge_guard, "edge_radius_px": prm.edge_radius_px,
                    "min_zncc": prm.match.min_zncc}
             if len(fused):
@@ -262,7 +266,8 @@ def run_baselines(rig_name: str, rig, root: Path, tables, size, methods: list[st
             if m in models and models[m][0].order > 0:
                 fixed = replace(pts, xyz_mm=models[m][0].correct_points(pts.xyz_mm))
                 rows.append({"rig": rig_name, "scene": name, "kind": kind, "band": band, "method": m + "+corrected",
-                             "section": "methods", "order": models[m][0].order, **_method_score(fixed, truth, kind), "cycle_ms": ms})
+                             "section": "methods", "order": models[m][0].order, **_method_score(fixed, truth, kind),
+                             "cycle_ms": ms})
     return rows
 
 

@@ -185,7 +185,8 @@ def main(argv=None) -> int:
     result["ratio_sgbm"] = result["prismdepth_ms"] / result["opencv_sgbm_ms"]
     result["ratio_bm_match_lookup"] = result["prismdepth_match_lookup_ms"] / result["opencv_bm_ms"]
     result["prismdepth_2threads_ms"] = statistics.median(x["prismdepth_frame_2threads_ms"] for x in b)
-    result["prismdepth_match_lookup_2threads_ms"] = statistics.median(x["prismdepth_match_lookup_2threads_ms"] for x in b)
+    result["prismdepth_match_lookup_2threads_ms"] = statistics.median(x["prismdepth_match_lookup_2threads_ms"]
+                                                                      for x in b)
     result["ratio_bm_match_lookup_2threads"] = result["prismdepth_match_lookup_2threads_ms"] / result["opencv_bm_ms"]
     for key in ("prismdepth_frame_cpu_ms", "prismdepth_match_lookup_cpu_ms", "prismdepth_forward_lookup_cpu_ms",
                 "opencv_bm_cpu_ms", "opencv_sgbm_cpu_ms"):
@@ -210,7 +211,8 @@ def main(argv=None) -> int:
         print(f"  two workers, per band frame      {result['pool2_band_frame_ms']:8.2f} ms (wall)")
         print(f"  fuse_results, one cycle          {result['fuse_ms']:8.2f} ms ({result['fuse_points_in']} points in)")
         print(f"  OpenCV StereoBM                  {result['opencv_bm_ms']:8.2f} ms   ratio {result['ratio_bm']:.2f}")
-        print(f"  OpenCV StereoSGBM (3-way)        {result['opencv_sgbm_ms']:8.2f} ms   ratio {result['ratio_sgbm']:.2f}")
+        print(f"  OpenCV StereoSGBM (3-way)        {result['opencv_sgbm_ms']:8.2f} ms   "
+              f"ratio {result['ratio_sgbm']:.2f}")
         print(f"  CPU (fastest run, all threads)   frame {result['prismdepth_frame_cpu_ms']:.2f} ms, match + lookup "
               f"{result['prismdepth_match_lookup_cpu_ms']:.2f} ms, BM {result['opencv_bm_cpu_ms']:.2f} ms, "
               f"SGBM {result['opencv_sgbm_cpu_ms']:.2f} ms; "

@@ -115,7 +115,8 @@ def small_scene(tmp_path_factory, rig):
 
 
 def wait_for(predicate, timeout_s: float = 10.0, poll_s: float = 0.01) -> bool:
-    """Poll ``predicate`` until it is true or ``timeout_s`` passes; its last value (be generous: the machine is shared)."""
+    """Poll ``predicate`` until it is true or ``timeout_s`` passes; its last value (be generous: the machine
+    is shared)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if predicate():

@@ -458,8 +458,9 @@ def test_tables_that_fail_the_checks_never_replace_a_good_set(small_calibration,
     from prismdepth.calibrate import run_calibration
 
     before = (tables_copy / "tables.json").read_bytes()
-    with pytest.raises(CalibrationError, match=r"(?s)not installed \(the table set there is untouched\).*green at 900 mm: "
-                                               r"leave-one-distance-out median \|dZ\|/Z 0\.\d\d %, expected at most"):
+    with pytest.raises(CalibrationError,
+                       match=r"(?s)not installed \(the table set there is untouched\).*green at 900 mm: "
+                             r"leave-one-distance-out median \|dZ\|/Z 0\.\d\d %, expected at most"):
         run_calibration(small_calibration.captures, tables_copy, progress=None, plots=False, overwrite=True,
                         max_loo_median_rel=1e-9)
     real_build = calibrate_mod.build_band_tables

@@ -273,68 +273,160 @@ def test_default_file_names(tmp_path: Path, rng: np.random.Generator) -> None:
 
 MALFORMED = [
     # (id, change to the good document, expected message)
-    ("format missing", lambda d: _delete(d, ("format",)), r"format: missing; expected \"format\": \"prismdepth\.capture/1\""),
+    (
+        "format missing",
+        lambda d: _delete(d, ("format",)),
+        r"format: missing; expected \"format\": \"prismdepth\.capture/1\"",
+    ),
     (
         "format other version",
         lambda d: _set(d, ("format",), "prismdepth.capture/2"),
-        r"format: expected 'prismdepth\.capture/1', found string 'prismdepth\.capture/2'; this prismdepth reads version 1 only",
+        r"format: expected 'prismdepth\.capture/1', found string 'prismdepth\.capture/2'; "
+        r"this prismdepth reads version 1 only",
     ),
-    ("format wrong type", lambda d: _set(d, ("format",), 1), r"format: expected 'prismdepth\.capture/1', found integer 1"),
-    ("width missing", lambda d: _delete(d, ("width",)), r"width: missing; expected a positive integer \(image width in pixels"),
+    (
+        "format wrong type",
+        lambda d: _set(d, ("format",), 1),
+        r"format: expected 'prismdepth\.capture/1', found integer 1",
+    ),
+    (
+        "width missing",
+        lambda d: _delete(d, ("width",)),
+        r"width: missing; expected a positive integer \(image width in pixels",
+    ),
     ("height missing", lambda d: _delete(d, ("height",)), r"height: missing"),
     (
         "width string",
         lambda d: _set(d, ("width",), "64"),
-        r"width: expected a positive integer \(image width in pixels, e\.g\. 1640\), found string '64'; write it as a number, without quotes: 64",
+        r"width: expected a positive integer \(image width in pixels, e\.g\. 1640\), found string '64'; "
+        r"write it as a number, without quotes: 64",
     ),
     ("width bool", lambda d: _set(d, ("width",), True), r"width: expected a positive integer .*found boolean true"),
     ("width float", lambda d: _set(d, ("width",), 64.0), r"width: expected a positive integer .*found number 64\.0"),
     ("height zero", lambda d: _set(d, ("height",), 0), r"height: expected a positive integer .*found integer 0"),
     ("frames missing", lambda d: _delete(d, ("frames",)), r"frames: missing; expected a non-empty array"),
-    ("frames empty", lambda d: _set(d, ("frames",), []), r"frames: expected a non-empty array of frame objects, found an array of 0"),
+    (
+        "frames empty",
+        lambda d: _set(d, ("frames",), []),
+        r"frames: expected a non-empty array of frame objects, found an array of 0",
+    ),
     ("frames object", lambda d: _set(d, ("frames",), {}), r"frames: expected a non-empty array .*found an object"),
-    ("frame not object", lambda d: _set(d, ("frames", 2), "z0600_blue.png"), r"frames\[2\]: expected an object like .*found string 'z0600_blue\.png'"),
+    (
+        "frame not object",
+        lambda d: _set(d, ("frames", 2), "z0600_blue.png"),
+        r"frames\[2\]: expected an object like .*found string 'z0600_blue\.png'",
+    ),
     ("file missing", lambda d: _delete(d, ("frames", 1, "file")), r"frames\[1\]\.file: missing"),
-    ("file not string", lambda d: _set(d, ("frames", 1, "file"), 7), r"frames\[1\]\.file: expected the image file name .*found integer 7"),
-    ("file absolute", lambda d: _set(d, ("frames", 1, "file"), "/tmp/x.png"), r"frames\[1\]\.file: expected a path relative .*absolute path '/tmp/x\.png'"),
-    ("file windows absolute", lambda d: _set(d, ("frames", 1, "file"), "C:\\x.png"), r"frames\[1\]\.file: expected a path relative"),
-    ("file dotdot", lambda d: _set(d, ("frames", 1, "file"), "../other/x.png"), r"frames\[1\]\.file: expected a path inside the capture set .*'\.\.'"),
-    ("file duplicate", lambda d: _set(d, ("frames", 1, "file"), "z0600_red.png"), r"frames\[1\]\.file: 'z0600_red\.png' is also the file of frames\[0\]"),
+    (
+        "file not string",
+        lambda d: _set(d, ("frames", 1, "file"), 7),
+        r"frames\[1\]\.file: expected the image file name .*found integer 7",
+    ),
+    (
+        "file absolute",
+        lambda d: _set(d, ("frames", 1, "file"), "/tmp/x.png"),
+        r"frames\[1\]\.file: expected a path relative .*absolute path '/tmp/x\.png'",
+    ),
+    (
+        "file windows absolute",
+        lambda d: _set(d, ("frames", 1, "file"), "C:\\x.png"),
+        r"frames\[1\]\.file: expected a path relative",
+    ),
+    (
+        "file dotdot",
+        lambda d: _set(d, ("frames", 1, "file"), "../other/x.png"),
+        r"frames\[1\]\.file: expected a path inside the capture set .*'\.\.'",
+    ),
+    (
+        "file duplicate",
+        lambda d: _set(d, ("frames", 1, "file"), "z0600_red.png"),
+        r"frames\[1\]\.file: 'z0600_red\.png' is also the file of frames\[0\]",
+    ),
     ("band missing", lambda d: _delete(d, ("frames", 0, "band")), r"frames\[0\]\.band: missing"),
-    ("band purple", lambda d: _set(d, ("frames", 0, "band"), "purple"), r"frames\[0\]\.band: expected 'red', 'green' or 'blue' .*found string 'purple'"),
+    (
+        "band purple",
+        lambda d: _set(d, ("frames", 0, "band"), "purple"),
+        r"frames\[0\]\.band: expected 'red', 'green' or 'blue' .*found string 'purple'",
+    ),
     ("band capitalised", lambda d: _set(d, ("frames", 0, "band"), "Red"), r"frames\[0\]\.band: .*found string 'Red'"),
     (
         "z_mm string",
         lambda d: _set(d, ("frames", 0, "z_mm"), "600"),
-        r"frames\[0\]\.z_mm: expected a positive finite number \(target distance in mm\), found string '600'; write it as a number",
+        r"frames\[0\]\.z_mm: expected a positive finite number \(target distance in mm\), found string '600'; "
+        r"write it as a number",
     ),
-    ("z_mm negative", lambda d: _set(d, ("frames", 0, "z_mm"), -600.0), r"frames\[0\]\.z_mm: expected a positive finite number .*found number -600\.0"),
-    ("z_mm nan", lambda d: _set(d, ("frames", 0, "z_mm"), math.nan), r"frames\[0\]\.z_mm: expected a positive finite number .*found number nan"),
-    ("z_mm null", lambda d: _set(d, ("frames", 0, "z_mm"), None), r"frames\[0\]\.z_mm: expected a positive finite number .*found null"),
-    ("seq negative", lambda d: _set(d, ("frames", 6, "seq"), -1), r"frames\[6\]\.seq: expected a non-negative integer \(number of the R/G/B cycle\), found integer -1"),
-    ("seq float", lambda d: _set(d, ("frames", 6, "seq"), 1.5), r"frames\[6\]\.seq: expected a non-negative integer .*found number 1\.5"),
+    (
+        "z_mm negative",
+        lambda d: _set(d, ("frames", 0, "z_mm"), -600.0),
+        r"frames\[0\]\.z_mm: expected a positive finite number .*found number -600\.0",
+    ),
+    (
+        "z_mm nan",
+        lambda d: _set(d, ("frames", 0, "z_mm"), math.nan),
+        r"frames\[0\]\.z_mm: expected a positive finite number .*found number nan",
+    ),
+    (
+        "z_mm null",
+        lambda d: _set(d, ("frames", 0, "z_mm"), None),
+        r"frames\[0\]\.z_mm: expected a positive finite number .*found null",
+    ),
+    (
+        "seq negative",
+        lambda d: _set(d, ("frames", 6, "seq"), -1),
+        r"frames\[6\]\.seq: expected a non-negative integer \(number of the R/G/B cycle\), found integer -1",
+    ),
+    (
+        "seq float",
+        lambda d: _set(d, ("frames", 6, "seq"), 1.5),
+        r"frames\[6\]\.seq: expected a non-negative integer .*found number 1\.5",
+    ),
     ("seq bool", lambda d: _set(d, ("frames", 6, "seq"), False), r"frames\[6\]\.seq: .*found boolean false"),
     ("both z_mm and seq", lambda d: _set(d, ("frames", 0, "seq"), 1), r"frames\[0\]: has both z_mm and seq"),
     ("neither z_mm nor seq", lambda d: _delete(d, ("frames", 6, "seq")), r"frames\[6\]: has neither z_mm nor seq"),
-    ("frame unknown key", lambda d: _set(d, ("frames", 0, "exposure_us"), 5), r"frames\[0\]: unknown key\(s\) 'exposure_us'"),
+    (
+        "frame unknown key",
+        lambda d: _set(d, ("frames", 0, "exposure_us"), 5),
+        r"frames\[0\]: unknown key\(s\) 'exposure_us'",
+    ),
     (
         "target missing",
         lambda d: _delete(d, ("target",)),
-        r"target: missing, but 6 frame\(s\) carry z_mm \(calibration frames, the first is frames\[0\]\); add the target",
+        r"target: missing, but 6 frame\(s\) carry z_mm \(calibration frames, the first is frames\[0\]\); "
+        r"add the target",
     ),
     ("target null", lambda d: _set(d, ("target",), None), r"target: expected an object like .*found null"),
     ("target rows missing", lambda d: _delete(d, ("target", "rows")), r"target\.rows: missing"),
-    ("target rows zero", lambda d: _set(d, ("target", "rows"), 0), r"target\.rows: expected a positive integer \(number of dot rows\), found integer 0"),
-    ("target pitch string", lambda d: _set(d, ("target", "pitch_mm"), "20"), r"target\.pitch_mm: expected a positive finite number .*found string '20'"),
+    (
+        "target rows zero",
+        lambda d: _set(d, ("target", "rows"), 0),
+        r"target\.rows: expected a positive integer \(number of dot rows\), found integer 0",
+    ),
+    (
+        "target pitch string",
+        lambda d: _set(d, ("target", "pitch_mm"), "20"),
+        r"target\.pitch_mm: expected a positive finite number .*found string '20'",
+    ),
     (
         "reference row outside grid",
         lambda d: _set(d, ("target", "reference", "row"), 31),
         r"target\.reference\.row: expected a row inside the 31-row grid, 0\.\.30 \(counted from 0\), found 31",
     ),
-    ("reference col negative", lambda d: _set(d, ("target", "reference", "col"), -1), r"target\.reference\.col: expected a col inside the 21-col grid, 0\.\.20"),
+    (
+        "reference col negative",
+        lambda d: _set(d, ("target", "reference", "col"), -1),
+        r"target\.reference\.col: expected a col inside the 21-col grid, 0\.\.20",
+    ),
     ("reference missing", lambda d: _delete(d, ("target", "reference")), r"target\.reference: missing"),
-    ("reference not object", lambda d: _set(d, ("target", "reference"), [15, 10]), r"target\.reference: expected an object .*found an array of 2"),
-    ("reference inner missing", lambda d: _delete(d, ("target", "reference", "inner_diameter_mm")), r"target\.reference\.inner_diameter_mm: missing"),
+    (
+        "reference not object",
+        lambda d: _set(d, ("target", "reference"), [15, 10]),
+        r"target\.reference: expected an object .*found an array of 2",
+    ),
+    (
+        "reference inner missing",
+        lambda d: _delete(d, ("target", "reference", "inner_diameter_mm")),
+        r"target\.reference\.inner_diameter_mm: missing",
+    ),
     (
         "dot not smaller than pitch",
         lambda d: _set(d, ("target", "dot_diameter_mm"), 20.0),
@@ -410,7 +502,8 @@ def test_missing_image(good_set: Path) -> None:
     (good_set / "z0700_green.png").unlink()
     with pytest.raises(
         CaptureError,
-        match=r"frames\[4\]\.file: image 'z0700_green\.png' not found .*copy it into the capture set or remove its frame",
+        match=r"frames\[4\]\.file: image 'z0700_green\.png' not found "
+              r".*copy it into the capture set or remove its frame",
     ):
         read_capture_set(good_set)
     cs = read_capture_set(good_set, check_images=False)  # structure alone is fine
@@ -473,7 +566,8 @@ def test_grayscale_png(good_set: Path, rng: np.random.Generator) -> None:
 
 def test_rgba_png(good_set: Path, rng: np.random.Generator) -> None:
     cv2.imwrite(str(good_set / "z0600_red.png"), rng.integers(0, 255, (H, W, 4), dtype=np.uint8))
-    with pytest.raises(CaptureError, match=r"'z0600_red\.png' is a RGBA PNG \(colour type 6\); expected RGB .*without alpha"):
+    with pytest.raises(CaptureError,
+                       match=r"'z0600_red\.png' is a RGBA PNG \(colour type 6\); expected RGB .*without alpha"):
         read_capture_set(good_set)
     cs = read_capture_set(good_set, check_images=False)
     with pytest.raises(CaptureError, match=r"RGBA PNG"):
@@ -508,7 +602,8 @@ def test_corrupt_png_body_is_caught_by_load_image(good_set: Path) -> None:
 def test_writer_refuses_bad_images(tmp_path: Path, rng: np.random.Generator) -> None:
     cases = [
         (_image(rng).astype(np.float32), r"expected dtype uint8 or uint16, found float32"),
-        (_image(rng)[..., 0], r"expected RGB of shape \(height, width, 3\) = \(48, 64, 3\), found a grayscale image of shape \(48, 64\)"),
+        (_image(rng)[..., 0],
+         r"expected RGB of shape \(height, width, 3\) = \(48, 64, 3\), found a grayscale image of shape \(48, 64\)"),
         (np.zeros((H, W, 4), np.uint8), r"found an RGBA image of shape \(48, 64, 4\)"),
         (_image(rng, width=W + 1), r"found an image of shape \(48, 65, 3\); capture at 64x48"),
         ([[0, 0, 0]], r"expected a numpy array .*found list"),
@@ -590,7 +685,8 @@ def test_sidecar_travels_with_the_set_and_readers_ignore_it(tmp_path: Path, rng:
 
 def test_overwrite_false_refuses(good_set: Path, rng: np.random.Generator) -> None:
     before = (good_set / "capture.json").read_bytes()
-    with pytest.raises(CaptureError, match=r"already exists; pass overwrite=True \(--overwrite on the command line\) to replace it"):
+    with pytest.raises(CaptureError,
+                       match=r"already exists; pass overwrite=True \(--overwrite on the command line\) to replace it"):
         write_capture_set(good_set, width=W, height=H, frames=[(FrameEntry("a.png", "red", seq=0), _image(rng))])
     assert (good_set / "capture.json").read_bytes() == before
     assert sorted(p.name for p in good_set.parent.iterdir()) == ["set"]

@@ -265,7 +265,8 @@ def test_bad_arguments_say_what_was_expected(tmp_path):
     assert proc.returncode == 2 and "--python needs an interpreter path" in proc.stderr
 
 
-@pytest.mark.skipif(shutil.which("shellcheck") is None, reason="shellcheck is not installed (apt-get install shellcheck)")
+@pytest.mark.skipif(shutil.which("shellcheck") is None,
+                    reason="shellcheck is not installed (apt-get install shellcheck)")
 def test_installer_passes_shellcheck():
     proc = subprocess.run(["shellcheck", str(INSTALLER)], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stdout + proc.stderr

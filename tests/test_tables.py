@@ -140,7 +140,8 @@ def _set(key, value):
 @pytest.mark.parametrize(("edit", "match"), [
     # Regression (review finding 2): a missing disp_step_px loaded as 0.1 and a missing disp_sign as +1, so a
     # set built at another step put every point at the wrong depth (red 700-1200 mm: 0 of 1209 points).
-    (_drop("disp_step_px"), r"band_tables\.green\.disp_step_px: expected .* finite number > 0 px, found None \(missing\)"),
+    (_drop("disp_step_px"),
+     r"band_tables\.green\.disp_step_px: expected .* finite number > 0 px, found None \(missing\)"),
     (_drop("disp_sign"), r"band_tables\.green\.disp_sign: expected \+1 or -1 .* found None \(missing\)"),
     (_set("disp_sign", 0.0), r"band_tables\.green\.disp_sign: expected \+1 or -1 .* found 0\.0"),
     (_set("disp_step_px", -0.5), r"band_tables\.green\.disp_step_px: expected .* found -0\.5"),

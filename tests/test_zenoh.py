@@ -560,7 +560,8 @@ def test_config_file_and_its_errors(tmp_path, endpoint, device):
         open_session(ZenohSettings(config_file=tmp_path / "missing.json5"))
     bad = tmp_path / "bad.json5"
     bad.write_text("{ mode: 'peer', listen: }")
-    with pytest.raises(ZenohError, match=r"bad.json5: not a valid Zenoh config: line 1, column 25: expected array") as e:
+    with pytest.raises(ZenohError,
+                       match=r"bad.json5: not a valid Zenoh config: line 1, column 25: expected array") as e:
         open_session(ZenohSettings(config_file=bad))
     assert ".rs:" not in str(e.value)  # the Rust source location is noise to a user
     bad.write_text("{ mode: 'pear' }")

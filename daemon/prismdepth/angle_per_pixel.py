@@ -62,7 +62,8 @@ __all__ = ["VARIANTS", "AngleModel", "view_angle", "triangulate", "fit_angle_mod
 VARIANTS = ("linear", "circular")
 
 
-def view_angle(u_px: NDArray[np.float64], span: tuple[float, float], va_rad: float, variant: str) -> NDArray[np.float64]:
+def view_angle(u_px: NDArray[np.float64], span: tuple[float, float], va_rad: float,
+               variant: str) -> NDArray[np.float64]:
     """Angle (rad) of column ``u_px`` from the edge ray at ``span[0]``, for a view angle ``va_rad`` over ``span``.
 
     ``va_rad`` may be negative (the angle then grows the other way).

@@ -34,7 +34,8 @@ from .grid import UNLINKED, centroid_bias_correction, lattice_from_links, link_g
 from .lattice import bicubic, bilinear, fill_small_holes, invert, invert_cubic, smooth
 
 __all__ = ["FrameLattices", "BandSamples", "BandTables", "measure_frame", "collect_samples", "check_steps",
-           "check_table_size", "table_bytes", "build_band_tables", "leave_one_distance_out", "dense_lookup_numpy", "paper_lookup"]
+           "check_table_size", "table_bytes", "build_band_tables", "leave_one_distance_out", "dense_lookup_numpy",
+           "paper_lookup"]
 
 #: Band -> colour channel of an RGB frame: the LED of BANDS[i] lights channel i.
 CHANNEL = {band: i for i, band in enumerate(BANDS)}

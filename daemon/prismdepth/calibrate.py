@@ -186,7 +186,8 @@ def format_loo(rows: list[dict]) -> str:
             lines.append(f"{r['band']:<6} {r['z_mm']:7.0f} {r['points']:5d}   {100 * r['median_rel']:8.3f} %"
                          f"    {100 * r['rms_rel']:7.3f} %   {r['max_abs_mm']:10.2f}   {r['rms_xy_mm']:9.2f}")
         else:
-            lines.append(f"{r['band']:<6} {r['z_mm']:7.0f}     -   (an end of the range: not predictable without extrapolating)")
+            lines.append(f"{r['band']:<6} {r['z_mm']:7.0f}     -   "
+                         f"(an end of the range: not predictable without extrapolating)")
     return "\n".join(lines)
 
 

@@ -109,7 +109,8 @@ def project_points(rig: Rig, camera: PinholeCamera, points_mm: NDArray[np.float6
         uv[idx[good], 1] += dv[good] * scale[good]
         converged = good & (np.hypot(du, dv) < tol_px)
         active[idx[converged]] = False
-    out = ~((uv[:, 0] >= -0.5) & (uv[:, 0] <= camera.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= camera.height - 0.5))
+    out = ~((uv[:, 0] >= -0.5) & (uv[:, 0] <= camera.width - 0.5)
+            & (uv[:, 1] >= -0.5) & (uv[:, 1] <= camera.height - 0.5))
     uv[out | active] = np.nan
     return uv
 
@@ -265,7 +266,8 @@ def plot_report(rep: DesignReport, path: str) -> None:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
-        raise RuntimeError("--plot needs matplotlib: pip install 'prismdepth[dev]' (or pip install matplotlib)") from None
+        raise RuntimeError("--plot needs matplotlib: pip install 'prismdepth[dev]' "
+                           "(or pip install matplotlib)") from None
     colours = {"red": "tab:red", "green": "tab:green", "blue": "tab:blue"}
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.5))
     for b in rep.bands:

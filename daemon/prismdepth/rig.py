@@ -169,7 +169,8 @@ class Rig:
         camera = CameraSpec(
             width=p.get(cam_d, "camera", "width", int, cam_defaults.width, positive=True),
             height=p.get(cam_d, "camera", "height", int, cam_defaults.height, positive=True),
-            focal_length_mm=p.get(cam_d, "camera", "focal_length_mm", float, cam_defaults.focal_length_mm, positive=True),
+            focal_length_mm=p.get(cam_d, "camera", "focal_length_mm", float, cam_defaults.focal_length_mm,
+                                  positive=True),
             pixel_size_um=p.get(cam_d, "camera", "pixel_size_um", float, cam_defaults.pixel_size_um, positive=True),
             principal_point_px=p.vector(cam_d, "camera", "principal_point_px", 2, None),
             distortion=p.vector(cam_d, "camera", "distortion", 3, cam_defaults.distortion),

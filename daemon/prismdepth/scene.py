@@ -460,7 +460,8 @@ def _object_from_dict(od: Any, where: str) -> SceneObject:
         size = _vec(od, "size_mm", 2, where)
         if np.any(size <= 0):
             raise SceneError(f"{where}.size_mm: expected positive sizes, found {size.tolist()}")
-        return Plane(centre, _unit(od.get("normal", (0, 0, -1)), f"{where}.normal"), (float(size[0]), float(size[1])), texture)
+        return Plane(centre, _unit(od.get("normal", (0, 0, -1)), f"{where}.normal"), (float(size[0]), float(size[1])),
+                     texture)
     if kind == "sphere":
         r = od.get("radius_mm")
         if not isinstance(r, (int, float)) or isinstance(r, bool) or r <= 0:

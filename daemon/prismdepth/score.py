@@ -50,6 +50,7 @@ def score_depth(depth_npz: str | Path, captures: str | Path) -> list[dict]:
 def format_scores(rows: list[dict]) -> str:
     lines = ["cycle  points  median |dZ|/Z   RMS |dZ|/Z   outliers >5%   points by n_bands"]
     for r in rows:
-        lines.append(f"{r['seq']:5d}  {r['points']:6d}     {100 * r['median_rel']:7.3f} %    {100 * r['rms_rel']:7.3f} %"
+        lines.append(f"{r['seq']:5d}  {r['points']:6d}     {100 * r['median_rel']:7.3f} %    "
+                     f"{100 * r['rms_rel']:7.3f} %"
                      f"      {100 * r['outlier_frac']:6.2f} %     {r['n_bands']}")
     return "\n".join(lines)

@@ -343,7 +343,8 @@ def load_tables(path: str | Path, *, verify_hashes: bool = True) -> Tables:
         lat_l, lat_r = arrays[f"{band}_lattice_left.npy"], arrays[f"{band}_lattice_right.npy"]
         samples_arr = arrays[f"{band}_samples.npy"]
         checks = [
-            (epi.shape == (z.size, grid.nv, grid.nu, 2), f"{band}_epi.npy", f"(K={z.size}, {grid.nv}, {grid.nu}, 2)", epi.shape),
+            (epi.shape == (z.size, grid.nv, grid.nu, 2), f"{band}_epi.npy",
+             f"(K={z.size}, {grid.nv}, {grid.nu}, 2)", epi.shape),
             (epi_back.shape == (z.size, back.nv, back.nu, 2), f"{band}_epi_back.npy",
              f"(K={z.size}, {back.nv}, {back.nu}, 2)", epi_back.shape),
             (disp0.shape == (grid.nv, grid.nu), f"{band}_disp0.npy", f"({grid.nv}, {grid.nu})", disp0.shape),
