@@ -20,7 +20,10 @@ clock) and where the put latency goes (delivery, queue wait, band frame,
 fusion: the daemon's split), CPU % and RSS of the daemon, drops, and the time
 from process start to the first points received.
 
-``--json`` prints one object per mode plus ``startup``.
+``--json`` prints one object per mode plus ``startup``. ``--rows default``
+runs only the 30 fps and flat-out rows of one layout (``--layout``, default
+2x1) after a warm-up; ``--lr-check on|off`` sets the daemon's ``[depth]
+lr_check`` (default: the packaged config's).
 """
 
 from __future__ import annotations
@@ -236,6 +239,8 @@ def main(argv=None) -> int:
                         help="[depth] lr_check of the daemon (default: the packaged config's)")
     parser.add_argument("--rows", choices=("all", "default"), default="all",
                         help="default: only the 30 fps and flat-out rows of the default layout and queue")
+    parser.add_argument("--layout", default="2x1", metavar="WORKERSxTHREADS",
+                        help="[pipeline] workers x frame_threads of the --rows default rows (default 2x1)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     root = Path(args.work) / args.rig
@@ -250,8 +255,9 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as cold:
         if args.rows == "default":
             _run_mode(args, "warm-up", 30.0, Path(cold), 1.0, 1.0)  # fills the numba cache
-            rows.append(_run_mode(args, "30fps", 30.0, Path(cold), args.seconds, args.warmup))
-            rows.append(_run_mode(args, "max", 0.0, Path(cold), args.seconds, args.warmup))
+            workers, threads = (int(x) for x in args.layout.split("x"))
+            rows.append(_run_mode(args, "30fps", 30.0, Path(cold), args.seconds, args.warmup, workers, threads))
+            rows.append(_run_mode(args, "max", 0.0, Path(cold), args.seconds, args.warmup, workers, threads))
             return _report(args, rows)
         cold_row = _run_mode(args, "startup-cold-cache", 30.0, Path(cold), 3.0, 1.0)
         warm_row = _run_mode(args, "startup-warm-cache", 30.0, Path(cold), 3.0, 1.0)
