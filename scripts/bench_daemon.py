@@ -228,6 +228,17 @@ def _run_mode(args, name: str, fps: float, numba_cache: Path, seconds: float, wa
     }
 
 
+def _layout(text: str) -> tuple[int, int]:
+    """``--layout``: "2x1" -> (2, 1)."""
+    try:
+        workers, threads = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WORKERSxTHREADS such as 2x1, found {text!r}") from None
+    if workers < 1 or threads < 1:
+        raise argparse.ArgumentTypeError(f"workers and threads must be >= 1, found {text!r}")
+    return workers, threads
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rig", default="bench-a")
@@ -239,7 +250,7 @@ def main(argv=None) -> int:
                         help="[depth] lr_check of the daemon (default: the packaged config's)")
     parser.add_argument("--rows", choices=("all", "default"), default="all",
                         help="default: only the 30 fps and flat-out rows of the default layout and queue")
-    parser.add_argument("--layout", default="2x1", metavar="WORKERSxTHREADS",
+    parser.add_argument("--layout", default=(2, 1), type=_layout, metavar="WORKERSxTHREADS",
                         help="[pipeline] workers x frame_threads of the --rows default rows (default 2x1)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
@@ -255,7 +266,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as cold:
         if args.rows == "default":
             _run_mode(args, "warm-up", 30.0, Path(cold), 1.0, 1.0)  # fills the numba cache
-            workers, threads = (int(x) for x in args.layout.split("x"))
+            workers, threads = args.layout
             rows.append(_run_mode(args, "30fps", 30.0, Path(cold), args.seconds, args.warmup, workers, threads))
             rows.append(_run_mode(args, "max", 0.0, Path(cold), args.seconds, args.warmup, workers, threads))
             return _report(args, rows)
