@@ -175,3 +175,25 @@ def test_zenoh_mode_and_scouting_are_unset_unless_given():
     again = apply_overrides(cfg, zenoh__connect=["tcp/127.0.0.1:7447"])
     assert (again.zenoh.mode, again.zenoh.multicast_scouting) == ("client", False)
     assert apply_overrides(load_config(None), device__name="b").zenoh.multicast_scouting is None
+
+
+def test_nan_and_infinity_are_refused_with_the_other_problems(tmp_path):
+    # Regression: TOML has nan and inf, and every range check is false for NaN, so `interval_s = nan`,
+    # `max_cycle_ms = nan` or `min_score = inf` (no upper bound) passed `config check` and broke the
+    # daemon later (int(nan) at start-up, a status loop or a fuser that never fires).
+    path = tmp_path / "c.toml"
+    path.write_text("[status]\ninterval_s = nan\n[pipeline]\nmax_cycle_ms = nan\n[depth]\nmin_score = inf\n"
+                    "[replay]\nfps = -nan\n[camera]\ncolour_gains = [inf, 1.0]\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    msg = str(err.value)
+    assert "5 problem(s)" in msg, msg
+    for needle in ("[status] interval_s: expected a finite number, found nan",
+                   "[pipeline] max_cycle_ms: expected a finite number, found nan",
+                   "[depth] min_score: expected a finite number, found inf",
+                   "[replay] fps: expected a finite number, found nan",
+                   "[camera] colour_gains: expected two positive numbers [red_gain, blue_gain], both finite"):
+        assert f"{path}: {needle}" in msg, msg
+    # The command line goes through the same check.
+    with pytest.raises(ConfigError, match=r"command line: \[status\] interval_s: expected a finite number"):
+        apply_overrides(load_config(None), status__interval_s=float("nan"))

@@ -16,6 +16,7 @@ the documentation cannot drift apart.
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 import types
 import typing
@@ -180,6 +181,9 @@ def _check_value(kind: type, value: Any, meta: dict) -> tuple[Any, str | None]:
     is_bool = isinstance(value, bool)  # bool is an int to isinstance: keep true/false out of numbers
     if (kind is bool) != is_bool or not isinstance(value, kind):
         return value, f"expected {_TYPE_NAMES.get(kind, kind.__name__)}, found {value!r}"
+    if kind is float and not math.isfinite(value):
+        # TOML has nan and inf, and every range check is false for NaN: it would pass them all.
+        return value, f"expected a finite number, found {value!r}"
     choices = meta.get("choices")
     if choices and value not in choices:
         return value, f"expected one of {', '.join(map(repr, choices))}, found {value!r}"
@@ -260,8 +264,9 @@ def _check_band_map(key: str, value: Any, default: dict) -> tuple[dict, list[str
 
 def _check_list(section: str, key: str, value: list, default: list, meta: dict) -> str | None:
     if key == "colour_gains":
-        if len(value) != 2 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0 for x in value):
-            return f"expected two positive numbers [red_gain, blue_gain], found {value!r}"
+        if len(value) != 2 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and 0 < x < math.inf
+                                      for x in value):
+            return f"expected two positive numbers [red_gain, blue_gain], both finite, found {value!r}"
     elif key == "order":
         # Types first: sorted() of mixed or unhashable items would raise instead of reporting.
         if (not value or not all(isinstance(v, str) for v in value) or len(set(value)) != len(value)
