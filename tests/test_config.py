@@ -9,7 +9,7 @@ import pytest
 
 from prismdepth.config import (DaemonConfig, apply_overrides, config_to_dict, default_config_text, load_config,
                                parse_config, tomllib)
-from prismdepth.errors import ConfigError
+from prismdepth.errors import ConfigError, ZenohError
 from prismdepth.depth import DepthParams
 
 
@@ -197,3 +197,23 @@ def test_nan_and_infinity_are_refused_with_the_other_problems(tmp_path):
     # The command line goes through the same check.
     with pytest.raises(ConfigError, match=r"command line: \[status\] interval_s: expected a finite number"):
         apply_overrides(load_config(None), status__interval_s=float("nan"))
+
+
+@pytest.mark.parametrize("endpoint", ["tcp/127.0.0.1 7447", "TCP/127.0.0.1:7447", "/127.0.0.1:7447", "tcp/"])
+def test_endpoints_the_session_would_refuse_are_refused_by_the_config_check(endpoint):
+    # Regression: the config only asked for a "/", so these passed `config check` and start-up then
+    # stopped with "--connect '...': expected a Zenoh endpoint" (a flag the user never gave, and no file,
+    # section or key). Now both use zenoh_io.ENDPOINT.
+    from prismdepth.daemon import zenoh_settings
+    from prismdepth.zenoh_io import ZenohSettings, zenoh_config
+
+    with pytest.raises(ZenohError, match="expected a Zenoh endpoint <protocol>/<address>"):
+        zenoh_config(ZenohSettings(connect=[endpoint]))  # what start-up would say
+    for key in ("connect", "listen"):
+        with pytest.raises(ConfigError, match=rf"x.toml: \[zenoh\] {key}: expected Zenoh endpoints "
+                                              r"<protocol>/<address>"):
+            parse_config({"zenoh": {key: ["tcp/127.0.0.1:7447", endpoint]}}, "x.toml")
+    with pytest.raises(ConfigError, match=r"command line: \[zenoh\] connect: expected Zenoh endpoints"):
+        apply_overrides(load_config(None), zenoh__connect=[endpoint])
+    good = parse_config({"zenoh": {"connect": ["tcp/127.0.0.1:7447", "udp/[::1]:7447", "tcp/host:1#iface=lo"]}})
+    zenoh_config(zenoh_settings(good))  # what the config accepts, the session accepts

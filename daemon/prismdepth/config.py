@@ -273,10 +273,14 @@ def _check_list(section: str, key: str, value: list, default: list, meta: dict) 
                 or any(v not in BANDS for v in value)):
             return f"expected each of red, green, blue at most once, such as [\"red\", \"green\", \"blue\"], " \
                    f"found {value!r}"
-    elif key in ("connect", "listen"):
-        bad = [v for v in value if not isinstance(v, str) or "/" not in v]
+    elif key in ("connect", "listen") and value:
+        # The check the session makes before opening (imported only when there are endpoints: zenoh is heavy),
+        # so that `config check` refuses what start-up would, with the file, section and key.
+        from .zenoh_io import ENDPOINT
+
+        bad = [v for v in value if not isinstance(v, str) or not ENDPOINT.fullmatch(v)]
         if bad:
-            return f"expected Zenoh endpoints like \"tcp/127.0.0.1:7447\", found {bad!r}"
+            return f"expected Zenoh endpoints <protocol>/<address> like \"tcp/127.0.0.1:7447\", found {bad!r}"
     return None
 
 

@@ -52,6 +52,8 @@ BANDS = ("red", "green", "blue")
 _MODES = ("peer", "client", "router")
 #: The last chunk of each key ``Keys`` builds (``points/<band>`` has ``points`` before the band).
 _SUFFIXES = ("points", "status", "info", "alive", "nearest")
+#: A Zenoh endpoint, ``<protocol>/<address>`` (``[zenoh] connect``/``listen`` in the config are checked with it too).
+ENDPOINT = re.compile(r"[a-z0-9+-]+/\S+")
 _POINTS_ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(FORMAT)
 _JSON_ENCODING = zenoh.Encoding.APPLICATION_JSON
 
@@ -192,7 +194,7 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     for what in ("connect", "listen"):
         endpoints = list(getattr(settings, what))
         for ep in endpoints:
-            if not isinstance(ep, str) or not re.fullmatch(r"[a-z0-9+-]+/\S+", ep):
+            if not isinstance(ep, str) or not ENDPOINT.fullmatch(ep):
                 raise ZenohError(f"--{what} {ep!r}: expected a Zenoh endpoint <protocol>/<address>, "
                                  "such as tcp/192.168.1.10:7447 or udp/[::1]:7447")
         if endpoints:
