@@ -22,6 +22,8 @@ import cv2
 import numpy as np
 import pytest
 import zenoh
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from conftest import wait_for
 from prismdepth.cli import main
@@ -412,6 +414,64 @@ def test_seq_counter_gaps_late_messages_and_restarts():
     # The daemon restarted: seq from 1 again. Not a gap, not late.
     s = _counted([5, 6, 7, 1, 2, 3])
     assert (s.gaps, s.late, s.restarts) == (0, 0, 1)
+
+
+@st.composite
+def _stream_with_duplicates(draw):
+    """(seqs as sent, seqs as received with duplicates, number of duplicates): what Zenoh may deliver twice."""
+    sent = sorted(draw(st.sets(st.integers(0, 300), max_size=60)))
+    received = list(sent)
+    dups = 0
+    for seq in draw(st.lists(st.sampled_from(sent), max_size=10)) if sent else []:
+        at = received.index(seq) + 1 + draw(st.integers(0, 3))  # shortly after the original
+        received.insert(min(at, len(received)), seq)
+        dups += 1
+    return sent, received, dups
+
+
+@settings(max_examples=300, deadline=None)
+@given(_stream_with_duplicates())
+def test_a_duplicate_is_neither_a_restart_nor_a_gap(case):
+    # Regression: a message delivered twice (Zenoh does in some topologies, e.g. zenoh#409) counted as a
+    # restart, and the numbering restarted from it, so the messages after it made false gaps.
+    sent, received, dups = case
+    t_ns = {seq: 10**9 + 7 * seq for seq in sent}
+    plain, doubled = _Stream(), _Stream()
+    for seq in sent:
+        plain.add(seq, t_ns[seq])
+    for seq in received:
+        doubled.add(seq, t_ns[seq])
+    plain.flush()
+    doubled.flush()
+    assert (doubled.gaps, doubled.late, doubled.restarts, doubled.duplicates) == (plain.gaps, 0, 0, dups)
+    # A restarted publisher's messages carry other t_ns: still a restart.
+    if sent:
+        doubled.add(sent[0], t_ns[sent[0]] + 1)
+        assert doubled.restarts == 1
+
+
+def test_echo_counts_a_message_delivered_twice_as_a_duplicate(outlet, endpoint, device):
+    proc = _echo(endpoint, device, "--count", "20", "--duration", "60", "--json", "--no-status")
+    try:
+        assert wait_for(lambda: outlet.wants_points(None) or proc.poll() is not None, 30)
+        seq = 0
+        deadline = time.monotonic() + 30
+        while proc.poll() is None and time.monotonic() < deadline:
+            seq += 1
+            msg = make_message(seq, n=5)
+            outlet.put_points(msg)
+            outlet.put_points(msg)  # the same message again, as a duplicating route would deliver it
+            time.sleep(0.02)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    seqs = [json.loads(line)["seq"] for line in out.splitlines() if '"seq"' in line]
+    dups = len(seqs) - len(set(seqs))
+    gaps = max(seqs) - min(seqs) + 1 - len(set(seqs))  # puts are lossy (DROP): count what really is missing
+    assert len(seqs) == 20 and dups >= 1
+    assert f"{gaps} gap(s) in seq; 0 late (out of order); 0 restart(s) (seq went back); {dups} duplicate(s)" in err, \
+        err
 
 
 def test_echo_counts_band_gaps_over_the_frames_of_all_bands(outlet, endpoint, device):

@@ -462,6 +462,8 @@ class Outlet:
 #: of one device come from ``workers`` threads over ``queue_frames`` frames (2 and 3 by default), so a
 #: later frame's message can overtake an earlier one by a few; 16 leaves room.
 REORDER_WINDOW = 16
+#: How many of the latest sequence numbers echo remembers (with their t_ns) to recognise a duplicate.
+_SEEN_WINDOW = 4 * REORDER_WINDOW
 
 
 @dataclass
@@ -476,6 +478,10 @@ class _Stream:
     that arrives a little out of order fills its gap instead of counting one. A number
     at or below the highest that fills no gap (a repeat, or one more than
     ``REORDER_WINDOW`` late) means the numbering started again: a restart.
+    Except a duplicate: a number seen lately with the same ``t_ns``, the same
+    message delivered twice (Zenoh does so in some topologies, e.g. a peer
+    network with two routers, zenoh#409), which is counted as such and changes
+    nothing else. A restarted publisher's messages have other ``t_ns``.
     """
 
     highest: int | None = None
@@ -483,29 +489,47 @@ class _Stream:
     gaps: int = 0  #: sequence numbers skipped (lost, dropped, or frames the daemon did not publish)
     late: int = 0  #: messages that came out of order and filled a pending gap
     restarts: int = 0  #: times seq went back to a number already seen (the publisher restarted)
+    duplicates: int = 0  #: messages that came again (same seq and t_ns as one seen lately)
     window_messages: int = 0
     window_points: int = 0
     window_gaps: int = 0
+    seen: dict[int, int] = field(default_factory=dict)  #: t_ns of the latest numbers (at most 2 * _SEEN_WINDOW)
 
-    def add(self, seq: int) -> None:
-        """Count message ``seq``: a gap for each number it skips, a late arrival or a restart."""
+    def add(self, seq: int, t_ns: int | None = None) -> None:
+        """Count message ``seq``: a gap for each number it skips, a late arrival, a duplicate or a restart.
+
+        ``t_ns`` (the message's) tells a duplicate from a restart; without it, a repeat is a restart.
+        """
         if self.highest is not None and seq in self.pending:
             self.pending.discard(seq)
             self.late += 1
+            self._remember(seq, t_ns)
             return
         if self.highest is not None and seq <= self.highest:
+            if t_ns is not None and self.seen.get(seq) == t_ns:
+                self.duplicates += 1  # the same message again, not a new numbering
+                return
             self.restarts += 1  # a number seen before: the numbering started again
             self._settle(len(self.pending))
             self.pending.clear()
+            self.seen.clear()
             self.highest = None
         if self.highest is not None and seq > self.highest + 1:
             first = max(self.highest + 1, seq - REORDER_WINDOW + 1)
             self._settle(first - self.highest - 1)  # too far back to come any more
             self.pending.update(range(first, seq))
         self.highest = seq
+        self._remember(seq, t_ns)
         gone = [n for n in self.pending if n <= seq - REORDER_WINDOW]
         self.pending.difference_update(gone)
         self._settle(len(gone))
+
+    def _remember(self, seq: int, t_ns: int | None) -> None:
+        if t_ns is None:
+            return
+        self.seen[seq] = t_ns
+        if len(self.seen) > 2 * _SEEN_WINDOW:  # pruned now and then, so that adding stays O(1) on average
+            self.seen = {n: t for n, t in self.seen.items() if n > self.highest - _SEEN_WINDOW}
 
     def flush(self) -> None:
         """At the end: whatever is still missing is a gap."""
@@ -641,7 +665,7 @@ def echo(settings: ZenohSettings, *, device: str = "*", duration_s: float | None
                 received += 1
                 keys_seen.add(key)
                 s = streams.setdefault(_stream_of(key, msg.band), _Stream())
-                s.add(msg.seq)
+                s.add(msg.seq, msg.t_ns)
                 s.window_messages += 1
                 s.window_points += msg.count
                 z = msg.z_mm[np.isfinite(msg.z_mm)]
@@ -666,9 +690,10 @@ def echo(settings: ZenohSettings, *, device: str = "*", duration_s: float | None
     gaps = sum(s.gaps for s in streams.values())
     late = sum(s.late for s in streams.values())
     restarts = sum(s.restarts for s in streams.values())
+    duplicates = sum(s.duplicates for s in streams.values())
     print(f"# received {received} points message(s) in {elapsed:.1f} s on {len(keys_seen)} key(s); "
           f"{gaps} gap(s) in seq; {late} late (out of order); {restarts} restart(s) (seq went back); "
-          f"{bad} bad payload(s)", file=sys.stderr, flush=True)
+          f"{duplicates} duplicate(s); {bad} bad payload(s)", file=sys.stderr, flush=True)
     if count is not None and received < count:
         print(f"# expected {count} points messages, received {received}: is the daemon running and reachable "
               f"(--connect/--listen, --device {device})?", file=sys.stderr, flush=True)
