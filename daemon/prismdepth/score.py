@@ -13,28 +13,73 @@ from pathlib import Path
 import numpy as np
 
 from .capture import read_capture_set
-from .errors import CaptureError
+from .errors import CaptureError, PrismDepthError
 
 __all__ = ["score_depth", "format_scores"]
 
+#: The arrays of FORMATS.md's depth file (``depthfile.DEPTH_KEYS``; not imported from there, which loads numba).
+DEPTH_KEYS = ("seq", "u", "v", "x_mm", "y_mm", "z_mm", "n_bands", "sigma_mm")
+
+
+def _read_depth(path: Path) -> dict[str, np.ndarray]:
+    """The arrays of a depth file (FORMATS.md's), checked; PrismDepthError naming what is wrong."""
+    what = "expected the .npz that `prismdepth depth --out FILE.npz` writes"
+    try:
+        f = np.load(path)
+    except FileNotFoundError:
+        raise PrismDepthError(f"{path}: no such depth file; {what}") from None
+    except (OSError, ValueError, EOFError) as exc:
+        raise PrismDepthError(f"{path}: not a depth file ({exc}); {what}") from None
+    if not isinstance(f, np.lib.npyio.NpzFile):
+        raise PrismDepthError(f"{path}: a single .npy array, not a depth file; {what}")
+    # Read every array once: an NpzFile re-reads (and inflates) an array from the zip on each f[key].
+    with f:
+        d = {k: f[k] for k in f.files}
+    missing = [k for k in DEPTH_KEYS if k not in d]
+    if missing:
+        raise PrismDepthError(f"{path}: no {', '.join(missing)} array(s); {what} (arrays {', '.join(DEPTH_KEYS)}), "
+                              f"found {', '.join(d) or 'none'}")
+    shapes = {k: d[k].shape for k in DEPTH_KEYS}
+    if len(set(shapes.values())) != 1 or len(shapes["seq"]) != 1:
+        raise PrismDepthError(f"{path}: expected equal-length 1-D arrays, found shapes {shapes}")
+    return d
+
 
 def score_depth(depth_npz: str | Path, captures: str | Path) -> list[dict]:
-    """One row per cycle: points, median and RMS of |dZ|/Z, outliers > 5 %, bands used."""
+    """One row per cycle: points, median and RMS of |dZ|/Z, outliers > 5 %, bands used.
+
+    Raises PrismDepthError if the depth file is not one, or does not fit the
+    capture set (a ``seq`` it has no cycle of, a point outside its frame).
+    """
     cs = read_capture_set(captures)
     truth_files = cs.extra.get("simulation", {}).get("truth") or {}
     if not truth_files:
         raise CaptureError(f"{captures}: no ground truth (not a simulated scene set, or rendered with --no-truth)")
-    # Read every array once: an NpzFile re-reads (and inflates) an array from the zip on each d[key].
-    with np.load(depth_npz) as f:
-        d = {k: f[k] for k in f.files}
+    d = _read_depth(Path(depth_npz))
+    cycles = cs.scene_cycles()
+    foreign = sorted(set(np.unique(d["seq"]).tolist()) - set(cycles))
+    if foreign:
+        raise PrismDepthError(f"{depth_npz}: points of seq {', '.join(map(str, foreign[:5]))}, but {captures} has "
+                              f"cycles {', '.join(map(str, cycles))} only; is the depth file from this capture set?")
     rows = []
-    for seq, frames in sorted(cs.scene_cycles().items()):
+    for seq, frames in sorted(cycles.items()):
         band = "green" if "green" in frames else next(iter(frames))
         entry = frames[band][0]
+        if entry.file not in truth_files:
+            raise CaptureError(f"{captures}: simulation.truth has no ground-truth file for {entry.file}, the "
+                               f"{band} frame of cycle {seq}")
         truth = np.load(cs.root / truth_files[entry.file])["xyz_mm"]
         sel = d["seq"] == seq
-        u = np.rint(d["u"][sel]).astype(int)
-        v = np.rint(d["v"][sel]).astype(int)
+        u, v = np.rint(d["u"][sel]), np.rint(d["v"][sel])
+        # Without this, a negative pixel (or NaN, cast to int) indexed the truth from the other edge: a wrong score.
+        outside = ~(np.isfinite(u) & np.isfinite(v) & (u >= 0) & (u < truth.shape[1]) & (v >= 0)
+                    & (v < truth.shape[0]))
+        if outside.any():
+            i = int(np.flatnonzero(outside)[0])
+            raise PrismDepthError(f"{depth_npz}: {int(outside.sum())} point(s) of seq {seq} outside the "
+                                  f"{truth.shape[1]}x{truth.shape[0]} frame of {captures} (the first at u = "
+                                  f"{d['u'][sel][i]}, v = {d['v'][sel][i]}); is the depth file from this capture set?")
+        u, v = u.astype(int), v.astype(int)
         zt = truth[v, u, 2]
         ok = np.isfinite(zt)
         rel = np.abs(d["z_mm"][sel][ok] - zt[ok]) / zt[ok]
