@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -681,6 +682,20 @@ def test_bad_endpoints_and_names(endpoint):
     with pytest.raises(ZenohError, match=r"zenoh prefix 'a//b': expected one or more non-empty key chunks"):
         Keys("a//b", "cam")
     assert Keys("robot1/prismdepth", "*").all_points == "robot1/prismdepth/*/points/**"
+
+
+@pytest.mark.parametrize("device,hint", [("**/*", "'*/**' rather than '**/*'"), ("a/**/**", "'**' rather than")])
+def test_a_device_pattern_zenoh_would_refuse_is_a_clear_error(device, hint, endpoint, capsys):
+    # Regression: Keys accepted wildcards that are not in Zenoh's canonical form, and echo stopped with
+    # zenoh's traceback ("zenoh.ZError: Invalid Key Expr ...") when it declared its subscriber.
+    with pytest.raises(ZenohError, match=rf"device name '{re.escape(device)}': Zenoh refuses the key expression"):
+        Keys("prismdepth", device)
+    assert main(["echo", "--listen", endpoint, "--no-multicast-scouting", "--device", device, "--duration", "5"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"prismdepth echo: error: device name '{device}'") and hint in err, err
+    assert "Traceback" not in err and ".rs:" not in err
+    for fine in ("*", "**", "*/**", "lab/*"):
+        Keys("prismdepth", fine)
 
 
 def test_device_of_takes_the_suffix_whole_chunks_from_the_end():

@@ -102,6 +102,14 @@ class Keys:
     def __post_init__(self) -> None:
         _check_chunks("zenoh prefix", self.prefix)
         _check_chunks("device name", self.device, wildcard=True)
+        # Zenoh takes only key expressions in canonical form ('**/*' must be '*/**', '**/**' must be '**'):
+        # without this, echo and snapshot stopped with zenoh's traceback when declaring their subscribers.
+        try:
+            zenoh.KeyExpr(self.all_points)
+        except zenoh.ZError as exc:
+            raise ZenohError(f"device name {self.device!r}: Zenoh refuses the key expression {self.all_points!r} "
+                             f"({_clean(exc)}); expected its canonical form, e.g. '*/**' rather than '**/*', "
+                             "'**' rather than '**/**'") from None
 
     @property
     def base(self) -> str:
