@@ -558,13 +558,13 @@ def test_snapshot_draws_points_coloured_by_depth(outlet, endpoint, device, tmp_p
     assert len(np.unique(legend, axis=0)) > 50  # a colour bar
 
 
-def snapshot_while_publishing(outlet, settings, path, device, n_points):
+def snapshot_while_publishing(outlet, settings, path, device, n_points, **kw):
     """``snapshot(...)``'s result dict (or ``{"error": ZenohError}``), run while ``outlet`` publishes points."""
     result: dict = {}
 
     def run():
         try:
-            result.update(snapshot(settings, path, device=device, timeout_s=30))
+            result.update(snapshot(settings, path, device=device, timeout_s=30, **kw))
         except ZenohError as exc:
             result["error"] = exc
 
@@ -596,6 +596,18 @@ def test_snapshot_finds_the_info_of_a_device_named_like_a_suffix(endpoint, devic
         result = snapshot_while_publishing(o, mine, tmp_path / "x.png", "**", n_points=5)
     assert result.get("device") == f"{device}/points-rig" and result.get("frame") == (820, 616), result
     assert (tmp_path / "x.png").is_file()
+
+
+def test_snapshot_with_a_size_still_takes_the_colour_scale_from_the_tables(outlet, endpoint, device, tmp_path):
+    # Regression: with --size, snapshot did not ask the info at all, so the colour scale fell back to the
+    # points' own range instead of the tables' calibrated distances (README: --z-range, else the tables').
+    result = snapshot_while_publishing(outlet, client_settings(endpoint), tmp_path / "x.png", device, n_points=5,
+                                       size=(640, 480))
+    assert result.get("frame") == (640, 480) and result.get("z_range_mm") == (600.0, 1200.0), result
+    # Both given: nothing to ask.
+    result = snapshot_while_publishing(outlet, client_settings(endpoint), tmp_path / "y.png", device, n_points=5,
+                                       size=(640, 480), z_range_mm=(700.0, 800.0))
+    assert result.get("z_range_mm") == (700.0, 800.0) and outlet.info_queries == 1, result
 
 
 def test_snapshot_times_out_clearly(endpoint, tmp_path):

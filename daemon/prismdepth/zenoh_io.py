@@ -775,18 +775,27 @@ def draw_points(msg: PointsMessage, width: int, height: int, z_range_mm: tuple[f
     return img
 
 
-def _frame_size_from_info(session: zenoh.Session, key: str, timeout_s: float) -> tuple[tuple[int, int] | None,
-                                                                                    dict[str, Any] | None]:
+def _query_info(session: zenoh.Session, key: str, timeout_s: float) -> dict[str, Any] | None:
+    """The first ``info`` reply that is a JSON object, or None."""
     for reply in session.get(key, timeout=timeout_s):
         if reply.ok is None:
             continue
         try:
             info = json.loads(reply.ok.payload.to_bytes())
-            image = info["tables"]["image"]
-            return (int(image["width"]), int(image["height"])), info
-        except (ValueError, KeyError, TypeError):
-            return None, None
-    return None, None
+        except ValueError:
+            continue
+        if isinstance(info, dict):
+            return info
+    return None
+
+
+def _frame_size(info: dict[str, Any] | None) -> tuple[int, int] | None:
+    """``tables.image`` (width, height) of an ``info`` reply, or None."""
+    try:
+        image = info["tables"]["image"]
+        return int(image["width"]), int(image["height"])
+    except (KeyError, TypeError, ValueError):
+        return None
 
 
 def _calibrated_z_range(info: dict[str, Any]) -> tuple[float, float] | None:
@@ -844,8 +853,9 @@ def snapshot(settings: ZenohSettings, out: str | Path, *, device: str = "*", siz
         msg = decode_points(data)
         dev = keys.device_of(key)
         info_key = Keys(settings.prefix, dev).info
-        frame, info = _frame_size_from_info(session, info_key, min(timeout_s, 3.0)) if size is None else (size,
-                                                                                                          None)
+        # The info gives the frame size and the colour scale: asked for unless both were given.
+        info = _query_info(session, info_key, min(timeout_s, 3.0)) if size is None or z_range_mm is None else None
+        frame = size if size is not None else _frame_size(info)
     finally:
         session.close()
     if frame is None:
