@@ -427,3 +427,20 @@ def test_run_echo_and_snapshot_share_the_zenoh_options(capsys: pytest.CaptureFix
                                                "--no-multicast-scouting"]))
         assert (str(s.config_file), s.mode, s.connect, s.listen, s.prefix, s.multicast_scouting) == \
             ("z.json5", "client", ["tcp/10.0.0.2:7447"], ["tcp/0.0.0.0:1", "tcp/0.0.0.0:2"], "robot1", False)
+
+
+@pytest.mark.parametrize("argv", [["snapshot", "--out", "x.png", "--timeout", "-1"],
+                                  ["snapshot", "--out", "x.png", "--timeout", "nan"],
+                                  ["echo", "--duration", "nan"], ["echo", "--duration", "0"],
+                                  ["run", "--duration", "nan"], ["run", "--duration", "-5"]])
+def test_durations_and_timeouts_must_be_positive_and_finite(capsys: pytest.CaptureFixture[str],
+                                                            argv: list[str]) -> None:
+    # Regression: these were plain floats. snapshot --timeout -1 opened a session and then died with a
+    # traceback (queue.get: "'timeout' must be a non-negative number"); echo --duration nan and run
+    # --duration nan never reached their deadline and ran until killed.
+    code = ("import sys\nfrom prismdepth.cli import main\n"
+            f"sys.exit(main({[*argv, *(['--no-multicast-scouting'] if argv[0] != 'run' else [])]!r}))\n")
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1] / "daemon")}
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert "expected a positive, finite number" in proc.stderr and "Traceback" not in proc.stderr

@@ -175,7 +175,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_zenoh_options(rn, daemon=True)
     rn.add_argument("--device", help="device name in the Zenoh keys (overrides [device] name)")
     rn.add_argument("--tables", help="table directory (overrides [tables] dir)")
-    rn.add_argument("--duration", type=float, metavar="SECONDS", help="stop cleanly after this long")
+    rn.add_argument("--duration", type=_positive_float, metavar="SECONDS", help="stop cleanly after this long")
     rn.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
 
     cf = sub.add_parser("config", help="the daemon's config: print the commented default, or check a file")
@@ -197,7 +197,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_zenoh_options(zc, daemon=False)
     ec = sub.add_parser("echo", parents=[zc], help="print the points (and status) a daemon publishes")
     ec.add_argument("--device", default="*", help="device name, or * for every device (default)")
-    ec.add_argument("--duration", type=float, metavar="SECONDS", help="stop after this long")
+    ec.add_argument("--duration", type=_positive_float, metavar="SECONDS", help="stop after this long")
     ec.add_argument("--count", type=int, metavar="N", help="stop after N points messages (exit 1 if fewer came)")
     ec.add_argument("--json", action="store_true", help="one JSON object per line instead of text")
     ec.add_argument("--no-status", action="store_true", help="points only")
@@ -207,7 +207,7 @@ def _parser() -> argparse.ArgumentParser:
     sn.add_argument("--size", type=_size, help="full frame size WxH (default: from the daemon's info)")
     sn.add_argument("--z-range", metavar="MIN:MAX", help="depth of the colour scale's ends, mm "
                     "(default: the tables' calibrated range)")
-    sn.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for points (default 5)")
+    sn.add_argument("--timeout", type=_positive_float, default=5.0, help="seconds to wait for points (default 5)")
     return parser
 
 

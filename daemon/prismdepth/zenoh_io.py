@@ -575,7 +575,7 @@ def echo(settings: ZenohSettings, *, device: str = "*", duration_s: float | None
     keys = Keys(settings.prefix, device)
     if count is not None and count < 1:
         raise ZenohError(f"--count: expected 1 or more, found {count}")
-    if duration_s is not None and duration_s <= 0:
+    if duration_s is not None and not duration_s > 0:  # NaN too: it would never be reached
         raise ZenohError(f"--duration: expected seconds > 0, found {duration_s}")
     inbox: queue.SimpleQueue = queue.SimpleQueue()
 
