@@ -181,10 +181,12 @@ def test_info_queryable(outlet, peer, endpoint, device):
     # a failing info callable answers with an error reply; the outlet lives on
     other = Keys("prismdepth", device + "-b")
     s2 = ZenohSettings(mode="peer", connect=[endpoint], device=other.device, multicast_scouting=False)
-    with Outlet(open_session(s2), s2, info=broken):
+    with Outlet(open_session(s2), s2, info=broken) as o2:
         replies = query(peer, other.info)
         assert len(replies) == 1 and replies[0].err is not None
         assert "KeyError" in replies[0].err.payload.to_bytes().decode()
+        # Regression: only the asker learnt of it; the daemon's status said nothing.
+        assert o2.stats()["last_error"] == "info query: KeyError: 'tables'"
 
 
 def test_liveliness_token_appears_and_disappears(endpoint, device):

@@ -359,7 +359,9 @@ class Outlet:
                                      "bands": [self.keys.points(b) for b in self._pubs if b is not None]})
             payload = to_json(info)
         except Exception as exc:  # the reply tells the asker; the daemon must not die of a query
-            query.reply_err(to_json({"error": f"{type(exc).__name__}: {exc}"}), encoding=_JSON_ENCODING)
+            error = f"{type(exc).__name__}: {exc}"
+            self.last_error = f"info query: {error}"  # and the status tells the daemon's operator
+            query.reply_err(to_json({"error": error}), encoding=_JSON_ENCODING)
             return
         query.reply(self.keys.info, payload, encoding=_JSON_ENCODING)
 
