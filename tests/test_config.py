@@ -9,7 +9,7 @@ import pytest
 
 from prismdepth.config import (DaemonConfig, apply_overrides, config_to_dict, default_config_text, load_config,
                                parse_config, tomllib)
-from prismdepth.errors import ConfigError
+from prismdepth.errors import ConfigError, ZenohError
 from prismdepth.depth import DepthParams
 
 
@@ -175,3 +175,45 @@ def test_zenoh_mode_and_scouting_are_unset_unless_given():
     again = apply_overrides(cfg, zenoh__connect=["tcp/127.0.0.1:7447"])
     assert (again.zenoh.mode, again.zenoh.multicast_scouting) == ("client", False)
     assert apply_overrides(load_config(None), device__name="b").zenoh.multicast_scouting is None
+
+
+def test_nan_and_infinity_are_refused_with_the_other_problems(tmp_path):
+    # Regression: TOML has nan and inf, and every range check is false for NaN, so `interval_s = nan`,
+    # `max_cycle_ms = nan` or `min_score = inf` (no upper bound) passed `config check` and broke the
+    # daemon later (int(nan) at start-up, a status loop or a fuser that never fires).
+    path = tmp_path / "c.toml"
+    path.write_text("[status]\ninterval_s = nan\n[pipeline]\nmax_cycle_ms = nan\n[depth]\nmin_score = inf\n"
+                    "[replay]\nfps = -nan\n[camera]\ncolour_gains = [inf, 1.0]\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    msg = str(err.value)
+    assert "5 problem(s)" in msg, msg
+    for needle in ("[status] interval_s: expected a finite number, found nan",
+                   "[pipeline] max_cycle_ms: expected a finite number, found nan",
+                   "[depth] min_score: expected a finite number, found inf",
+                   "[replay] fps: expected a finite number, found nan",
+                   "[camera] colour_gains: expected two positive numbers [red_gain, blue_gain], both finite"):
+        assert f"{path}: {needle}" in msg, msg
+    # The command line goes through the same check.
+    with pytest.raises(ConfigError, match=r"command line: \[status\] interval_s: expected a finite number"):
+        apply_overrides(load_config(None), status__interval_s=float("nan"))
+
+
+@pytest.mark.parametrize("endpoint", ["tcp/127.0.0.1 7447", "TCP/127.0.0.1:7447", "/127.0.0.1:7447", "tcp/"])
+def test_endpoints_the_session_would_refuse_are_refused_by_the_config_check(endpoint):
+    # Regression: the config only asked for a "/", so these passed `config check` and start-up then
+    # stopped with "--connect '...': expected a Zenoh endpoint" (a flag the user never gave, and no file,
+    # section or key). Now both use zenoh_io.ENDPOINT.
+    from prismdepth.daemon import zenoh_settings
+    from prismdepth.zenoh_io import ZenohSettings, zenoh_config
+
+    with pytest.raises(ZenohError, match="expected a Zenoh endpoint <protocol>/<address>"):
+        zenoh_config(ZenohSettings(connect=[endpoint]))  # what start-up would say
+    for key in ("connect", "listen"):
+        with pytest.raises(ConfigError, match=rf"x.toml: \[zenoh\] {key}: expected Zenoh endpoints "
+                                              r"<protocol>/<address>"):
+            parse_config({"zenoh": {key: ["tcp/127.0.0.1:7447", endpoint]}}, "x.toml")
+    with pytest.raises(ConfigError, match=r"command line: \[zenoh\] connect: expected Zenoh endpoints"):
+        apply_overrides(load_config(None), zenoh__connect=[endpoint])
+    good = parse_config({"zenoh": {"connect": ["tcp/127.0.0.1:7447", "udp/[::1]:7447", "tcp/host:1#iface=lo"]}})
+    zenoh_config(zenoh_settings(good))  # what the config accepts, the session accepts

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -22,6 +23,8 @@ import cv2
 import numpy as np
 import pytest
 import zenoh
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from conftest import wait_for
 from prismdepth.cli import main
@@ -178,10 +181,12 @@ def test_info_queryable(outlet, peer, endpoint, device):
     # a failing info callable answers with an error reply; the outlet lives on
     other = Keys("prismdepth", device + "-b")
     s2 = ZenohSettings(mode="peer", connect=[endpoint], device=other.device, multicast_scouting=False)
-    with Outlet(open_session(s2), s2, info=broken):
+    with Outlet(open_session(s2), s2, info=broken) as o2:
         replies = query(peer, other.info)
         assert len(replies) == 1 and replies[0].err is not None
         assert "KeyError" in replies[0].err.payload.to_bytes().decode()
+        # Regression: only the asker learnt of it; the daemon's status said nothing.
+        assert o2.stats()["last_error"] == "info query: KeyError: 'tables'"
 
 
 def test_liveliness_token_appears_and_disappears(endpoint, device):
@@ -414,6 +419,64 @@ def test_seq_counter_gaps_late_messages_and_restarts():
     assert (s.gaps, s.late, s.restarts) == (0, 0, 1)
 
 
+@st.composite
+def _stream_with_duplicates(draw):
+    """(seqs as sent, seqs as received with duplicates, number of duplicates): what Zenoh may deliver twice."""
+    sent = sorted(draw(st.sets(st.integers(0, 300), max_size=60)))
+    received = list(sent)
+    dups = 0
+    for seq in draw(st.lists(st.sampled_from(sent), max_size=10)) if sent else []:
+        at = received.index(seq) + 1 + draw(st.integers(0, 3))  # shortly after the original
+        received.insert(min(at, len(received)), seq)
+        dups += 1
+    return sent, received, dups
+
+
+@settings(max_examples=300, deadline=None)
+@given(_stream_with_duplicates())
+def test_a_duplicate_is_neither_a_restart_nor_a_gap(case):
+    # Regression: a message delivered twice (Zenoh does in some topologies, e.g. zenoh#409) counted as a
+    # restart, and the numbering restarted from it, so the messages after it made false gaps.
+    sent, received, dups = case
+    t_ns = {seq: 10**9 + 7 * seq for seq in sent}
+    plain, doubled = _Stream(), _Stream()
+    for seq in sent:
+        plain.add(seq, t_ns[seq])
+    for seq in received:
+        doubled.add(seq, t_ns[seq])
+    plain.flush()
+    doubled.flush()
+    assert (doubled.gaps, doubled.late, doubled.restarts, doubled.duplicates) == (plain.gaps, 0, 0, dups)
+    # A restarted publisher's messages carry other t_ns: still a restart.
+    if sent:
+        doubled.add(sent[0], t_ns[sent[0]] + 1)
+        assert doubled.restarts == 1
+
+
+def test_echo_counts_a_message_delivered_twice_as_a_duplicate(outlet, endpoint, device):
+    proc = _echo(endpoint, device, "--count", "20", "--duration", "60", "--json", "--no-status")
+    try:
+        assert wait_for(lambda: outlet.wants_points(None) or proc.poll() is not None, 30)
+        seq = 0
+        deadline = time.monotonic() + 30
+        while proc.poll() is None and time.monotonic() < deadline:
+            seq += 1
+            msg = make_message(seq, n=5)
+            outlet.put_points(msg)
+            outlet.put_points(msg)  # the same message again, as a duplicating route would deliver it
+            time.sleep(0.02)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    seqs = [json.loads(line)["seq"] for line in out.splitlines() if '"seq"' in line]
+    dups = len(seqs) - len(set(seqs))
+    gaps = max(seqs) - min(seqs) + 1 - len(set(seqs))  # puts are lossy (DROP): count what really is missing
+    assert len(seqs) == 20 and dups >= 1
+    assert f"{gaps} gap(s) in seq; 0 late (out of order); 0 restart(s) (seq went back); {dups} duplicate(s)" in err, \
+        err
+
+
 def test_echo_counts_band_gaps_over_the_frames_of_all_bands(outlet, endpoint, device):
     # Regression: the per-band keys carry the camera's frame number, one counter for every band
     # (red 0, green 1, blue 2, red 3, ...), and echo counted each band key on its own: two false
@@ -497,13 +560,13 @@ def test_snapshot_draws_points_coloured_by_depth(outlet, endpoint, device, tmp_p
     assert len(np.unique(legend, axis=0)) > 50  # a colour bar
 
 
-def snapshot_while_publishing(outlet, settings, path, device, n_points):
+def snapshot_while_publishing(outlet, settings, path, device, n_points, **kw):
     """``snapshot(...)``'s result dict (or ``{"error": ZenohError}``), run while ``outlet`` publishes points."""
     result: dict = {}
 
     def run():
         try:
-            result.update(snapshot(settings, path, device=device, timeout_s=30))
+            result.update(snapshot(settings, path, device=device, timeout_s=30, **kw))
         except ZenohError as exc:
             result["error"] = exc
 
@@ -535,6 +598,18 @@ def test_snapshot_finds_the_info_of_a_device_named_like_a_suffix(endpoint, devic
         result = snapshot_while_publishing(o, mine, tmp_path / "x.png", "**", n_points=5)
     assert result.get("device") == f"{device}/points-rig" and result.get("frame") == (820, 616), result
     assert (tmp_path / "x.png").is_file()
+
+
+def test_snapshot_with_a_size_still_takes_the_colour_scale_from_the_tables(outlet, endpoint, device, tmp_path):
+    # Regression: with --size, snapshot did not ask the info at all, so the colour scale fell back to the
+    # points' own range instead of the tables' calibrated distances (README: --z-range, else the tables').
+    result = snapshot_while_publishing(outlet, client_settings(endpoint), tmp_path / "x.png", device, n_points=5,
+                                       size=(640, 480))
+    assert result.get("frame") == (640, 480) and result.get("z_range_mm") == (600.0, 1200.0), result
+    # Both given: nothing to ask.
+    result = snapshot_while_publishing(outlet, client_settings(endpoint), tmp_path / "y.png", device, n_points=5,
+                                       size=(640, 480), z_range_mm=(700.0, 800.0))
+    assert result.get("z_range_mm") == (700.0, 800.0) and outlet.info_queries == 1, result
 
 
 def test_snapshot_times_out_clearly(endpoint, tmp_path):
@@ -621,6 +696,20 @@ def test_bad_endpoints_and_names(endpoint):
     with pytest.raises(ZenohError, match=r"zenoh prefix 'a//b': expected one or more non-empty key chunks"):
         Keys("a//b", "cam")
     assert Keys("robot1/prismdepth", "*").all_points == "robot1/prismdepth/*/points/**"
+
+
+@pytest.mark.parametrize("device,hint", [("**/*", "'*/**' rather than '**/*'"), ("a/**/**", "'**' rather than")])
+def test_a_device_pattern_zenoh_would_refuse_is_a_clear_error(device, hint, endpoint, capsys):
+    # Regression: Keys accepted wildcards that are not in Zenoh's canonical form, and echo stopped with
+    # zenoh's traceback ("zenoh.ZError: Invalid Key Expr ...") when it declared its subscriber.
+    with pytest.raises(ZenohError, match=rf"device name '{re.escape(device)}': Zenoh refuses the key expression"):
+        Keys("prismdepth", device)
+    assert main(["echo", "--listen", endpoint, "--no-multicast-scouting", "--device", device, "--duration", "5"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"prismdepth echo: error: device name '{device}'") and hint in err, err
+    assert "Traceback" not in err and ".rs:" not in err
+    for fine in ("*", "**", "*/**", "lab/*"):
+        Keys("prismdepth", fine)
 
 
 def test_device_of_takes_the_suffix_whole_chunks_from_the_end():

@@ -16,6 +16,7 @@ the documentation cannot drift apart.
 from __future__ import annotations
 
 import dataclasses
+import math
 import sys
 import types
 import typing
@@ -180,6 +181,9 @@ def _check_value(kind: type, value: Any, meta: dict) -> tuple[Any, str | None]:
     is_bool = isinstance(value, bool)  # bool is an int to isinstance: keep true/false out of numbers
     if (kind is bool) != is_bool or not isinstance(value, kind):
         return value, f"expected {_TYPE_NAMES.get(kind, kind.__name__)}, found {value!r}"
+    if kind is float and not math.isfinite(value):
+        # TOML has nan and inf, and every range check is false for NaN: it would pass them all.
+        return value, f"expected a finite number, found {value!r}"
     choices = meta.get("choices")
     if choices and value not in choices:
         return value, f"expected one of {', '.join(map(repr, choices))}, found {value!r}"
@@ -260,18 +264,23 @@ def _check_band_map(key: str, value: Any, default: dict) -> tuple[dict, list[str
 
 def _check_list(section: str, key: str, value: list, default: list, meta: dict) -> str | None:
     if key == "colour_gains":
-        if len(value) != 2 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0 for x in value):
-            return f"expected two positive numbers [red_gain, blue_gain], found {value!r}"
+        if len(value) != 2 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and 0 < x < math.inf
+                                      for x in value):
+            return f"expected two positive numbers [red_gain, blue_gain], both finite, found {value!r}"
     elif key == "order":
         # Types first: sorted() of mixed or unhashable items would raise instead of reporting.
         if (not value or not all(isinstance(v, str) for v in value) or len(set(value)) != len(value)
                 or any(v not in BANDS for v in value)):
             return f"expected each of red, green, blue at most once, such as [\"red\", \"green\", \"blue\"], " \
                    f"found {value!r}"
-    elif key in ("connect", "listen"):
-        bad = [v for v in value if not isinstance(v, str) or "/" not in v]
+    elif key in ("connect", "listen") and value:
+        # The check the session makes before opening (imported only when there are endpoints: zenoh is heavy),
+        # so that `config check` refuses what start-up would, with the file, section and key.
+        from .zenoh_io import ENDPOINT
+
+        bad = [v for v in value if not isinstance(v, str) or not ENDPOINT.fullmatch(v)]
         if bad:
-            return f"expected Zenoh endpoints like \"tcp/127.0.0.1:7447\", found {bad!r}"
+            return f"expected Zenoh endpoints <protocol>/<address> like \"tcp/127.0.0.1:7447\", found {bad!r}"
     return None
 
 

@@ -52,6 +52,8 @@ BANDS = ("red", "green", "blue")
 _MODES = ("peer", "client", "router")
 #: The last chunk of each key ``Keys`` builds (``points/<band>`` has ``points`` before the band).
 _SUFFIXES = ("points", "status", "info", "alive", "nearest")
+#: A Zenoh endpoint, ``<protocol>/<address>`` (``[zenoh] connect``/``listen`` in the config are checked with it too).
+ENDPOINT = re.compile(r"[a-z0-9+-]+/\S+")
 _POINTS_ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(FORMAT)
 _JSON_ENCODING = zenoh.Encoding.APPLICATION_JSON
 
@@ -100,6 +102,14 @@ class Keys:
     def __post_init__(self) -> None:
         _check_chunks("zenoh prefix", self.prefix)
         _check_chunks("device name", self.device, wildcard=True)
+        # Zenoh takes only key expressions in canonical form ('**/*' must be '*/**', '**/**' must be '**'):
+        # without this, echo and snapshot stopped with zenoh's traceback when declaring their subscribers.
+        try:
+            zenoh.KeyExpr(self.all_points)
+        except zenoh.ZError as exc:
+            raise ZenohError(f"device name {self.device!r}: Zenoh refuses the key expression {self.all_points!r} "
+                             f"({_clean(exc)}); expected its canonical form, e.g. '*/**' rather than '**/*', "
+                             "'**' rather than '**/**'") from None
 
     @property
     def base(self) -> str:
@@ -192,7 +202,7 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     for what in ("connect", "listen"):
         endpoints = list(getattr(settings, what))
         for ep in endpoints:
-            if not isinstance(ep, str) or not re.fullmatch(r"[a-z0-9+-]+/\S+", ep):
+            if not isinstance(ep, str) or not ENDPOINT.fullmatch(ep):
                 raise ZenohError(f"--{what} {ep!r}: expected a Zenoh endpoint <protocol>/<address>, "
                                  "such as tcp/192.168.1.10:7447 or udp/[::1]:7447")
         if endpoints:
@@ -349,7 +359,9 @@ class Outlet:
                                      "bands": [self.keys.points(b) for b in self._pubs if b is not None]})
             payload = to_json(info)
         except Exception as exc:  # the reply tells the asker; the daemon must not die of a query
-            query.reply_err(to_json({"error": f"{type(exc).__name__}: {exc}"}), encoding=_JSON_ENCODING)
+            error = f"{type(exc).__name__}: {exc}"
+            self.last_error = f"info query: {error}"  # and the status tells the daemon's operator
+            query.reply_err(to_json({"error": error}), encoding=_JSON_ENCODING)
             return
         query.reply(self.keys.info, payload, encoding=_JSON_ENCODING)
 
@@ -460,6 +472,8 @@ class Outlet:
 #: of one device come from ``workers`` threads over ``queue_frames`` frames (2 and 3 by default), so a
 #: later frame's message can overtake an earlier one by a few; 16 leaves room.
 REORDER_WINDOW = 16
+#: How many of the latest sequence numbers echo remembers (with their t_ns) to recognise a duplicate.
+_SEEN_WINDOW = 4 * REORDER_WINDOW
 
 
 @dataclass
@@ -474,6 +488,10 @@ class _Stream:
     that arrives a little out of order fills its gap instead of counting one. A number
     at or below the highest that fills no gap (a repeat, or one more than
     ``REORDER_WINDOW`` late) means the numbering started again: a restart.
+    Except a duplicate: a number seen lately with the same ``t_ns``, the same
+    message delivered twice (Zenoh does so in some topologies, e.g. a peer
+    network with two routers, zenoh#409), which is counted as such and changes
+    nothing else. A restarted publisher's messages have other ``t_ns``.
     """
 
     highest: int | None = None
@@ -481,29 +499,47 @@ class _Stream:
     gaps: int = 0  #: sequence numbers skipped (lost, dropped, or frames the daemon did not publish)
     late: int = 0  #: messages that came out of order and filled a pending gap
     restarts: int = 0  #: times seq went back to a number already seen (the publisher restarted)
+    duplicates: int = 0  #: messages that came again (same seq and t_ns as one seen lately)
     window_messages: int = 0
     window_points: int = 0
     window_gaps: int = 0
+    seen: dict[int, int] = field(default_factory=dict)  #: t_ns of the latest numbers (at most 2 * _SEEN_WINDOW)
 
-    def add(self, seq: int) -> None:
-        """Count message ``seq``: a gap for each number it skips, a late arrival or a restart."""
+    def add(self, seq: int, t_ns: int | None = None) -> None:
+        """Count message ``seq``: a gap for each number it skips, a late arrival, a duplicate or a restart.
+
+        ``t_ns`` (the message's) tells a duplicate from a restart; without it, a repeat is a restart.
+        """
         if self.highest is not None and seq in self.pending:
             self.pending.discard(seq)
             self.late += 1
+            self._remember(seq, t_ns)
             return
         if self.highest is not None and seq <= self.highest:
+            if t_ns is not None and self.seen.get(seq) == t_ns:
+                self.duplicates += 1  # the same message again, not a new numbering
+                return
             self.restarts += 1  # a number seen before: the numbering started again
             self._settle(len(self.pending))
             self.pending.clear()
+            self.seen.clear()
             self.highest = None
         if self.highest is not None and seq > self.highest + 1:
             first = max(self.highest + 1, seq - REORDER_WINDOW + 1)
             self._settle(first - self.highest - 1)  # too far back to come any more
             self.pending.update(range(first, seq))
         self.highest = seq
+        self._remember(seq, t_ns)
         gone = [n for n in self.pending if n <= seq - REORDER_WINDOW]
         self.pending.difference_update(gone)
         self._settle(len(gone))
+
+    def _remember(self, seq: int, t_ns: int | None) -> None:
+        if t_ns is None:
+            return
+        self.seen[seq] = t_ns
+        if len(self.seen) > 2 * _SEEN_WINDOW:  # pruned now and then, so that adding stays O(1) on average
+            self.seen = {n: t for n, t in self.seen.items() if n > self.highest - _SEEN_WINDOW}
 
     def flush(self) -> None:
         """At the end: whatever is still missing is a gap."""
@@ -541,7 +577,7 @@ def echo(settings: ZenohSettings, *, device: str = "*", duration_s: float | None
     keys = Keys(settings.prefix, device)
     if count is not None and count < 1:
         raise ZenohError(f"--count: expected 1 or more, found {count}")
-    if duration_s is not None and duration_s <= 0:
+    if duration_s is not None and not duration_s > 0:  # NaN too: it would never be reached
         raise ZenohError(f"--duration: expected seconds > 0, found {duration_s}")
     inbox: queue.SimpleQueue = queue.SimpleQueue()
 
@@ -639,7 +675,7 @@ def echo(settings: ZenohSettings, *, device: str = "*", duration_s: float | None
                 received += 1
                 keys_seen.add(key)
                 s = streams.setdefault(_stream_of(key, msg.band), _Stream())
-                s.add(msg.seq)
+                s.add(msg.seq, msg.t_ns)
                 s.window_messages += 1
                 s.window_points += msg.count
                 z = msg.z_mm[np.isfinite(msg.z_mm)]
@@ -664,9 +700,10 @@ def echo(settings: ZenohSettings, *, device: str = "*", duration_s: float | None
     gaps = sum(s.gaps for s in streams.values())
     late = sum(s.late for s in streams.values())
     restarts = sum(s.restarts for s in streams.values())
+    duplicates = sum(s.duplicates for s in streams.values())
     print(f"# received {received} points message(s) in {elapsed:.1f} s on {len(keys_seen)} key(s); "
           f"{gaps} gap(s) in seq; {late} late (out of order); {restarts} restart(s) (seq went back); "
-          f"{bad} bad payload(s)", file=sys.stderr, flush=True)
+          f"{duplicates} duplicate(s); {bad} bad payload(s)", file=sys.stderr, flush=True)
     if count is not None and received < count:
         print(f"# expected {count} points messages, received {received}: is the daemon running and reachable "
               f"(--connect/--listen, --device {device})?", file=sys.stderr, flush=True)
@@ -740,18 +777,27 @@ def draw_points(msg: PointsMessage, width: int, height: int, z_range_mm: tuple[f
     return img
 
 
-def _frame_size_from_info(session: zenoh.Session, key: str, timeout_s: float) -> tuple[tuple[int, int] | None,
-                                                                                    dict[str, Any] | None]:
+def _query_info(session: zenoh.Session, key: str, timeout_s: float) -> dict[str, Any] | None:
+    """The first ``info`` reply that is a JSON object, or None."""
     for reply in session.get(key, timeout=timeout_s):
         if reply.ok is None:
             continue
         try:
             info = json.loads(reply.ok.payload.to_bytes())
-            image = info["tables"]["image"]
-            return (int(image["width"]), int(image["height"])), info
-        except (ValueError, KeyError, TypeError):
-            return None, None
-    return None, None
+        except ValueError:
+            continue
+        if isinstance(info, dict):
+            return info
+    return None
+
+
+def _frame_size(info: dict[str, Any] | None) -> tuple[int, int] | None:
+    """``tables.image`` (width, height) of an ``info`` reply, or None."""
+    try:
+        image = info["tables"]["image"]
+        return int(image["width"]), int(image["height"])
+    except (KeyError, TypeError, ValueError):
+        return None
 
 
 def _calibrated_z_range(info: dict[str, Any]) -> tuple[float, float] | None:
@@ -809,8 +855,9 @@ def snapshot(settings: ZenohSettings, out: str | Path, *, device: str = "*", siz
         msg = decode_points(data)
         dev = keys.device_of(key)
         info_key = Keys(settings.prefix, dev).info
-        frame, info = _frame_size_from_info(session, info_key, min(timeout_s, 3.0)) if size is None else (size,
-                                                                                                          None)
+        # The info gives the frame size and the colour scale: asked for unless both were given.
+        info = _query_info(session, info_key, min(timeout_s, 3.0)) if size is None or z_range_mm is None else None
+        frame = size if size is not None else _frame_size(info)
     finally:
         session.close()
     if frame is None:
