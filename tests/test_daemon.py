@@ -534,6 +534,39 @@ def test_sighup_refuses_what_cannot_work_before_tearing_the_pipeline_down(small_
     assert result.get("rc") == 0 and recorded_factories[1].closed
 
 
+def test_sighup_with_a_config_that_fails_to_open_goes_back_to_the_running_one(small_calibration, sim_cache,
+                                                                             tmp_path, monkeypatch,
+                                                                             recorded_factories, caplog):
+    # Regression: a new config that passed the reload's checks but failed only once opened (here an LED pin
+    # gpiozero refuses) ended the run with exit 1. systemd then restarted the daemon with that same file, which
+    # failed again until StartLimitBurst left the unit failed: one typo and SIGHUP took a working sensor down.
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+    config = write_config(tmp_path / "d.toml", tables=small_calibration.tables_dir, sim_cache=sim_cache,
+                          port=_free_port())
+    good = config.read_text()
+    daemon = Daemon(load_config(config), config_path=str(config))
+    with caplog.at_level("INFO", logger="prismdepth"):
+        runner, result = _run_in_thread(daemon)
+        try:
+            assert wait_for(lambda: _running(daemon), 240)
+            old = daemon._parts
+            config.write_text(good + "[leds.pins]\nred = 99\n")
+            daemon.request_reload()
+            assert wait_for(lambda: "SIGHUP: running the previous config again" in caplog.text
+                            or not runner.is_alive(), 120), caplog.text
+            assert runner.is_alive(), caplog.text
+            assert "the new config failed to start (LedError: cannot drive the red LED on pin 99" in caplog.text
+            assert wait_for(lambda: _running(daemon) and daemon._parts is not old, 60), caplog.text
+            assert daemon.reloads == 0 and daemon.cfg.leds.pins["red"] == 17
+            # The old LEDs' factory and the failed attempt's are closed; the reopened LEDs' is in use.
+            assert [f.closed for f in recorded_factories] == [True, True, False]
+        finally:
+            daemon.request_stop()
+            runner.join(10)
+    assert result.get("rc") == 0, caplog.text
+    assert recorded_factories[-1].closed
+
+
 def test_sigterm_during_a_reload_abandons_it_and_stops(small_calibration, sim_cache, tmp_path, monkeypatch,
                                                       caplog):
     # Regression: a SIGTERM during SIGHUP's reload only set a flag, read once the whole reload (tables,

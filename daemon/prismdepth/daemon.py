@@ -16,7 +16,10 @@ exit 0), also during start-up and during a reload (which is then abandoned).
 SIGHUP re-reads the config file: a new config that does not parse, whose
 tables do not load, or that does not fit them or Zenoh (frame size, bands,
 the Zenoh config file) is logged and the running one kept; a good one replaces
-the running pipeline (RELOADING=1 ... READY=1).
+the running pipeline (RELOADING=1 ... READY=1). One that passes those checks but
+fails only once opened (an LED pin gpiozero refuses, a camera or Zenoh endpoint that
+does not open) is logged and the previous config opened again (READY=1); only if
+that fails too does the run end with an error.
 
 The run ends with exit 0 on SIGTERM/SIGINT, at ``--duration`` and when a
 replay without ``loop`` has played its last frame; with exit 1 when the
@@ -490,11 +493,35 @@ class Daemon:
             # From here until the new pipeline runs, no frame feeds the watchdog, which systemd keeps armed
             # through a reload; the warm-up alone can outlast WatchdogSec= with a cold numba cache.
             with _watchdog_fed(self.notifier, RELOAD_WATCHDOG_LIMIT_S, "reload"):
+                old_cfg, old_tables = self.cfg, self._parts.tables
                 self._parts.close()
                 self._parts = None
                 self.cfg = cfg
                 self._check_stop()
-                self._parts = self._open(cfg, tables)  # a failure here ends the run: systemd restarts us
+                try:
+                    self._parts = self._open(cfg, tables)
+                except StartupInterrupted:
+                    raise
+                except Exception as exc:  # noqa: BLE001  (whatever failed, the old config worked until now)
+                    # What only opening the hardware shows (an LED pin gpiozero refuses, a camera or a Zenoh
+                    # endpoint that does not open): going down would leave systemd restarting us with the same
+                    # file until StartLimitBurst gives up. The running config worked a moment ago: reopen it.
+                    self.cfg = old_cfg
+                    refused = f"{type(exc).__name__}: {exc}"
+                    log.error("SIGHUP: the new config failed to start (%s); reopening the running config", refused)
+                    self._check_stop()
+                    try:
+                        self._parts = self._open(old_cfg, old_tables)
+                    except StartupInterrupted:
+                        raise
+                    except Exception as again:
+                        raise PrismDepthError(f"SIGHUP: the new config failed to start ({refused}) and the running "
+                                              f"one could not be reopened: {type(again).__name__}: {again}; fix "
+                                              f"{self.config_path}: systemd restarts the daemon") from again
+                    log.info("SIGHUP: running the previous config again; fix %s and send SIGHUP again",
+                             self.config_path)
+                    self.notifier.ready(status=f"reload refused, running the previous config: {refused}")
+                    return
         except StartupInterrupted:
             # SIGTERM mid-reload: the spec's 2 s hold during a reload too; _open closed what it had opened.
             # run()'s finally closes whatever of the old parts is still open.
