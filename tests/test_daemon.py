@@ -522,10 +522,19 @@ def test_sighup_refuses_what_cannot_work_before_tearing_the_pipeline_down(small_
                 frames = parts.pipeline.stats.frames_in
                 assert wait_for(lambda: parts.pipeline.stats.frames_in > frames, 10)  # still capturing
             assert daemon.reloads == 0 and len(recorded_factories) == 1
+            # Every status the main loop publishes, from here on.
+            statuses, status = [], daemon.status
+            daemon.status = lambda: statuses.append(status()) or statuses[-1]
+            assert wait_for(lambda: parts.pipeline.stats.frames_in > 30, 30)
             # A good config still reloads: the old LEDs' factory is closed, not leaked (finding 12).
             config.write_text(good.replace('name = "testbot"', 'name = "renamed"'))
             daemon.request_reload()
             assert wait_for(lambda: daemon.reloads == 1, 120), caplog.text
+            # The new pipeline counts from 0: its first interval's rates were the new count less the old
+            # pipeline's (frames_per_s -100 and the like, published as the sensor's rate).
+            assert wait_for(lambda: len(statuses) >= 3 and statuses[-1]["frames_in"] > 0, 30)
+            rates = [(s["frames_per_s"], s["fused_per_s"]) for s in statuses]
+            assert all(r is None or r >= 0 for pair in rates for r in pair), rates
             assert len(recorded_factories) == 2 and recorded_factories[0].closed
             assert not recorded_factories[1].closed
         finally:

@@ -273,7 +273,7 @@ class Daemon:
         self._reloading = False
         self._stall_logged = False
         self._cpu0 = (time.monotonic(), os.times())
-        self._rate0: tuple[float, int, int] | None = None
+        self._rate0: tuple[Any, float, int, int] | None = None  # (pipeline, time, frames_in, fused_out)
 
     # -- building and tearing down one configuration ---------------------------------
 
@@ -384,14 +384,16 @@ class Daemon:
         times1 = os.times()
         cpu = 100.0 * ((times1.user - times0.user) + (times1.system - times0.system)) / max(1e-9, now - t0)
         self._cpu0 = (now, times1)
-        pipe = parts.pipeline.status() if parts and parts.pipeline else {}
+        pipeline = parts.pipeline if parts else None
+        pipe = pipeline.status() if pipeline else {}
         frames, fused = pipe.get("frames_in", 0), pipe.get("fused_out", 0)
         rates = {"frames_per_s": None, "fused_per_s": None}
-        if self._rate0 is not None and now > self._rate0[0]:
-            dt = now - self._rate0[0]
-            rates = {"frames_per_s": round((frames - self._rate0[1]) / dt, 2),
-                     "fused_per_s": round((fused - self._rate0[2]) / dt, 2)}
-        self._rate0 = (now, frames, fused)
+        # Only against the same pipeline: a reload's new one counts from 0 again (no rate for that interval).
+        if self._rate0 is not None and self._rate0[0] is pipeline and pipeline is not None and now > self._rate0[1]:
+            dt = now - self._rate0[1]
+            rates = {"frames_per_s": round((frames - self._rate0[2]) / dt, 2),
+                     "fused_per_s": round((fused - self._rate0[3]) / dt, 2)}
+        self._rate0 = (pipeline, now, frames, fused)
         return {
             "version": __version__, "device": self.cfg.device.name, "uptime_s": round(now - self._t_start, 3),
             "restarts": self.restarts, "reloads": self.reloads, **rates, **pipe,
