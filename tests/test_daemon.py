@@ -619,6 +619,60 @@ def test_sigterm_during_a_reload_abandons_it_and_stops(small_calibration, sim_ca
     assert daemon._parts is None or not daemon._parts.closers  # everything closed
 
 
+def test_sigterm_while_a_reload_closes_the_old_pipeline_still_closes_all_of_it(small_calibration, sim_cache,
+                                                                             tmp_path, monkeypatch, caplog):
+    # Regression: the SIGTERM handler raises to abandon a reload, and it did so wherever the main thread was,
+    # also inside the old parts' closers. The exception was swallowed there as a "while shutting down"
+    # traceback and the closer left half done: here Pipeline.stop, whose capture and worker threads then ran
+    # on (stop flag never set) until the process exited.
+    from prismdepth import pipeline
+    from prismdepth.sdnotify import Notifier
+
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+    real_stop = pipeline.Pipeline.stop
+    held, release, stopped = threading.Event(), threading.Event(), []
+
+    def stop(self, *args, **kwargs):
+        if not held.is_set():  # the first stop is the reload's, of the running pipeline
+            stopped.append(self)
+            held.set()
+            release.wait(30)
+        return real_stop(self, *args, **kwargs)
+
+    monkeypatch.setattr(pipeline.Pipeline, "stop", stop)
+    config = write_config(tmp_path / "d.toml", tables=small_calibration.tables_dir, sim_cache=sim_cache,
+                          port=_free_port())
+    notify = NotifySocket(tmp_path / "notify.sock")
+    daemon = Daemon(load_config(config), config_path=str(config), notifier=Notifier(notify.path))
+
+    def drive():
+        if notify.wait_for("READY=1", 240):
+            daemon.request_reload()
+            if held.wait(60):
+                os.kill(os.getpid(), signal.SIGTERM)
+                daemon._stop.wait(10)  # the handler has run (in the main thread, inside release.wait)
+                release.set()
+                return
+        daemon.request_stop()
+
+    previous = signal.signal(signal.SIGTERM, daemon.request_stop)
+    driver = threading.Thread(target=drive, daemon=True)
+    try:
+        with caplog.at_level("INFO", logger="prismdepth"):
+            driver.start()
+            rc = daemon.run()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        release.set()
+        driver.join(10)
+        notify.close()
+    assert held.is_set() and stopped, caplog.text
+    assert rc == 0 and "the reload was abandoned: a stop was requested" in caplog.text
+    assert "while shutting down" not in caplog.text, caplog.text
+    alive = [t.name for t in stopped[0]._threads if t.is_alive()]
+    assert not alive, alive
+
+
 def test_a_replay_without_loop_ends_the_run_with_exit_0(small_calibration, small_scene, tmp_path):
     # Regression: at the end of a replay with loop = false the capture loop retried at once, for ever,
     # logging a camera warning each time; the daemon never exited.

@@ -271,6 +271,7 @@ class Daemon:
         self._last_watchdog = 0.0
         self._ready = False
         self._reloading = False
+        self._closing = 0  # > 0 while parts are being closed: a stop signal must not interrupt that
         self._stall_logged = False
         self._cpu0 = (time.monotonic(), os.times())
         self._rate0: tuple[Any, float, int, int] | None = None  # (pipeline, time, frames_in, fused_out)
@@ -344,9 +345,17 @@ class Daemon:
                                           f"{FIRST_FRAME_TIMEOUT_S:.0f} s; check the camera cable and "
                                           "`rpicam-hello --list-cameras`")
         except BaseException:
-            parts.close()
+            self._close_parts(parts)
             raise
         return parts
+
+    def _close_parts(self, parts: _Parts) -> None:
+        """Close ``parts`` without a stop signal raising inside a closer (which would leave it half done)."""
+        self._closing += 1
+        try:
+            parts.close()
+        finally:
+            self._closing -= 1
 
     def _heartbeat(self) -> None:
         """Called by the capture thread once per frame: feeds systemd's watchdog (rate-limited).
@@ -412,9 +421,11 @@ class Daemon:
 
     def request_stop(self, *_args) -> None:
         self._stop.set()
-        if _args and (not self._ready or self._reloading):
+        if _args and not self._closing and (not self._ready or self._reloading):
             # A signal during start-up or a reload (tables, JIT, a first sim render can take a minute):
-            # abort it now rather than once it is done; _open closes what it had opened.
+            # abort it now rather than once it is done; _open closes what it had opened. Never inside a
+            # close: the closer would be left half done (threads running, Zenoh open); the next
+            # _check_stop() after the close ends the start or reload instead.
             raise StartupInterrupted("stopped by a signal during " + ("a reload" if self._ready else "start-up"))
 
     def request_reload(self, *_args) -> None:
@@ -496,7 +507,7 @@ class Daemon:
             # through a reload; the warm-up alone can outlast WatchdogSec= with a cold numba cache.
             with _watchdog_fed(self.notifier, RELOAD_WATCHDOG_LIMIT_S, "reload"):
                 old_cfg, old_tables = self.cfg, self._parts.tables
-                self._parts.close()
+                self._close_parts(self._parts)
                 self._parts = None
                 self.cfg = cfg
                 self._check_stop()
