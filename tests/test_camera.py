@@ -338,6 +338,9 @@ class FakePicamera2:
         self.requests.append(req)
         return req
 
+    def cancel_all_and_flush(self):
+        self.calls.append(("cancel_all_and_flush",))
+
     def stop(self):
         self.calls.append(("stop",))
 
@@ -411,6 +414,32 @@ def test_picamera2_raises_after_many_mismatched_frames_and_on_timeout():
     # The unfinished job is kept and waited on again, not abandoned with its request.
     assert cam.read(1.0).t_ns == 10**10 - 8_000_000
     assert len(fake.jobs) == jobs_before + 1 and cam.stats["timeouts"] == 1
+
+
+def test_picamera2_stop_releases_or_cancels_the_job_a_timeout_left_pending():
+    # Regression: a read that timed out keeps its job, to wait on it again; stop() (a reload, a shutdown)
+    # left it there. Had the frame arrived meanwhile, its request - one of the few libcamera buffers - was
+    # never released; had it not, a restarted camera waited on the stale job instead of a new one.
+    fake = FakePicamera2(["timeout", _md(10**10)])
+    cam = _picam(fake)
+    cam.start()
+    with pytest.raises(CameraError, match="no frame from the camera within"):
+        cam.read(0.01)
+    cam.stop()  # the frame has arrived by now: the job completes with a request nobody read
+    assert len(fake.requests) == 1 and fake.requests[0].released
+    assert [c[0] for c in fake.calls][-1] == "stop"
+
+    fake = FakePicamera2(["timeout", "timeout", _md(10**10)])
+    cam = _picam(fake)
+    cam.start()
+    with pytest.raises(CameraError, match="no frame from the camera within"):
+        cam.read(0.01)
+    cam.stop()  # still no frame: the job is cancelled, not left queued in picamera2
+    assert [c[0] for c in fake.calls][-2:] == ["cancel_all_and_flush", "stop"]
+    jobs = len(fake.jobs)
+    cam.start()
+    assert cam.read(1.0).t_ns == 10**10 - 8_000_000
+    assert len(fake.jobs) == jobs + 1 and all(r.released for r in fake.requests)
 
 
 def test_picamera2_failures_become_camera_errors_and_the_request_is_still_released():

@@ -38,6 +38,7 @@ and the whole frame during ``[t_ns, t_ns + readout_ns + exposure]``.
 
 from __future__ import annotations
 
+import concurrent.futures
 import hashlib
 import json
 import math
@@ -177,6 +178,11 @@ def _default_picamera2(camera_num: int) -> Any:
     except Exception as exc:  # picamera2 raises RuntimeError("Camera __init__ sequence did not complete.")
         raise CameraError(f"picamera2 could not open camera {camera_num}: {exc}; is another program "
                           f"(rpicam-*, another prismdepth) using it?") from None
+
+
+#: What picamera2's ``wait(job, timeout)`` raises on a timeout: ``concurrent.futures.TimeoutError``, which
+#: is the builtin TimeoutError only from Python 3.11 on.
+_JOB_TIMEOUTS = (TimeoutError, concurrent.futures.TimeoutError)
 
 
 class Picamera2Camera:
@@ -392,9 +398,37 @@ class Picamera2Camera:
         return seq
 
     def stop(self) -> None:
+        """Stop streaming; a job a timed-out read left pending is released or cancelled first."""
         if self._started:
             self._started = False
-            self._cam.stop()
+            try:
+                self._drop_pending()
+            finally:
+                self._cam.stop()
+
+    def _drop_pending(self) -> None:
+        """Release the request of the pending job if it has completed, else cancel it.
+
+        Cancelling uses picamera2's ``cancel_all_and_flush`` (added mid-2024; older versions lack it).
+
+        A completed job holds a request, i.e. one of ``buffer_count`` libcamera
+        buffers, until someone releases it; a job still queued would be the one
+        a restarted camera waits on.
+        """
+        job, self._pending = self._pending, None
+        if job is None:
+            return
+        try:
+            request = self._cam.wait(job, timeout=0)
+        except _JOB_TIMEOUTS:
+            cancel = getattr(self._cam, "cancel_all_and_flush", None)
+            if cancel is not None:
+                cancel()
+        except Exception:  # noqa: BLE001  (the job failed: nothing to release)
+            pass
+        else:
+            if request is not None:
+                request.release()
 
     def close(self) -> None:
         """Stop and close the camera; safe to call twice."""
