@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import concurrent.futures
 import sys
 import threading
 import time
@@ -329,11 +330,14 @@ class FakePicamera2:
         return job
 
     def wait(self, job, timeout):
+        # picamera2's Job.get_result is Future.result: concurrent.futures.TimeoutError (builtin only on 3.11+).
         if not self._metadata:
-            raise TimeoutError()
+            raise concurrent.futures.TimeoutError()
         md = self._metadata.pop(0)
         if md == "timeout":
-            raise TimeoutError()
+            raise concurrent.futures.TimeoutError()
+        if md == "fail":
+            raise RuntimeError("job failed")
         req = FakeRequest(self, md)
         self.requests.append(req)
         return req
@@ -414,6 +418,23 @@ def test_picamera2_raises_after_many_mismatched_frames_and_on_timeout():
     # The unfinished job is kept and waited on again, not abandoned with its request.
     assert cam.read(1.0).t_ns == 10**10 - 8_000_000
     assert len(fake.jobs) == jobs_before + 1 and cam.stats["timeouts"] == 1
+
+
+def test_picamera2_a_pending_job_that_failed_is_not_waited_on_again():
+    # Regression: after a timeout the pending job was kept also when waiting on it then failed, so every
+    # later read() waited on that same failed job and raised its error again: the capture thread counted 30
+    # failures in a row and the daemon exited, where a new capture_request would have gone on.
+    fake = FakePicamera2(["timeout", "fail", _md(10**10)])
+    cam = _picam(fake)
+    cam.start()
+    with pytest.raises(CameraError, match="no frame from the camera within"):
+        cam.read(0.01)
+    jobs = len(fake.jobs)
+    with pytest.raises(CameraError, match="picamera2 failed to deliver a frame: RuntimeError: job failed"):
+        cam.read(1.0)
+    assert len(fake.jobs) == jobs  # the pending job was waited on again, as it should be
+    assert cam.read(1.0).t_ns == 10**10 - 8_000_000
+    assert len(fake.jobs) == jobs + 1  # ... but after it failed, a new one was made
 
 
 def test_picamera2_stop_releases_or_cancels_the_job_a_timeout_left_pending():

@@ -316,14 +316,15 @@ class Picamera2Camera:
             # one to complete later with a request nobody releases.
             try:
                 job = self._pending if self._pending is not None else self._cam.capture_request(wait=False)
+                # Only a job still running is kept: one that failed would fail every later read() the same way.
+                self._pending = None
                 try:
                     request = self._cam.wait(job, timeout=max(0.0, remaining))
-                except TimeoutError:
+                except _JOB_TIMEOUTS:
                     self._pending = job
                     self.stats["timeouts"] += 1
                     raise CameraError(f"no frame from the camera within {timeout_s:.3f} s; is it streaming "
                                       f"(frame_duration_us = {self.frame_duration_us})?") from None
-                self._pending = None
                 try:
                     image = request.make_array("main")
                     metadata = dict(request.get_metadata())
