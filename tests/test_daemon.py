@@ -522,16 +522,58 @@ def test_sighup_refuses_what_cannot_work_before_tearing_the_pipeline_down(small_
                 frames = parts.pipeline.stats.frames_in
                 assert wait_for(lambda: parts.pipeline.stats.frames_in > frames, 10)  # still capturing
             assert daemon.reloads == 0 and len(recorded_factories) == 1
+            # Every status the main loop publishes, from here on.
+            statuses, status = [], daemon.status
+            daemon.status = lambda: statuses.append(status()) or statuses[-1]
+            assert wait_for(lambda: parts.pipeline.stats.frames_in > 30, 30)
             # A good config still reloads: the old LEDs' factory is closed, not leaked (finding 12).
             config.write_text(good.replace('name = "testbot"', 'name = "renamed"'))
             daemon.request_reload()
             assert wait_for(lambda: daemon.reloads == 1, 120), caplog.text
+            # The new pipeline counts from 0: its first interval's rates were the new count less the old
+            # pipeline's (frames_per_s -100 and the like, published as the sensor's rate).
+            assert wait_for(lambda: len(statuses) >= 3 and statuses[-1]["frames_in"] > 0, 30)
+            rates = [(s["frames_per_s"], s["fused_per_s"]) for s in statuses]
+            assert all(r is None or r >= 0 for pair in rates for r in pair), rates
             assert len(recorded_factories) == 2 and recorded_factories[0].closed
             assert not recorded_factories[1].closed
         finally:
             daemon.request_stop()
             runner.join(10)
     assert result.get("rc") == 0 and recorded_factories[1].closed
+
+
+def test_sighup_with_a_config_that_fails_to_open_goes_back_to_the_running_one(small_calibration, sim_cache,
+                                                                             tmp_path, monkeypatch,
+                                                                             recorded_factories, caplog):
+    # Regression: a new config that passed the reload's checks but failed only once opened (here an LED pin
+    # gpiozero refuses) ended the run with exit 1. systemd then restarted the daemon with that same file, which
+    # failed again until StartLimitBurst left the unit failed: one typo and SIGHUP took a working sensor down.
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+    config = write_config(tmp_path / "d.toml", tables=small_calibration.tables_dir, sim_cache=sim_cache,
+                          port=_free_port())
+    good = config.read_text()
+    daemon = Daemon(load_config(config), config_path=str(config))
+    with caplog.at_level("INFO", logger="prismdepth"):
+        runner, result = _run_in_thread(daemon)
+        try:
+            assert wait_for(lambda: _running(daemon), 240)
+            old = daemon._parts
+            config.write_text(good + "[leds.pins]\nred = 99\n")
+            daemon.request_reload()
+            assert wait_for(lambda: "SIGHUP: running the previous config again" in caplog.text
+                            or not runner.is_alive(), 120), caplog.text
+            assert runner.is_alive(), caplog.text
+            assert "the new config failed to start (LedError: cannot drive the red LED on pin 99" in caplog.text
+            assert wait_for(lambda: _running(daemon) and daemon._parts is not old, 60), caplog.text
+            assert daemon.reloads == 0 and daemon.cfg.leds.pins["red"] == 17
+            # The old LEDs' factory and the failed attempt's are closed; the reopened LEDs' is in use.
+            assert [f.closed for f in recorded_factories] == [True, True, False]
+        finally:
+            daemon.request_stop()
+            runner.join(10)
+    assert result.get("rc") == 0, caplog.text
+    assert recorded_factories[-1].closed
 
 
 def test_sigterm_during_a_reload_abandons_it_and_stops(small_calibration, sim_cache, tmp_path, monkeypatch,
@@ -575,6 +617,60 @@ def test_sigterm_during_a_reload_abandons_it_and_stops(small_calibration, sim_ca
     assert reloading and not any("READY=1" in m for m in msgs[reloading[0]:]), msgs
     assert any("STOPPING=1" in m for m in msgs[reloading[0]:])
     assert daemon._parts is None or not daemon._parts.closers  # everything closed
+
+
+def test_sigterm_while_a_reload_closes_the_old_pipeline_still_closes_all_of_it(small_calibration, sim_cache,
+                                                                             tmp_path, monkeypatch, caplog):
+    # Regression: the SIGTERM handler raises to abandon a reload, and it did so wherever the main thread was,
+    # also inside the old parts' closers. The exception was swallowed there as a "while shutting down"
+    # traceback and the closer left half done: here Pipeline.stop, whose capture and worker threads then ran
+    # on (stop flag never set) until the process exited.
+    from prismdepth import pipeline
+    from prismdepth.sdnotify import Notifier
+
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+    real_stop = pipeline.Pipeline.stop
+    held, release, stopped = threading.Event(), threading.Event(), []
+
+    def stop(self, *args, **kwargs):
+        if not held.is_set():  # the first stop is the reload's, of the running pipeline
+            stopped.append(self)
+            held.set()
+            release.wait(30)
+        return real_stop(self, *args, **kwargs)
+
+    monkeypatch.setattr(pipeline.Pipeline, "stop", stop)
+    config = write_config(tmp_path / "d.toml", tables=small_calibration.tables_dir, sim_cache=sim_cache,
+                          port=_free_port())
+    notify = NotifySocket(tmp_path / "notify.sock")
+    daemon = Daemon(load_config(config), config_path=str(config), notifier=Notifier(notify.path))
+
+    def drive():
+        if notify.wait_for("READY=1", 240):
+            daemon.request_reload()
+            if held.wait(60):
+                os.kill(os.getpid(), signal.SIGTERM)
+                daemon._stop.wait(10)  # the handler has run (in the main thread, inside release.wait)
+                release.set()
+                return
+        daemon.request_stop()
+
+    previous = signal.signal(signal.SIGTERM, daemon.request_stop)
+    driver = threading.Thread(target=drive, daemon=True)
+    try:
+        with caplog.at_level("INFO", logger="prismdepth"):
+            driver.start()
+            rc = daemon.run()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        release.set()
+        driver.join(10)
+        notify.close()
+    assert held.is_set() and stopped, caplog.text
+    assert rc == 0 and "the reload was abandoned: a stop was requested" in caplog.text
+    assert "while shutting down" not in caplog.text, caplog.text
+    alive = [t.name for t in stopped[0]._threads if t.is_alive()]
+    assert not alive, alive
 
 
 def test_a_replay_without_loop_ends_the_run_with_exit_0(small_calibration, small_scene, tmp_path):

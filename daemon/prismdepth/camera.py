@@ -38,6 +38,7 @@ and the whole frame during ``[t_ns, t_ns + readout_ns + exposure]``.
 
 from __future__ import annotations
 
+import concurrent.futures
 import hashlib
 import json
 import math
@@ -179,6 +180,11 @@ def _default_picamera2(camera_num: int) -> Any:
                           f"(rpicam-*, another prismdepth) using it?") from None
 
 
+#: What picamera2's ``wait(job, timeout)`` raises on a timeout: ``concurrent.futures.TimeoutError``, which
+#: is the builtin TimeoutError only from Python 3.11 on.
+_JOB_TIMEOUTS = (TimeoutError, concurrent.futures.TimeoutError)
+
+
 class Picamera2Camera:
     """The Raspberry Pi camera through picamera2. **Not yet run on hardware.**
 
@@ -310,14 +316,15 @@ class Picamera2Camera:
             # one to complete later with a request nobody releases.
             try:
                 job = self._pending if self._pending is not None else self._cam.capture_request(wait=False)
+                # Only a job still running is kept: one that failed would fail every later read() the same way.
+                self._pending = None
                 try:
                     request = self._cam.wait(job, timeout=max(0.0, remaining))
-                except TimeoutError:
+                except _JOB_TIMEOUTS:
                     self._pending = job
                     self.stats["timeouts"] += 1
                     raise CameraError(f"no frame from the camera within {timeout_s:.3f} s; is it streaming "
                                       f"(frame_duration_us = {self.frame_duration_us})?") from None
-                self._pending = None
                 try:
                     image = request.make_array("main")
                     metadata = dict(request.get_metadata())
@@ -392,9 +399,37 @@ class Picamera2Camera:
         return seq
 
     def stop(self) -> None:
+        """Stop streaming; a job a timed-out read left pending is released or cancelled first."""
         if self._started:
             self._started = False
-            self._cam.stop()
+            try:
+                self._drop_pending()
+            finally:
+                self._cam.stop()
+
+    def _drop_pending(self) -> None:
+        """Release the request of the pending job if it has completed, else cancel it.
+
+        Cancelling uses picamera2's ``cancel_all_and_flush`` (added mid-2024; older versions lack it).
+
+        A completed job holds a request, i.e. one of ``buffer_count`` libcamera
+        buffers, until someone releases it; a job still queued would be the one
+        a restarted camera waits on.
+        """
+        job, self._pending = self._pending, None
+        if job is None:
+            return
+        try:
+            request = self._cam.wait(job, timeout=0)
+        except _JOB_TIMEOUTS:
+            cancel = getattr(self._cam, "cancel_all_and_flush", None)
+            if cancel is not None:
+                cancel()
+        except Exception:  # noqa: BLE001  (the job failed: nothing to release)
+            pass
+        else:
+            if request is not None:
+                request.release()
 
     def close(self) -> None:
         """Stop and close the camera; safe to call twice."""

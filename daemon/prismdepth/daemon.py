@@ -16,7 +16,10 @@ exit 0), also during start-up and during a reload (which is then abandoned).
 SIGHUP re-reads the config file: a new config that does not parse, whose
 tables do not load, or that does not fit them or Zenoh (frame size, bands,
 the Zenoh config file) is logged and the running one kept; a good one replaces
-the running pipeline (RELOADING=1 ... READY=1).
+the running pipeline (RELOADING=1 ... READY=1). One that passes those checks but
+fails only once opened (an LED pin gpiozero refuses, a camera or Zenoh endpoint that
+does not open) is logged and the previous config opened again (READY=1); only if
+that fails too does the run end with an error.
 
 The run ends with exit 0 on SIGTERM/SIGINT, at ``--duration`` and when a
 replay without ``loop`` has played its last frame; with exit 1 when the
@@ -268,9 +271,10 @@ class Daemon:
         self._last_watchdog = 0.0
         self._ready = False
         self._reloading = False
+        self._closing = 0  # > 0 while parts are being closed: a stop signal must not interrupt that
         self._stall_logged = False
         self._cpu0 = (time.monotonic(), os.times())
-        self._rate0: tuple[float, int, int] | None = None
+        self._rate0: tuple[Any, float, int, int] | None = None  # (pipeline, time, frames_in, fused_out)
 
     # -- building and tearing down one configuration ---------------------------------
 
@@ -341,9 +345,17 @@ class Daemon:
                                           f"{FIRST_FRAME_TIMEOUT_S:.0f} s; check the camera cable and "
                                           "`rpicam-hello --list-cameras`")
         except BaseException:
-            parts.close()
+            self._close_parts(parts)
             raise
         return parts
+
+    def _close_parts(self, parts: _Parts) -> None:
+        """Close ``parts`` without a stop signal raising inside a closer (which would leave it half done)."""
+        self._closing += 1
+        try:
+            parts.close()
+        finally:
+            self._closing -= 1
 
     def _heartbeat(self) -> None:
         """Called by the capture thread once per frame: feeds systemd's watchdog (rate-limited).
@@ -381,14 +393,16 @@ class Daemon:
         times1 = os.times()
         cpu = 100.0 * ((times1.user - times0.user) + (times1.system - times0.system)) / max(1e-9, now - t0)
         self._cpu0 = (now, times1)
-        pipe = parts.pipeline.status() if parts and parts.pipeline else {}
+        pipeline = parts.pipeline if parts else None
+        pipe = pipeline.status() if pipeline else {}
         frames, fused = pipe.get("frames_in", 0), pipe.get("fused_out", 0)
         rates = {"frames_per_s": None, "fused_per_s": None}
-        if self._rate0 is not None and now > self._rate0[0]:
-            dt = now - self._rate0[0]
-            rates = {"frames_per_s": round((frames - self._rate0[1]) / dt, 2),
-                     "fused_per_s": round((fused - self._rate0[2]) / dt, 2)}
-        self._rate0 = (now, frames, fused)
+        # Only against the same pipeline: a reload's new one counts from 0 again (no rate for that interval).
+        if self._rate0 is not None and self._rate0[0] is pipeline and pipeline is not None and now > self._rate0[1]:
+            dt = now - self._rate0[1]
+            rates = {"frames_per_s": round((frames - self._rate0[2]) / dt, 2),
+                     "fused_per_s": round((fused - self._rate0[3]) / dt, 2)}
+        self._rate0 = (pipeline, now, frames, fused)
         return {
             "version": __version__, "device": self.cfg.device.name, "uptime_s": round(now - self._t_start, 3),
             "restarts": self.restarts, "reloads": self.reloads, **rates, **pipe,
@@ -407,9 +421,11 @@ class Daemon:
 
     def request_stop(self, *_args) -> None:
         self._stop.set()
-        if _args and (not self._ready or self._reloading):
+        if _args and not self._closing and (not self._ready or self._reloading):
             # A signal during start-up or a reload (tables, JIT, a first sim render can take a minute):
-            # abort it now rather than once it is done; _open closes what it had opened.
+            # abort it now rather than once it is done; _open closes what it had opened. Never inside a
+            # close: the closer would be left half done (threads running, Zenoh open); the next
+            # _check_stop() after the close ends the start or reload instead.
             raise StartupInterrupted("stopped by a signal during " + ("a reload" if self._ready else "start-up"))
 
     def request_reload(self, *_args) -> None:
@@ -490,11 +506,35 @@ class Daemon:
             # From here until the new pipeline runs, no frame feeds the watchdog, which systemd keeps armed
             # through a reload; the warm-up alone can outlast WatchdogSec= with a cold numba cache.
             with _watchdog_fed(self.notifier, RELOAD_WATCHDOG_LIMIT_S, "reload"):
-                self._parts.close()
+                old_cfg, old_tables = self.cfg, self._parts.tables
+                self._close_parts(self._parts)
                 self._parts = None
                 self.cfg = cfg
                 self._check_stop()
-                self._parts = self._open(cfg, tables)  # a failure here ends the run: systemd restarts us
+                try:
+                    self._parts = self._open(cfg, tables)
+                except StartupInterrupted:
+                    raise
+                except Exception as exc:  # noqa: BLE001  (whatever failed, the old config worked until now)
+                    # What only opening the hardware shows (an LED pin gpiozero refuses, a camera or a Zenoh
+                    # endpoint that does not open): going down would leave systemd restarting us with the same
+                    # file until StartLimitBurst gives up. The running config worked a moment ago: reopen it.
+                    self.cfg = old_cfg
+                    refused = f"{type(exc).__name__}: {exc}"
+                    log.error("SIGHUP: the new config failed to start (%s); reopening the running config", refused)
+                    self._check_stop()
+                    try:
+                        self._parts = self._open(old_cfg, old_tables)
+                    except StartupInterrupted:
+                        raise
+                    except Exception as again:
+                        raise PrismDepthError(f"SIGHUP: the new config failed to start ({refused}) and the running "
+                                              f"one could not be reopened: {type(again).__name__}: {again}; fix "
+                                              f"{self.config_path}: systemd restarts the daemon") from again
+                    log.info("SIGHUP: running the previous config again; fix %s and send SIGHUP again",
+                             self.config_path)
+                    self.notifier.ready(status=f"reload refused, running the previous config: {refused}")
+                    return
         except StartupInterrupted:
             # SIGTERM mid-reload: the spec's 2 s hold during a reload too; _open closed what it had opened.
             # run()'s finally closes whatever of the old parts is still open.
