@@ -420,6 +420,18 @@ def test_picamera2_raises_after_many_mismatched_frames_and_on_timeout():
     assert len(fake.jobs) == jobs_before + 1 and cam.stats["timeouts"] == 1
 
 
+def test_picamera2_a_timeout_after_mismatched_frames_says_they_came():
+    # Frames arrived but none with the settings asked for: "is it streaming?" would send the user to
+    # the cable; the message names the mismatch instead.
+    fake = FakePicamera2([_md(33_333_000, exposure=12000), "timeout"])
+    cam = _picam(fake)
+    cam.start()
+    with pytest.raises(CameraError, match=r"no frame with the requested settings within 0\.050 s: 1 arrived, "
+                                          r"last mismatch: ExposureTime 12000 us \(asked 8000\)"):
+        cam.read(0.05)
+    assert cam.stats["rejected_settings"] == 1 and cam.stats["timeouts"] == 1
+
+
 def test_picamera2_a_pending_job_that_failed_is_not_waited_on_again():
     # Regression: after a timeout the pending job was kept also when waiting on it then failed, so every
     # later read() waited on that same failed job and raised its error again: the capture thread counted 30

@@ -310,6 +310,7 @@ class Picamera2Camera:
         if not self._started:
             raise CameraError("read() before start(); call start() first")
         deadline = time.monotonic() + timeout_s
+        rejected = 0  # frames of this read() whose metadata did not match the settings
         while True:
             remaining = deadline - time.monotonic()
             # Keep an unfinished job: a new capture_request would leave the old
@@ -323,6 +324,9 @@ class Picamera2Camera:
                 except _JOB_TIMEOUTS:
                     self._pending = job
                     self.stats["timeouts"] += 1
+                    if rejected:  # frames did come, none as asked for: say that, not "is it streaming?"
+                        raise CameraError(f"no frame with the requested settings within {timeout_s:.3f} s: "
+                                          f"{rejected} arrived, last mismatch: {self.last_mismatch}") from None
                     raise CameraError(f"no frame from the camera within {timeout_s:.3f} s; is it streaming "
                                       f"(frame_duration_us = {self.frame_duration_us})?") from None
                 try:
@@ -338,9 +342,10 @@ class Picamera2Camera:
             if frame is not None:
                 self.stats["frames"] += 1
                 return frame
+            rejected += 1
             if time.monotonic() >= deadline:
-                raise CameraError(f"no frame with the requested settings within {timeout_s:.3f} s; "
-                                  f"last mismatch: {self.last_mismatch}")
+                raise CameraError(f"no frame with the requested settings within {timeout_s:.3f} s: "
+                                  f"{rejected} arrived, last mismatch: {self.last_mismatch}")
 
     def _frame(self, image: NDArray, md: dict[str, Any]) -> CameraFrame | None:
         """The CameraFrame of one request, or None (counted) if its metadata disagree with the settings."""
