@@ -391,6 +391,36 @@ def test_reload_watchdog_feeding_stops_at_its_limit(tmp_path, caplog):
 # -- the review's findings: each test fails on the code before its fix ---------------------------------
 
 
+def test_on_stop_the_leds_go_dark_before_the_pipeline_is_stopped(small_calibration, sim_cache, tmp_path,
+                                                                  monkeypatch):
+    # The pipeline's stop may take up to its 1.5 s join: the light must not stay on for that (or for
+    # whatever else fails on the way down).
+    from prismdepth import pipeline
+
+    real_stop = pipeline.Pipeline.stop
+    lit_at_stop = []
+
+    def stop(self, *args, **kwargs):
+        parts = daemon._parts
+        lit_at_stop.append((parts.leds.lit, [d.value for d in parts.leds.devices.values()]))
+        return real_stop(self, *args, **kwargs)
+
+    monkeypatch.setattr(pipeline.Pipeline, "stop", stop)
+    cfg = load_config(write_config(tmp_path / "d.toml", tables=small_calibration.tables_dir, sim_cache=sim_cache,
+                                   port=_free_port()))
+    daemon = Daemon(cfg, duration_s=None)
+    runner, result = _run_in_thread(daemon)
+    try:
+        assert wait_for(lambda: _running(daemon) and daemon._parts.leds.lit is not None, 240)
+    finally:
+        daemon.request_stop()
+        runner.join(10)
+    assert not runner.is_alive() and result.get("rc") == 0
+    assert lit_at_stop, "the pipeline was never stopped"
+    band, values = lit_at_stop[0]
+    assert band is None and not any(values), lit_at_stop
+
+
 class RecordingFactory(MockFactory):
     """A real MockFactory that remembers being closed (an lgpio factory holds a gpiochip handle)."""
 

@@ -238,6 +238,15 @@ class _Parts:
     closers: list[Callable[[], None]] = field(default_factory=list)
 
     def close(self) -> None:
+        # The LEDs go dark first: stopping the pipeline may take up to its 1.5 s join, and whatever
+        # else is slow or fails afterwards, the light is already off. The scheduler's stop ends its
+        # switching thread before the LEDs go off, so nothing lights them again; frames the capture
+        # thread still labels meanwhile are dark, hence rejected. Its closer runs again below (a no-op).
+        if self.scheduler is not None and self.closers:
+            try:
+                self.scheduler.stop()
+            except Exception:  # noqa: BLE001
+                log.exception("while turning the LEDs off")
         for close in reversed(self.closers):
             try:
                 close()
