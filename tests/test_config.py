@@ -113,6 +113,23 @@ def test_default_depth_section_gives_the_offline_defaults():
     assert depth_params(parse_config({})) == DepthParams()
 
 
+def test_workers_0_means_one_per_usable_cpu_at_most_4(monkeypatch):
+    import os
+
+    from prismdepth.daemon import MAX_AUTO_WORKERS, pipeline_workers
+
+    assert load_config(None).pipeline.workers == 0  # the packaged default: automatic
+    assert pipeline_workers(3) == 3  # a number given is taken as it is
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
+    assert pipeline_workers(0) == 2
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(64)))
+    assert pipeline_workers(0) == MAX_AUTO_WORKERS == 4
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {5})
+    assert pipeline_workers(0) == 1
+    with pytest.raises(ConfigError, match=r"\[pipeline\] workers: expected a value in 0..16, found -1"):
+        parse_config({"pipeline": {"workers": -1}}, "x.toml")
+
+
 def test_matcher_keys_reach_the_match_params():
     from prismdepth.daemon import depth_params
 

@@ -74,6 +74,7 @@ def test_replayed_cycles_give_fused_points_that_match_the_truth(small_calibratio
         rel = z_errors(m.u, m.v, m.z_mm, small_scene.truth_xyz_mm)
         assert len(m.u) > 150 and np.median(rel) < SCENE_MEDIAN_BOUND and np.mean(rel > 0.05) < 0.05
     assert status["sync"]["assigned"]["green"] >= 3 and status["worker_errors"] == 0
+    assert status["workers"] == 2
     assert status["latency_put_ms"]["n"] == status["fused_out"]
     # Where the latency goes, one sample per frame read, per band frame taken and per fusion.
     assert status["delivery_ms"]["n"] == min(status["frames_in"], 1000)

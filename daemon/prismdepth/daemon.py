@@ -121,6 +121,22 @@ def _count_start() -> int:
     return starts - 1
 
 
+#: ``[pipeline] workers = 0`` starts one worker per usable CPU, but no more than this: a band frame
+#: is matched by one worker, and at 30 frames/s more than four in flight only add latency.
+MAX_AUTO_WORKERS = 4
+
+
+def pipeline_workers(configured: int) -> int:
+    """The number of band-frame workers for ``[pipeline] workers`` (0: one per usable CPU, at most 4)."""
+    if configured > 0:
+        return configured
+    try:
+        cpus = len(os.sched_getaffinity(0))  # what this process may run on (CPUAffinity=, taskset, cgroups)
+    except (AttributeError, OSError):  # not Linux
+        cpus = os.cpu_count() or 1
+    return max(1, min(MAX_AUTO_WORKERS, cpus))
+
+
 def depth_params(cfg: DaemonConfig) -> DepthParams:
     d = cfg.depth
     base = DepthParams()
@@ -330,7 +346,8 @@ class Daemon:
             parts.closers.append(parts.outlet.close)
             parts.pipeline = Pipeline(camera=parts.camera, scheduler=parts.scheduler, tables=tables,
                                       outlet=parts.outlet, params=params, bands=bands,
-                                      workers=cfg.pipeline.workers, queue_frames=cfg.pipeline.queue_frames,
+                                      workers=pipeline_workers(cfg.pipeline.workers),
+                                      queue_frames=cfg.pipeline.queue_frames,
                                       queue_take=cfg.pipeline.queue_take,
                                       max_cycle_ns=int(cfg.pipeline.max_cycle_ms * 1e6),
                                       publish_bands=cfg.pipeline.publish_bands,

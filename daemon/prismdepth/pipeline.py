@@ -507,6 +507,7 @@ class Pipeline:
         st = self.stats
         sched = getattr(self.scheduler, "counters", None)
         return {
+            "workers": self._n_workers,
             "frames_in": st.frames_in,
             "band_frames_in": dict(st.band_frames_in),
             "band_frames_done": dict(st.band_frames_done),
