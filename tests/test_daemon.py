@@ -421,6 +421,42 @@ def test_on_stop_the_leds_go_dark_before_the_pipeline_is_stopped(small_calibrati
     assert band is None and not any(values), lit_at_stop
 
 
+def test_a_status_that_cannot_be_built_is_logged_and_the_points_go_on(small_calibration, sim_cache, tmp_path,
+                                                                       monkeypatch, caplog):
+    # The status is for people and monitors: a bug in one of its fields must not stop the sensor
+    # (the run would exit 1, systemd restart it, and it would fail the same way again).
+    real_status = Daemon.status
+    calls = []
+
+    def status(self):
+        calls.append(1)
+        if len(calls) <= 3:
+            raise RuntimeError("a field that cannot be read")
+        return real_status(self)
+
+    monkeypatch.setattr(Daemon, "status", status)
+    port = _free_port()
+    cfg = load_config(write_config(tmp_path / "d.toml", tables=small_calibration.tables_dir, sim_cache=sim_cache,
+                                   port=port))  # a status every 0.3 s
+    daemon = Daemon(cfg, duration_s=None)
+    with caplog.at_level("ERROR", logger="prismdepth"):
+        runner, result = _run_in_thread(daemon)
+        sub = None
+        try:
+            assert wait_for(lambda: _running(daemon), 240)
+            sub = Subscriber(port)
+            assert wait_for(lambda: len(sub.points) >= 2 and len(calls) > 3, 60), (len(calls), result)
+            assert runner.is_alive() and daemon.status_errors == 3
+        finally:
+            if sub is not None:
+                sub.close()
+            daemon.request_stop()
+            runner.join(10)
+    assert result.get("rc") == 0
+    logged = [r for r in caplog.records if "the status message could not be built or sent" in r.getMessage()]
+    assert len(logged) == 1 and "a field that cannot be read" in logged[0].getMessage()  # once a minute, not per try
+
+
 class RecordingFactory(MockFactory):
     """A real MockFactory that remembers being closed (an lgpio factory holds a gpiochip handle)."""
 

@@ -32,6 +32,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import os
 import signal
 import threading
@@ -297,6 +298,8 @@ class Daemon:
         self._ready = False
         self._reloading = False
         self._closing = 0  # > 0 while parts are being closed: a stop signal must not interrupt that
+        self.status_errors = 0  # status messages that could not be built or sent
+        self._status_error_logged = -math.inf
         self._stall_logged = False
         self._cpu0 = (time.monotonic(), os.times())
         self._rate0: tuple[Any, float, int, int] | None = None  # (pipeline, time, frames_in, fused_out)
@@ -431,7 +434,7 @@ class Daemon:
         self._rate0 = (pipeline, now, frames, fused)
         return {
             "version": __version__, "device": self.cfg.device.name, "uptime_s": round(now - self._t_start, 3),
-            "restarts": self.restarts, "reloads": self.reloads, **rates, **pipe,
+            "restarts": self.restarts, "reloads": self.reloads, "status_errors": self.status_errors, **rates, **pipe,
             "cpu_percent": round(cpu, 1), "rss_mb": round(_rss_mb(), 1),
             "cpu_temperature_c": read_cpu_temperature_c(), "throttled": read_throttled(),
             "tables": {"id": parts.tables.table_id, "tables_json_sha256": parts.tables.meta.get("_sha256")}
@@ -444,6 +447,22 @@ class Daemon:
         }
 
     # -- the service -----------------------------------------------------------------
+
+    def _publish_status(self, now: float) -> None:
+        """Put the status message; a failure to build or send it is logged (once a minute), never fatal.
+
+        The status is for people and monitors: a bug in one of its fields, or a value JSON cannot
+        hold, must not stop the points (the run would exit, systemd restart it, and it would fail the
+        same way again).
+        """
+        try:
+            self._parts.outlet.put_status(self.status())
+        except Exception as exc:  # noqa: BLE001
+            self.status_errors += 1
+            if now - self._status_error_logged >= 60.0:
+                self._status_error_logged = now
+                log.exception("the status message could not be built or sent (%d time(s) so far); the points "
+                              "go on: %s", self.status_errors, exc)
 
     def request_stop(self, *_args) -> None:
         self._stop.set()
@@ -494,7 +513,7 @@ class Daemon:
                     self.first_points_s = round(now - self._t_start, 3)
                     log.info("first points published %.2f s after start", self.first_points_s)
                 if now >= next_status:
-                    self._parts.outlet.put_status(self.status())
+                    self._publish_status(now)
                     next_status = now + self.cfg.status.interval_s
                 if self._reload.is_set():
                     self._reload.clear()
