@@ -642,19 +642,40 @@ def test_sighup_with_a_config_that_fails_to_open_goes_back_to_the_running_one(sm
     assert recorded_factories[-1].closed
 
 
+def _notified_daemon(tmp_path: Path, tables_dir: Path, sim_cache: Path) -> tuple[NotifySocket, Daemon]:
+    """A Daemon on a test config whose sd_notify messages go to a real AF_UNIX socket."""
+    from prismdepth.sdnotify import Notifier
+
+    config = write_config(tmp_path / "d.toml", tables=tables_dir, sim_cache=sim_cache, port=_free_port())
+    notify = NotifySocket(tmp_path / "notify.sock")
+    return notify, Daemon(load_config(config), config_path=str(config), notifier=Notifier(notify.path))
+
+
+def _run_with_its_sigterm_handler(daemon: Daemon, drive, release: threading.Event, caplog) -> int:
+    """``daemon.run()`` in this (the main) thread with its SIGTERM handler installed, ``drive()`` in another.
+
+    The real handler then interrupts whatever the main thread is doing, as it does in the service.
+    """
+    previous = signal.signal(signal.SIGTERM, daemon.request_stop)
+    driver = threading.Thread(target=drive, daemon=True)
+    try:
+        with caplog.at_level("INFO", logger="prismdepth"):
+            driver.start()
+            return daemon.run()
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        release.set()
+        driver.join(10)
+
+
 def test_sigterm_during_a_reload_abandons_it_and_stops(small_calibration, sim_cache, tmp_path, monkeypatch,
                                                       caplog):
     # Regression: a SIGTERM during SIGHUP's reload only set a flag, read once the whole reload (tables,
     # warm-up, camera, Zenoh, first frame: many seconds) was done, past the 2 s the spec gives a stop.
     # The daemon runs in the main thread here, so the real signal handler interrupts the held warm-up.
-    from prismdepth.sdnotify import Notifier
-
     monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
     reload_held, release = _hold_the_reloads_warm_up(monkeypatch, 120)
-    config = write_config(tmp_path / "d.toml", tables=small_calibration.tables_dir, sim_cache=sim_cache,
-                          port=_free_port())
-    notify = NotifySocket(tmp_path / "notify.sock")
-    daemon = Daemon(load_config(config), config_path=str(config), notifier=Notifier(notify.path))
+    notify, daemon = _notified_daemon(tmp_path, small_calibration.tables_dir, sim_cache)
 
     def drive():
         if notify.wait_for("READY=1", 240):
@@ -664,16 +685,9 @@ def test_sigterm_during_a_reload_abandons_it_and_stops(small_calibration, sim_ca
                 return
         daemon.request_stop()  # start-up or the reload never got that far: end the test's daemon anyway
 
-    previous = signal.signal(signal.SIGTERM, daemon.request_stop)
-    driver = threading.Thread(target=drive, daemon=True)
     try:
-        with caplog.at_level("INFO", logger="prismdepth"):
-            driver.start()
-            rc = daemon.run()
+        rc = _run_with_its_sigterm_handler(daemon, drive, release, caplog)
     finally:
-        signal.signal(signal.SIGTERM, previous)
-        release.set()
-        driver.join(10)
         msgs = notify.drain()
         notify.close()
     assert reload_held.is_set(), caplog.text
@@ -692,7 +706,6 @@ def test_sigterm_while_a_reload_closes_the_old_pipeline_still_closes_all_of_it(s
     # traceback and the closer left half done: here Pipeline.stop, whose capture and worker threads then ran
     # on (stop flag never set) until the process exited.
     from prismdepth import pipeline
-    from prismdepth.sdnotify import Notifier
 
     monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
     real_stop = pipeline.Pipeline.stop
@@ -706,10 +719,7 @@ def test_sigterm_while_a_reload_closes_the_old_pipeline_still_closes_all_of_it(s
         return real_stop(self, *args, **kwargs)
 
     monkeypatch.setattr(pipeline.Pipeline, "stop", stop)
-    config = write_config(tmp_path / "d.toml", tables=small_calibration.tables_dir, sim_cache=sim_cache,
-                          port=_free_port())
-    notify = NotifySocket(tmp_path / "notify.sock")
-    daemon = Daemon(load_config(config), config_path=str(config), notifier=Notifier(notify.path))
+    notify, daemon = _notified_daemon(tmp_path, small_calibration.tables_dir, sim_cache)
 
     def drive():
         if notify.wait_for("READY=1", 240):
@@ -721,16 +731,9 @@ def test_sigterm_while_a_reload_closes_the_old_pipeline_still_closes_all_of_it(s
                 return
         daemon.request_stop()
 
-    previous = signal.signal(signal.SIGTERM, daemon.request_stop)
-    driver = threading.Thread(target=drive, daemon=True)
     try:
-        with caplog.at_level("INFO", logger="prismdepth"):
-            driver.start()
-            rc = daemon.run()
+        rc = _run_with_its_sigterm_handler(daemon, drive, release, caplog)
     finally:
-        signal.signal(signal.SIGTERM, previous)
-        release.set()
-        driver.join(10)
         notify.close()
     assert held.is_set() and stopped, caplog.text
     assert rc == 0 and "the reload was abandoned: a stop was requested" in caplog.text
