@@ -6,10 +6,12 @@ Renders at the full 1640x1232 take seconds each, so tests use reduced sizes
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
 import pytest
+from gpiozero.pins.mock import MockPin
 
 from prismdepth.rig import load_rig
 
@@ -112,6 +114,20 @@ def small_scene(tmp_path_factory, rig):
     truth = np.load(cs.root / cs.extra["simulation"]["truth"][green.file])["xyz_mm"]
     _read_only(root)
     return SimpleNamespace(captures=root / "scene", truth_xyz_mm=truth)
+
+
+class BreakablePin(MockPin):
+    """A MockPin whose writes fail once ``broken`` is set, as an lgpio pin does when its chip goes away.
+
+    ``broken`` is shared by every such pin: a test that sets it clears it again when done.
+    """
+
+    broken = threading.Event()
+
+    def _set_state(self, value):
+        if BreakablePin.broken.is_set():
+            raise OSError(5, "GPIO chip went away")
+        super()._set_state(value)
 
 
 def wait_for(predicate, timeout_s: float = 10.0, poll_s: float = 0.01) -> bool:

@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 
 import pytest
-from gpiozero.pins.mock import MockFactory, MockPin
+from gpiozero.pins.mock import MockFactory
 
-from conftest import HALF, SMALL, wait_for, z_errors
+from conftest import HALF, SMALL, BreakablePin, wait_for, z_errors
 from prismdepth.config import load_config
 from prismdepth.daemon import Daemon
 from prismdepth.wire import decode_points
@@ -470,17 +470,6 @@ class RecordingFactory(MockFactory):
     def close(self):
         self.closed = True
         super().close()
-
-
-class BreakablePin(MockPin):
-    """A MockPin whose writes fail once ``broken`` is set, as an lgpio pin does when its chip goes away."""
-
-    broken = threading.Event()
-
-    def _set_state(self, value):
-        if BreakablePin.broken.is_set():
-            raise OSError(5, "GPIO chip went away")
-        super()._set_state(value)
 
 
 @pytest.fixture

@@ -10,9 +10,9 @@ import threading
 
 import numpy as np
 import pytest
-from gpiozero.pins.mock import MockFactory, MockPin
+from gpiozero.pins.mock import MockFactory
 
-from conftest import HALF, wait_for, z_errors
+from conftest import HALF, BreakablePin, wait_for, z_errors
 from prismdepth.bandsync import BandScheduler
 from prismdepth.camera import ReplayCamera, SimCamera
 from prismdepth.capture import read_capture_set
@@ -259,22 +259,11 @@ def test_a_worker_error_after_depth_is_counted_and_the_workers_go_on(small_calib
     assert pipe.fatal is None
 
 
-class FailingPin(MockPin):
-    """A MockPin whose writes fail once ``broken`` is set, as an lgpio pin does when its chip goes away."""
-
-    broken = threading.Event()
-
-    def _set_state(self, value):
-        if FailingPin.broken.is_set():
-            raise OSError(5, "GPIO chip went away")
-        super()._set_state(value)
-
-
 def test_a_failed_led_thread_is_fatal_for_the_pipeline(small_calibration, warm_cache, sim_cache):
     # Regression: the SyncError that process() raises once the LED thread failed killed the capture
     # thread silently: counters froze and nothing told the daemon.
-    FailingPin.broken.clear()
-    leds = BandLeds({"red": 17, "green": 27, "blue": 22}, pin_factory=MockFactory(pin_class=FailingPin))
+    BreakablePin.broken.clear()
+    leds = BandLeds({"red": 17, "green": 27, "blue": 22}, pin_factory=MockFactory(pin_class=BreakablePin))
     camera = SimCamera("default", "default", leds=leds, width=HALF[0], height=HALF[1], frame_duration_us=50000,
                        exposure_us=8000, readout_us=18000, cache_dir=sim_cache)
     scheduler = BandScheduler(leds, guard_us=1000)
@@ -284,12 +273,12 @@ def test_a_failed_led_thread_is_fatal_for_the_pipeline(small_calibration, warm_c
         scheduler.start()
         pipe.start()
         assert wait_for(lambda: pipe.stats.frames_in >= 3, 60)
-        FailingPin.broken.set()
+        BreakablePin.broken.set()
         assert wait_for(lambda: pipe.fatal is not None, 30), pipe.status()
         capture = next(t for t in pipe._threads if t.name == "prismdepth-capture")
         assert wait_for(lambda: not capture.is_alive(), 10)
     finally:
-        FailingPin.broken.clear()
+        BreakablePin.broken.clear()
         pipe.stop()
         scheduler.close()
         leds.close()
