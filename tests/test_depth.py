@@ -304,10 +304,23 @@ def test_reverse_search_runs_lr_margin_px_past_its_curve(small_calibration, plan
 
     monkeypatch.setattr(depth_mod, "match_along_curves", spy)
     images, _ = _cycle(plane_sets[820.0])
-    prm = DepthParams(lr_margin_px=2.0)
+    prm = DepthParams(matcher="curves", lr_margin_px=2.0)
     r = depth_mod.depth_band(small_calibration.tables, "green", images["green"], prm, {})
     assert len(r.u_px) > 100
     assert seen == [prm.match.margin_px, 2.0]
+    # The rows matcher likewise: its own rows_margin_px forward, lr_margin_px back.
+    seen_rows = []
+    real_rows = depth_mod.row_search
+
+    def spy_rows(*args, margin_px=None, **kw):
+        seen_rows.append(margin_px if margin_px is not None else args[6].margin_px)
+        return real_rows(*args, margin_px=margin_px, **kw)
+
+    monkeypatch.setattr(depth_mod, "row_search", spy_rows)
+    prm = DepthParams(matcher="rows", lr_margin_px=2.0)
+    r = depth_mod.depth_band(small_calibration.tables, "green", images["green"], prm, {})
+    assert len(r.u_px) > 100
+    assert seen_rows == [prm.rows_margin_px, 2.0]
     with pytest.raises(ValueError, match="lr_margin_px must be >= 0"):
         DepthParams(lr_margin_px=-1.0)
 

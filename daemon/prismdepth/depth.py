@@ -24,8 +24,9 @@ from numpy.typing import NDArray
 from .calib import CHANNEL, BandTables, band_channel, paper_lookup
 from .fuse import BandPoints, FusedPoints, fuse_bands
 from .lookup import lookup_dense_slope
-from .match import (Matches, MatchParams, _share, finite_bbox, left_right_check, match_along_curves,
+from .match import (MATCH_OK, Matches, MatchParams, _share, finite_bbox, left_right_check, match_along_curves,
                     select_points, texture_score)
+from .rowmatch import build_rectification, integrals, remap, row_search
 from .tables import Tables
 
 __all__ = ["DepthParams", "BandResult", "depth_band", "depth_cycle", "fuse_results", "match_points",
@@ -82,6 +83,24 @@ class DepthParams:
     #: match. None: every point is fused (the uncertain ones weigh little).
     max_sigma_px: float | None = 0.4
     lookup: str = "dense"  #: "dense" or "paper"
+    #: "rows": both halves rectified once per frame, one row per search (prismdepth.rowmatch);
+    #: "curves": the search along each point's calibrated curve with a warped source patch
+    #: (prismdepth.match). On both benchmark rigs "rows" took a band frame from 42.7 to 18.9 ms of
+    #: CPU and gave lower fused medians on every scene (README, "Accuracy and performance").
+    matcher: str = "rows"
+    #: The rows matcher's second parabola: samples this far either side of the first vertex, px.
+    #: Its fractional samples blend two columns of an already resampled half, whose smoothing
+    #: depends on the blend; 0.5 px located matches best (bench-a / bench-b, green, 980 mm: median
+    #: |disparity error| 0.078 / 0.097 px against 0.093 / 0.133 at 0.25 px and 0.084 / 0.109 without
+    #: the second parabola; scripts/bench_budget.py).
+    rows_refine_px: float = 0.5
+    #: The rows matcher's search runs this far past both ends of the curve, px (``match.margin_px``
+    #: for the curves matcher). With 4 px, as the curves matcher, 19 band points and 2 fused ones
+    #: got through on bench-a's plane at 480 mm: a texture's secondary peak inside the range with
+    #: the true one beyond the search. With 6 px no fused point on either rig's planes outside the
+    #: range (single bands: at most 5 of ~4,500 candidates), at the same cost (three AVX2 vectors
+    #: of candidates either way).
+    rows_margin_px: float = 6.0
     fuse_radius_mm: float | None = None  #: None: 1.5 x the anchor band's median point spacing
     #: points must be confirmed by this many bands: a false match in one band
     #: (0.1 % of candidates on a plane beyond z_max) is almost never repeated in another
@@ -96,6 +115,12 @@ class DepthParams:
     edge_min_points: int | None = None  #: None: the number of bands + 1
 
     def __post_init__(self):
+        if self.matcher not in ("curves", "rows"):
+            raise ValueError(f"DepthParams.matcher must be 'curves' or 'rows', got {self.matcher!r}")
+        if not self.rows_margin_px >= 1:
+            raise ValueError(f"DepthParams.rows_margin_px must be >= 1 px, got {self.rows_margin_px}")
+        if not 0 <= self.rows_refine_px <= 0.5:
+            raise ValueError(f"DepthParams.rows_refine_px must be in [0, 0.5] px, got {self.rows_refine_px}")
         if not self.lr_margin_px >= 0:
             raise ValueError(f"DepthParams.lr_margin_px must be >= 0 px, got {self.lr_margin_px}")
         if self.max_sigma_px is not None and not self.max_sigma_px > 0:
@@ -439,6 +464,114 @@ def match_points(t: BandTables, channel: NDArray[np.float32], pts: NDArray[np.fl
     return m, ok
 
 
+def _rectification(t: BandTables, shape: tuple[int, int], params: DepthParams, cache: dict):
+    """The band's :class:`~prismdepth.rowmatch.Rectification`, built on first use (like _band_cache)."""
+    key = ("rows", t.band, shape, params.match.radius_px, params.rows_margin_px)
+    entry = cache.get(key)
+    if entry is not None:
+        return entry
+    with _CACHE_LOCK:
+        entry = cache.get(key)
+        if entry is None:
+            entry = build_rectification(t, shape, params.match.radius_px, params.rows_margin_px)
+            for a in (entry.left_map, entry.right_map, entry.s_px, entry.mask):
+                a.flags.writeable = False
+            cache[key] = entry
+    return entry
+
+
+def _curve_t(s_k: NDArray[np.float64], s: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Fractional curve parameter (N,) of rectified offsets ``s`` (N,) on each row's monotonic ``s_k`` (N, K)."""
+    sign = np.where(s_k[:, -1] >= s_k[:, 0], 1.0, -1.0)
+    a = s_k * sign[:, None]
+    v = s * sign
+    out = np.full(s.shape, np.nan)
+    for k in range(s_k.shape[1] - 1):
+        lo, hi = a[:, k], a[:, k + 1]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            inside = (v >= lo) & (v <= hi) & (hi > lo) & np.isnan(out)
+            out = np.where(inside, k + (v - lo) / (hi - lo), out)
+    return out
+
+
+def rectified_halves(t: BandTables, ch: "_Channel", params: DepthParams, cache: dict):
+    """The band's rectification (cached) and both rectified halves of this frame: ``(rect, left, right)``."""
+    rect = _rectification(t, ch.data.shape, params, cache)
+    for box in rect.frame_boxes():
+        ch.need(*box)
+    return rect, remap(ch.data, rect.left_map), remap(ch.data, rect.right_map)
+
+
+def select_row_candidates(rect, left: NDArray[np.float32], params: DepthParams,
+                          threads: int | None = None) -> NDArray[np.int64]:
+    """Recognisable points (N, 2) of the rectified left half, integer window (x, y): :func:`select_candidates`'s
+    counterpart for the rows matcher (the same texture score and cells, on the rectified pixels)."""
+    r = params.match.radius_px
+    score = np.empty(left.shape, dtype=np.float32)
+    cuts = np.linspace(0, left.shape[0], _SCORE_BANDS + 1).astype(int)
+    halo = r + 2
+
+    def run(k):
+        lo, hi = cuts[k], cuts[k + 1]
+        a, b = max(0, lo - halo), min(left.shape[0], hi + halo)
+        score[lo:hi] = texture_score(left[a:b], r)[lo - a:hi - a]
+
+    _share(run, _SCORE_BANDS, 1 if threads is None else int(threads))
+    return select_points(score, rect.mask, params.cell_px, params.min_score).astype(np.int64)
+
+
+def match_rows(t: BandTables, rect, left: NDArray[np.float32], right: NDArray[np.float32], xy: NDArray[np.int64],
+               params: DepthParams, cache: dict,
+               threads: int | None = None) -> tuple[NDArray[np.float64], Matches, NDArray[np.bool_]]:
+    """Match rectified left points ``xy`` along their rows, confirm them by the reverse search, back to the frame.
+
+    The rows matcher's :func:`match_points` (see :mod:`prismdepth.rowmatch`).
+    Returns ``(pts_uv, matches, ok)``: the points in frame coordinates, their
+    :class:`~prismdepth.match.Matches` (the match on the point's own
+    calibrated curve, ``t`` on it) and which passed every test, the
+    left-right check included unless ``params.lr_check`` is off.
+    """
+    c = _band_cache(t, rect.frame_shape, params, cache)
+    threads = 1 if threads is None else int(threads)
+    x, y = xy[:, 0], xy[:, 1]
+    s_k = np.ascontiguousarray(rect.s_px[:, y, x].T, dtype=np.float64)  # (N, K)
+    s_lo, s_hi = s_k.min(axis=1), s_k.max(axis=1)
+    fwd = np.column_stack([x + s_lo, x + s_hi])
+    mp = replace(params.match, refine_px=params.rows_refine_px, margin_px=params.rows_margin_px)
+    ii = [None, None]
+
+    def integrate(k):
+        ii[k] = integrals(left if k == 0 else right)
+
+    _share(integrate, 2, threads)
+    left_ii, right_ii = ii
+    xm, zncc, reason, curv = row_search(left, left_ii, right, right_ii, xy, fwd, mp, threads=threads)
+    ok = reason == MATCH_OK
+    if params.lr_check and ok.any():
+        idx = np.flatnonzero(ok)
+        xr = np.rint(xm[idx]).astype(np.int64)
+        back_xy = np.column_stack([xr, y[idx]])
+        back_rng = np.column_stack([xr - s_hi[idx], xr - s_lo[idx]])
+        xb, _zb, reason_b, _cb = row_search(right, right_ii, left, left_ii, back_xy, back_rng, mp,
+                                            margin_px=params.lr_margin_px, threads=threads)
+        # Mutual: the reverse search from the match's pixel lands on the point, within the tolerance
+        with np.errstate(invalid="ignore"):
+            ok[idx] = ((reason_b == MATCH_OK)
+                       & (np.abs((xr - xb) - (xm[idx] - x[idx])) <= params.match.lr_tolerance_px))
+    pts = rect.to_frame(x.astype(np.float64), y.astype(np.float64))
+    t_par = _curve_t(s_k, xm - x)
+    curves = _sample(c.epi, t.grid, pts)  # (N, K, 2): the point's own curve in the frame
+    k0 = np.clip(np.floor(np.nan_to_num(t_par)).astype(np.int64), 0, s_k.shape[1] - 2)
+    w = (t_par - k0)[:, None]
+    rows = np.arange(pts.shape[0])
+    right_uv = curves[rows, k0] * (1 - w) + curves[rows, k0 + 1] * w
+    good = reason == MATCH_OK
+    ok &= good & np.all(np.isfinite(right_uv), axis=1)
+    m = Matches(u_px=right_uv[:, 0], v_px=right_uv[:, 1], t=t_par, score=zncc, ok=good, reason=reason,
+                curvature=curv)
+    return pts, m, ok
+
+
 def depth_band(tables: Tables, band: str, image: NDArray, params: DepthParams = DepthParams(),
                cache: dict | None = None, threads: int | None = None) -> BandResult:
     """Depth points of one band frame (an RGB image lit by ``band``'s LED).
@@ -466,10 +599,16 @@ def _depth_band(tables: Tables, band: str, image: NDArray, params: DepthParams, 
     channel = ch.data
     cache = {} if cache is None else cache
     c = _band_cache(t, channel.shape, params, cache)
-    ch.need(c.roi[1].start, c.roi[1].stop - 1, c.roi[0].start, c.roi[0].stop - 1)  # the texture score's window
-    pts = select_candidates(t, channel, params, cache, threads)
-    n_cand = pts.shape[0]
-    m, ok = match_points(t, channel, pts, params, cache, threads, need=ch.need_around)
+    if params.matcher == "rows":
+        rect, left, right = rectified_halves(t, ch, params, cache)
+        xy = select_row_candidates(rect, left, params, threads)
+        pts, m, ok = match_rows(t, rect, left, right, xy, params, cache, threads)
+        n_cand = pts.shape[0]
+    else:
+        ch.need(c.roi[1].start, c.roi[1].stop - 1, c.roi[0].start, c.roi[0].stop - 1)  # the texture score's window
+        pts = select_candidates(t, channel, params, cache, threads)
+        n_cand = pts.shape[0]
+        m, ok = match_points(t, channel, pts, params, cache, threads, need=ch.need_around)
     u, v = pts[ok, 0], pts[ok, 1]
     d = m.u_px[ok] - u
     if params.lookup == "dense":

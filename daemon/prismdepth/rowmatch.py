@@ -1,0 +1,810 @@
+"""Matching on rectified halves: each point's candidates are consecutive pixels of one row.
+
+The calibrated curves (see :mod:`prismdepth.match`) are short and nearly
+straight, and the curves of neighbouring pixels run side by side: the halves
+are, to a fraction of a pixel, two views of one epipolar geometry. This
+module resamples both halves once per frame so that every curve becomes a
+piece of an image row, and the search of :mod:`prismdepth.match` becomes the
+one of rectified stereo: integer patches, integer candidates, box sums from
+integral images, one row of correlations per point in SIMD registers.
+
+The rectification is built from the tables alone (:func:`build_rectification`),
+once per band:
+
+1. a fundamental matrix from the calibrated correspondences (every grid node
+   of the left half with its match at every calibrated distance) and the two
+   homographies that make its epipolar lines horizontal
+   (``cv2.stereoRectifyUncalibrated``), scaled and sheared back -- by a map
+   that keeps rows rows -- so that the rectified left half keeps the original
+   resolution;
+2. the rows of the rectified *right* half follow the calibrated curves, not the
+   homography: the homography leaves 0.05-0.3 px of vertical disagreement
+   (the prism is not a pinhole pair), and a smooth field fitted to the
+   curves takes it to 0.01-0.08 px;
+3. along each of its rows, the rectified right half is parametrised by the left
+   column whose match lies there at the middle calibrated distance: at that
+   distance a surface looks the same size in both rectified halves, which is
+   what the other matcher's warped source patch achieved per point.
+
+Each rectified left pixel keeps the rectified columns of its K calibrated
+matches (``s_k``, px from its own column): the search covers their span plus a
+margin. The result goes back through the pixel's own calibrated curve, so the
+lookup stays model-free: the rectification only decides where the pixels of
+the patches are sampled.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numba as _nb
+import numpy as np
+from numba import types as _nt
+from numba.extending import intrinsic as _intrinsic
+from numpy.typing import NDArray
+
+from .match import (_PLAIN_CORR, _VW, FLAT_ABS_STD, FLAT_REL_STD, MATCH_DST_OUTSIDE, MATCH_NAN, MATCH_OK,
+                    MatchParams, _share)
+
+__all__ = ["Rectification", "build_rectification", "row_search", "row_search_numpy", "integrals"]
+
+#: Degree of the polynomial field that bends the rectified right rows onto the curves.
+_FIELD_DEGREE = 5
+#: Degree of the polynomial that continues the right rows' parametrisation beyond the calibrated region.
+_EXTEND_DEGREE = 3
+#: Largest number of candidates per point (four AVX2 vectors in one block).
+MAX_CANDIDATES = 4 * _VW
+
+
+def _apply_h(h: NDArray[np.float64], x: NDArray[np.float64], y: NDArray[np.float64]):
+    w = h[2, 0] * x + h[2, 1] * y + h[2, 2]
+    return (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / w, (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / w
+
+
+def _poly_terms(x: NDArray[np.float64], y: NDArray[np.float64], degree: int) -> NDArray[np.float64]:
+    return np.stack([x ** i * y ** j for i in range(degree + 1) for j in range(degree + 1 - i)], axis=-1)
+
+
+@dataclass(frozen=True)
+class _Poly2:
+    """A 2-D polynomial on normalised coordinates, fitted by least squares."""
+
+    coef: NDArray[np.float64]
+    centre: tuple[float, float]
+    scale: float
+    degree: int
+
+    @classmethod
+    def fit(cls, x, y, value, degree: int) -> _Poly2:
+        cx, cy = float(np.mean(x)), float(np.mean(y))
+        scale = float(max(np.std(x), np.std(y), 1.0))
+        a = _poly_terms((x - cx) / scale, (y - cy) / scale, degree)
+        coef = np.linalg.lstsq(a, value, rcond=None)[0]
+        return cls(coef, (cx, cy), scale, degree)
+
+    def __call__(self, x, y):
+        # Horner in y inside powers of x: no (N, terms) matrix (building it cost ~1 s per band)
+        xn = (np.asarray(x, dtype=np.float64) - self.centre[0]) / self.scale
+        yn = (np.asarray(y, dtype=np.float64) - self.centre[1]) / self.scale
+        out = np.zeros(np.broadcast(xn, yn).shape)
+        xp = np.ones_like(out)
+        k = 0
+        for i in range(self.degree + 1):
+            n_j = self.degree + 1 - i
+            inner = np.full(out.shape, self.coef[k + n_j - 1])
+            for j in range(n_j - 2, -1, -1):
+                inner *= yn
+                inner += self.coef[k + j]
+            out += xp * inner
+            xp = xp * xn
+            k += n_j
+        return out
+
+
+@dataclass(frozen=True)
+class Rectification:
+    """How one band's halves are resampled into row-aligned images, and each left pixel's search span.
+
+    Rectified images cover the window ``origin`` + [0, width) x [0, height)
+    of rectified coordinates; array index ``[y, x]`` of a rectified image is
+    that window's pixel (x, y). Both halves use the same window.
+
+    Attributes
+    ----------
+    origin : (int, int)
+        Rectified coordinates of the window's pixel (0, 0).
+    left_map, right_map : ndarray, shape (height, width, 2), float32
+        For each window pixel, the frame position (u, v) the rectified left
+        and right images sample (``cv2.remap``'s map).
+    s_px : ndarray, shape (K, height, width), float32
+        Rectified column of each window pixel's match at the K calibrated
+        distances, minus the pixel's own column; NaN where the pixel's frame
+        position has no calibrated curve.
+    mask : ndarray, shape (height, width), bool
+        Window pixels whose curve is known (every ``s_px`` finite) and whose
+        patch and candidates lie inside the window.
+    h_left : ndarray, shape (3, 3)
+        Frame (u, v) of the left half -> rectified (x, y).
+    row_error_px : dict
+        How far the calibrated matches lie off their rectified rows
+        (``p50``, ``p99``, ``max``, px): what the row search ignores.
+    read_boxes : tuple
+        What :meth:`frame_boxes` returns.
+    """
+
+    origin: tuple[int, int]
+    left_map: NDArray[np.float32]
+    right_map: NDArray[np.float32]
+    s_px: NDArray[np.float32]
+    mask: NDArray[np.bool_]
+    h_left: NDArray[np.float64]
+    row_error_px: dict
+    read_boxes: tuple = ()  #: see frame_boxes
+    frame_shape: tuple = ()  #: (H, W) of the frames it was built for
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.mask.shape
+
+    def to_frame(self, x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Frame (u, v) (N, 2) of rectified left pixels given as *window* coordinates (x, y)."""
+        inv = np.linalg.inv(self.h_left)
+        u, v = _apply_h(inv, np.asarray(x, np.float64) + self.origin[0], np.asarray(y, np.float64) + self.origin[1])
+        return np.column_stack([u, v])
+
+    def frame_boxes(self) -> tuple[tuple[float, float, float, float], ...]:
+        """The frame rectangles (u_lo, u_hi, v_lo, v_hi) the two maps read, each widened by the bilinear tap."""
+        return self.read_boxes
+
+
+@_nb.njit(cache=True, nogil=True)
+def _grid_bilinear_kernel(table, u0, v0, step, u, v, out):  # pragma: no cover - compiled
+    nv, nu, n_dim = table.shape
+    for n in range(u.size):
+        fu = (u[n] - u0) / step
+        fv = (v[n] - v0) / step
+        if not (fu >= 0.0 and fv >= 0.0 and fu <= nu - 1 and fv <= nv - 1):
+            for c in range(n_dim):
+                out[n, c] = math.nan
+            continue
+        i = min(int(math.floor(fv)), nv - 2)
+        j = min(int(math.floor(fu)), nu - 2)
+        wv = fv - i
+        wu = fu - j
+        for c in range(n_dim):
+            out[n, c] = ((table[i, j, c] * (1 - wu) + table[i, j + 1, c] * wu) * (1 - wv)
+                         + (table[i + 1, j, c] * (1 - wu) + table[i + 1, j + 1, c] * wu) * wv)
+
+
+def _sample_grid(table: NDArray[np.float64], grid, u: NDArray[np.float64], v: NDArray[np.float64]):
+    """Bilinear read of a (nv, nu, D) grid table at frame points (any shape); NaN outside or beside a NaN node.
+
+    The same as ``prismdepth.depth._sample`` (whose numpy twin is ``prismdepth.lattice.bilinear``).
+    """
+    shape = np.broadcast(u, v).shape
+    uu = np.ascontiguousarray(np.broadcast_to(u, shape), dtype=np.float64).reshape(-1)
+    vv = np.ascontiguousarray(np.broadcast_to(v, shape), dtype=np.float64).reshape(-1)
+    out = np.empty((uu.size, table.shape[2]))
+    _grid_bilinear_kernel(np.ascontiguousarray(table, dtype=np.float64), float(grid.u0), float(grid.v0),
+                          float(grid.step), uu, vv, out)
+    return out.reshape(shape + (table.shape[2],))
+
+
+def build_rectification(t, shape: tuple[int, int], radius_px: int, margin_px: float) -> Rectification:
+    """The :class:`Rectification` of one band's tables (``BandTables``) for frames of ``shape`` (H, W).
+
+    ``radius_px`` and ``margin_px`` size the window: every masked pixel's
+    patch, and every candidate of its search (its ``s_px`` span plus
+    ``margin_px``) with its patch and the SIMD block's overrun, lie inside.
+    Raises ValueError when the tables give no usable geometry.
+    """
+    g = t.grid
+    epi = np.asarray(t.epi, dtype=np.float64)
+    n_k = epi.shape[0]
+    if n_k < 2:
+        raise ValueError(f"band {t.band!r}: the rectified matcher needs curves of >= 2 distances, got {n_k}")
+    uu = g.u0 + g.step * np.arange(g.nu)
+    vv = g.v0 + g.step * np.arange(g.nv)
+    grid_u, grid_v = np.meshgrid(uu, vv)
+    known = np.all(np.isfinite(epi), axis=(0, 3))
+    if known.sum() < 16:
+        raise ValueError(f"band {t.band!r}: {int(known.sum())} calibrated grid nodes, the rectification needs >= 16")
+    left_pts = np.column_stack([grid_u[known], grid_v[known]])
+    right_pts = epi[:, known, :]  # (K, P, 2)
+    p1 = np.repeat(left_pts[None], n_k, axis=0).reshape(-1, 2)
+    p2 = right_pts.reshape(-1, 2)
+    f_mat, _ = cv2.findFundamentalMat(p1, p2, cv2.FM_8POINT)
+    if f_mat is None or f_mat.shape != (3, 3):
+        raise ValueError(f"band {t.band!r}: no fundamental matrix from the calibrated curves (degenerate tables?)")
+    ok, h1, h2 = cv2.stereoRectifyUncalibrated(p1, p2, f_mat, (shape[1], shape[0]))
+    if not ok:
+        raise ValueError(f"band {t.band!r}: cv2.stereoRectifyUncalibrated failed on the calibrated curves")
+    # Rows-preserving normalisation: at the calibrated region's centre the rectified left half has
+    # the frame's scale, no shear along rows, and the centre stays where it is.
+    c = left_pts.mean(axis=0)
+    e = 0.5
+    xp, yp = _apply_h(h1, np.array([c[0] + e, c[0] - e, c[0], c[0]]), np.array([c[1], c[1], c[1] + e, c[1] - e]))
+    jac = np.array([[xp[0] - xp[1], xp[2] - xp[3]], [yp[0] - yp[1], yp[2] - yp[3]]]) / (2 * e)
+    # S = [[a, b], [0, d]] with S @ jac = [[1, 0], [*, *]] and d = 1 / jac[1, 1]
+    a, b = np.linalg.solve(jac.T, np.array([1.0, 0.0]))
+    d = 1.0 / jac[1, 1]
+    s_lin = np.array([[a, b], [0.0, d]])
+    cx, cy = _apply_h(h1, np.array([c[0]]), np.array([c[1]]))
+    shift = c - s_lin @ np.array([cx[0], cy[0]])
+    s_mat = np.array([[a, b, shift[0]], [0.0, d, shift[1]], [0.0, 0.0, 1.0]])
+    hl = s_mat @ h1
+    hr = s_mat @ h2
+    # The field that bends the right rows onto the curves: in hr's frame, a match's height minus its left pixel's.
+    lx, ly = _apply_h(hl, left_pts[:, 0], left_pts[:, 1])
+    rx, ry = _apply_h(hr, right_pts[..., 0], right_pts[..., 1])
+    # Every other node each way: the field is smooth, and the fit costs a quarter.
+    nodes = np.zeros(known.shape, dtype=bool)
+    nodes[::2, ::2] = True
+    fit_sel = nodes[known]
+    field = _Poly2.fit(rx[:, fit_sel].ravel(), ry[:, fit_sel].ravel(), (ry - ly[None])[:, fit_sel].ravel(),
+                       _FIELD_DEGREE)
+    row_err = np.abs(ry - ly[None] - field(rx, ry))
+    # The window: the calibrated region's rectified bounding box, padded by the search and the patches.
+    k_ref = n_k // 2
+    s_nodes = rx - rx[k_ref][None]  # roughly s_k (hr's columns; refined below)
+    reach = float(np.nanmax(np.abs(s_nodes))) + margin_px + 1.0
+    pad_x = int(math.ceil(reach)) + radius_px + _VW + 2
+    pad_y = radius_px + 2
+    x0 = int(math.floor(lx.min())) - pad_x
+    y0 = int(math.floor(ly.min())) - pad_y
+    width = int(math.ceil(lx.max())) + pad_x - x0 + 1
+    height = int(math.ceil(ly.max())) + pad_y - y0 + 1
+    wx, wy = np.meshgrid(np.arange(width, dtype=np.float64) + x0, np.arange(height, dtype=np.float64) + y0)
+    inv_l = np.linalg.inv(hl)
+    fu, fv = _apply_h(inv_l, wx, wy)
+    left_map = np.stack([fu, fv], axis=-1)
+    # Right rows: column x' of row y is where the match of left pixel (x', y) lies at z_ref, in hr's columns ...
+    ref = _sample_grid(epi[k_ref], g, fu, fv)
+    gx, _gy = _apply_h(hr, ref[..., 0], ref[..., 1])
+    fin = np.isfinite(gx)
+    # ... continued beyond the calibrated region by a smooth fit (only patches and the searches' margins read there)
+    sub = np.zeros_like(fin)
+    sub[::4, ::4] = True  # a smooth fit: every 16th pixel is plenty, and 16x faster
+    ext = _Poly2.fit(wx[fin & sub], wy[fin & sub], gx[fin & sub], _EXTEND_DEGREE)
+    gx = np.where(fin, gx, ext(wx, wy))
+    gy = wy + field(gx, wy)
+    inv_r = np.linalg.inv(hr)
+    ru, rv = _apply_h(inv_r, gx, gy)
+    right_map = np.stack([ru, rv], axis=-1)
+    # Each window pixel's matches at the K distances, as rectified right columns: invert gx along its row.
+    s_px = np.full((n_k, height, width), np.nan, dtype=np.float32)
+    xs = np.arange(width, dtype=np.float64)
+    err_rows = []
+    for k in range(n_k):
+        ck = _sample_grid(epi[k], g, fu, fv)
+        kx, ky = _apply_h(hr, ck[..., 0], ck[..., 1])
+        for y in range(height):
+            row = gx[y]
+            ok_row = np.isfinite(kx[y])
+            if not ok_row.any():
+                continue
+            # gx along a row is monotonic (a rectified epipolar line); np.interp wants it increasing.
+            if row[-1] < row[0]:
+                col = np.interp(kx[y, ok_row], row[::-1], xs[::-1])
+            else:
+                col = np.interp(kx[y, ok_row], row, xs)
+            s_px[k, y, ok_row] = (col - xs[ok_row]).astype(np.float32)
+        # How far the match lies off its row (a diagnostic: every 4th pixel each way is plenty)
+        err = ky[::4, ::4] - (wy[::4, ::4] + field(kx[::4, ::4], wy[::4, ::4]))
+        err_rows.append(err[np.isfinite(err)])
+    err_all = np.abs(np.concatenate(err_rows)) if err_rows else np.zeros(1)
+    known_px = np.all(np.isfinite(s_px), axis=0)
+    # Masked: the curve is known, and the patch and the whole search stay inside the window.
+    s_lo = s_px.min(axis=0)  # NaN wherever a distance is missing: those pixels are not masked anyway
+    s_hi = s_px.max(axis=0)
+    with np.errstate(invalid="ignore"):
+        cand_lo = xs[None, :] + s_lo - margin_px - radius_px
+        cand_hi = xs[None, :] + s_hi + margin_px + radius_px + _VW
+        mask = (known_px & (cand_lo >= 0) & (cand_hi <= width - 1)
+                & (xs[None, :] >= radius_px) & (xs[None, :] < width - radius_px)
+                & (np.arange(height)[:, None] >= radius_px) & (np.arange(height)[:, None] < height - radius_px))
+    boxes = tuple((float(m[..., 0].min()) - 1, float(m[..., 0].max()) + 1,
+                   float(m[..., 1].min()) - 1, float(m[..., 1].max()) + 1) for m in (left_map, right_map))
+    left_map = left_map.astype(np.float32)
+    right_map = right_map.astype(np.float32)
+    return Rectification(
+        read_boxes=boxes, frame_shape=(int(shape[0]), int(shape[1])),
+        origin=(x0, y0), left_map=left_map.astype(np.float32), right_map=right_map.astype(np.float32),
+        s_px=s_px, mask=mask, h_left=hl,
+        row_error_px={"p50": float(np.percentile(err_all, 50)), "p99": float(np.percentile(err_all, 99)),
+                      "max": float(err_all.max()), "field_fit_p99": float(np.percentile(row_err, 99))},
+    )
+
+
+def remap(channel: NDArray[np.float32], rect_map: NDArray[np.float32]) -> NDArray[np.float32]:
+    """A rectified half: ``channel`` sampled bilinearly at ``rect_map`` ((H, W, 2) float32).
+
+    Float maps, not ``cv2.convertMaps``' fixed-point ones: those were slower
+    here (0.34 against 0.21 ms for 60,000 pixels) and round positions to 1/32 px.
+    """
+    return cv2.remap(channel, rect_map, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+@_nb.njit(_nt.void(_nt.Array(_nt.float32, 2, "C", readonly=True), _nt.float64[:, :, ::1]), cache=True, nogil=True)
+def _integrals_kernel(img, out):  # pragma: no cover - compiled
+    height, width = img.shape
+    for q in range(3):
+        for x in range(width + 1):
+            out[q, 0, x] = 0.0
+    for y in range(height):
+        s = 0.0
+        sq = 0.0
+        sp = 0.0
+        out[0, y + 1, 0] = 0.0
+        out[1, y + 1, 0] = 0.0
+        out[2, y + 1, 0] = 0.0
+        for x in range(width):
+            a = np.float64(img[y, x])
+            if x + 1 < width:
+                p = a * np.float64(img[y, x + 1])
+            elif x > 0:
+                p = np.float64(img[y, x - 1]) * a  # the last column repeats the one before
+            else:
+                p = 0.0
+            s += a
+            sq += a * a
+            sp += p
+            out[0, y + 1, x + 1] = out[0, y, x + 1] + s
+            out[1, y + 1, x + 1] = out[1, y, x + 1] + sq
+            out[2, y + 1, x + 1] = out[2, y, x + 1] + sp
+
+
+def integrals(img: NDArray[np.float32]) -> NDArray[np.float64]:
+    """(3, H+1, W+1) integral images of ``img``, ``img**2`` and ``img[:, x] * img[:, x+1]`` (float64).
+
+    ``out[q, y, x]`` sums rows < y and columns < x. The product's last column
+    (no right neighbour) repeats the one before. The numpy twin is
+    :func:`integrals_numpy`.
+    """
+    img = np.ascontiguousarray(img, dtype=np.float32)
+    if img.flags.writeable:
+        img = img.view()
+        img.flags.writeable = False
+    out = np.empty((3, img.shape[0] + 1, img.shape[1] + 1))
+    _integrals_kernel(img, out)
+    return out
+
+
+def integrals_numpy(img: NDArray[np.float32]) -> NDArray[np.float64]:
+    """Plain-numpy twin of :func:`integrals`."""
+    a = np.asarray(img, dtype=np.float64)
+    prod = np.empty_like(a)
+    prod[:, :-1] = a[:, :-1] * a[:, 1:]
+    prod[:, -1] = prod[:, -2] if a.shape[1] > 1 else 0.0
+    out = np.zeros((3, a.shape[0] + 1, a.shape[1] + 1))
+    for q, v in enumerate((a, a * a, prod)):
+        out[q, 1:, 1:] = v.cumsum(axis=0).cumsum(axis=1)
+    return out
+
+
+@_nb.njit(_nt.void(_nt.Array(_nt.float64, 3, "C", readonly=True), _nt.int64, _nt.float32[:, ::1]),
+          cache=True, nogil=True, error_model="numpy")
+def _inv_norm_kernel(integ, r, out):  # pragma: no cover - compiled
+    """``out[y, x]`` = 1 / ||patch - mean|| of the (2r+1)^2 window centred on (x, y); 0 where flat or cut off."""
+    height, width = out.shape
+    n_pix = (2 * r + 1) * (2 * r + 1)
+    inv_n = 1.0 / n_pix
+    tiny = 1e-12 * n_pix
+    out[:, :] = 0.0
+    for y in range(r, height - r):
+        # Branch-free over the row so that LLVM vectorises it: four shifted row reads per quantity.
+        s_hi = integ[0, y + r + 1]
+        s_lo = integ[0, y - r]
+        q_hi = integ[1, y + r + 1]
+        q_lo = integ[1, y - r]
+        for x in range(r, width - r):
+            s = s_hi[x + r + 1] - s_lo[x + r + 1] - s_hi[x - r] + s_lo[x - r]
+            q = q_hi[x + r + 1] - q_lo[x + r + 1] - q_hi[x - r] + q_lo[x - r]
+            v = q - s * s * inv_n
+            flat = v <= tiny
+            out[y, x] = np.float32(0.0 if flat else 1.0) / np.float32(math.sqrt(max(v, tiny)))
+
+
+def inv_norms(integ: NDArray[np.float64], radius_px: int) -> NDArray[np.float32]:
+    """(H, W) per window centre, 1 / ||patch - mean|| from :func:`integrals` (0: flat or not inside)."""
+    integ = np.ascontiguousarray(integ, dtype=np.float64)
+    if integ.flags.writeable:
+        integ = integ.view()
+        integ.flags.writeable = False
+    out = np.empty((integ.shape[1] - 1, integ.shape[2] - 1), dtype=np.float32)
+    _inv_norm_kernel(integ, int(radius_px), out)
+    return out
+
+
+def _make_row_corr(n_vec: int):
+    """An intrinsic computing one row of ``8 n_vec`` integer-position correlations.
+
+    ``corr(dl, dl_off, ldw, a, size, out)`` does, readably::
+
+        for x in range(8 * n_vec):
+            out[x] = sum(a[dy * size + dx] * dl[dl_off + dy * ldw + dx + x]
+                         for dy in range(size) for dx in range(size))
+
+    (float32, FMA), as ``prismdepth.match._make_corr_block(1, n_vec)`` but with
+    two sets of accumulators, for even and odd patch rows: with one row of
+    candidates there are only ``n_vec`` sums, and each FMA waited for the one
+    before on the same sum (4 cycles): 13 x 13 taps took ~850 cycles a point
+    where the loads allow ~350. Nothing is bounds-checked.
+    """
+
+    @_intrinsic
+    def corr(typingctx, dl, dl_off, ldw, a, size, out):
+        sig = _nt.void(dl, dl_off, ldw, a, size, out)
+
+        def codegen(context, builder, signature, args):
+            from llvmlite import ir
+            from numba.core import cgutils
+
+            st = signature.args
+            i64 = ir.IntType(64)
+            vec = ir.VectorType(ir.FloatType(), _VW)
+
+            def as_i64(k):
+                return context.cast(builder, args[k], st[k], _nt.int64)
+
+            dl_data = context.make_array(st[0])(context, builder, args[0]).data
+            a_data = context.make_array(st[3])(context, builder, args[3]).data
+            out_data = context.make_array(st[5])(context, builder, args[5]).data
+            dl_off, ldw, size = as_i64(1), as_i64(2), as_i64(4)
+            fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [vec, vec, vec]),
+                                                 "llvm.fma.v8f32")
+            undef = ir.Constant(vec, ir.Undefined)
+            splat = ir.Constant(ir.VectorType(ir.IntType(32), _VW), [0] * _VW)
+            acc = [[cgutils.alloca_once_value(builder, ir.Constant(vec, [0.0] * _VW)) for _ in range(n_vec)]
+                   for _ in range(2)]
+
+            def taps(dy, which):
+                row = builder.add(dl_off, builder.mul(dy, ldw))
+                a_row = builder.mul(dy, size)
+                with cgutils.for_range(builder, size) as loop_dx:
+                    dx = loop_dx.index
+                    w = builder.load(builder.gep(a_data, [builder.add(a_row, dx)]))
+                    wv = builder.shuffle_vector(builder.insert_element(undef, w, ir.Constant(ir.IntType(32), 0)),
+                                                undef, splat)
+                    base = builder.add(row, dx)
+                    for v in range(n_vec):
+                        p = builder.gep(dl_data, [builder.add(base, ir.Constant(i64, _VW * v))])
+                        x = builder.load(builder.bitcast(p, vec.as_pointer()), align=4, typ=vec)
+                        builder.store(builder.call(fma, [wv, x, builder.load(acc[which][v], typ=vec)]),
+                                      acc[which][v])
+
+            two = ir.Constant(i64, 2)
+            n_pairs = builder.sdiv(size, two)
+            with cgutils.for_range(builder, n_pairs) as loop_p:
+                dy0 = builder.mul(loop_p.index, two)
+                # The two rows' taps interleaved per column would be better still; row by row, the
+                # out-of-order core overlaps the two chains well enough.
+                taps(dy0, 0)
+                taps(builder.add(dy0, ir.Constant(i64, 1)), 1)
+            with cgutils.for_range(builder, builder.sub(size, builder.mul(n_pairs, two))):
+                taps(builder.sub(size, ir.Constant(i64, 1)), 0)
+            for v in range(n_vec):
+                p = builder.gep(out_data, [ir.Constant(i64, _VW * v)])
+                total = builder.fadd(builder.load(acc[0][v], typ=vec), builder.load(acc[1][v], typ=vec))
+                builder.store(total, builder.bitcast(p, vec.as_pointer()), align=4)
+            return context.get_dummy_value()
+
+        return sig, codegen
+
+    return corr
+
+
+_row_corr_1, _row_corr_2, _row_corr_3, _row_corr_4 = (_make_row_corr(n) for n in (1, 2, 3, 4))
+
+
+@_nb.njit(_nt.void(_nt.float32[::1], _nt.int64, _nt.int64, _nt.float32[::1], _nt.int64, _nt.float32[::1],
+                   _nt.int64), cache=True, nogil=True)
+def _row_corr(dl, dl_off, ldw, a, size, out, n_vec):  # pragma: no cover - compiled
+    """``8 n_vec`` (n_vec 1..4) correlations of one row; see _make_row_corr."""
+    if _PLAIN_CORR:
+        for x in range(_VW * n_vec):
+            s = np.float32(0.0)
+            for dy in range(size):
+                for dx in range(size):
+                    s += a[dy * size + dx] * dl[dl_off + dy * ldw + dx + x]
+            out[x] = s
+    elif n_vec == 4:
+        _row_corr_4(dl, dl_off, ldw, a, size, out)
+    elif n_vec == 3:
+        _row_corr_3(dl, dl_off, ldw, a, size, out)
+    elif n_vec == 2:
+        _row_corr_2(dl, dl_off, ldw, a, size, out)
+    else:
+        _row_corr_1(dl, dl_off, ldw, a, size, out)
+
+
+_F4_2D_RO = _nt.Array(_nt.float32, 2, "C", readonly=True)
+_F8_3D_RO = _nt.Array(_nt.float64, 3, "C", readonly=True)
+_F8_2D_RO = _nt.Array(_nt.float64, 2, "C", readonly=True)
+_I8_2D_RO = _nt.Array(_nt.int64, 2, "C", readonly=True)
+_F8_1D_RO = _nt.Array(_nt.float64, 1, "C", readonly=True)
+
+
+@_nb.njit(cache=True, nogil=True, inline="always")
+def _box(integ, q, x, y, r):  # pragma: no cover - compiled
+    """Sum of quantity ``q`` of :func:`integrals` over the (2r+1)^2 window centred on (x, y)."""
+    return (integ[q, y + r + 1, x + r + 1] - integ[q, y - r, x + r + 1]
+            - integ[q, y + r + 1, x - r] + integ[q, y - r, x - r])
+
+
+@_nb.njit(cache=True, nogil=True, inline="always")
+def _frac_zncc(cw, j0, integ, xf, y, r, n_pix):  # pragma: no cover - compiled
+    """ZNCC at the fractional column ``xf``: the patch blended linearly from columns x0 and x0 + 1.
+
+    Linear in the patch, so the numerator blends the two integer
+    correlations ``cw`` (column ``j0 + j`` at ``cw[j]``) and the variance the
+    box sums of the two columns and of their product.
+    """
+    x0 = int(math.floor(xf))
+    w = xf - x0
+    num = (1.0 - w) * cw[x0 - j0] + w * cw[x0 + 1 - j0]
+    s = (1.0 - w) * _box(integ, 0, x0, y, r) + w * _box(integ, 0, x0 + 1, y, r)
+    q = ((1.0 - w) * (1.0 - w) * _box(integ, 1, x0, y, r) + 2.0 * w * (1.0 - w) * _box(integ, 2, x0, y, r)
+         + w * w * _box(integ, 1, x0 + 1, y, r))
+    var = q - s * s / n_pix
+    return num / math.sqrt(var) if var > 1e-12 * n_pix else 0.0
+
+
+@_nb.njit(
+    _nt.void(_F4_2D_RO, _F8_3D_RO, _nt.float32[:, ::1], _F8_3D_RO, _F4_2D_RO, _I8_2D_RO, _F8_2D_RO, _F8_1D_RO,
+             _nt.float64[::1], _nt.float32[::1], _nt.int8[::1], _nt.float64[::1]),
+    cache=True, nogil=True,
+)
+def _row_search_kernel(src, src_integ, dst, integ, inv, pts, ranges, prm, out_x, out_score, out_reason,
+                       out_curv):  # pragma: no cover - compiled
+    """ZNCC search along one row per point; see row_search (its numpy twin is row_search_numpy).
+
+    ``prm`` = (radius_px, margin_px, min_zncc, uniqueness, refine_px);
+    ``src_integ`` = integrals(src), ``integ`` = integrals(dst), ``inv`` = inv_norms(integ, r);
+    ``pts`` (N, 2) integer (x, y) in src;
+    ``ranges`` (N, 2) the curve's ends (x_lo, x_hi) in dst columns.
+    """
+    r = int(prm[0])
+    margin = prm[1]
+    min_zncc = prm[2]
+    uniq = prm[3]
+    fine = prm[4]
+    size = 2 * r + 1
+    n_pix = size * size
+    height, width = src.shape
+    d_width = dst.shape[1]
+    flat = dst.reshape(-1)
+    a_hat = np.empty(n_pix, dtype=np.float32)
+    cw = np.empty(MAX_CANDIDATES, dtype=np.float32)
+    prof = np.empty(MAX_CANDIDATES)
+    for i in range(pts.shape[0]):
+        out_x[i] = np.nan
+        out_score[i] = np.nan
+        out_curv[i] = np.nan
+        x = pts[i, 0]
+        y = pts[i, 1]
+        c_lo = ranges[i, 0]
+        c_hi = ranges[i, 1]
+        if math.isnan(c_lo) or math.isnan(c_hi) or not c_hi > c_lo:
+            out_reason[i] = 1  # MATCH_NAN
+            continue
+        if x < r or y < r or x + r >= width or y + r >= height:
+            out_reason[i] = 2  # MATCH_SRC_OUTSIDE
+            continue
+        # --- the source patch, normalised: a_hat = (a - mean) / ||a - mean||
+        mean = _box(src_integ, 0, x, y, r) / n_pix
+        var = max(_box(src_integ, 1, x, y, r) / n_pix - mean * mean, 0.0)
+        if math.sqrt(var) <= FLAT_REL_STD * abs(mean) + FLAT_ABS_STD:
+            out_reason[i] = 3  # MATCH_FLAT
+            continue
+        mean32 = np.float32(mean)
+        norm32 = np.float32(1.0 / math.sqrt(var * n_pix))
+        for dy in range(size):
+            base = dy * size
+            for dx in range(size):
+                a_hat[base + dx] = (src[y - r + dy, x - r + dx] - mean32) * norm32
+        # --- the candidates: every integer column within margin of the curve
+        j0 = int(math.ceil(c_lo - margin))
+        j1 = int(math.floor(c_hi + margin))
+        n_cand = j1 - j0 + 1
+        if n_cand < 3 or n_cand > MAX_CANDIDATES:
+            out_reason[i] = 1  # MATCH_NAN: no usable span (the window is built so this does not happen)
+            continue
+        n_vec = (n_cand + _VW - 1) // _VW
+        if j0 - r < 0 or j0 - r + _VW * n_vec + size - 1 > d_width or y - r < 0 or y + r >= dst.shape[0]:
+            out_reason[i] = 4  # MATCH_DST_OUTSIDE
+            continue
+        _row_corr(flat, (y - r) * d_width + (j0 - r), d_width, a_hat, size, cw, n_vec)
+        best = -np.inf
+        j_best = -1
+        for j in range(n_cand):
+            z = cw[j] * inv[y, j0 + j]
+            prof[j] = z
+            if z > best:
+                best = z
+                j_best = j
+        out_score[i] = best
+        if j_best == 0 or j_best == n_cand - 1:
+            out_reason[i] = 5  # MATCH_OUT_OF_RANGE: still rising at the end of the search
+            continue
+        if best < min_zncc:
+            out_reason[i] = 6  # MATCH_LOW_SCORE
+            continue
+        second = -np.inf
+        for j in range(n_cand):
+            if j == j_best:
+                continue
+            z = prof[j]
+            if j > 0 and not z > prof[j - 1]:
+                continue
+            if j < n_cand - 1 and not z >= prof[j + 1]:
+                continue
+            if z > second:
+                second = z
+        if second > uniq * best:
+            out_reason[i] = 7  # MATCH_AMBIGUOUS
+            continue
+        f_m = prof[j_best - 1]
+        f_p = prof[j_best + 1]
+        curv = f_m - 2.0 * best + f_p
+        out_curv[i] = curv
+        delta = 0.5 * (f_m - f_p) / curv if curv < 0.0 else 0.0
+        delta = min(max(delta, -0.5), 0.5)
+        x_peak = j0 + j_best + delta
+        if fine > 0.0:
+            g_m = _frac_zncc(cw, j0, integ, x_peak - fine, y, r, n_pix)
+            g_0 = _frac_zncc(cw, j0, integ, x_peak, y, r, n_pix)
+            g_p = _frac_zncc(cw, j0, integ, x_peak + fine, y, r, n_pix)
+            c2 = g_m - 2.0 * g_0 + g_p
+            delta = 0.5 * (g_m - g_p) / c2 if c2 < 0.0 else 0.0
+            x_peak += min(max(delta, -1.0), 1.0) * fine
+            out_score[i] = max(best, g_m, g_0, g_p)
+        if x_peak < c_lo or x_peak > c_hi:
+            out_reason[i] = 5  # MATCH_OUT_OF_RANGE: the peak is in the margin
+            continue
+        out_x[i] = x_peak
+        out_reason[i] = 0
+
+
+#: Points per chunk of row_search (a chunk is one kernel call; threads share the chunks).
+_CHUNK_PTS = 2048
+
+
+def row_search(src: NDArray[np.float32], src_integ: NDArray[np.float64], dst: NDArray[np.float32],
+               integ: NDArray[np.float64], pts_xy: NDArray[np.int64], ranges: NDArray[np.float64], params: MatchParams,
+               margin_px: float | None = None, threads: int = 1):
+    """Match integer points of ``src`` along their row of ``dst`` by ZNCC, to sub-pixel precision.
+
+    For point ``(x, y)`` the ``(2r+1)^2`` patch of ``src`` around it is
+    compared with the patches of ``dst`` row ``y`` at every integer column
+    within ``margin_px`` (default ``params.margin_px``) of ``ranges[i]`` =
+    (x_lo, x_hi), the curve's ends. Then, as
+    :func:`prismdepth.match.match_along_curves`: the best must not be at an
+    end of the search, must reach ``min_zncc``, must beat every other local
+    maximum by ``uniqueness``; a parabola through it and its neighbours, a
+    second one through samples ``refine_px`` either side of the first vertex
+    (columns blended linearly), and the peak must lie within (x_lo, x_hi).
+
+    ``src_integ`` and ``integ`` are :func:`integrals` of ``src`` and ``dst``. Returns ``(x, score, reason,
+    curvature)``: the sub-pixel dst column (NaN where rejected), the best ZNCC
+    sampled, the ``MATCH_*`` code and the integer profile's second
+    difference at its best sample (per px^2).
+    """
+    r = params.radius_px
+    margin = params.margin_px if margin_px is None else float(margin_px)
+    src = np.ascontiguousarray(src, dtype=np.float32)
+    dst = np.ascontiguousarray(dst, dtype=np.float32)
+    if src.flags.writeable:
+        src = src.view()
+        src.flags.writeable = False
+    # dst stays writable-typed: the SIMD block's signature (shared with prismdepth.match) takes mutable arrays;
+    # nothing writes to it.
+    if not dst.flags.writeable:
+        dst = dst.copy()
+    pts_xy = np.ascontiguousarray(pts_xy, dtype=np.int64)
+    ranges = np.ascontiguousarray(ranges, dtype=np.float64)
+    integ = np.ascontiguousarray(integ, dtype=np.float64)
+    src_integ = np.ascontiguousarray(src_integ, dtype=np.float64)
+    n = pts_xy.shape[0]
+    if pts_xy.shape != (n, 2) or ranges.shape != (n, 2):
+        raise ValueError(f"row_search needs pts_xy and ranges of shape (N, 2), got {pts_xy.shape} and {ranges.shape}")
+    for name, img, ii in (("src_integ", src, src_integ), ("integ", dst, integ)):
+        if ii.shape != (3, img.shape[0] + 1, img.shape[1] + 1):
+            want = (3, img.shape[0] + 1, img.shape[1] + 1)
+            raise ValueError(f"{name} must be integrals() of its image, shape {want}, got {ii.shape}")
+    inv = inv_norms(integ, r)
+    inv.flags.writeable = False
+    prm = np.array([r, margin, params.min_zncc, params.uniqueness, params.refine_px], dtype=np.float64)
+    for a in (pts_xy, ranges, integ, src_integ, prm):
+        a.flags.writeable = False
+    out_x = np.empty(n)
+    score = np.empty(n, dtype=np.float32)
+    reason = np.empty(n, dtype=np.int8)
+    curv = np.empty(n)
+    n_chunks = max(1, -(-n // _CHUNK_PTS))
+    n_chunks += n_chunks % 2 if n_chunks > 1 else 0
+    bounds = np.linspace(0, n, n_chunks + 1).astype(np.int64)
+
+    def run(k):
+        lo, hi = bounds[k], bounds[k + 1]
+        _row_search_kernel(src, src_integ, dst, integ, inv, pts_xy[lo:hi], ranges[lo:hi], prm, out_x[lo:hi],
+                           score[lo:hi], reason[lo:hi], curv[lo:hi])
+
+    _share(run, n_chunks, threads)
+    return out_x, score, reason, curv
+
+
+def row_search_numpy(src, dst, pts_xy, ranges, params: MatchParams, margin_px: float | None = None):
+    """Plain-numpy twin of :func:`row_search`: every patch sampled and correlated directly (slow)."""
+    r = params.radius_px
+    margin = params.margin_px if margin_px is None else float(margin_px)
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    n = len(pts_xy)
+    out_x = np.full(n, np.nan)
+    score = np.full(n, np.nan, dtype=np.float32)
+    reason = np.zeros(n, dtype=np.int8)
+    curv = np.full(n, np.nan)
+
+    def zncc(a, b):
+        a = a - a.mean()
+        b = b - b.mean()
+        den = np.sqrt((a * a).sum() * (b * b).sum())
+        return float((a * b).sum() / den) if (b * b).sum() > 1e-12 * b.size else 0.0
+
+    def patch_at(xf, y):
+        x0 = int(math.floor(xf))
+        w = xf - x0
+        p0 = dst[y - r:y + r + 1, x0 - r:x0 + r + 1]
+        if w == 0.0:
+            return p0
+        return (1 - w) * p0 + w * dst[y - r:y + r + 1, x0 - r + 1:x0 + r + 2]
+
+    for i, ((x, y), (c_lo, c_hi)) in enumerate(zip(pts_xy, ranges)):
+        if not np.isfinite(c_lo) or not np.isfinite(c_hi) or not c_hi > c_lo:
+            reason[i] = MATCH_NAN
+            continue
+        if x < r or y < r or x + r >= src.shape[1] or y + r >= src.shape[0]:
+            reason[i] = 2
+            continue
+        a = src[y - r:y + r + 1, x - r:x + r + 1]
+        if a.std() <= FLAT_REL_STD * abs(a.mean()) + FLAT_ABS_STD:
+            reason[i] = 3
+            continue
+        j0, j1 = int(math.ceil(c_lo - margin)), int(math.floor(c_hi + margin))
+        if j0 - r < 0 or j1 + r >= dst.shape[1] or y + r >= dst.shape[0]:
+            reason[i] = MATCH_DST_OUTSIDE
+            continue
+        prof = np.array([zncc(a, patch_at(float(cx), y)) for cx in range(j0, j1 + 1)])
+        jb = int(np.argmax(prof))
+        best = prof[jb]
+        score[i] = best
+        if jb in (0, len(prof) - 1):
+            reason[i] = 5
+            continue
+        if best < params.min_zncc:
+            reason[i] = 6
+            continue
+        peaks = [prof[j] for j in range(len(prof)) if j != jb and (j == 0 or prof[j] > prof[j - 1])
+                 and (j == len(prof) - 1 or prof[j] >= prof[j + 1])]
+        if peaks and max(peaks) > params.uniqueness * best:
+            reason[i] = 7
+            continue
+        c = prof[jb - 1] - 2 * best + prof[jb + 1]
+        curv[i] = c
+        delta = float(np.clip(0.5 * (prof[jb - 1] - prof[jb + 1]) / c, -0.5, 0.5)) if c < 0 else 0.0
+        xp = j0 + jb + delta
+        if params.refine_px > 0:
+            g = [zncc(a, patch_at(xp + h * params.refine_px, y)) for h in (-1, 0, 1)]
+            c2 = g[0] - 2 * g[1] + g[2]
+            d2 = float(np.clip(0.5 * (g[0] - g[2]) / c2, -1, 1)) if c2 < 0 else 0.0
+            xp += d2 * params.refine_px
+            score[i] = max(best, *g)
+        if xp < c_lo or xp > c_hi:
+            reason[i] = 5
+            continue
+        out_x[i] = xp
+        reason[i] = MATCH_OK
+    return out_x, score, reason, curv

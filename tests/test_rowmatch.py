@@ -1,0 +1,164 @@
+"""The rows matcher: rectification from the tables, the row search against its numpy twin, end to end."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import pytest
+
+from prismdepth.depth import DepthParams, depth_cycle
+from prismdepth.match import (MATCH_AMBIGUOUS, MATCH_FLAT, MATCH_LOW_SCORE, MATCH_OK, MATCH_OUT_OF_RANGE,
+                              MatchParams)
+from prismdepth.rowmatch import build_rectification, integrals, integrals_numpy, inv_norms, row_search, \
+    row_search_numpy
+
+from test_depth import FUSED_MEDIAN_BOUND, _cycle, plane_sets  # noqa: F401 (plane_sets is a fixture)
+
+PARAMS = MatchParams(radius_px=4, margin_px=3.0, refine_px=0.5)
+
+
+def _texture(rng, shape, sigma=1.2):
+    return cv2.GaussianBlur(rng.random(shape), (0, 0), sigma).astype(np.float32)
+
+
+def _shifted(img, shift_px):
+    """``img`` moved right by ``shift_px`` px along its rows: a Fourier phase shift, exact for smooth texture.
+
+    The rows wrap around; the tests keep their patches away from the ends.
+    """
+    f = np.fft.rfft(img.astype(np.float64), axis=1)
+    k = np.fft.rfftfreq(img.shape[1])
+    return np.fft.irfft(f * np.exp(-2j * np.pi * k * shift_px), n=img.shape[1], axis=1).astype(np.float32)
+
+
+def test_integrals_match_numpy(rng):
+    img = rng.random((37, 53)).astype(np.float32)
+    np.testing.assert_allclose(integrals(img), integrals_numpy(img), rtol=1e-12, atol=1e-9)
+
+
+def test_inv_norms_are_one_over_the_patch_norm(rng):
+    img = _texture(rng, (40, 50))
+    img[5:20, 5:20] = 0.5  # a flat block: 0 there
+    r = 3
+    got = inv_norms(integrals(img), r)
+    for y, x in [(10, 10), (r, r), (25, 30), (40 - r - 1, 50 - r - 1)]:
+        patch = img[y - r:y + r + 1, x - r:x + r + 1].astype(np.float64)
+        norm = np.sqrt(((patch - patch.mean()) ** 2).sum())
+        want = 1.0 / norm if norm > 1e-6 else 0.0
+        assert got[y, x] == pytest.approx(want, rel=1e-4, abs=1e-3), (y, x)
+    assert got[0, 10] == 0 and got[10, 50 - r] == 0  # windows that do not fit
+
+
+@pytest.mark.parametrize("shift_px", [3.0, 3.3, 4.5, 5.8])
+def test_row_search_finds_a_sub_pixel_shift_and_matches_its_numpy_twin(rng, shift_px):
+    src = _texture(rng, (60, 90))
+    dst = _shifted(src, shift_px)
+    pts = np.array([[x, y] for y in range(12, 48, 7) for x in range(20, 60, 9)], dtype=np.int64)
+    ranges = np.column_stack([pts[:, 0] + 1.0, pts[:, 0] + 8.0])
+    x, score, reason, curv = row_search(src, integrals(src), dst, integrals(dst), pts, ranges, PARAMS)
+    assert np.all(reason == MATCH_OK)
+    # Linear blends between columns err most half-way between them (up to ~0.06 px at +0.5 on this texture)
+    err = np.abs(x - pts[:, 0] - shift_px)
+    assert np.max(err) < 0.1 and np.median(err) < 0.03, err
+    assert np.all(score > 0.95) and np.all(curv < 0)
+    x2, score2, reason2, curv2 = row_search_numpy(src, dst, pts, ranges, PARAMS)
+    np.testing.assert_array_equal(reason, reason2)
+    np.testing.assert_allclose(x, x2, atol=2e-4)
+    np.testing.assert_allclose(score, score2, atol=2e-5)
+    np.testing.assert_allclose(curv, curv2, atol=1e-4)
+
+
+def test_row_search_rejects_as_its_twin_does(rng):
+    src = _texture(rng, (60, 120))
+    dst = _shifted(src, 4.2)
+    src[10:30, 10:30] = 0.25  # flat source patches
+    # periodic texture with a 5 px period: two equal peaks inside the span
+    period = np.sin(2 * np.pi * np.arange(120) / 5.0)[None, :] * np.ones((60, 1))
+    src[35:55, 60:110] = period[35:55, 60:110].astype(np.float32)
+    dst[35:55, 60:110] = period[35:55, 64:114].astype(np.float32)
+    pts = np.array([[20, 20],  # flat
+                    [80, 45],  # ambiguous
+                    [50, 20],  # the true shift (4.2) beyond a span that ends at +2: out of range
+                    [50, 40]], dtype=np.int64)
+    ranges = np.array([[21.0, 28.0], [81.0, 92.0], [49.0, 52.0], [51.0, 58.0]])
+    noisy = dst.copy()
+    noisy[30:50, 40:70] = _texture(rng, (20, 30))  # unrelated texture: a low score
+    got = row_search(src, integrals(src), noisy, integrals(noisy), pts, ranges, PARAMS)[2]
+    want = row_search_numpy(src, noisy, pts, ranges, PARAMS)[2]
+    np.testing.assert_array_equal(got, want)
+    assert got[0] == MATCH_FLAT
+    assert got[1] == MATCH_AMBIGUOUS
+    assert got[2] == MATCH_OUT_OF_RANGE
+    assert got[3] == MATCH_LOW_SCORE
+
+
+def test_row_search_checks_its_inputs(rng):
+    img = _texture(rng, (30, 40))
+    ii = integrals(img)
+    with pytest.raises(ValueError, match="shape"):
+        row_search(img, ii, img, ii[:, :-1], np.zeros((1, 2), np.int64), np.zeros((1, 2)), PARAMS)
+    with pytest.raises(ValueError, match=r"\(N, 2\)"):
+        row_search(img, ii, img, ii, np.zeros((2, 2), np.int64), np.zeros((1, 2)), PARAMS)
+
+
+def test_rectification_puts_the_calibrated_curves_on_rows(small_calibration):
+    t = small_calibration.tables.bands["green"]
+    rect = build_rectification(t, (616, 820), radius_px=6, margin_px=6.0)
+    # The calibrated matches lie on their rectified rows to a small fraction of a pixel ...
+    assert rect.row_error_px["p50"] < 0.05 and rect.row_error_px["p99"] < 0.3, rect.row_error_px
+    # ... the search spans are monotonic in distance and the size of the curves (a few px) ...
+    s = rect.s_px[:, rect.mask]
+    assert rect.mask.sum() > 1000
+    steps = np.diff(s, axis=0)
+    assert np.all(steps > 0) or np.all(steps < 0)
+    assert 1.0 < np.median(np.abs(s[-1] - s[0])) < 30.0
+    # ... and the rectified left half keeps the frame's scale at its centre.
+    h, w = rect.shape
+    uv = rect.to_frame(np.array([w / 2, w / 2 + 10.0]), np.array([h / 2, h / 2 + 10.0]))
+    step = np.hypot(*(uv[1] - uv[0]))
+    assert step == pytest.approx(np.hypot(10, 10), rel=0.1)
+
+
+def test_rectification_refuses_tables_without_curves(small_calibration):
+    t = small_calibration.tables.bands["green"]
+    empty = replace(t, epi=np.full_like(np.asarray(t.epi), np.nan))
+    with pytest.raises(ValueError, match="calibrated grid nodes"):
+        build_rectification(empty, (616, 820), radius_px=6, margin_px=6.0)
+
+
+@pytest.mark.parametrize("z_mm", [820.0, 1130.0])
+def test_rows_matcher_planes_between_calibration_distances(small_calibration, plane_sets, z_mm):  # noqa: F811
+    images, truth = _cycle(plane_sets[z_mm])
+    params = DepthParams(matcher="rows")
+    fused, per_band = depth_cycle(small_calibration.tables, images, params)
+    assert len(fused) > 300
+    zt = np.empty(len(fused))
+    for i, band in enumerate(per_band):
+        sel = fused.source == i
+        zt[sel] = truth[band][np.rint(fused.v_px[sel]).astype(int), np.rint(fused.u_px[sel]).astype(int), 2]
+    rel = np.abs(fused.xyz_mm[:, 2] - zt) / zt
+    assert np.median(rel) < FUSED_MEDIAN_BOUND, np.median(rel)
+    assert np.mean(rel > 0.05) < 0.05
+    # The points are reported in frame coordinates, inside the left half's calibrated region.
+    t = small_calibration.tables.bands["green"]
+    g = t.grid
+    assert np.all((fused.u_px >= g.u0) & (fused.u_px <= g.u0 + g.step * (g.nu - 1)))
+    # Without the left-right check there are more points, and not better ones.
+    fused_nolr, _ = depth_cycle(small_calibration.tables, images, replace(params, lr_check=False))
+    assert len(fused_nolr) >= len(fused)
+
+
+def test_rows_matcher_reports_nothing_outside_the_calibrated_range(small_calibration, plane_sets):  # noqa: F811
+    images, _ = _cycle(plane_sets[1450.0])
+    fused, per_band = depth_cycle(small_calibration.tables, images, DepthParams(matcher="rows"))
+    assert len(fused) == 0
+    assert all(len(r.u_px) <= 0.005 * r.candidates for r in per_band.values())
+
+
+def test_depth_params_refuse_an_unknown_matcher():
+    with pytest.raises(ValueError, match="'curves' or 'rows'"):
+        DepthParams(matcher="blocks")
+    with pytest.raises(ValueError, match="rows_margin_px"):
+        DepthParams(rows_margin_px=0.5)
