@@ -136,7 +136,8 @@ def run(rig_name: str, work: Path, size: tuple[int, int] | None, log, baselines:
             log(f"[{rig_name}] {name} model-free {lookup}: {len(fused)} points, {ms:.0f} ms")
             order = list(per_band)
             for band, r in per_band.items():
-                zt = truth[band][r.v_px.astype(int), r.u_px.astype(int), 2]
+                # The nearest pixel's truth (the rows matcher's points are not on pixel centres)
+                zt = truth[band][np.rint(r.v_px).astype(int), np.rint(r.u_px).astype(int), 2]
                 rel = np.abs(r.xyz_mm[:, 2] - zt) / zt if kind == "inside" else np.full(len(r.u_px), np.inf)
                 rows.append({"rig": rig_name, "scene": name, "kind": kind, "band": band, "lookup": lookup,
                              "method": f"model-free-{lookup}",
@@ -144,13 +145,13 @@ def run(rig_name: str, work: Path, size: tuple[int, int] | None, log, baselines:
             zt = np.full(len(fused), np.nan)
             for i, band in enumerate(order):
                 sel = fused.source == i
-                zt[sel] = truth[band][fused.v_px[sel].astype(int), fused.u_px[sel].astype(int), 2]
+                zt[sel] = truth[band][np.rint(fused.v_px[sel]).astype(int), np.rint(fused.u_px[sel]).astype(int), 2]
             rel = np.abs(fused.xyz_mm[:, 2] - zt) / zt
             row = {"rig": rig_name, "scene": name, "kind": kind, "band": "fused", "lookup": lookup,
                    "method": f"model-free-{lookup}",
                    **_score(rel[np.isfinite(rel)] if kind == "inside" else np.full(len(fused), np.inf)),
                    "cycle_ms": ms, "edge_guard": prm.edge_guard, "edge_radius_px": prm.edge_radius_px,
-                   "min_zncc": prm.match.min_zncc}
+                   "min_zncc": prm.match.min_zncc, "matcher": prm.matcher}
             if len(fused):
                 row["n_bands_mean"] = float(np.mean(fused.n_bands))
             rows.append(row)
@@ -292,6 +293,8 @@ def main(argv=None) -> int:
                              "renders go to <work>/<rig>-w<N>")
     parser.add_argument("--min-zncc", type=float, default=None,
                         help="the matcher's lowest accepted ZNCC for the model-free rows (default 0.8)")
+    parser.add_argument("--matcher", choices=("curves", "rows"), default="curves",
+                        help="DepthParams.matcher of the model-free rows (default curves)")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--markdown", action="store_true",
                         help="print the README's comparison tables (markdown) instead of the text table")
@@ -321,7 +324,7 @@ def main(argv=None) -> int:
     for rig in args.rigs.split(","):
         rows += run(rig, Path(args.work), size, log, methods, only,
                     {"edge_guard": args.edge_guard == "on", "edge_radius_px": args.edge_radius_px,
-                     "min_zncc": args.min_zncc}, wavelengths=args.wavelengths)
+                     "min_zncc": args.min_zncc, "matcher": args.matcher}, wavelengths=args.wavelengths)
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0

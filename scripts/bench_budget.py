@@ -54,7 +54,9 @@ def true_disparity(truth_xyz_mm: np.ndarray, pts_uv: np.ndarray, curves_uv: np.n
                    steps: int = 600) -> tuple[np.ndarray, np.ndarray]:
     """Per point, the disparity of the curve position whose scene point is nearest the left pixel's; and a mask."""
     truth = truth_xyz_mm.astype(np.float64)
-    left = truth[np.rint(pts_uv[:, 1]).astype(int), np.rint(pts_uv[:, 0]).astype(int)]
+    # The left point's scene point, bilinear: the rows matcher's points are not on pixel centres.
+    left = np.column_stack([ndimage.map_coordinates(truth[..., axis], [pts_uv[:, 1], pts_uv[:, 0]], order=1,
+                                                    mode="nearest") for axis in range(3)])
     n_vert = curves_uv.shape[1]
     t = np.linspace(0, n_vert - 1, steps)
     k = np.minimum(np.floor(t).astype(int), n_vert - 2)
@@ -82,6 +84,7 @@ def main(argv=None) -> int:
     parser.add_argument("--wavelengths", type=int, default=None, help="wavelengths per band in the render")
     parser.add_argument("--pre-blur-px", type=float, default=0.0, help="Gaussian sigma applied before matching")
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--matcher", default="curves", choices=("curves", "rows"), help="DepthParams.matcher")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     tables_dir = Path(args.work) / args.rig / "tables"
@@ -101,7 +104,7 @@ def main(argv=None) -> int:
         scale = 65535.0 / (255.0 if image.dtype == np.uint8 else 65535.0)
         blurred = cv2.GaussianBlur(image.astype(np.float32) * np.float32(scale), (0, 0), args.pre_blur_px)
         image = np.clip(np.rint(blurred), 0, 65535).astype(np.uint16)
-    params, cache = DepthParams(), {}
+    params, cache = DepthParams(matcher=args.matcher), {}
     r = depth_band(tables, args.band, image, params, cache)
     pts = np.column_stack([r.u_px, r.v_px])
     z_true = frame.truth_xyz_mm[np.rint(r.v_px).astype(int), np.rint(r.u_px).astype(int), 2].astype(np.float64)

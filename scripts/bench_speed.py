@@ -31,6 +31,7 @@ memory-mapped) and the peak RSS. ``--json`` prints one object with at least ``pr
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -51,8 +52,9 @@ import bench_accuracy  # noqa: E402  (same renders, same tables)
 
 from prismdepth.calib import band_channel  # noqa: E402
 from prismdepth.capture import read_capture_set  # noqa: E402
-from prismdepth.depth import (DepthParams, _affines, _band_cache, _inverse2, _sample, depth_band,  # noqa: E402
-                              fuse_results, match_points, select_candidates)
+from prismdepth.depth import (DepthParams, _affines, _band_cache, _Channel, _inverse2, _sample,  # noqa: E402
+                              depth_band, fuse_results, match_points, match_rows, rectified_halves,
+                              select_candidates, select_row_candidates)
 from prismdepth.lookup import lookup_dense  # noqa: E402
 from prismdepth.match import match_along_curves  # noqa: E402
 from prismdepth.tables import load_tables  # noqa: E402
@@ -90,6 +92,7 @@ def main(argv=None) -> int:
     parser.add_argument("--work", default="out/bench")
     parser.add_argument("--scene", default="plane-980")
     parser.add_argument("--repeat", type=int, default=15)
+    parser.add_argument("--matcher", choices=("curves", "rows"), default="curves", help="DepthParams.matcher")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     warnings.simplefilter("ignore", RuntimeWarning)
@@ -103,8 +106,8 @@ def main(argv=None) -> int:
     load_ms = 1000 * (time.perf_counter() - t0)
     cs = read_capture_set(root / "scenes" / args.scene)
     frames = cs.scene_cycles()[0]
-    params = DepthParams()
-    result: dict = {"image": f"{cs.width}x{cs.height}", "rig": args.rig, "scene": args.scene,
+    params = DepthParams(matcher=args.matcher)
+    result: dict = {"image": f"{cs.width}x{cs.height}", "rig": args.rig, "scene": args.scene, "matcher": args.matcher,
                     "machine": f"{platform.machine()}, {os.cpu_count()} cores", "repeat": args.repeat,
                     "table_load_ms": load_ms, "bands": {}}
     cache: dict = {}
@@ -114,18 +117,36 @@ def main(argv=None) -> int:
         channel = band_channel(image, band)
         frame_ms = _median_ms(lambda: depth_band(tables, band, image, params, cache), args.repeat)
         frame2_ms = _median_ms(lambda: depth_band(tables, band, image, params, cache, threads=2), args.repeat)
-        pts = select_candidates(t, channel, params, cache)
         c = _band_cache(t, channel.shape, params, cache)
-        curves = _sample(c.epi, t.grid, pts)
-        aff = _inverse2(_affines(c.jac, t.grid, pts))
+        if args.matcher == "rows":
+            # match + lookup = both rectified halves, both row searches and the check, back to the frame,
+            # the lookup; the texture score and the selection (on the rectified left half) are not in it.
+            ch = _Channel(image, band, full=True)
+            rect, left, right = rectified_halves(t, ch, params, cache)
+            xy = select_row_candidates(rect, left, params)
+            pts = np.zeros((len(xy), 2))
 
-        def match_lookup(threads=1):
-            m, ok = match_points(t, channel, pts, params, cache, threads)
-            lookup_dense(t, pts[ok, 0], pts[ok, 1], m.u_px[ok] - pts[ok, 0])
+            def match_lookup(threads=1):
+                _rect, lh, rh = rectified_halves(t, ch, params, cache)
+                p_uv, m, ok = match_rows(t, rect, lh, rh, xy, params, cache, threads)
+                lookup_dense(t, p_uv[ok, 0], p_uv[ok, 1], m.u_px[ok] - p_uv[ok, 0])
 
-        def forward_lookup():
-            m = match_along_curves(channel, channel, pts, curves, params.match, src_affine=aff)
-            lookup_dense(t, pts[m.ok, 0], pts[m.ok, 1], m.u_px[m.ok] - pts[m.ok, 0])
+            def forward_lookup():
+                _rect, lh, rh = rectified_halves(t, ch, params, cache)
+                p_uv, m, ok = match_rows(t, rect, lh, rh, xy, dataclasses.replace(params, lr_check=False), cache)
+                lookup_dense(t, p_uv[ok, 0], p_uv[ok, 1], m.u_px[ok] - p_uv[ok, 0])
+        else:
+            pts = select_candidates(t, channel, params, cache)
+            curves = _sample(c.epi, t.grid, pts)
+            aff = _inverse2(_affines(c.jac, t.grid, pts))
+
+            def match_lookup(threads=1):
+                m, ok = match_points(t, channel, pts, params, cache, threads)
+                lookup_dense(t, pts[ok, 0], pts[ok, 1], m.u_px[ok] - pts[ok, 0])
+
+            def forward_lookup():
+                m = match_along_curves(channel, channel, pts, curves, params.match, src_affine=aff)
+                lookup_dense(t, pts[m.ok, 0], pts[m.ok, 1], m.u_px[m.ok] - pts[m.ok, 0])
 
         match_ms = _median_ms(match_lookup, args.repeat)
         match2_ms = _median_ms(lambda: match_lookup(2), args.repeat)
