@@ -118,6 +118,7 @@ class PipelineSection:
 
 @dataclass(frozen=True)
 class DepthSection:
+    matcher: str = _key("rows", choices=("rows", "curves"))
     cell_px: int = _key(5, min=2, max=64)
     min_score: float = _key(0.02, min=0.0)
     min_bands: int = _key(2, min=1, max=3)
