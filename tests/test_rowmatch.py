@@ -11,8 +11,8 @@ import pytest
 from prismdepth.depth import DepthParams, depth_cycle
 from prismdepth.match import (MATCH_AMBIGUOUS, MATCH_FLAT, MATCH_LOW_SCORE, MATCH_OK, MATCH_OUT_OF_RANGE,
                               MatchParams)
-from prismdepth.rowmatch import build_rectification, integrals, integrals_numpy, inv_norms, row_search, \
-    row_search_numpy
+from prismdepth.rowmatch import (build_rectification, integrals, integrals_numpy, inv_norms, release_scratch,
+                                 row_search, row_search_numpy, scratch)
 
 from test_depth import FUSED_MEDIAN_BOUND, _cycle, plane_sets  # noqa: F401 (plane_sets is a fixture)
 
@@ -162,3 +162,22 @@ def test_depth_params_refuse_an_unknown_matcher():
         DepthParams(matcher="blocks")
     with pytest.raises(ValueError, match="rows_margin_px"):
         DepthParams(rows_margin_px=0.5)
+
+
+def test_scratch_buffers_are_reused_per_thread_and_grow_to_the_largest_shape():
+    import threading
+
+    release_scratch()
+    a = scratch("t", (4, 5), np.float32)
+    b = scratch("t", (3, 5), np.float32)  # smaller: the same block
+    assert np.shares_memory(a, b)
+    c = scratch("t", (6, 5), np.float32)  # larger: a new block, kept from now on
+    assert not np.shares_memory(a, c) and np.shares_memory(c, scratch("t", (4, 5), np.float32))
+    assert not np.shares_memory(c, scratch("t", (4, 5), np.float64))  # per dtype
+    other = []
+    th = threading.Thread(target=lambda: other.append(scratch("t", (4, 5), np.float32)))
+    th.start()
+    th.join()
+    assert not np.shares_memory(other[0], c)  # per thread
+    release_scratch()
+    assert not np.shares_memory(scratch("t", (4, 5), np.float32), c)

@@ -26,7 +26,7 @@ from .fuse import BandPoints, FusedPoints, fuse_bands
 from .lookup import lookup_dense_slope
 from .match import (MATCH_OK, Matches, MatchParams, _share, finite_bbox, left_right_check, match_along_curves,
                     select_points, texture_score)
-from .rowmatch import build_rectification, integrals, remap, row_search
+from .rowmatch import build_rectification, integrals, remap, row_search, scratch
 from .tables import Tables
 
 __all__ = ["DepthParams", "BandResult", "depth_band", "depth_cycle", "fuse_results", "match_points",
@@ -499,7 +499,10 @@ def rectified_halves(t: BandTables, ch: "_Channel", params: DepthParams, cache: 
     rect = _rectification(t, ch.data.shape, params, cache)
     for box in rect.frame_boxes():
         ch.need(*box)
-    return rect, remap(ch.data, rect.left_map), remap(ch.data, rect.right_map)
+    # This thread's buffers (rowmatch.scratch): the halves live for one frame only
+    left = remap(ch.data, rect.left_map, out=scratch("rect_left", rect.shape, np.float32))
+    right = remap(ch.data, rect.right_map, out=scratch("rect_right", rect.shape, np.float32))
+    return rect, left, right
 
 
 def select_row_candidates(rect, left: NDArray[np.float32], params: DepthParams,
@@ -538,14 +541,15 @@ def match_rows(t: BandTables, rect, left: NDArray[np.float32], right: NDArray[np
     s_lo, s_hi = s_k.min(axis=1), s_k.max(axis=1)
     fwd = np.column_stack([x + s_lo, x + s_hi])
     mp = replace(params.match, refine_px=params.rows_refine_px, margin_px=params.rows_margin_px)
-    ii = [None, None]
+    ii_shape = (3, left.shape[0] + 1, left.shape[1] + 1)
+    left_ii, right_ii = scratch("integ_left", ii_shape, np.float64), scratch("integ_right", ii_shape, np.float64)
 
     def integrate(k):
-        ii[k] = integrals(left if k == 0 else right)
+        integrals(left, out=left_ii) if k == 0 else integrals(right, out=right_ii)
 
     _share(integrate, 2, threads)
-    left_ii, right_ii = ii
-    xm, zncc, reason, curv = row_search(left, left_ii, right, right_ii, xy, fwd, mp, threads=threads)
+    xm, zncc, reason, curv = row_search(left, left_ii, right, right_ii, xy, fwd, mp, threads=threads,
+                                        use_scratch=True)
     ok = reason == MATCH_OK
     if params.lr_check and ok.any():
         idx = np.flatnonzero(ok)
@@ -553,7 +557,7 @@ def match_rows(t: BandTables, rect, left: NDArray[np.float32], right: NDArray[np
         back_xy = np.column_stack([xr, y[idx]])
         back_rng = np.column_stack([xr - s_hi[idx], xr - s_lo[idx]])
         xb, _zb, reason_b, _cb = row_search(right, right_ii, left, left_ii, back_xy, back_rng, mp,
-                                            margin_px=params.lr_margin_px, threads=threads)
+                                            margin_px=params.lr_margin_px, threads=threads, use_scratch=True)
         # Mutual: the reverse search from the match's pixel lands on the point, within the tolerance
         with np.errstate(invalid="ignore"):
             ok[idx] = ((reason_b == MATCH_OK)

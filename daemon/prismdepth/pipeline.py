@@ -42,6 +42,7 @@ import numpy as np
 from .depth import BandResult, DepthParams, depth_band, fuse_results
 from .fuse import FusedPoints
 from .nearest import nearest_object
+from .rowmatch import release_scratch
 from .tables import Tables
 from .wire import PointsMessage
 
@@ -199,6 +200,8 @@ def warm_up(tables: Tables, params: DepthParams, cache: dict, seed: int = 0) -> 
     for band in tables.bands:
         r = depth_band(tables, band, image, params, cache)
         fuse_results({band: r}, DepthParams(min_bands=1))
+    # The calling thread only waits from here on: its per-frame buffers (~15 MB) would stay for good.
+    release_scratch()
     return time.perf_counter() - t0
 
 

@@ -36,6 +36,7 @@ the patches are sampled.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 
 import cv2
@@ -48,7 +49,39 @@ from numpy.typing import NDArray
 from .match import (_PLAIN_CORR, _VW, FLAT_ABS_STD, FLAT_REL_STD, MATCH_DST_OUTSIDE, MATCH_NAN, MATCH_OK,
                     MatchParams, _share)
 
-__all__ = ["Rectification", "build_rectification", "row_search", "row_search_numpy", "integrals"]
+__all__ = ["Rectification", "build_rectification", "row_search", "row_search_numpy", "integrals", "integrals_numpy",
+           "inv_norms", "remap", "scratch", "release_scratch"]
+
+# Per thread: buffers reused from frame to frame (see scratch). A fresh 6 MB array per frame is mapped,
+# faulted in and unmapped each time, and two daemon workers doing that at once serialise on the
+# process's memory map (the same lesson as prismdepth.match's box sums).
+_SCRATCH = threading.local()
+
+
+def scratch(name: str, shape: tuple[int, ...], dtype) -> NDArray:
+    """This thread's reusable buffer ``name`` of ``shape`` and ``dtype`` (contents undefined).
+
+    The caller owns it until its next call with the same name on the same
+    thread: use it for what one frame computes and drops, never for results.
+    One block per name and dtype, grown to the largest shape asked for: the
+    bands' rectified windows differ by a few pixels, and frames cycle
+    through the bands.
+    """
+    bufs = getattr(_SCRATCH, "bufs", None)
+    if bufs is None:
+        bufs = _SCRATCH.bufs = {}
+    key = (name, np.dtype(dtype).str)
+    n = int(np.prod(shape))
+    buf = bufs.get(key)
+    if buf is None or buf.size < n:
+        buf = bufs[key] = np.empty(n, dtype=dtype)
+    return buf[:n].reshape(shape)
+
+
+def release_scratch() -> None:
+    """Drop this thread's :func:`scratch` buffers (e.g. after a warm-up on a thread that then only waits)."""
+    _SCRATCH.bufs = {}
+
 
 #: Degree of the polynomial field that bends the rectified right rows onto the curves.
 _FIELD_DEGREE = 5
@@ -318,13 +351,16 @@ def build_rectification(t, shape: tuple[int, int], radius_px: int, margin_px: fl
     )
 
 
-def remap(channel: NDArray[np.float32], rect_map: NDArray[np.float32]) -> NDArray[np.float32]:
-    """A rectified half: ``channel`` sampled bilinearly at ``rect_map`` ((H, W, 2) float32).
+def remap(channel: NDArray[np.float32], rect_map: NDArray[np.float32], out: NDArray[np.float32] | None = None
+          ) -> NDArray[np.float32]:
+    """A rectified half: ``channel`` sampled bilinearly at ``rect_map`` ((H, W, 2) float32), into ``out``.
 
     Float maps, not ``cv2.convertMaps``' fixed-point ones: those were slower
     here (0.34 against 0.21 ms for 60,000 pixels) and round positions to 1/32 px.
     """
-    return cv2.remap(channel, rect_map, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    if out is None:
+        return cv2.remap(channel, rect_map, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return cv2.remap(channel, rect_map, None, cv2.INTER_LINEAR, dst=out, borderMode=cv2.BORDER_REPLICATE)
 
 
 @_nb.njit(_nt.void(_nt.Array(_nt.float32, 2, "C", readonly=True), _nt.float64[:, :, ::1]), cache=True, nogil=True)
@@ -356,18 +392,19 @@ def _integrals_kernel(img, out):  # pragma: no cover - compiled
             out[2, y + 1, x + 1] = out[2, y, x + 1] + sp
 
 
-def integrals(img: NDArray[np.float32]) -> NDArray[np.float64]:
+def integrals(img: NDArray[np.float32], out: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
     """(3, H+1, W+1) integral images of ``img``, ``img**2`` and ``img[:, x] * img[:, x+1]`` (float64).
 
     ``out[q, y, x]`` sums rows < y and columns < x. The product's last column
     (no right neighbour) repeats the one before. The numpy twin is
-    :func:`integrals_numpy`.
+    :func:`integrals_numpy`. ``out``: a buffer to fill (e.g. :func:`scratch`).
     """
     img = np.ascontiguousarray(img, dtype=np.float32)
     if img.flags.writeable:
         img = img.view()
         img.flags.writeable = False
-    out = np.empty((3, img.shape[0] + 1, img.shape[1] + 1))
+    if out is None:
+        out = np.empty((3, img.shape[0] + 1, img.shape[1] + 1))
     _integrals_kernel(img, out)
     return out
 
@@ -407,13 +444,15 @@ def _inv_norm_kernel(integ, r, out):  # pragma: no cover - compiled
             out[y, x] = np.float32(0.0 if flat else 1.0) / np.float32(math.sqrt(max(v, tiny)))
 
 
-def inv_norms(integ: NDArray[np.float64], radius_px: int) -> NDArray[np.float32]:
+def inv_norms(integ: NDArray[np.float64], radius_px: int, out: NDArray[np.float32] | None = None
+              ) -> NDArray[np.float32]:
     """(H, W) per window centre, 1 / ||patch - mean|| from :func:`integrals` (0: flat or not inside)."""
     integ = np.ascontiguousarray(integ, dtype=np.float64)
     if integ.flags.writeable:
         integ = integ.view()
         integ.flags.writeable = False
-    out = np.empty((integ.shape[1] - 1, integ.shape[2] - 1), dtype=np.float32)
+    if out is None:
+        out = np.empty((integ.shape[1] - 1, integ.shape[2] - 1), dtype=np.float32)
     _inv_norm_kernel(integ, int(radius_px), out)
     return out
 
@@ -674,7 +713,7 @@ _CHUNK_PTS = 2048
 
 def row_search(src: NDArray[np.float32], src_integ: NDArray[np.float64], dst: NDArray[np.float32],
                integ: NDArray[np.float64], pts_xy: NDArray[np.int64], ranges: NDArray[np.float64], params: MatchParams,
-               margin_px: float | None = None, threads: int = 1):
+               margin_px: float | None = None, threads: int = 1, use_scratch: bool = False):
     """Match integer points of ``src`` along their row of ``dst`` by ZNCC, to sub-pixel precision.
 
     For point ``(x, y)`` the ``(2r+1)^2`` patch of ``src`` around it is
@@ -687,7 +726,8 @@ def row_search(src: NDArray[np.float32], src_integ: NDArray[np.float64], dst: ND
     second one through samples ``refine_px`` either side of the first vertex
     (columns blended linearly), and the peak must lie within (x_lo, x_hi).
 
-    ``src_integ`` and ``integ`` are :func:`integrals` of ``src`` and ``dst``. Returns ``(x, score, reason,
+    ``src_integ`` and ``integ`` are :func:`integrals` of ``src`` and ``dst``;
+    ``use_scratch`` keeps a per-thread buffer for the norms (see :func:`scratch`). Returns ``(x, score, reason,
     curvature)``: the sub-pixel dst column (NaN where rejected), the best ZNCC
     sampled, the ``MATCH_*`` code and the integer profile's second
     difference at its best sample (per px^2).
@@ -714,9 +754,13 @@ def row_search(src: NDArray[np.float32], src_integ: NDArray[np.float64], dst: ND
         if ii.shape != (3, img.shape[0] + 1, img.shape[1] + 1):
             want = (3, img.shape[0] + 1, img.shape[1] + 1)
             raise ValueError(f"{name} must be integrals() of its image, shape {want}, got {ii.shape}")
-    inv = inv_norms(integ, r)
+    inv = inv_norms(integ, r, out=scratch("inv_norms", dst.shape, np.float32) if use_scratch else None)
+    inv = inv.view()
     inv.flags.writeable = False
     prm = np.array([r, margin, params.min_zncc, params.uniqueness, params.refine_px], dtype=np.float64)
+    # Read-only views (the kernel's signature): never the caller's arrays themselves, which may be
+    # buffers it fills again next frame.
+    pts_xy, ranges, integ, src_integ, prm = (a.view() for a in (pts_xy, ranges, integ, src_integ, prm))
     for a in (pts_xy, ranges, integ, src_integ, prm):
         a.flags.writeable = False
     out_x = np.empty(n)
