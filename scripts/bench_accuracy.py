@@ -30,8 +30,9 @@ per rig, or WLS rows from a venv with opencv-contrib) without recomputing.
 models are the same whatever the scenes. ``--edge-guard off`` and
 ``--edge-radius-px R`` change the depth-edge guard (prismdepth.edges) of the
 model-free rows of the first table only (``DepthParams.edge_guard`` and
-``edge_radius_px``), and ``--min-zncc Z`` their matcher's threshold
-(``MatchParams.min_zncc``); the ``--methods`` rows always use the defaults.
+``edge_radius_px``), ``--min-zncc Z`` their matcher's threshold
+(``MatchParams.min_zncc``) and ``--matcher rows|curves`` the matcher itself
+(``DepthParams.matcher``); the ``--methods`` rows always use the defaults.
 
     python scripts/bench_accuracy.py [--rigs bench-a,bench-b] [--scenes S,...] [--size 1640x1232]
                                      [--methods all|none|M,...] [--json|--markdown]
@@ -293,8 +294,8 @@ def main(argv=None) -> int:
                              "renders go to <work>/<rig>-w<N>")
     parser.add_argument("--min-zncc", type=float, default=None,
                         help="the matcher's lowest accepted ZNCC for the model-free rows (default 0.8)")
-    parser.add_argument("--matcher", choices=("curves", "rows"), default="curves",
-                        help="DepthParams.matcher of the model-free rows (default curves)")
+    parser.add_argument("--matcher", choices=("curves", "rows"), default=None,
+                        help="DepthParams.matcher of the model-free rows (default: DepthParams', rows)")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--markdown", action="store_true",
                         help="print the README's comparison tables (markdown) instead of the text table")
@@ -324,7 +325,8 @@ def main(argv=None) -> int:
     for rig in args.rigs.split(","):
         rows += run(rig, Path(args.work), size, log, methods, only,
                     {"edge_guard": args.edge_guard == "on", "edge_radius_px": args.edge_radius_px,
-                     "min_zncc": args.min_zncc, "matcher": args.matcher}, wavelengths=args.wavelengths)
+                     "min_zncc": args.min_zncc, **({"matcher": args.matcher} if args.matcher else {})},
+                    wavelengths=args.wavelengths)
     if args.json:
         print(json.dumps(rows, indent=1))
         return 0

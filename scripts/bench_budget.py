@@ -84,7 +84,8 @@ def main(argv=None) -> int:
     parser.add_argument("--wavelengths", type=int, default=None, help="wavelengths per band in the render")
     parser.add_argument("--pre-blur-px", type=float, default=0.0, help="Gaussian sigma applied before matching")
     parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--matcher", default="curves", choices=("curves", "rows"), help="DepthParams.matcher")
+    parser.add_argument("--matcher", default=DepthParams().matcher, choices=("curves", "rows"),
+                        help="DepthParams.matcher (default: its default)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     tables_dir = Path(args.work) / args.rig / "tables"

@@ -26,6 +26,12 @@ so OpenCV's own threads count), the table set's load time (SHA-256 checked,
 memory-mapped) and the peak RSS. ``--json`` prints one object with at least ``prismdepth_ms``,
 ``opencv_bm_ms``, ``opencv_sgbm_ms``, ``ratio_bm``, ``ratio_sgbm``,
 ``points_per_frame``, ``image``.
+
+``--matcher rows|curves`` times either matcher (``DepthParams.matcher``; default
+its default). For ``rows``, match + lookup is both rectified halves (one remap
+each), both row searches and the check, the way back to frame coordinates and
+the lookup; the texture score and the selection, on the rectified left half,
+are left out as they are for ``curves``.
 """
 
 from __future__ import annotations
@@ -92,7 +98,8 @@ def main(argv=None) -> int:
     parser.add_argument("--work", default="out/bench")
     parser.add_argument("--scene", default="plane-980")
     parser.add_argument("--repeat", type=int, default=15)
-    parser.add_argument("--matcher", choices=("curves", "rows"), default="curves", help="DepthParams.matcher")
+    parser.add_argument("--matcher", choices=("curves", "rows"), default=DepthParams().matcher,
+                        help="DepthParams.matcher (default: its default)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     warnings.simplefilter("ignore", RuntimeWarning)
