@@ -90,9 +90,9 @@ class DepthParams:
     matcher: str = "rows"
     #: The rows matcher's second parabola: samples this far either side of the first vertex, px.
     #: Its fractional samples blend two columns of an already resampled half, whose smoothing
-    #: depends on the blend; 0.5 px located matches best (bench-a / bench-b, green, 980 mm: median
-    #: |disparity error| 0.078 / 0.097 px against 0.093 / 0.133 at 0.25 px and 0.084 / 0.109 without
-    #: the second parabola; scripts/bench_budget.py).
+    #: depends on the blend; 0.5 px located matches best (bench-a / bench-b, green, 980 mm, with a
+    #: 4 px margin: median |disparity error| 0.078 / 0.097 px against 0.093 / 0.133 at 0.25 px and
+    #: 0.084 / 0.109 without the second parabola; scripts/bench_budget.py).
     rows_refine_px: float = 0.5
     #: The rows matcher's search runs this far past both ends of the curve, px (``match.margin_px``
     #: for the curves matcher). With 4 px, as the curves matcher, 19 band points and 2 fused ones
