@@ -99,6 +99,13 @@ def test_depth_cli_writes_the_formats_npz(small_calibration, plane_sets, tmp_pat
     assert np.all(np.isfinite(d["z_mm"])) and np.all(d["sigma_mm"] > 0)
     z = read_capture_set(small_calibration.captures).distances_mm()
     assert d["z_mm"].min() >= z[0] - 1 and d["z_mm"].max() <= z[-1] + 1
+    # The other matcher, by flag: its points sit on pixel centres, the rows matcher's do not.
+    assert not np.all(d["u"] == np.rint(d["u"]))
+    out2 = tmp_path / "depth-curves.npz"
+    assert main(["depth", "--tables", str(small_calibration.tables_dir), "--captures", str(plane_sets[820.0].root),
+                 "--out", str(out2), "--matcher", "curves"]) == 0
+    d2 = np.load(out2)
+    assert d2["seq"].size > 300 and np.all(d2["u"] == np.rint(d2["u"]))
 
 
 def test_depth_cli_refuses_a_calibration_set_and_a_size_mismatch(small_calibration, tmp_path, capsys):

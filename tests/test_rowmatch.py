@@ -70,6 +70,20 @@ def test_row_search_finds_a_sub_pixel_shift_and_matches_its_numpy_twin(rng, shif
     np.testing.assert_allclose(curv, curv2, atol=1e-4)
 
 
+def test_row_search_takes_spans_longer_than_one_simd_block(rng):
+    # 60 candidates: two blocks of correlations
+    src = _texture(rng, (40, 160))
+    dst = _shifted(src, 37.4)
+    pts = np.array([[x, 20] for x in range(30, 80, 7)], dtype=np.int64)
+    ranges = np.column_stack([pts[:, 0] + 5.0, pts[:, 0] + 58.0])
+    x, score, reason, _ = row_search(src, integrals(src), dst, integrals(dst), pts, ranges, PARAMS)
+    x2, score2, reason2, _ = row_search_numpy(src, dst, pts, ranges, PARAMS)
+    np.testing.assert_array_equal(reason, reason2)
+    assert np.all(reason == MATCH_OK)
+    np.testing.assert_allclose(x, x2, atol=2e-4)
+    np.testing.assert_allclose(x - pts[:, 0], 37.4, atol=0.1)
+
+
 def test_row_search_rejects_as_its_twin_does(rng):
     src = _texture(rng, (60, 120))
     dst = _shifted(src, 4.2)
@@ -126,6 +140,12 @@ def test_rectification_refuses_tables_without_curves(small_calibration):
     empty = replace(t, epi=np.full_like(np.asarray(t.epi), np.nan))
     with pytest.raises(ValueError, match="calibrated grid nodes"):
         build_rectification(empty, (616, 820), radius_px=6, margin_px=6.0)
+
+
+def test_rectification_refuses_a_search_longer_than_the_kernel_takes(small_calibration):
+    t = small_calibration.tables.bands["green"]
+    with pytest.raises(ValueError, match=r"searches at most 128 columns.*curves matcher"):
+        build_rectification(t, (616, 820), radius_px=6, margin_px=70.0)
 
 
 @pytest.mark.parametrize("z_mm", [820.0, 1130.0])

@@ -7,7 +7,7 @@ Subcommands::
     prismdepth simulate scene --rig RIG --scene SCENE --out DIR [--cycles N] [--size WxH]
     prismdepth calibrate --captures DIR --out calib_tables/NAME
     prismdepth calibrate --live --z 600:1200:100 [--frames N] [--yes] [--sim] [--config FILE]
-    prismdepth depth    --tables DIR --captures DIR --out FILE.npz [--lookup dense|paper]
+    prismdepth depth    --tables DIR --captures DIR --out FILE.npz [--lookup dense|paper] [--matcher rows|curves]
     prismdepth score    --depth FILE.npz --captures DIR   (against the simulator's ground truth)
     prismdepth render   --rig RIG --scene SCENE --band red --out FILE.png   (one frame, for a look)
     prismdepth run      [--config FILE] [--sim] [--connect EP] [--listen EP] [--duration S]   (the daemon)
@@ -158,6 +158,9 @@ def _parser() -> argparse.ArgumentParser:
     dp.add_argument("--out", required=True, help="output .npz (format in FORMATS.md)")
     dp.add_argument("--lookup", choices=("dense", "paper"), default="dense",
                     help="dense table (default) or the paper's 8-sample lookup in C_P")
+    dp.add_argument("--matcher", choices=("rows", "curves"), default="rows",
+                    help="rows: both halves rectified, one row per search (default); curves: along each point's "
+                         "calibrated curve (the model-free methods only)")
     dp.add_argument("--method", help="depth method (default model-free-LOOKUP): virtual-stereo-sgbm[+prefilter]"
                     "[+wls], angle-per-pixel[-circular], model-free-dense, model-free-paper")
     dp.add_argument("--correct", metavar="MODEL.json", help="apply an error model fitted by calibrate --correct")
@@ -300,7 +303,10 @@ def _cmd_depth(args: argparse.Namespace) -> int:
         print(f"wrote {summary['points']} points from {summary['cycles']} cycle(s) to {args.out} "
               f"({summary['method']}{', corrected' if summary['corrected'] else ''})")
     else:
-        summary = depth_capture_set(args.tables, args.captures, args.out, lookup=args.lookup)
+        from .depth import DepthParams
+
+        summary = depth_capture_set(args.tables, args.captures, args.out,
+                                    params=DepthParams(lookup=args.lookup, matcher=args.matcher))
         print(f"wrote {summary['points']} points from {summary['cycles']} cycle(s) to {args.out} "
               f"({summary['per_band']})")
     if args.nearest:

@@ -87,8 +87,10 @@ def release_scratch() -> None:
 _FIELD_DEGREE = 5
 #: Degree of the polynomial that continues the right rows' parametrisation beyond the calibrated region.
 _EXTEND_DEGREE = 3
-#: Largest number of candidates per point (four AVX2 vectors in one block).
-MAX_CANDIDATES = 4 * _VW
+#: Largest number of candidates per point: blocks of up to four AVX2 vectors (32 candidates) each.
+#: The benchmark rigs need ~22 (a 9-10 px span and a 6 px margin either side); a rig with curves
+#: longer than this, less the margins, is refused by build_rectification.
+MAX_CANDIDATES = 16 * _VW
 
 
 def _apply_h(h: NDArray[np.float64], x: NDArray[np.float64], y: NDArray[np.float64]):
@@ -329,6 +331,12 @@ def build_rectification(t, shape: tuple[int, int], radius_px: int, margin_px: fl
         err_rows.append(err[np.isfinite(err)])
     err_all = np.abs(np.concatenate(err_rows)) if err_rows else np.zeros(1)
     known_px = np.all(np.isfinite(s_px), axis=0)
+    span = float(np.max((s_px.max(axis=0) - s_px.min(axis=0))[known_px])) if known_px.any() else 0.0
+    if span + 2 * margin_px + 1 > MAX_CANDIDATES:
+        raise ValueError(f"band {t.band!r}: the calibrated curves span up to {span:.1f} px; the rows matcher "
+                         f"searches at most {MAX_CANDIDATES} columns, {MAX_CANDIDATES - 2 * margin_px - 1:.0f} px "
+                         f"of curve with a {margin_px:g} px margin either side; use the curves matcher "
+                         f"([depth] matcher = \"curves\") or a smaller margin")
     # Masked: the curve is known, and the patch and the whole search stay inside the window.
     s_lo = s_px.min(axis=0)  # NaN wherever a distance is missing: those pixels are not masked anyway
     s_hi = s_px.max(axis=0)
@@ -649,13 +657,15 @@ def _row_search_kernel(src, src_integ, dst, integ, inv, pts, ranges, prm, out_x,
         j1 = int(math.floor(c_hi + margin))
         n_cand = j1 - j0 + 1
         if n_cand < 3 or n_cand > MAX_CANDIDATES:
-            out_reason[i] = 1  # MATCH_NAN: no usable span (the window is built so this does not happen)
+            out_reason[i] = 1  # MATCH_NAN: no usable span (build_rectification refuses longer ones)
             continue
         n_vec = (n_cand + _VW - 1) // _VW
         if j0 - r < 0 or j0 - r + _VW * n_vec + size - 1 > d_width or y - r < 0 or y + r >= dst.shape[0]:
             out_reason[i] = 4  # MATCH_DST_OUTSIDE
             continue
-        _row_corr(flat, (y - r) * d_width + (j0 - r), d_width, a_hat, size, cw, n_vec)
+        for c0 in range(0, n_vec * _VW, 4 * _VW):
+            _row_corr(flat, (y - r) * d_width + (j0 - r) + c0, d_width, a_hat, size, cw[c0:],
+                      min(4, n_vec - c0 // _VW))
         best = -np.inf
         j_best = -1
         for j in range(n_cand):
