@@ -1,10 +1,13 @@
-"""Depth from band frames: select points, match along calibrated curves, look up, fuse.
+"""Depth from band frames: select points, match them on their calibrated curves, look up, fuse.
 
 Paper section 3.5.1. For one band frame: recognisable points (Shi-Tomasi
 texture score, one per cell) are picked in the left half's calibrated
-region, each is matched along its calibrated epipolar curve in the right
-half (:func:`prismdepth.match.match_along_curves`), confirmed by matching
-back along the reverse curve, and its (u, v, disparity) converted to
+region, each is matched to a point of its calibrated epipolar curve in the
+right half -- by default on both halves rectified from the tables, along one
+image row (``matcher="rows"``, :mod:`prismdepth.rowmatch`), or along the curve
+itself with a warped patch (``matcher="curves"``,
+:func:`prismdepth.match.match_along_curves`) --, confirmed by matching
+back, and its (u, v, disparity) converted to
 (X, Y, Z) by the dense table (``lookup="dense"``) or by the paper's 8-sample
 lookup in C_P (``lookup="paper"``). The bands of one R/G/B cycle are then
 fused (:func:`prismdepth.fuse.fuse_bands`).
@@ -30,6 +33,7 @@ from .rowmatch import build_rectification, integrals, remap, row_search, scratch
 from .tables import Tables
 
 __all__ = ["DepthParams", "BandResult", "depth_band", "depth_cycle", "fuse_results", "match_points",
+           "rectified_halves", "select_row_candidates", "match_rows",
            "disparity_sigma_px", "MATCH_SIGMA_K"]
 
 #: How a match's correlation peak predicts its disparity error (see disparity_sigma_px). Measured on
@@ -85,8 +89,9 @@ class DepthParams:
     lookup: str = "dense"  #: "dense" or "paper"
     #: "rows": both halves rectified once per frame, one row per search (prismdepth.rowmatch);
     #: "curves": the search along each point's calibrated curve with a warped source patch
-    #: (prismdepth.match). On both benchmark rigs "rows" took a band frame from 42.7 to 18.9 ms of
-    #: CPU and gave lower fused medians on every scene (README, "Accuracy and performance").
+    #: (prismdepth.match). On the benchmark rigs "rows" took a band frame from 36.3 to 19.1 ms of CPU
+    #: (bench-a; bench-b 23.1 to 13.8) and gave lower fused medians on every scene of both (README,
+    #: "Accuracy and performance").
     matcher: str = "rows"
     #: The rows matcher's second parabola: samples this far either side of the first vertex, px.
     #: Its fractional samples blend two columns of an already resampled half, whose smoothing
