@@ -234,8 +234,8 @@ def _layout(text: str) -> tuple[int, int]:
         workers, threads = (int(x) for x in text.lower().split("x"))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected WORKERSxTHREADS such as 2x1, found {text!r}") from None
-    if workers < 1 or threads < 1:
-        raise argparse.ArgumentTypeError(f"workers and threads must be >= 1, found {text!r}")
+    if workers < 1 or threads < 0:
+        raise argparse.ArgumentTypeError(f"workers must be >= 1 and threads >= 0 (0: auto), found {text!r}")
     return workers, threads
 
 

@@ -394,3 +394,33 @@ def test_idle_workers_are_no_stall_when_a_subscriber_appears(small_calibration, 
         hold.clear()
         release.set()
         pipe.stop()
+
+
+def test_auto_frame_threads_give_a_lone_frame_two_threads(small_calibration, small_scene, warm_cache, monkeypatch):
+    # [pipeline] frame_threads = 0: a frame that starts while the other worker is idle takes two
+    # threads, one that starts beside another frame takes one (two frames already use both cores).
+    import time
+
+    import prismdepth.pipeline as pipeline_module
+
+    real = pipeline_module.depth_band
+    seen = []
+
+    def spy(*args, threads=None, **kw):
+        seen.append(threads)
+        time.sleep(0.05)  # hold the worker, so the next frame finds it busy
+        return real(*args, threads=threads, **kw)
+
+    monkeypatch.setattr(pipeline_module, "depth_band", spy)
+    for frame_threads, want in ((0, {1, 2}), (1, {1})):
+        seen.clear()
+        outlet = RecordingOutlet()
+        camera = ReplayCamera(small_scene.captures, fps=None, loop=True)
+        pipe = Pipeline(camera=camera, scheduler=BandScheduler(None), tables=small_calibration.tables,
+                        outlet=outlet, workers=2, frame_threads=frame_threads, paced=True, cache=warm_cache)
+        pipe.start()
+        try:
+            assert wait_for(lambda: len(outlet.messages) >= 3, 90), pipe.status()
+        finally:
+            pipe.stop()
+        assert set(seen) == want, (frame_threads, seen)

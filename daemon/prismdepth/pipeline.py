@@ -448,7 +448,10 @@ class Pipeline:
         st = self.stats
         self.queue_wait_ms.add((self.clock() - t_read_ns) / 1e6)
         t0 = time.perf_counter()
-        result = depth_band(self.tables, band, frame.image, self.params, self.cache, threads=self.frame_threads)
+        # frame_threads 0: two threads while no other worker is busy (a lone frame takes the idle core),
+        # else one (two frames in flight already use both; more threads would only contend).
+        threads = self.frame_threads or (2 if self._busy <= 1 else 1)
+        result = depth_band(self.tables, band, frame.image, self.params, self.cache, threads=threads)
         self.band_ms.add(1000 * (time.perf_counter() - t0))
         self._last_done_ns = time.monotonic_ns()
         with self._fuse_lock:  # two workers count at once: += on a dict entry is not atomic
