@@ -201,3 +201,23 @@ def test_scratch_buffers_are_reused_per_thread_and_grow_to_the_largest_shape():
     assert not np.shares_memory(other[0], c)  # per thread
     release_scratch()
     assert not np.shares_memory(scratch("t", (4, 5), np.float32), c)
+
+
+def test_a_saturated_region_far_from_the_integrals_origin_is_flat(rng):
+    # Regression: the dst norms' flat test was absolute (variance <= 1e-12 per pixel) while the float64
+    # integral images of a bright window this size lose ~1e-10 of a box's variance to cancellation. A
+    # saturated (flat) dst patch near the far corner then got 1 / norm ~ 6e4 instead of 0, and the search
+    # over it reported ZNCCs up to 7.6 and accepted one as a match; the numpy twin found nothing.
+    h, w = 1100, 1200
+    src = (0.9 + 0.05 * _texture(rng, (h, w))).astype(np.float32)
+    dst = np.roll(src, 4, axis=1)
+    dst[1040:1095, 1080:1190] = 0.95  # saturated: every candidate below is flat
+    params = MatchParams(radius_px=6, margin_px=3.0, refine_px=0.5)
+    assert not inv_norms(integrals(dst), params.radius_px)[1050:1085, 1090:1180].any()
+    pts = np.array([[x, 1070] for x in range(1100, 1150, 5)], dtype=np.int64)
+    ranges = np.column_stack([pts[:, 0] + 1.0, pts[:, 0] + 8.0])
+    _, score, reason, _ = row_search(src, integrals(src), dst, integrals(dst), pts, ranges, params)
+    _, score2, reason2, _ = row_search_numpy(src, dst, pts, ranges, params)
+    np.testing.assert_array_equal(reason, reason2)
+    assert np.all(reason == MATCH_OUT_OF_RANGE)  # an all-zero profile: its best is its first sample
+    np.testing.assert_allclose(score, score2, atol=1e-6)

@@ -429,10 +429,25 @@ def integrals_numpy(img: NDArray[np.float32]) -> NDArray[np.float64]:
     return out
 
 
+@_nb.njit(cache=True, nogil=True, inline="always")
+def _is_flat(v, s, n_pix):  # pragma: no cover - compiled
+    """Whether a patch of ``n_pix`` pixels, sum ``s`` and ``v`` = sum of squared deviations, is flat.
+
+    The source patch's test of _row_search_kernel (std <= FLAT_REL_STD |mean| + FLAT_ABS_STD), and at
+    least the absolute floor 1e-12 per pixel. Relative, because ``v`` comes from float64 integral
+    images, whose box differences lose ~eps times the integral's value to cancellation: a flat patch
+    near the far corner of a bright 1100 x 1200 window has ``v`` ~ 1e-10, not 0, and with an absolute
+    floor alone its 1 / norm was ~6e4 and its ZNCCs anything (7.6 was accepted as a match).
+    """
+    lim = FLAT_REL_STD * abs(s) / n_pix + FLAT_ABS_STD
+    return v <= max(1e-12 * n_pix, n_pix * lim * lim)
+
+
 @_nb.njit(_nt.void(_nt.Array(_nt.float64, 3, "C", readonly=True), _nt.int64, _nt.float32[:, ::1]),
           cache=True, nogil=True, error_model="numpy")
 def _inv_norm_kernel(integ, r, out):  # pragma: no cover - compiled
-    """``out[y, x]`` = 1 / ||patch - mean|| of the (2r+1)^2 window centred on (x, y); 0 where flat or cut off."""
+    """``out[y, x]`` = 1 / ||patch - mean|| of the (2r+1)^2 window centred on (x, y); 0 where flat (_is_flat) or
+    cut off."""
     height, width = out.shape
     n_pix = (2 * r + 1) * (2 * r + 1)
     inv_n = 1.0 / n_pix
@@ -448,13 +463,14 @@ def _inv_norm_kernel(integ, r, out):  # pragma: no cover - compiled
             s = s_hi[x + r + 1] - s_lo[x + r + 1] - s_hi[x - r] + s_lo[x - r]
             q = q_hi[x + r + 1] - q_lo[x + r + 1] - q_hi[x - r] + q_lo[x - r]
             v = q - s * s * inv_n
-            flat = v <= tiny
+            flat = _is_flat(v, s, n_pix)
             out[y, x] = np.float32(0.0 if flat else 1.0) / np.float32(math.sqrt(max(v, tiny)))
 
 
 def inv_norms(integ: NDArray[np.float64], radius_px: int, out: NDArray[np.float32] | None = None
               ) -> NDArray[np.float32]:
-    """(H, W) per window centre, 1 / ||patch - mean|| from :func:`integrals` (0: flat or not inside)."""
+    """(H, W) per window centre, 1 / ||patch - mean|| from :func:`integrals` (0: not inside, or flat: std at most
+    ``FLAT_REL_STD`` times the mean, as the source patches' test)."""
     integ = np.ascontiguousarray(integ, dtype=np.float64)
     if integ.flags.writeable:
         integ = integ.view()
@@ -596,7 +612,7 @@ def _frac_zncc(cw, j0, integ, xf, y, r, n_pix):  # pragma: no cover - compiled
     q = ((1.0 - w) * (1.0 - w) * _box(integ, 1, x0, y, r) + 2.0 * w * (1.0 - w) * _box(integ, 2, x0, y, r)
          + w * w * _box(integ, 1, x0 + 1, y, r))
     var = q - s * s / n_pix
-    return num / math.sqrt(var) if var > 1e-12 * n_pix else 0.0
+    return 0.0 if _is_flat(var, s, n_pix) else num / math.sqrt(var)
 
 
 @_nb.njit(
@@ -802,11 +818,14 @@ def row_search_numpy(src, dst, pts_xy, ranges, params: MatchParams, margin_px: f
     reason = np.zeros(n, dtype=np.int8)
     curv = np.full(n, np.nan)
 
-    def zncc(a, b):
+    def zncc(a, p):
         a = a - a.mean()
-        b = b - b.mean()
-        den = np.sqrt((a * a).sum() * (b * b).sum())
-        return float((a * b).sum() / den) if (b * b).sum() > 1e-12 * b.size else 0.0
+        b = p - p.mean()
+        bb = (b * b).sum()
+        lim = FLAT_REL_STD * abs(p.mean()) + FLAT_ABS_STD  # the kernel's _is_flat
+        if bb <= max(1e-12 * b.size, b.size * lim * lim):
+            return 0.0
+        return float((a * b).sum() / np.sqrt((a * a).sum() * bb))
 
     def patch_at(xf, y):
         x0 = int(math.floor(xf))
