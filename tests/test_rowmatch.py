@@ -115,6 +115,12 @@ def test_row_search_checks_its_inputs(rng):
         row_search(img, ii, img, ii[:, :-1], np.zeros((1, 2), np.int64), np.zeros((1, 2)), PARAMS)
     with pytest.raises(ValueError, match=r"\(N, 2\)"):
         row_search(img, ii, img, ii, np.zeros((2, 2), np.int64), np.zeros((1, 2)), PARAMS)
+    # Regression: MatchParams allows refine_px up to step_px / 2, but the row search's candidates are 1 px
+    # apart whatever step_px says; past 0.5 px the refinement's samples left the correlations it had computed
+    # (cw[-1], cw[n_cand]: nothing checks those reads) and the box sums' columns.
+    with pytest.raises(ValueError, match=r"refine_px.*\[0, 0.5\].*got 1.0"):
+        row_search(img, ii, img, ii, np.zeros((1, 2), np.int64), np.zeros((1, 2)),
+                   MatchParams(step_px=2.0, refine_px=1.0))
 
 
 def test_rectification_puts_the_calibrated_curves_on_rows(small_calibration):

@@ -760,6 +760,11 @@ def row_search(src: NDArray[np.float32], src_integ: NDArray[np.float64], dst: ND
     """
     r = params.radius_px
     margin = params.margin_px if margin_px is None else float(margin_px)
+    # The kernel's refinement reads the correlations of the columns either side of its samples, unchecked:
+    # they exist only while the samples stay within half a candidate (1 px here, whatever step_px says).
+    if not 0 <= params.refine_px <= 0.5:
+        raise ValueError(f"row_search needs refine_px in [0, 0.5] px (its candidates are 1 px apart), got "
+                         f"{params.refine_px}; pass replace(params, refine_px=...) with at most 0.5")
     src = np.ascontiguousarray(src, dtype=np.float32)
     dst = np.ascontiguousarray(dst, dtype=np.float32)
     if src.flags.writeable:
