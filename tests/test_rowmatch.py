@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from prismdepth.depth import DepthParams, depth_cycle
+from prismdepth.depth import DepthParams, depth_band, depth_cycle
 from prismdepth.match import (MATCH_AMBIGUOUS, MATCH_FLAT, MATCH_LOW_SCORE, MATCH_OK, MATCH_OUT_OF_RANGE,
                               MatchParams)
 from prismdepth.rowmatch import (build_rectification, integrals, integrals_numpy, inv_norms, release_scratch,
@@ -227,3 +227,13 @@ def test_a_saturated_region_far_from_the_integrals_origin_is_flat(rng):
     np.testing.assert_array_equal(reason, reason2)
     assert np.all(reason == MATCH_OUT_OF_RANGE)  # an all-zero profile: its best is its first sample
     np.testing.assert_allclose(score, score2, atol=1e-6)
+
+
+def test_rows_matcher_ignores_the_curves_matchers_step(small_calibration):
+    # Regression: match_rows replaced refine_px (0.5) in params.match, whose MatchParams check it against
+    # step_px / 2: a finer step for the curves matcher (0.5 px here) made every rows frame raise, about a
+    # parameter the rows matcher does not use (its candidates are 1 px apart).
+    params = DepthParams(matcher="rows", match=MatchParams(step_px=0.5, refine_px=0.25))
+    blank = np.zeros((616, 820, 3), np.uint8)
+    r = depth_band(small_calibration.tables, "green", blank, params)
+    assert len(r.u_px) == 0

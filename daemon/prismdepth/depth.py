@@ -540,7 +540,8 @@ def match_rows(t: BandTables, rect, left: NDArray[np.float32], right: NDArray[np
     s_k = np.ascontiguousarray(rect.s_px[:, y, x].T, dtype=np.float64)  # (N, K)
     s_lo, s_hi = s_k.min(axis=1), s_k.max(axis=1)
     fwd = np.column_stack([x + s_lo, x + s_hi])
-    mp = replace(params.match, refine_px=params.rows_refine_px, margin_px=params.rows_margin_px)
+    # step_px = 1: the rows matcher's candidates are whole columns (MatchParams checks refine_px against it)
+    mp = replace(params.match, step_px=1.0, refine_px=params.rows_refine_px, margin_px=params.rows_margin_px)
     ii_shape = (3, left.shape[0] + 1, left.shape[1] + 1)
     left_ii, right_ii = scratch("integ_left", ii_shape, np.float64), scratch("integ_right", ii_shape, np.float64)
 
