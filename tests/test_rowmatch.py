@@ -237,3 +237,19 @@ def test_rows_matcher_ignores_the_curves_matchers_step(small_calibration):
     blank = np.zeros((616, 820, 3), np.uint8)
     r = depth_band(small_calibration.tables, "green", blank, params)
     assert len(r.u_px) == 0
+
+
+@pytest.mark.parametrize("margin_px", [0.0, 1.0])
+def test_a_search_too_short_for_a_peak_is_out_of_range_in_both_twins(rng, margin_px):
+    # Regression: a range within one pixel leaves 0 (margin 0) or 2 (margin 1: the reverse search's default)
+    # candidates. The kernel called that MATCH_NAN ("NaN or a zero-length curve"); its twin said
+    # MATCH_OUT_OF_RANGE for 2 and crashed (argmax of nothing) for 0. With fewer than 3 candidates any
+    # best sample is at an end of the search: out of range.
+    src = _texture(rng, (40, 60))
+    dst = _shifted(src, 3.0)
+    pts = np.array([[30, 20]], dtype=np.int64)
+    ranges = np.array([[33.2, 33.7]])
+    params = replace(PARAMS, margin_px=margin_px)
+    got = row_search(src, integrals(src), dst, integrals(dst), pts, ranges, params)[2]
+    want = row_search_numpy(src, dst, pts, ranges, params)[2]
+    assert got[0] == want[0] == MATCH_OUT_OF_RANGE

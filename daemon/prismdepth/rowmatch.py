@@ -47,7 +47,7 @@ from numba.extending import intrinsic as _intrinsic
 from numpy.typing import NDArray
 
 from .match import (_PLAIN_CORR, _VW, FLAT_ABS_STD, FLAT_REL_STD, MATCH_DST_OUTSIDE, MATCH_NAN, MATCH_OK,
-                    MatchParams, _share)
+                    MATCH_OUT_OF_RANGE, MatchParams, _share)
 
 __all__ = ["Rectification", "build_rectification", "row_search", "row_search_numpy", "integrals", "integrals_numpy",
            "inv_norms", "remap", "scratch", "release_scratch"]
@@ -672,7 +672,10 @@ def _row_search_kernel(src, src_integ, dst, integ, inv, pts, ranges, prm, out_x,
         j0 = int(math.ceil(c_lo - margin))
         j1 = int(math.floor(c_hi + margin))
         n_cand = j1 - j0 + 1
-        if n_cand < 3 or n_cand > MAX_CANDIDATES:
+        if n_cand < 3:
+            out_reason[i] = 5  # MATCH_OUT_OF_RANGE: any best of < 3 samples is at an end of the search
+            continue
+        if n_cand > MAX_CANDIDATES:
             out_reason[i] = 1  # MATCH_NAN: no usable span (build_rectification refuses longer ones)
             continue
         n_vec = (n_cand + _VW - 1) // _VW
@@ -852,6 +855,9 @@ def row_search_numpy(src, dst, pts_xy, ranges, params: MatchParams, margin_px: f
             reason[i] = 3
             continue
         j0, j1 = int(math.ceil(c_lo - margin)), int(math.floor(c_hi + margin))
+        if j1 - j0 + 1 < 3:
+            reason[i] = MATCH_OUT_OF_RANGE
+            continue
         if j0 - r < 0 or j1 + r >= dst.shape[1] or y + r >= dst.shape[0]:
             reason[i] = MATCH_DST_OUTSIDE
             continue
