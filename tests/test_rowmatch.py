@@ -253,3 +253,21 @@ def test_a_search_too_short_for_a_peak_is_out_of_range_in_both_twins(rng, margin
     got = row_search(src, integrals(src), dst, integrals(dst), pts, ranges, params)[2]
     want = row_search_numpy(src, dst, pts, ranges, params)[2]
     assert got[0] == want[0] == MATCH_OUT_OF_RANGE
+
+
+def test_integrals_and_inv_norms_check_the_buffers_they_are_given(rng):
+    # Regression: neither checked ``out`` (nor inv_norms its integrals) against the image, and their kernels
+    # index unchecked: a buffer for a smaller band's window was written (or read) past its end. Here the
+    # too-small arrays are views of larger blocks, so the old code scribbled inside memory the test owns.
+    img = _texture(rng, (30, 40))
+    block = np.zeros(20000)
+    with pytest.raises(ValueError, match=r"integrals.*\(3, 31, 41\).*got \(3, 5, 5\)"):
+        integrals(img, out=block[:75].reshape(3, 5, 5))
+    assert not block[75:].any()
+    ii = integrals(img)
+    small = block[:3 * 11 * 11].reshape(3, 11, 11)
+    small[:] = ii[:, :11, :11]
+    with pytest.raises(ValueError, match=r"inv_norms.*\(10, 10\).*got \(40, 50\)"):
+        inv_norms(small, 3, out=np.empty((40, 50), np.float32))
+    with pytest.raises(ValueError, match=r"inv_norms.*integrals\(\).*\(3, H \+ 1, W \+ 1\).*got \(2, 31, 41\)"):
+        inv_norms(ii[:2].copy(), 3)

@@ -411,8 +411,12 @@ def integrals(img: NDArray[np.float32], out: NDArray[np.float64] | None = None) 
     if img.flags.writeable:
         img = img.view()
         img.flags.writeable = False
+    want = (3, img.shape[0] + 1, img.shape[1] + 1)
     if out is None:
-        out = np.empty((3, img.shape[0] + 1, img.shape[1] + 1))
+        out = np.empty(want)
+    elif out.shape != want:  # the kernel writes unchecked
+        raise ValueError(f"integrals of a {img.shape} image need out of shape {want}, got {out.shape}; "
+                         f"ask scratch() for this shape")
     _integrals_kernel(img, out)
     return out
 
@@ -475,8 +479,15 @@ def inv_norms(integ: NDArray[np.float64], radius_px: int, out: NDArray[np.float3
     if integ.flags.writeable:
         integ = integ.view()
         integ.flags.writeable = False
+    # The kernel indexes unchecked: the integrals must have their three planes, and out the image's shape.
+    if integ.ndim != 3 or integ.shape[0] != 3:
+        raise ValueError(f"inv_norms needs integrals() of an (H, W) image, shape (3, H + 1, W + 1), got {integ.shape}")
+    want = (integ.shape[1] - 1, integ.shape[2] - 1)
     if out is None:
-        out = np.empty((integ.shape[1] - 1, integ.shape[2] - 1), dtype=np.float32)
+        out = np.empty(want, dtype=np.float32)
+    elif out.shape != want:
+        raise ValueError(f"inv_norms of integrals {integ.shape} need out of shape {want}, got {out.shape}; "
+                         f"ask scratch() for this shape")
     _inv_norm_kernel(integ, int(radius_px), out)
     return out
 
