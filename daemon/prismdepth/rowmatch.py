@@ -233,7 +233,8 @@ def build_rectification(t, shape: tuple[int, int], radius_px: int, margin_px: fl
     ``radius_px`` and ``margin_px`` size the window: every masked pixel's
     patch, and every candidate of its search (its ``s_px`` span plus
     ``margin_px``) with its patch and the SIMD block's overrun, lie inside.
-    Raises ValueError when the tables give no usable geometry.
+    Raises ValueError when the tables give no usable geometry, or curves longer
+    than :data:`MAX_CANDIDATES` columns with ``margin_px`` either side.
     """
     g = t.grid
     epi = np.asarray(t.epi, dtype=np.float64)
@@ -764,7 +765,7 @@ def row_search(src: NDArray[np.float32], src_integ: NDArray[np.float64], dst: ND
     end of the search, must reach ``min_zncc``, must beat every other local
     maximum by ``uniqueness``; a parabola through it and its neighbours, a
     second one through samples ``refine_px`` either side of the first vertex
-    (columns blended linearly), and the peak must lie within (x_lo, x_hi).
+    (columns blended linearly), and the peak must lie within [x_lo, x_hi].
 
     ``src_integ`` and ``integ`` are :func:`integrals` of ``src`` and ``dst``;
     ``use_scratch`` keeps a per-thread buffer for the norms (see :func:`scratch`). Returns ``(x, score, reason,
