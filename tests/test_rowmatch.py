@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from prismdepth.depth import DepthParams, depth_cycle
+from prismdepth.depth import DepthParams, depth_band, depth_cycle
 from prismdepth.match import (MATCH_AMBIGUOUS, MATCH_FLAT, MATCH_LOW_SCORE, MATCH_OK, MATCH_OUT_OF_RANGE,
                               MatchParams)
 from prismdepth.rowmatch import (build_rectification, integrals, integrals_numpy, inv_norms, release_scratch,
@@ -115,6 +115,12 @@ def test_row_search_checks_its_inputs(rng):
         row_search(img, ii, img, ii[:, :-1], np.zeros((1, 2), np.int64), np.zeros((1, 2)), PARAMS)
     with pytest.raises(ValueError, match=r"\(N, 2\)"):
         row_search(img, ii, img, ii, np.zeros((2, 2), np.int64), np.zeros((1, 2)), PARAMS)
+    # Regression: MatchParams allows refine_px up to step_px / 2, but the row search's candidates are 1 px
+    # apart whatever step_px says; past 0.5 px the refinement's samples left the correlations it had computed
+    # (cw[-1], cw[n_cand]: nothing checks those reads) and the box sums' columns.
+    with pytest.raises(ValueError, match=r"refine_px.*\[0, 0.5\].*got 1.0"):
+        row_search(img, ii, img, ii, np.zeros((1, 2), np.int64), np.zeros((1, 2)),
+                   MatchParams(step_px=2.0, refine_px=1.0))
 
 
 def test_rectification_puts_the_calibrated_curves_on_rows(small_calibration):
@@ -201,3 +207,67 @@ def test_scratch_buffers_are_reused_per_thread_and_grow_to_the_largest_shape():
     assert not np.shares_memory(other[0], c)  # per thread
     release_scratch()
     assert not np.shares_memory(scratch("t", (4, 5), np.float32), c)
+
+
+def test_a_saturated_region_far_from_the_integrals_origin_is_flat(rng):
+    # Regression: the dst norms' flat test was absolute (variance <= 1e-12 per pixel) while the float64
+    # integral images of a bright window this size lose ~1e-10 of a box's variance to cancellation. A
+    # saturated (flat) dst patch near the far corner then got 1 / norm ~ 6e4 instead of 0, and the search
+    # over it reported ZNCCs up to 7.6 and accepted one as a match; the numpy twin found nothing.
+    h, w = 1100, 1200
+    src = (0.9 + 0.05 * _texture(rng, (h, w))).astype(np.float32)
+    dst = np.roll(src, 4, axis=1)
+    dst[1040:1095, 1080:1190] = 0.95  # saturated: every candidate below is flat
+    params = MatchParams(radius_px=6, margin_px=3.0, refine_px=0.5)
+    assert not inv_norms(integrals(dst), params.radius_px)[1050:1085, 1090:1180].any()
+    pts = np.array([[x, 1070] for x in range(1100, 1150, 5)], dtype=np.int64)
+    ranges = np.column_stack([pts[:, 0] + 1.0, pts[:, 0] + 8.0])
+    _, score, reason, _ = row_search(src, integrals(src), dst, integrals(dst), pts, ranges, params)
+    _, score2, reason2, _ = row_search_numpy(src, dst, pts, ranges, params)
+    np.testing.assert_array_equal(reason, reason2)
+    assert np.all(reason == MATCH_OUT_OF_RANGE)  # an all-zero profile: its best is its first sample
+    np.testing.assert_allclose(score, score2, atol=1e-6)
+
+
+def test_rows_matcher_ignores_the_curves_matchers_step(small_calibration):
+    # Regression: match_rows replaced refine_px (0.5) in params.match, whose MatchParams check it against
+    # step_px / 2: a finer step for the curves matcher (0.5 px here) made every rows frame raise, about a
+    # parameter the rows matcher does not use (its candidates are 1 px apart).
+    params = DepthParams(matcher="rows", match=MatchParams(step_px=0.5, refine_px=0.25))
+    blank = np.zeros((616, 820, 3), np.uint8)
+    r = depth_band(small_calibration.tables, "green", blank, params)
+    assert len(r.u_px) == 0
+
+
+@pytest.mark.parametrize("margin_px", [0.0, 1.0])
+def test_a_search_too_short_for_a_peak_is_out_of_range_in_both_twins(rng, margin_px):
+    # Regression: a range within one pixel leaves 0 (margin 0) or 2 (margin 1: the reverse search's default)
+    # candidates. The kernel called that MATCH_NAN ("NaN or a zero-length curve"); its twin said
+    # MATCH_OUT_OF_RANGE for 2 and crashed (argmax of nothing) for 0. With fewer than 3 candidates any
+    # best sample is at an end of the search: out of range.
+    src = _texture(rng, (40, 60))
+    dst = _shifted(src, 3.0)
+    pts = np.array([[30, 20]], dtype=np.int64)
+    ranges = np.array([[33.2, 33.7]])
+    params = replace(PARAMS, margin_px=margin_px)
+    got = row_search(src, integrals(src), dst, integrals(dst), pts, ranges, params)[2]
+    want = row_search_numpy(src, dst, pts, ranges, params)[2]
+    assert got[0] == want[0] == MATCH_OUT_OF_RANGE
+
+
+def test_integrals_and_inv_norms_check_the_buffers_they_are_given(rng):
+    # Regression: neither checked ``out`` (nor inv_norms its integrals) against the image, and their kernels
+    # index unchecked: a buffer for a smaller band's window was written (or read) past its end. Here the
+    # too-small arrays are views of larger blocks, so the old code scribbled inside memory the test owns.
+    img = _texture(rng, (30, 40))
+    block = np.zeros(20000)
+    with pytest.raises(ValueError, match=r"integrals.*\(3, 31, 41\).*got \(3, 5, 5\)"):
+        integrals(img, out=block[:75].reshape(3, 5, 5))
+    assert not block[75:].any()
+    ii = integrals(img)
+    small = block[:3 * 11 * 11].reshape(3, 11, 11)
+    small[:] = ii[:, :11, :11]
+    with pytest.raises(ValueError, match=r"inv_norms.*\(10, 10\).*got \(40, 50\)"):
+        inv_norms(small, 3, out=np.empty((40, 50), np.float32))
+    with pytest.raises(ValueError, match=r"inv_norms.*integrals\(\).*\(3, H \+ 1, W \+ 1\).*got \(2, 31, 41\)"):
+        inv_norms(ii[:2].copy(), 3)

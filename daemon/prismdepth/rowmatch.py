@@ -47,7 +47,7 @@ from numba.extending import intrinsic as _intrinsic
 from numpy.typing import NDArray
 
 from .match import (_PLAIN_CORR, _VW, FLAT_ABS_STD, FLAT_REL_STD, MATCH_DST_OUTSIDE, MATCH_NAN, MATCH_OK,
-                    MatchParams, _share)
+                    MATCH_OUT_OF_RANGE, MatchParams, _share)
 
 __all__ = ["Rectification", "build_rectification", "row_search", "row_search_numpy", "integrals", "integrals_numpy",
            "inv_norms", "remap", "scratch", "release_scratch"]
@@ -233,7 +233,8 @@ def build_rectification(t, shape: tuple[int, int], radius_px: int, margin_px: fl
     ``radius_px`` and ``margin_px`` size the window: every masked pixel's
     patch, and every candidate of its search (its ``s_px`` span plus
     ``margin_px``) with its patch and the SIMD block's overrun, lie inside.
-    Raises ValueError when the tables give no usable geometry.
+    Raises ValueError when the tables give no usable geometry, or curves longer
+    than :data:`MAX_CANDIDATES` columns with ``margin_px`` either side.
     """
     g = t.grid
     epi = np.asarray(t.epi, dtype=np.float64)
@@ -411,8 +412,12 @@ def integrals(img: NDArray[np.float32], out: NDArray[np.float64] | None = None) 
     if img.flags.writeable:
         img = img.view()
         img.flags.writeable = False
+    want = (3, img.shape[0] + 1, img.shape[1] + 1)
     if out is None:
-        out = np.empty((3, img.shape[0] + 1, img.shape[1] + 1))
+        out = np.empty(want)
+    elif out.shape != want:  # the kernel writes unchecked
+        raise ValueError(f"integrals of a {img.shape} image need out of shape {want}, got {out.shape}; "
+                         f"ask scratch() for this shape")
     _integrals_kernel(img, out)
     return out
 
@@ -429,10 +434,25 @@ def integrals_numpy(img: NDArray[np.float32]) -> NDArray[np.float64]:
     return out
 
 
+@_nb.njit(cache=True, nogil=True, inline="always")
+def _is_flat(v, s, n_pix):  # pragma: no cover - compiled
+    """Whether a patch of ``n_pix`` pixels, sum ``s`` and ``v`` = sum of squared deviations, is flat.
+
+    The source patch's test of _row_search_kernel (std <= FLAT_REL_STD |mean| + FLAT_ABS_STD), and at
+    least the absolute floor 1e-12 per pixel. Relative, because ``v`` comes from float64 integral
+    images, whose box differences lose ~eps times the integral's value to cancellation: a flat patch
+    near the far corner of a bright 1100 x 1200 window has ``v`` ~ 1e-10, not 0, and with an absolute
+    floor alone its 1 / norm was ~6e4 and its ZNCCs anything (7.6 was accepted as a match).
+    """
+    lim = FLAT_REL_STD * abs(s) / n_pix + FLAT_ABS_STD
+    return v <= max(1e-12 * n_pix, n_pix * lim * lim)
+
+
 @_nb.njit(_nt.void(_nt.Array(_nt.float64, 3, "C", readonly=True), _nt.int64, _nt.float32[:, ::1]),
           cache=True, nogil=True, error_model="numpy")
 def _inv_norm_kernel(integ, r, out):  # pragma: no cover - compiled
-    """``out[y, x]`` = 1 / ||patch - mean|| of the (2r+1)^2 window centred on (x, y); 0 where flat or cut off."""
+    """``out[y, x]`` = 1 / ||patch - mean|| of the (2r+1)^2 window centred on (x, y); 0 where flat (_is_flat) or
+    cut off."""
     height, width = out.shape
     n_pix = (2 * r + 1) * (2 * r + 1)
     inv_n = 1.0 / n_pix
@@ -448,19 +468,27 @@ def _inv_norm_kernel(integ, r, out):  # pragma: no cover - compiled
             s = s_hi[x + r + 1] - s_lo[x + r + 1] - s_hi[x - r] + s_lo[x - r]
             q = q_hi[x + r + 1] - q_lo[x + r + 1] - q_hi[x - r] + q_lo[x - r]
             v = q - s * s * inv_n
-            flat = v <= tiny
+            flat = _is_flat(v, s, n_pix)
             out[y, x] = np.float32(0.0 if flat else 1.0) / np.float32(math.sqrt(max(v, tiny)))
 
 
 def inv_norms(integ: NDArray[np.float64], radius_px: int, out: NDArray[np.float32] | None = None
               ) -> NDArray[np.float32]:
-    """(H, W) per window centre, 1 / ||patch - mean|| from :func:`integrals` (0: flat or not inside)."""
+    """(H, W) per window centre, 1 / ||patch - mean|| from :func:`integrals` (0: not inside, or flat: std at most
+    ``FLAT_REL_STD`` times the mean, as the source patches' test)."""
     integ = np.ascontiguousarray(integ, dtype=np.float64)
     if integ.flags.writeable:
         integ = integ.view()
         integ.flags.writeable = False
+    # The kernel indexes unchecked: the integrals must have their three planes, and out the image's shape.
+    if integ.ndim != 3 or integ.shape[0] != 3:
+        raise ValueError(f"inv_norms needs integrals() of an (H, W) image, shape (3, H + 1, W + 1), got {integ.shape}")
+    want = (integ.shape[1] - 1, integ.shape[2] - 1)
     if out is None:
-        out = np.empty((integ.shape[1] - 1, integ.shape[2] - 1), dtype=np.float32)
+        out = np.empty(want, dtype=np.float32)
+    elif out.shape != want:
+        raise ValueError(f"inv_norms of integrals {integ.shape} need out of shape {want}, got {out.shape}; "
+                         f"ask scratch() for this shape")
     _inv_norm_kernel(integ, int(radius_px), out)
     return out
 
@@ -596,7 +624,7 @@ def _frac_zncc(cw, j0, integ, xf, y, r, n_pix):  # pragma: no cover - compiled
     q = ((1.0 - w) * (1.0 - w) * _box(integ, 1, x0, y, r) + 2.0 * w * (1.0 - w) * _box(integ, 2, x0, y, r)
          + w * w * _box(integ, 1, x0 + 1, y, r))
     var = q - s * s / n_pix
-    return num / math.sqrt(var) if var > 1e-12 * n_pix else 0.0
+    return 0.0 if _is_flat(var, s, n_pix) else num / math.sqrt(var)
 
 
 @_nb.njit(
@@ -656,7 +684,10 @@ def _row_search_kernel(src, src_integ, dst, integ, inv, pts, ranges, prm, out_x,
         j0 = int(math.ceil(c_lo - margin))
         j1 = int(math.floor(c_hi + margin))
         n_cand = j1 - j0 + 1
-        if n_cand < 3 or n_cand > MAX_CANDIDATES:
+        if n_cand < 3:
+            out_reason[i] = 5  # MATCH_OUT_OF_RANGE: any best of < 3 samples is at an end of the search
+            continue
+        if n_cand > MAX_CANDIDATES:
             out_reason[i] = 1  # MATCH_NAN: no usable span (build_rectification refuses longer ones)
             continue
         n_vec = (n_cand + _VW - 1) // _VW
@@ -734,7 +765,7 @@ def row_search(src: NDArray[np.float32], src_integ: NDArray[np.float64], dst: ND
     end of the search, must reach ``min_zncc``, must beat every other local
     maximum by ``uniqueness``; a parabola through it and its neighbours, a
     second one through samples ``refine_px`` either side of the first vertex
-    (columns blended linearly), and the peak must lie within (x_lo, x_hi).
+    (columns blended linearly), and the peak must lie within [x_lo, x_hi].
 
     ``src_integ`` and ``integ`` are :func:`integrals` of ``src`` and ``dst``;
     ``use_scratch`` keeps a per-thread buffer for the norms (see :func:`scratch`). Returns ``(x, score, reason,
@@ -744,6 +775,11 @@ def row_search(src: NDArray[np.float32], src_integ: NDArray[np.float64], dst: ND
     """
     r = params.radius_px
     margin = params.margin_px if margin_px is None else float(margin_px)
+    # The kernel's refinement reads the correlations of the columns either side of its samples, unchecked:
+    # they exist only while the samples stay within half a candidate (1 px here, whatever step_px says).
+    if not 0 <= params.refine_px <= 0.5:
+        raise ValueError(f"row_search needs refine_px in [0, 0.5] px (its candidates are 1 px apart), got "
+                         f"{params.refine_px}; pass replace(params, refine_px=...) with at most 0.5")
     src = np.ascontiguousarray(src, dtype=np.float32)
     dst = np.ascontiguousarray(dst, dtype=np.float32)
     if src.flags.writeable:
@@ -802,11 +838,14 @@ def row_search_numpy(src, dst, pts_xy, ranges, params: MatchParams, margin_px: f
     reason = np.zeros(n, dtype=np.int8)
     curv = np.full(n, np.nan)
 
-    def zncc(a, b):
+    def zncc(a, p):
         a = a - a.mean()
-        b = b - b.mean()
-        den = np.sqrt((a * a).sum() * (b * b).sum())
-        return float((a * b).sum() / den) if (b * b).sum() > 1e-12 * b.size else 0.0
+        b = p - p.mean()
+        bb = (b * b).sum()
+        lim = FLAT_REL_STD * abs(p.mean()) + FLAT_ABS_STD  # the kernel's _is_flat
+        if bb <= max(1e-12 * b.size, b.size * lim * lim):
+            return 0.0
+        return float((a * b).sum() / np.sqrt((a * a).sum() * bb))
 
     def patch_at(xf, y):
         x0 = int(math.floor(xf))
@@ -828,6 +867,9 @@ def row_search_numpy(src, dst, pts_xy, ranges, params: MatchParams, margin_px: f
             reason[i] = 3
             continue
         j0, j1 = int(math.ceil(c_lo - margin)), int(math.floor(c_hi + margin))
+        if j1 - j0 + 1 < 3:
+            reason[i] = MATCH_OUT_OF_RANGE
+            continue
         if j0 - r < 0 or j1 + r >= dst.shape[1] or y + r >= dst.shape[0]:
             reason[i] = MATCH_DST_OUTSIDE
             continue
