@@ -144,7 +144,7 @@ def test_rectification_puts_the_calibrated_curves_on_rows(small_calibration):
 def test_rectification_refuses_tables_without_curves(small_calibration):
     t = small_calibration.tables.bands["green"]
     empty = replace(t, epi=np.full_like(np.asarray(t.epi), np.nan))
-    with pytest.raises(ValueError, match="calibrated grid nodes"):
+    with pytest.raises(ValueError, match="grid nodes calibrated at every distance.*recalibrate"):
         build_rectification(empty, (616, 820), radius_px=6, margin_px=6.0)
 
 
@@ -271,3 +271,13 @@ def test_integrals_and_inv_norms_check_the_buffers_they_are_given(rng):
         inv_norms(small, 3, out=np.empty((40, 50), np.float32))
     with pytest.raises(ValueError, match=r"inv_norms.*integrals\(\).*\(3, H \+ 1, W \+ 1\).*got \(2, 31, 41\)"):
         inv_norms(ii[:2].copy(), 3)
+
+
+def test_the_reverse_searchs_margin_is_within_the_rectification_too(small_calibration):
+    # The window and the span check take the larger of the two searches' margins: a reverse search
+    # longer than the kernel takes is refused at start, not a band of silently failed checks.
+    from prismdepth.depth import _rectification
+
+    t = small_calibration.tables.bands["green"]
+    with pytest.raises(ValueError, match="searches at most 128 columns"):
+        _rectification(t, (616, 820), DepthParams(lr_margin_px=70.0), {})

@@ -471,14 +471,16 @@ def match_points(t: BandTables, channel: NDArray[np.float32], pts: NDArray[np.fl
 
 def _rectification(t: BandTables, shape: tuple[int, int], params: DepthParams, cache: dict):
     """The band's :class:`~prismdepth.rowmatch.Rectification`, built on first use (like _band_cache)."""
-    key = ("rows", t.band, shape, params.match.radius_px, params.rows_margin_px)
+    # The window and the span check cover both searches: the reverse one runs lr_margin_px past its span.
+    margin = max(params.rows_margin_px, params.lr_margin_px)
+    key = ("rows", t.band, shape, params.match.radius_px, margin)
     entry = cache.get(key)
     if entry is not None:
         return entry
     with _CACHE_LOCK:
         entry = cache.get(key)
         if entry is None:
-            entry = build_rectification(t, shape, params.match.radius_px, params.rows_margin_px)
+            entry = build_rectification(t, shape, params.match.radius_px, margin)
             for a in (entry.left_map, entry.right_map, entry.s_px, entry.mask):
                 a.flags.writeable = False
             cache[key] = entry

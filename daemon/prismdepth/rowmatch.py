@@ -240,23 +240,27 @@ def build_rectification(t, shape: tuple[int, int], radius_px: int, margin_px: fl
     epi = np.asarray(t.epi, dtype=np.float64)
     n_k = epi.shape[0]
     if n_k < 2:
-        raise ValueError(f"band {t.band!r}: the rectified matcher needs curves of >= 2 distances, got {n_k}")
+        raise ValueError(f"band {t.band!r}: the rows matcher needs curves of >= 2 calibrated distances, got {n_k}; "
+                         f"calibrate at more distances, or use the curves matcher ([depth] matcher = \"curves\")")
     uu = g.u0 + g.step * np.arange(g.nu)
     vv = g.v0 + g.step * np.arange(g.nv)
     grid_u, grid_v = np.meshgrid(uu, vv)
     known = np.all(np.isfinite(epi), axis=(0, 3))
     if known.sum() < 16:
-        raise ValueError(f"band {t.band!r}: {int(known.sum())} calibrated grid nodes, the rectification needs >= 16")
+        raise ValueError(f"band {t.band!r}: {int(known.sum())} grid nodes calibrated at every distance, the "
+                         f"rectification needs >= 16; check the calibration report's coverage and recalibrate")
     left_pts = np.column_stack([grid_u[known], grid_v[known]])
     right_pts = epi[:, known, :]  # (K, P, 2)
     p1 = np.repeat(left_pts[None], n_k, axis=0).reshape(-1, 2)
     p2 = right_pts.reshape(-1, 2)
     f_mat, _ = cv2.findFundamentalMat(p1, p2, cv2.FM_8POINT)
     if f_mat is None or f_mat.shape != (3, 3):
-        raise ValueError(f"band {t.band!r}: no fundamental matrix from the calibrated curves (degenerate tables?)")
+        raise ValueError(f"band {t.band!r}: no fundamental matrix from the calibrated curves (degenerate tables?); "
+                         f"recalibrate, or use the curves matcher ([depth] matcher = \"curves\")")
     ok, h1, h2 = cv2.stereoRectifyUncalibrated(p1, p2, f_mat, (shape[1], shape[0]))
     if not ok:
-        raise ValueError(f"band {t.band!r}: cv2.stereoRectifyUncalibrated failed on the calibrated curves")
+        raise ValueError(f"band {t.band!r}: cv2.stereoRectifyUncalibrated failed on the calibrated curves; "
+                         f"use the curves matcher ([depth] matcher = \"curves\")")
     # Rows-preserving normalisation: at the calibrated region's centre the rectified left half has
     # the frame's scale, no shear along rows, and the centre stays where it is.
     c = left_pts.mean(axis=0)
@@ -353,7 +357,7 @@ def build_rectification(t, shape: tuple[int, int], radius_px: int, margin_px: fl
     right_map = right_map.astype(np.float32)
     return Rectification(
         read_boxes=boxes, frame_shape=(int(shape[0]), int(shape[1])),
-        origin=(x0, y0), left_map=left_map.astype(np.float32), right_map=right_map.astype(np.float32),
+        origin=(x0, y0), left_map=left_map, right_map=right_map,
         s_px=s_px, mask=mask, h_left=hl,
         row_error_px={"p50": float(np.percentile(err_all, 50)), "p99": float(np.percentile(err_all, 99)),
                       "max": float(err_all.max()), "field_fit_p99": float(np.percentile(row_err, 99))},
@@ -619,10 +623,13 @@ def _frac_zncc(cw, j0, integ, xf, y, r, n_pix):  # pragma: no cover - compiled
     """
     x0 = int(math.floor(xf))
     w = xf - x0
-    num = (1.0 - w) * cw[x0 - j0] + w * cw[x0 + 1 - j0]
-    s = (1.0 - w) * _box(integ, 0, x0, y, r) + w * _box(integ, 0, x0 + 1, y, r)
+    # On a column exactly (w == 0) only that column: x0 + 1 may be past the search (an exact tie of
+    # the first parabola puts a refinement sample on the last candidate), and its weight is 0 anyway.
+    x1 = x0 + 1 if w > 0.0 else x0
+    num = (1.0 - w) * cw[x0 - j0] + w * cw[x1 - j0]
+    s = (1.0 - w) * _box(integ, 0, x0, y, r) + w * _box(integ, 0, x1, y, r)
     q = ((1.0 - w) * (1.0 - w) * _box(integ, 1, x0, y, r) + 2.0 * w * (1.0 - w) * _box(integ, 2, x0, y, r)
-         + w * w * _box(integ, 1, x0 + 1, y, r))
+         + w * w * _box(integ, 1, x1, y, r))
     var = q - s * s / n_pix
     return 0.0 if _is_flat(var, s, n_pix) else num / math.sqrt(var)
 
@@ -827,7 +834,12 @@ def row_search(src: NDArray[np.float32], src_integ: NDArray[np.float64], dst: ND
 
 
 def row_search_numpy(src, dst, pts_xy, ranges, params: MatchParams, margin_px: float | None = None):
-    """Plain-numpy twin of :func:`row_search`: every patch sampled and correlated directly (slow)."""
+    """Plain-numpy twin of :func:`row_search`: every patch sampled and correlated directly (slow).
+
+    It does not model the kernel's SIMD overrun: within 8 px of ``dst``'s right
+    edge the kernel reports ``MATCH_DST_OUTSIDE`` where this one matches (the
+    rectification's mask keeps points away from there).
+    """
     r = params.radius_px
     margin = params.margin_px if margin_px is None else float(margin_px)
     src = np.asarray(src, dtype=np.float64)
