@@ -22,8 +22,8 @@ from process start to the first points received.
 
 ``--json`` prints one object per mode plus ``startup``. ``--rows default``
 runs only the 30 fps and flat-out rows of one layout (``--layout``, default
-2x0: the packaged config's two workers, and two threads for a frame that
-runs alone) after a warm-up; ``--lr-check on|off`` sets the daemon's
+2x1, the packaged config's; threads 0 is two threads for a frame that runs
+alone) after a warm-up; ``--lr-check on|off`` sets the daemon's
 ``[depth] lr_check`` (default: the packaged config's).
 """
 
@@ -143,7 +143,7 @@ def _spawn(cmd: list[str], env: dict, log_path: Path) -> subprocess.Popen:
 
 
 def _config(path: Path, *, captures: Path, tables: Path, fps: float, endpoint: str, device: str,
-            workers: int = 2, frame_threads: int = 0, queue_frames: int = 3, queue_take: str = "newest",
+            workers: int = 2, frame_threads: int = 1, queue_frames: int = 3, queue_take: str = "newest",
             lr_check: bool | None = None) -> None:
     depth = "" if lr_check is None else f"[depth]\nlr_check = {'true' if lr_check else 'false'}\n"
     path.write_text(depth + f"""
@@ -173,7 +173,7 @@ interval_s = 1.0
 
 
 def _run_mode(args, name: str, fps: float, numba_cache: Path, seconds: float, warmup_s: float,
-              workers: int = 2, frame_threads: int = 0, queue_frames: int = 3, queue_take: str = "newest") -> dict:
+              workers: int = 2, frame_threads: int = 1, queue_frames: int = 3, queue_take: str = "newest") -> dict:
     lr_check = {"on": True, "off": False}.get(args.lr_check)
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -251,8 +251,8 @@ def main(argv=None) -> int:
                         help="[depth] lr_check of the daemon (default: the packaged config's)")
     parser.add_argument("--rows", choices=("all", "default"), default="all",
                         help="default: only the 30 fps and flat-out rows of the default layout and queue")
-    parser.add_argument("--layout", default=(2, 0), type=_layout, metavar="WORKERSxTHREADS",
-                        help="[pipeline] workers x frame_threads of the --rows default rows (default 2x0; "
+    parser.add_argument("--layout", default=(2, 1), type=_layout, metavar="WORKERSxTHREADS",
+                        help="[pipeline] workers x frame_threads of the --rows default rows (default 2x1; "
                              "threads 0: two while the other worker is idle)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
