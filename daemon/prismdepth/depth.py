@@ -408,8 +408,13 @@ def select_candidates(t: BandTables, channel: NDArray[np.float32], params: Depth
     release the GIL); default 1.
     """
     c = _band_cache(t, channel.shape, params, cache)
-    r = params.match.radius_px
-    region = channel[c.roi]
+    score = _banded_texture_score(channel[c.roi], params.match.radius_px, threads)
+    pts = select_points(score, c.mask[c.roi], params.cell_px, params.min_score).astype(np.float64)
+    return pts + (c.roi[1].start, c.roi[0].start)
+
+
+def _banded_texture_score(region: NDArray[np.float32], r: int, threads: int | None) -> NDArray[np.float32]:
+    """texture_score of ``region`` in _SCORE_BANDS bands of rows, each with a halo, shared by ``threads``."""
     score = np.empty(region.shape, dtype=np.float32)
     cuts = np.linspace(0, region.shape[0], _SCORE_BANDS + 1).astype(int)
     halo = r + 2  # the Sobel's row and the window's r rows, and one to spare
@@ -420,8 +425,7 @@ def select_candidates(t: BandTables, channel: NDArray[np.float32], params: Depth
         score[lo:hi] = texture_score(region[a:b], r)[lo - a:hi - a]
 
     _share(run, _SCORE_BANDS, 1 if threads is None else int(threads))
-    pts = select_points(score, c.mask[c.roi], params.cell_px, params.min_score).astype(np.float64)
-    return pts + (c.roi[1].start, c.roi[0].start)
+    return score
 
 
 def match_points(t: BandTables, channel: NDArray[np.float32], pts: NDArray[np.float64], params: DepthParams,
@@ -516,17 +520,7 @@ def select_row_candidates(rect, left: NDArray[np.float32], params: DepthParams,
                           threads: int | None = None) -> NDArray[np.int64]:
     """Recognisable points (N, 2) of the rectified left half, integer window (x, y): :func:`select_candidates`'s
     counterpart for the rows matcher (the same texture score and cells, on the rectified pixels)."""
-    r = params.match.radius_px
-    score = np.empty(left.shape, dtype=np.float32)
-    cuts = np.linspace(0, left.shape[0], _SCORE_BANDS + 1).astype(int)
-    halo = r + 2
-
-    def run(k):
-        lo, hi = cuts[k], cuts[k + 1]
-        a, b = max(0, lo - halo), min(left.shape[0], hi + halo)
-        score[lo:hi] = texture_score(left[a:b], r)[lo - a:hi - a]
-
-    _share(run, _SCORE_BANDS, 1 if threads is None else int(threads))
+    score = _banded_texture_score(left, params.match.radius_px, threads)
     return select_points(score, rect.mask, params.cell_px, params.min_score).astype(np.int64)
 
 

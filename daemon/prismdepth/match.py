@@ -534,7 +534,7 @@ def _zncc_at(flat, width, x, y, r, a_hat, offsets):  # pragma: no cover - compil
 _VW = 8  #: float32 lanes of one AVX2 vector
 
 
-def _make_corr_block(n_rows: int, n_vec: int):
+def _make_corr_block(n_rows: int, n_vec: int, tap_row_sets: int = 1):
     """An intrinsic computing ``n_rows`` x ``8 n_vec`` integer-position correlations.
 
     ``corr(dl, dl_off, ldw, a, size, out, out_off, out_ld)`` does, readably::
@@ -549,9 +549,15 @@ def _make_corr_block(n_rows: int, n_vec: int):
     all the taps, and numba's loop vectoriser cannot keep them there (its
     inner loop of ~20 columns reloads and stores them per tap: 4x slower in a
     micro-benchmark) and its SLP vectoriser is off. Up to 8 accumulators, so
-    the FMA latency (4 cycles) is hidden. Callers must keep every read inside
+    the FMA latency (4 cycles) is hidden. ``tap_row_sets = 2`` keeps a second
+    set for the patch's odd rows, added at the end: with one row of
+    candidates (prismdepth.rowmatch) there are only ``n_vec`` sums, and each
+    FMA waited for the one before on the same sum (13 x 13 taps: ~850 cycles
+    a point where the loads allow ~350). Callers must keep every read inside
     ``dl`` and every write inside ``out``: nothing is bounds-checked.
     """
+    if tap_row_sets not in (1, 2):
+        raise ValueError(f"tap_row_sets must be 1 or 2, got {tap_row_sets}")
 
     @_intrinsic
     def corr(typingctx, dl, dl_off, ldw, a, size, out, out_off, out_ld):
@@ -576,10 +582,10 @@ def _make_corr_block(n_rows: int, n_vec: int):
                                                  "llvm.fma.v8f32")
             undef = ir.Constant(vec, ir.Undefined)
             splat = ir.Constant(ir.VectorType(ir.IntType(32), _VW), [0] * _VW)
-            acc = [[cgutils.alloca_once_value(builder, ir.Constant(vec, [0.0] * _VW)) for _ in range(n_vec)]
-                   for _ in range(n_rows)]
-            with cgutils.for_range(builder, size) as loop_dy:
-                dy = loop_dy.index
+            acc = [[[cgutils.alloca_once_value(builder, ir.Constant(vec, [0.0] * _VW)) for _ in range(n_vec)]
+                    for _ in range(n_rows)] for _ in range(tap_row_sets)]
+
+            def taps(dy, which):
                 row = builder.add(dl_off, builder.mul(dy, ldw))
                 a_row = builder.mul(dy, size)
                 with cgutils.for_range(builder, size) as loop_dx:
@@ -593,13 +599,30 @@ def _make_corr_block(n_rows: int, n_vec: int):
                         for v in range(n_vec):
                             p = builder.gep(dl_data, [builder.add(rbase, ir.Constant(i64, _VW * v))])
                             x = builder.load(builder.bitcast(p, vec.as_pointer()), align=4, typ=vec)
-                            builder.store(builder.call(fma, [wv, x, builder.load(acc[rr][v], typ=vec)]), acc[rr][v])
+                            slot = acc[which][rr][v]
+                            builder.store(builder.call(fma, [wv, x, builder.load(slot, typ=vec)]), slot)
+
+            if tap_row_sets == 1:
+                with cgutils.for_range(builder, size) as loop_dy:
+                    taps(loop_dy.index, 0)
+            else:
+                two = ir.Constant(i64, 2)
+                n_pairs = builder.sdiv(size, two)
+                with cgutils.for_range(builder, n_pairs) as loop_p:
+                    dy0 = builder.mul(loop_p.index, two)
+                    taps(dy0, 0)
+                    taps(builder.add(dy0, ir.Constant(i64, 1)), 1)
+                with cgutils.for_range(builder, builder.sub(size, builder.mul(n_pairs, two))):
+                    taps(builder.sub(size, ir.Constant(i64, 1)), 0)
             for rr in range(n_rows):
                 for v in range(n_vec):
                     o = builder.add(builder.add(out_off, builder.mul(ir.Constant(i64, rr), out_ld)),
                                     ir.Constant(i64, _VW * v))
                     p = builder.gep(out_data, [o])
-                    builder.store(builder.load(acc[rr][v], typ=vec), builder.bitcast(p, vec.as_pointer()), align=4)
+                    total = builder.load(acc[0][rr][v], typ=vec)
+                    for extra in acc[1:]:
+                        total = builder.fadd(total, builder.load(extra[rr][v], typ=vec))
+                    builder.store(total, builder.bitcast(p, vec.as_pointer()), align=4)
             return context.get_dummy_value()
 
         return sig, codegen

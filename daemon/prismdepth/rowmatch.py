@@ -43,11 +43,10 @@ import cv2
 import numba as _nb
 import numpy as np
 from numba import types as _nt
-from numba.extending import intrinsic as _intrinsic
 from numpy.typing import NDArray
 
 from .match import (_PLAIN_CORR, _VW, FLAT_ABS_STD, FLAT_REL_STD, MATCH_DST_OUTSIDE, MATCH_NAN, MATCH_OK,
-                    MATCH_OUT_OF_RANGE, MatchParams, _share)
+                    MATCH_OUT_OF_RANGE, MatchParams, _make_corr_block, _share)
 
 __all__ = ["Rectification", "build_rectification", "row_search", "row_search_numpy", "integrals", "integrals_numpy",
            "inv_norms", "remap", "scratch", "release_scratch"]
@@ -497,91 +496,14 @@ def inv_norms(integ: NDArray[np.float64], radius_px: int, out: NDArray[np.float3
     return out
 
 
-def _make_row_corr(n_vec: int):
-    """An intrinsic computing one row of ``8 n_vec`` integer-position correlations.
-
-    ``corr(dl, dl_off, ldw, a, size, out)`` does, readably::
-
-        for x in range(8 * n_vec):
-            out[x] = sum(a[dy * size + dx] * dl[dl_off + dy * ldw + dx + x]
-                         for dy in range(size) for dx in range(size))
-
-    (float32, FMA), as ``prismdepth.match._make_corr_block(1, n_vec)`` but with
-    two sets of accumulators, for even and odd patch rows: with one row of
-    candidates there are only ``n_vec`` sums, and each FMA waited for the one
-    before on the same sum (4 cycles): 13 x 13 taps took ~850 cycles a point
-    where the loads allow ~350. Nothing is bounds-checked.
-    """
-
-    @_intrinsic
-    def corr(typingctx, dl, dl_off, ldw, a, size, out):
-        sig = _nt.void(dl, dl_off, ldw, a, size, out)
-
-        def codegen(context, builder, signature, args):
-            from llvmlite import ir
-            from numba.core import cgutils
-
-            st = signature.args
-            i64 = ir.IntType(64)
-            vec = ir.VectorType(ir.FloatType(), _VW)
-
-            def as_i64(k):
-                return context.cast(builder, args[k], st[k], _nt.int64)
-
-            dl_data = context.make_array(st[0])(context, builder, args[0]).data
-            a_data = context.make_array(st[3])(context, builder, args[3]).data
-            out_data = context.make_array(st[5])(context, builder, args[5]).data
-            dl_off, ldw, size = as_i64(1), as_i64(2), as_i64(4)
-            fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [vec, vec, vec]),
-                                                 "llvm.fma.v8f32")
-            undef = ir.Constant(vec, ir.Undefined)
-            splat = ir.Constant(ir.VectorType(ir.IntType(32), _VW), [0] * _VW)
-            acc = [[cgutils.alloca_once_value(builder, ir.Constant(vec, [0.0] * _VW)) for _ in range(n_vec)]
-                   for _ in range(2)]
-
-            def taps(dy, which):
-                row = builder.add(dl_off, builder.mul(dy, ldw))
-                a_row = builder.mul(dy, size)
-                with cgutils.for_range(builder, size) as loop_dx:
-                    dx = loop_dx.index
-                    w = builder.load(builder.gep(a_data, [builder.add(a_row, dx)]))
-                    wv = builder.shuffle_vector(builder.insert_element(undef, w, ir.Constant(ir.IntType(32), 0)),
-                                                undef, splat)
-                    base = builder.add(row, dx)
-                    for v in range(n_vec):
-                        p = builder.gep(dl_data, [builder.add(base, ir.Constant(i64, _VW * v))])
-                        x = builder.load(builder.bitcast(p, vec.as_pointer()), align=4, typ=vec)
-                        builder.store(builder.call(fma, [wv, x, builder.load(acc[which][v], typ=vec)]),
-                                      acc[which][v])
-
-            two = ir.Constant(i64, 2)
-            n_pairs = builder.sdiv(size, two)
-            with cgutils.for_range(builder, n_pairs) as loop_p:
-                dy0 = builder.mul(loop_p.index, two)
-                # The two rows' taps interleaved per column would be better still; row by row, the
-                # out-of-order core overlaps the two chains well enough.
-                taps(dy0, 0)
-                taps(builder.add(dy0, ir.Constant(i64, 1)), 1)
-            with cgutils.for_range(builder, builder.sub(size, builder.mul(n_pairs, two))):
-                taps(builder.sub(size, ir.Constant(i64, 1)), 0)
-            for v in range(n_vec):
-                p = builder.gep(out_data, [ir.Constant(i64, _VW * v)])
-                total = builder.fadd(builder.load(acc[0][v], typ=vec), builder.load(acc[1][v], typ=vec))
-                builder.store(total, builder.bitcast(p, vec.as_pointer()), align=4)
-            return context.get_dummy_value()
-
-        return sig, codegen
-
-    return corr
-
-
-_row_corr_1, _row_corr_2, _row_corr_3, _row_corr_4 = (_make_row_corr(n) for n in (1, 2, 3, 4))
+# One row of candidates, two accumulator sets (see prismdepth.match._make_corr_block's tap_row_sets)
+_row_corr_1, _row_corr_2, _row_corr_3, _row_corr_4 = (_make_corr_block(1, n, tap_row_sets=2) for n in (1, 2, 3, 4))
 
 
 @_nb.njit(_nt.void(_nt.float32[::1], _nt.int64, _nt.int64, _nt.float32[::1], _nt.int64, _nt.float32[::1],
                    _nt.int64), cache=True, nogil=True)
 def _row_corr(dl, dl_off, ldw, a, size, out, n_vec):  # pragma: no cover - compiled
-    """``8 n_vec`` (n_vec 1..4) correlations of one row; see _make_row_corr."""
+    """``8 n_vec`` (n_vec 1..4) correlations of one row: ``out[x] = sum(a * dl[patch at column x])``."""
     if _PLAIN_CORR:
         for x in range(_VW * n_vec):
             s = np.float32(0.0)
@@ -590,13 +512,13 @@ def _row_corr(dl, dl_off, ldw, a, size, out, n_vec):  # pragma: no cover - compi
                     s += a[dy * size + dx] * dl[dl_off + dy * ldw + dx + x]
             out[x] = s
     elif n_vec == 4:
-        _row_corr_4(dl, dl_off, ldw, a, size, out)
+        _row_corr_4(dl, dl_off, ldw, a, size, out, 0, 0)
     elif n_vec == 3:
-        _row_corr_3(dl, dl_off, ldw, a, size, out)
+        _row_corr_3(dl, dl_off, ldw, a, size, out, 0, 0)
     elif n_vec == 2:
-        _row_corr_2(dl, dl_off, ldw, a, size, out)
+        _row_corr_2(dl, dl_off, ldw, a, size, out, 0, 0)
     else:
-        _row_corr_1(dl, dl_off, ldw, a, size, out)
+        _row_corr_1(dl, dl_off, ldw, a, size, out, 0, 0)
 
 
 _F4_2D_RO = _nt.Array(_nt.float32, 2, "C", readonly=True)
