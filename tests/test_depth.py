@@ -227,7 +227,7 @@ def test_combining_the_bands_matches_reference():
 
 
 def test_curve_kernel_matches_lattice_bilinear(rng):
-    from prismdepth.depth import _bilinear_kernel
+    from prismdepth.lookup import _bilinear_kernel
     from prismdepth.lattice import bilinear
 
     table = rng.normal(size=(3, 9, 12, 2))

@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 
 from .calib import CHANNEL, BandTables, band_channel, paper_lookup
 from .fuse import BandPoints, FusedPoints, fuse_bands
-from .lookup import lookup_dense_slope
+from .lookup import _sample, lookup_dense_slope
 from .match import (MATCH_OK, Matches, MatchParams, _share, finite_bbox, left_right_check, match_along_curves,
                     select_points, texture_score)
 from .rowmatch import build_rectification, integrals, remap, row_search, scratch
@@ -176,44 +176,6 @@ def _cell_mask(t: BandTables, shape: tuple[int, int]) -> NDArray[np.bool_]:
     mask = np.zeros(shape, dtype=bool)
     mask[inside] = quad[fv[inside].astype(int), fu[inside].astype(int)]
     return mask
-
-
-@_nb.njit(
-    _nt.void(_nt.Array(_nt.float64, 4, "C", readonly=True), _nt.Array(_nt.float64, 1, "C", readonly=True),
-             _nt.Array(_nt.float64, 2, "C", readonly=True), _nt.float64[:, :, ::1]),
-    cache=True, nogil=True,
-)
-def _bilinear_kernel(table, grid, uv, out):  # pragma: no cover - compiled
-    """``out[n, l] = table[l]`` read bilinearly at point ``uv[n]``; NaN outside the grid or beside a NaN node.
-
-    ``table`` (L, nv, nu, D) on the grid ``grid = (u0, v0, step)``; the
-    numpy twin is ``prismdepth.lattice.bilinear`` per layer.
-    """
-    n_layers, nv, nu, n_dim = table.shape
-    for n in range(uv.shape[0]):
-        fu = (uv[n, 0] - grid[0]) / grid[2]
-        fv = (uv[n, 1] - grid[1]) / grid[2]
-        if not (fu >= 0.0 and fv >= 0.0 and fu <= nu - 1 and fv <= nv - 1):
-            for layer in range(n_layers):
-                for c in range(n_dim):
-                    out[n, layer, c] = math.nan
-            continue
-        i = min(int(math.floor(fv)), nv - 2)
-        j = min(int(math.floor(fu)), nu - 2)
-        wv = fv - i
-        wu = fu - j
-        for layer in range(n_layers):
-            for c in range(n_dim):
-                out[n, layer, c] = ((table[layer, i, j, c] * (1 - wu) + table[layer, i, j + 1, c] * wu) * (1 - wv)
-                                    + (table[layer, i + 1, j, c] * (1 - wu) + table[layer, i + 1, j + 1, c] * wu) * wv)
-
-
-def _sample(table: NDArray[np.float64], grid, uv: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(N, L, D) of a cached (L, nv, nu, D) float64 table at the points (N, 2)."""
-    uv = np.ascontiguousarray(uv, dtype=np.float64)
-    out = np.empty((uv.shape[0], table.shape[0], table.shape[3]))
-    _bilinear_kernel(table, np.array([grid.u0, grid.v0, grid.step]), uv, out)
-    return out
 
 
 def _jacobian_table(t: BandTables) -> NDArray[np.float64]:
@@ -368,26 +330,34 @@ class _BandCache:
 _CACHE_LOCK = threading.Lock()
 
 
-def _band_cache(t: BandTables, shape: tuple[int, int], params: DepthParams,
-                cache: dict) -> _BandCache:
-    key = (t.band, shape, params.match.radius_px)
+def _cached(cache: dict, key, build):
+    """``cache[key]``, built by ``build()`` under _CACHE_LOCK the first time (later reads take no lock)."""
     entry = cache.get(key)
     if entry is not None:
         return entry
     with _CACHE_LOCK:
         entry = cache.get(key)
         if entry is None:
-            mask = _cell_mask(t, shape)
-            rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-            pad = params.match.radius_px + 2
-            roi = ((slice(max(0, rows[0] - pad), rows[-1] + pad + 1), slice(max(0, cols[0] - pad), cols[-1] + pad + 1))
-                   if rows.size else (slice(0, 0), slice(0, 0)))
-            entry = _BandCache(mask, roi, np.ascontiguousarray(_jacobian_table(t)),
-                               np.ascontiguousarray(t.epi, dtype=np.float64),
-                               np.ascontiguousarray(t.epi_back, dtype=np.float64))
-            for a in (entry.mask, entry.jac, entry.epi, entry.epi_back):
-                a.flags.writeable = False  # shared between threads: read-only by construction
-            cache[key] = entry
+            entry = cache[key] = build()
+    return entry
+
+
+def _band_cache(t: BandTables, shape: tuple[int, int], params: DepthParams,
+                cache: dict) -> _BandCache:
+    return _cached(cache, (t.band, shape, params.match.radius_px), lambda: _build_band_cache(t, shape, params))
+
+
+def _build_band_cache(t: BandTables, shape: tuple[int, int], params: DepthParams) -> _BandCache:
+    mask = _cell_mask(t, shape)
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    pad = params.match.radius_px + 2
+    roi = ((slice(max(0, rows[0] - pad), rows[-1] + pad + 1), slice(max(0, cols[0] - pad), cols[-1] + pad + 1))
+           if rows.size else (slice(0, 0), slice(0, 0)))
+    entry = _BandCache(mask, roi, np.ascontiguousarray(_jacobian_table(t)),
+                       np.ascontiguousarray(t.epi, dtype=np.float64),
+                       np.ascontiguousarray(t.epi_back, dtype=np.float64))
+    for a in (entry.mask, entry.jac, entry.epi, entry.epi_back):
+        a.flags.writeable = False  # shared between threads: read-only by construction
     return entry
 
 
@@ -477,18 +447,14 @@ def _rectification(t: BandTables, shape: tuple[int, int], params: DepthParams, c
     """The band's :class:`~prismdepth.rowmatch.Rectification`, built on first use (like _band_cache)."""
     # The window and the span check cover both searches: the reverse one runs lr_margin_px past its span.
     margin = max(params.rows_margin_px, params.lr_margin_px)
-    key = ("rows", t.band, shape, params.match.radius_px, margin)
-    entry = cache.get(key)
-    if entry is not None:
+
+    def build():
+        entry = build_rectification(t, shape, params.match.radius_px, margin)
+        for a in (entry.left_map, entry.right_map, entry.s_px, entry.mask, entry.h_left):
+            a.flags.writeable = False  # shared between threads: read-only by construction
         return entry
-    with _CACHE_LOCK:
-        entry = cache.get(key)
-        if entry is None:
-            entry = build_rectification(t, shape, params.match.radius_px, margin)
-            for a in (entry.left_map, entry.right_map, entry.s_px, entry.mask):
-                a.flags.writeable = False
-            cache[key] = entry
-    return entry
+
+    return _cached(cache, ("rows", t.band, shape, params.match.radius_px, margin), build)
 
 
 def _curve_t(s_k: NDArray[np.float64], s: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -97,3 +97,49 @@ def lookup_dense_slope(t: BandTables, u_px: NDArray[np.float64], v_px: NDArray[n
     _lookup_kernel(_readonly(t.xyz, np.float32), _readonly(t.disp0, np.float32), _readonly(t.off_max, np.float32),
                    grid, u, v, d, out, dz_dd)
     return out, dz_dd
+
+
+# ---------------------------------------------------------------------------
+# Bilinear reads of the per-node tables (the curves, the Jacobians) at frame points
+
+
+@nb.njit(
+    types.void(types.Array(types.float64, 4, "C", readonly=True), types.Array(types.float64, 1, "C", readonly=True),
+             types.Array(types.float64, 2, "C", readonly=True), types.float64[:, :, ::1]),
+    cache=True, nogil=True,
+)
+def _bilinear_kernel(table, grid, uv, out):  # pragma: no cover - compiled
+    """``out[n, l] = table[l]`` read bilinearly at point ``uv[n]``; NaN outside the grid or beside a NaN node.
+
+    ``table`` (L, nv, nu, D) on the grid ``grid = (u0, v0, step)``; the
+    numpy twin is ``prismdepth.lattice.bilinear`` per layer.
+    """
+    n_layers, nv, nu, n_dim = table.shape
+    for n in range(uv.shape[0]):
+        fu = (uv[n, 0] - grid[0]) / grid[2]
+        fv = (uv[n, 1] - grid[1]) / grid[2]
+        if not (fu >= 0.0 and fv >= 0.0 and fu <= nu - 1 and fv <= nv - 1):
+            for layer in range(n_layers):
+                for c in range(n_dim):
+                    out[n, layer, c] = math.nan
+            continue
+        i = min(int(math.floor(fv)), nv - 2)
+        j = min(int(math.floor(fu)), nu - 2)
+        wv = fv - i
+        wu = fu - j
+        for layer in range(n_layers):
+            for c in range(n_dim):
+                out[n, layer, c] = ((table[layer, i, j, c] * (1 - wu) + table[layer, i, j + 1, c] * wu) * (1 - wv)
+                                    + (table[layer, i + 1, j, c] * (1 - wu) + table[layer, i + 1, j + 1, c] * wu) * wv)
+
+
+def _sample(table: NDArray[np.float64], grid, uv: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(N, L, D) of a (L, nv, nu, D) float64 table (read-only, C-contiguous) at the points (N, 2).
+
+    The depth stage's cached curves and Jacobians, and the rows matcher's rectification build.
+    """
+    uv = _readonly(uv, np.float64)
+    out = np.empty((uv.shape[0], table.shape[0], table.shape[3]))
+    _bilinear_kernel(_readonly(table, np.float64), _readonly(np.array([grid.u0, grid.v0, grid.step]), np.float64),
+                     uv, out)
+    return out

@@ -45,6 +45,7 @@ import numpy as np
 from numba import types as _nt
 from numpy.typing import NDArray
 
+from .lookup import _sample
 from .match import (_PLAIN_CORR, _VW, FLAT_ABS_STD, FLAT_REL_STD, MATCH_DST_OUTSIDE, MATCH_NAN, MATCH_OK,
                     MATCH_OUT_OF_RANGE, MatchParams, _make_corr_block, _share)
 
@@ -193,37 +194,11 @@ class Rectification:
         return self.read_boxes
 
 
-@_nb.njit(cache=True, nogil=True)
-def _grid_bilinear_kernel(table, u0, v0, step, u, v, out):  # pragma: no cover - compiled
-    nv, nu, n_dim = table.shape
-    for n in range(u.size):
-        fu = (u[n] - u0) / step
-        fv = (v[n] - v0) / step
-        if not (fu >= 0.0 and fv >= 0.0 and fu <= nu - 1 and fv <= nv - 1):
-            for c in range(n_dim):
-                out[n, c] = math.nan
-            continue
-        i = min(int(math.floor(fv)), nv - 2)
-        j = min(int(math.floor(fu)), nu - 2)
-        wv = fv - i
-        wu = fu - j
-        for c in range(n_dim):
-            out[n, c] = ((table[i, j, c] * (1 - wu) + table[i, j + 1, c] * wu) * (1 - wv)
-                         + (table[i + 1, j, c] * (1 - wu) + table[i + 1, j + 1, c] * wu) * wv)
-
-
 def _sample_grid(table: NDArray[np.float64], grid, u: NDArray[np.float64], v: NDArray[np.float64]):
-    """Bilinear read of a (nv, nu, D) grid table at frame points (any shape); NaN outside or beside a NaN node.
-
-    The same as ``prismdepth.depth._sample`` (whose numpy twin is ``prismdepth.lattice.bilinear``).
-    """
+    """Bilinear read of a (nv, nu, D) grid table at frame points (any shape); NaN outside or beside a NaN node."""
     shape = np.broadcast(u, v).shape
-    uu = np.ascontiguousarray(np.broadcast_to(u, shape), dtype=np.float64).reshape(-1)
-    vv = np.ascontiguousarray(np.broadcast_to(v, shape), dtype=np.float64).reshape(-1)
-    out = np.empty((uu.size, table.shape[2]))
-    _grid_bilinear_kernel(np.ascontiguousarray(table, dtype=np.float64), float(grid.u0), float(grid.v0),
-                          float(grid.step), uu, vv, out)
-    return out.reshape(shape + (table.shape[2],))
+    uv = np.column_stack([np.broadcast_to(u, shape).reshape(-1), np.broadcast_to(v, shape).reshape(-1)])
+    return _sample(np.asarray(table, dtype=np.float64)[None], grid, uv)[:, 0].reshape(shape + (table.shape[2],))
 
 
 def build_rectification(t, shape: tuple[int, int], radius_px: int, margin_px: float) -> Rectification:
