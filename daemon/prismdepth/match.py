@@ -948,6 +948,35 @@ _BLOCK_MAX_COLS = 128
 _BLOCK_MAX_ROWS = 16
 
 
+@_nb.njit(cache=True, nogil=True, inline="always")
+def _second_peak(prof, valid, n_cand, j_best):  # pragma: no cover - compiled
+    """The uniqueness test's competitor: the best local maximum of the valid profile other than ``j_best``.
+
+    A sample counts when it is not below its valid neighbours and strictly above the one before it
+    (see MatchParams.uniqueness); -inf when there is none. Shared with prismdepth.rowmatch.
+    """
+    second = -np.inf
+    for j in range(n_cand):
+        if j == j_best or not valid[j]:
+            continue
+        z = prof[j]
+        if j > 0 and valid[j - 1] and not z > prof[j - 1]:
+            continue
+        if j < n_cand - 1 and valid[j + 1] and not z >= prof[j + 1]:
+            continue
+        if z > second:
+            second = z
+    return second
+
+
+@_nb.njit(cache=True, nogil=True, inline="always")
+def _vertex(f_m, f_0, f_p, limit):  # pragma: no cover - compiled
+    """Offset of the parabola through three equally spaced samples' vertex, in steps, within +-limit (0 if flat)."""
+    curv = f_m - 2.0 * f_0 + f_p
+    delta = 0.5 * (f_m - f_p) / curv if curv < 0.0 else 0.0
+    return min(max(delta, -limit), limit)
+
+
 @_nb.njit(
     _nt.void(_F4_2D_RO, _F4_2D_RO, _F8_2D_RO, _F8_3D_RO, _F8_2D_RO, _F8_1D_RO, _F8_3D_RO, _I8_1D_RO,
              _nt.float64[:, ::1], _nt.float32[::1], _nt.int8[::1], _nt.float64[::1]),
@@ -1107,28 +1136,15 @@ def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, boxes, box_org, 
             out_reason[i] = 6  # MATCH_LOW_SCORE
             continue
         # --- uniqueness: the best other local maximum of the valid profile
-        second = -np.inf
-        for j in range(n_cand):
-            if j == j_best or not valid[j]:
-                continue
-            z = prof[j]
-            if j > 0 and valid[j - 1] and not z > prof[j - 1]:
-                continue
-            if j < n_cand - 1 and valid[j + 1] and not z >= prof[j + 1]:
-                continue
-            if z > second:
-                second = z
+        second = _second_peak(prof, valid, n_cand, j_best)
         if second > uniq * best:
             out_reason[i] = 7  # MATCH_AMBIGUOUS
             continue
         # --- sub-pixel: the parabola through the best sample and its neighbours ...
         f_m = prof[j_best - 1]
         f_p = prof[j_best + 1]
-        curv = f_m - 2.0 * best + f_p
-        out_curv[i] = curv / (step * step)
-        delta = 0.5 * (f_m - f_p) / curv if curv < 0.0 else 0.0
-        delta = min(max(delta, -0.5), 0.5)
-        s_peak = s_first + (j_best + delta) * step
+        out_curv[i] = (f_m - 2.0 * best + f_p) / (step * step)
+        s_peak = s_first + (j_best + _vertex(f_m, best, f_p, 0.5)) * step
         # ... then a second one, `fine` px either side of the first vertex
         if fine > 0.0:
             g_m = g_0 = g_p = 0.0
@@ -1151,9 +1167,7 @@ def _match_kernel(src, dst, pts_uv, curves_uv, src_affine, prm, boxes, box_org, 
             if not inside:
                 out_reason[i] = 4  # MATCH_DST_OUTSIDE (only where the curve bends sharply at the edge)
                 continue
-            curv = g_m - 2.0 * g_0 + g_p
-            delta = 0.5 * (g_m - g_p) / curv if curv < 0.0 else 0.0
-            s_peak += min(max(delta, -1.0), 1.0) * fine
+            s_peak += _vertex(g_m, g_0, g_p, 1.0) * fine
             out_score[i] = max(best, g_m, g_0, g_p)
         if s_peak < 0.0 or s_peak > total:
             out_reason[i] = 5  # MATCH_OUT_OF_RANGE: the peak is in the margin

@@ -47,7 +47,7 @@ from numpy.typing import NDArray
 
 from .lookup import _sample
 from .match import (_PLAIN_CORR, _VW, FLAT_ABS_STD, FLAT_REL_STD, MATCH_DST_OUTSIDE, MATCH_NAN, MATCH_OK,
-                    MATCH_OUT_OF_RANGE, MatchParams, _make_corr_block, _share)
+                    MATCH_OUT_OF_RANGE, MatchParams, _make_corr_block, _second_peak, _share, _vertex)
 
 __all__ = ["Rectification", "build_rectification", "row_search", "row_search_numpy", "integrals", "integrals_numpy",
            "inv_norms", "remap", "scratch", "release_scratch"]
@@ -558,6 +558,7 @@ def _row_search_kernel(src, src_integ, dst, integ, inv, pts, ranges, prm, out_x,
     a_hat = np.empty(n_pix, dtype=np.float32)
     cw = np.empty(MAX_CANDIDATES, dtype=np.float32)
     prof = np.empty(MAX_CANDIDATES)
+    all_valid = np.ones(MAX_CANDIDATES, dtype=np.bool_)  # every candidate of a row search is inside dst
     for i in range(pts.shape[0]):
         out_x[i] = np.nan
         out_score[i] = np.nan
@@ -616,34 +617,18 @@ def _row_search_kernel(src, src_integ, dst, integ, inv, pts, ranges, prm, out_x,
         if best < min_zncc:
             out_reason[i] = 6  # MATCH_LOW_SCORE
             continue
-        second = -np.inf
-        for j in range(n_cand):
-            if j == j_best:
-                continue
-            z = prof[j]
-            if j > 0 and not z > prof[j - 1]:
-                continue
-            if j < n_cand - 1 and not z >= prof[j + 1]:
-                continue
-            if z > second:
-                second = z
-        if second > uniq * best:
+        if _second_peak(prof, all_valid, n_cand, j_best) > uniq * best:
             out_reason[i] = 7  # MATCH_AMBIGUOUS
             continue
         f_m = prof[j_best - 1]
         f_p = prof[j_best + 1]
-        curv = f_m - 2.0 * best + f_p
-        out_curv[i] = curv
-        delta = 0.5 * (f_m - f_p) / curv if curv < 0.0 else 0.0
-        delta = min(max(delta, -0.5), 0.5)
-        x_peak = j0 + j_best + delta
+        out_curv[i] = f_m - 2.0 * best + f_p
+        x_peak = j0 + j_best + _vertex(f_m, best, f_p, 0.5)
         if fine > 0.0:
             g_m = _frac_zncc(cw, j0, integ, x_peak - fine, y, r, n_pix)
             g_0 = _frac_zncc(cw, j0, integ, x_peak, y, r, n_pix)
             g_p = _frac_zncc(cw, j0, integ, x_peak + fine, y, r, n_pix)
-            c2 = g_m - 2.0 * g_0 + g_p
-            delta = 0.5 * (g_m - g_p) / c2 if c2 < 0.0 else 0.0
-            x_peak += min(max(delta, -1.0), 1.0) * fine
+            x_peak += _vertex(g_m, g_0, g_p, 1.0) * fine
             out_score[i] = max(best, g_m, g_0, g_p)
         if x_peak < c_lo or x_peak > c_hi:
             out_reason[i] = 5  # MATCH_OUT_OF_RANGE: the peak is in the margin
