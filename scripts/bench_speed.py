@@ -131,7 +131,7 @@ def main(argv=None) -> int:
             ch = _Channel(image, band, full=True)
             rect, left, right = rectified_halves(t, ch, params, cache)
             xy = select_row_candidates(rect, left, params)
-            pts = np.zeros((len(xy), 2))
+            n_candidates = len(xy)
 
             def match_lookup(threads=1):
                 _rect, lh, rh = rectified_halves(t, ch, params, cache)
@@ -144,6 +144,7 @@ def main(argv=None) -> int:
                 lookup_dense(t, p_uv[ok, 0], p_uv[ok, 1], m.u_px[ok] - p_uv[ok, 0])
         else:
             pts = select_candidates(t, channel, params, cache)
+            n_candidates = len(pts)
             curves = _sample(c.epi, t.grid, pts)
             aff = _inverse2(_affines(c.jac, t.grid, pts))
 
@@ -191,7 +192,7 @@ def main(argv=None) -> int:
                                  "prismdepth_match_lookup_2threads_ms": match2_ms,
                                  "prismdepth_forward_lookup_ms": forward_ms,
                                  "opencv_bm_ms": bm_ms, "opencv_sgbm_ms": sgbm_ms, "points": points,
-                                 "candidates": int(pts.shape[0]), "opencv_image": f"{right.shape[1]}x{right.shape[0]}",
+                                 "candidates": int(n_candidates), "opencv_image": f"{right.shape[1]}x{right.shape[0]}",
                                  **cpu}
     # Two daemon-style workers: two band frames at once, one thread each (depth_band releases the GIL).
     images = {band: cs.load_image(entries[0]) for band, entries in frames.items()}

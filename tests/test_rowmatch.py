@@ -171,7 +171,7 @@ def test_rows_matcher_planes_between_calibration_distances(small_calibration, pl
     t = small_calibration.tables.bands["green"]
     g = t.grid
     assert np.all((fused.u_px >= g.u0) & (fused.u_px <= g.u0 + g.step * (g.nu - 1)))
-    # Without the left-right check there are more points, and not better ones.
+    # Without the left-right check there are at least as many points (the check only removes).
     fused_nolr, _ = depth_cycle(small_calibration.tables, images, replace(params, lr_check=False))
     assert len(fused_nolr) >= len(fused)
 

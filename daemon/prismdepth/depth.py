@@ -474,7 +474,7 @@ def _curve_t(s_k: NDArray[np.float64], s: NDArray[np.float64]) -> NDArray[np.flo
 def rectified_halves(t: BandTables, ch: "_Channel", params: DepthParams, cache: dict):
     """The band's rectification (cached) and both rectified halves of this frame: ``(rect, left, right)``."""
     rect = _rectification(t, ch.data.shape, params, cache)
-    for box in rect.frame_boxes():
+    for box in rect.read_boxes:
         ch.need(*box)
     # This thread's buffers (rowmatch.scratch): the halves live for one frame only
     left = remap(ch.data, rect.left_map, out=scratch("rect_left", rect.shape, np.float32))

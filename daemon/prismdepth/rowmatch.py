@@ -20,7 +20,7 @@ once per band:
 2. the rows of the rectified *right* half follow the calibrated curves, not the
    homography: the homography leaves 0.05-0.3 px of vertical disagreement
    (the prism is not a pinhole pair), and a smooth field fitted to the
-   curves takes it to 0.01-0.08 px;
+   curves takes it to 0.015 px median, 0.12 px p99 (bench-a; ``row_error_px``);
 3. along each of its rows, the rectified right half is parametrised by the left
    column whose match lies there at the middle calibrated distance: at that
    distance a surface looks the same size in both rectified halves, which is
@@ -166,7 +166,8 @@ class Rectification:
         How far the calibrated matches lie off their rectified rows
         (``p50``, ``p99``, ``max``, px): what the row search ignores.
     read_boxes : tuple
-        What :meth:`frame_boxes` returns.
+        The frame rectangles (u_lo, u_hi, v_lo, v_hi) the two maps read, each
+        widened by the bilinear tap: what a lazily converted channel must hold.
     """
 
     origin: tuple[int, int]
@@ -176,7 +177,7 @@ class Rectification:
     mask: NDArray[np.bool_]
     h_left: NDArray[np.float64]
     row_error_px: dict
-    read_boxes: tuple = ()  #: see frame_boxes
+    read_boxes: tuple = ()
     frame_shape: tuple = ()  #: (H, W) of the frames it was built for
 
     @property
@@ -188,10 +189,6 @@ class Rectification:
         inv = np.linalg.inv(self.h_left)
         u, v = _apply_h(inv, np.asarray(x, np.float64) + self.origin[0], np.asarray(y, np.float64) + self.origin[1])
         return np.column_stack([u, v])
-
-    def frame_boxes(self) -> tuple[tuple[float, float, float, float], ...]:
-        """The frame rectangles (u_lo, u_hi, v_lo, v_hi) the two maps read, each widened by the bilinear tap."""
-        return self.read_boxes
 
 
 def _sample_grid(table: NDArray[np.float64], grid, u: NDArray[np.float64], v: NDArray[np.float64]):
