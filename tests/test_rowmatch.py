@@ -11,8 +11,8 @@ import pytest
 from prismdepth.depth import DepthParams, depth_band, depth_cycle
 from prismdepth.match import (MATCH_AMBIGUOUS, MATCH_FLAT, MATCH_LOW_SCORE, MATCH_OK, MATCH_OUT_OF_RANGE,
                               MatchParams)
-from prismdepth.rowmatch import (build_rectification, integrals, integrals_numpy, inv_norms, release_scratch,
-                                 row_search, row_search_numpy, scratch)
+from prismdepth.rowmatch import (REFINE_TOLERANCE_PX, build_rectification, flatten_illumination, integrals,
+                                 integrals_numpy, inv_norms, release_scratch, row_search, row_search_numpy, scratch)
 
 from test_depth import FUSED_MEDIAN_BOUND, _cycle, plane_sets  # noqa: F401 (plane_sets is a fixture)
 
@@ -106,6 +106,96 @@ def test_row_search_rejects_as_its_twin_does(rng):
     assert got[1] == MATCH_AMBIGUOUS
     assert got[2] == MATCH_OUT_OF_RANGE
     assert got[3] == MATCH_LOW_SCORE
+
+
+@pytest.mark.parametrize("shift_px", [3.3, 4.5, 5.8])
+def test_a_larger_refinement_patch_matches_its_twin_and_averages_the_noise(rng, shift_px):
+    src = _texture(rng, (70, 110))
+    clean = _shifted(src, shift_px)
+    dst = clean + rng.normal(0.0, 0.02, clean.shape).astype(np.float32)  # ~ 1/4 of the texture's spread
+    pts = np.array([[x, y] for y in range(14, 56, 5) for x in range(16, 80, 6)], dtype=np.int64)
+    ranges = np.column_stack([pts[:, 0] + 1.0, pts[:, 0] + 8.0])
+    small = row_search(src, integrals(src), dst, integrals(dst), pts, ranges, PARAMS)
+    big = row_search(src, integrals(src), dst, integrals(dst), pts, ranges, PARAMS, refine_radius_px=9)
+    twin = row_search_numpy(src, dst, pts, ranges, PARAMS, refine_radius_px=9)
+    np.testing.assert_array_equal(big[2], twin[2])
+    ok = big[2] == MATCH_OK
+    assert ok.mean() > 0.9
+    # float32 sums of 361 products against float64 ones: the two may stop their re-centring one step apart
+    # where a step is within rounding of REFINE_TOLERANCE_PX, hence that tolerance
+    np.testing.assert_allclose(big[0][ok], twin[0][ok], atol=REFINE_TOLERANCE_PX)
+    assert np.median(np.abs(big[0][ok] - twin[0][ok])) < 1e-3
+    np.testing.assert_allclose(big[1], twin[1], atol=2e-5)
+    # The search and its scores are the same; only the refinement's patch differs
+    np.testing.assert_array_equal(big[2], small[2])
+    np.testing.assert_array_equal(big[3], small[3])
+    np.testing.assert_array_equal(big[1], small[1])
+    both = ok & (small[2] == MATCH_OK)
+    err_small = np.abs(small[0][both] - pts[both, 0] - shift_px)
+    err_big = np.abs(big[0][both] - pts[both, 0] - shift_px)
+    # 19 x 19 instead of 9 x 9 pixels: about half the noise's error
+    assert np.median(err_big) < 0.7 * np.median(err_small), (np.median(err_big), np.median(err_small))
+
+
+def test_where_the_larger_patch_does_not_fit_the_search_patch_refines(rng):
+    src = _texture(rng, (40, 90))
+    dst = _shifted(src, 3.6)
+    # y = 6: a radius-9 patch leaves the image; the radius-4 one fits
+    pts = np.array([[30, 6], [45, 6], [30, 20], [45, 20]], dtype=np.int64)
+    ranges = np.column_stack([pts[:, 0] + 1.0, pts[:, 0] + 8.0])
+    small = row_search(src, integrals(src), dst, integrals(dst), pts, ranges, PARAMS)
+    big = row_search(src, integrals(src), dst, integrals(dst), pts, ranges, PARAMS, refine_radius_px=9)
+    twin = row_search_numpy(src, dst, pts, ranges, PARAMS, refine_radius_px=9)
+    assert np.all(big[2] == MATCH_OK)
+    np.testing.assert_array_equal(big[0][:2], small[0][:2])  # the edge: as without the larger patch
+    np.testing.assert_array_equal(big[1][:2], small[1][:2])
+    assert not np.array_equal(big[0][2:], small[0][2:])  # inside: the larger patch placed them
+    np.testing.assert_allclose(big[0], twin[0], atol=REFINE_TOLERANCE_PX)
+    with pytest.raises(ValueError, match=r"refine_radius_px in \[1, 15\], got 16"):
+        row_search(src, integrals(src), dst, integrals(dst), pts, ranges, PARAMS, refine_radius_px=16)
+    with pytest.raises(ValueError, match="rows_refine_radius_px"):
+        DepthParams(rows_refine_radius_px=0)
+
+
+def test_flatten_illumination_cancels_a_smooth_gain(rng):
+    img = 0.5 + _texture(rng, (200, 150))
+    yy, xx = np.mgrid[0:200, 0:150].astype(np.float32)
+    gain = 1.0 - 0.4 * ((xx - 20) ** 2 + (yy - 150) ** 2) / 250.0**2  # vignetting-like: 1 .. 0.6 at the far corner
+    flat = flatten_illumination(img, 16)
+    dimmed = flatten_illumination((img * gain).astype(np.float32), 16)
+    inner = (slice(30, 170), slice(30, 120))  # away from the borders, where the reduced image is extrapolated
+    np.testing.assert_allclose(dimmed[inner], flat[inner], rtol=0.02)
+    assert abs(float(np.median(flat[inner])) - 1.0) < 0.05  # the local mean divided out
+    # in place, as rectified_halves uses it; a dark region is not divided by ~0
+    img[:, :20] = 0.0
+    out = flatten_illumination(img, 16, out=img)
+    assert out is img and np.all(np.isfinite(img)) and np.all(img[:, :20] == 0.0)
+    for bad in (0, 12):
+        with pytest.raises(ValueError, match="power of two"):
+            flatten_illumination(img, bad)
+    with pytest.raises(ValueError, match="rows_illumination_block_px"):
+        DepthParams(rows_illumination_block_px=12)
+
+
+def test_a_brightness_ratio_drifting_across_the_patch_biases_the_search_unless_flattened(rng):
+    # Weak texture on a bright background, and the right half 30 % brighter on one side than the
+    # other: ZNCC cancels a gain per patch, not one that changes across it.
+    src = (1.0 + 0.2 * _texture(rng, (90, 400), sigma=2.0)).astype(np.float32)
+    shift_px = 4.3
+    ramp = np.linspace(0.85, 1.15, 400, dtype=np.float32)[None, :]
+    dst = _shifted(src, shift_px) * ramp
+    pts = np.array([[x, y] for y in range(25, 66, 8) for x in range(60, 330, 15)], dtype=np.int64)
+    ranges = np.column_stack([pts[:, 0] + 1.0, pts[:, 0] + 8.0])
+
+    def err(a, b):
+        x, _s, reason, _c = row_search(a, integrals(a), b, integrals(b), pts, ranges, PARAMS, refine_radius_px=12)
+        ok = reason == MATCH_OK
+        return ok.mean(), float(np.median(np.abs(x[ok] - pts[ok, 0] - shift_px)))
+
+    ok_raw, raw = err(src, dst.astype(np.float32))
+    ok_flat, flat = err(flatten_illumination(src, 16), flatten_illumination(dst.astype(np.float32), 16))
+    assert ok_raw > 0.9 and ok_flat >= ok_raw
+    assert raw > 0.05 and flat < 0.2 * raw, (flat, raw)  # 0.11 against 0.007 px when written
 
 
 def test_row_search_checks_its_inputs(rng):

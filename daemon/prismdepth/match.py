@@ -553,11 +553,14 @@ def _make_corr_block(n_rows: int, n_vec: int, tap_row_sets: int = 1):
     set for the patch's odd rows, added at the end: with one row of
     candidates (prismdepth.rowmatch) there are only ``n_vec`` sums, and each
     FMA waited for the one before on the same sum (13 x 13 taps: ~850 cycles
-    a point where the loads allow ~350). Callers must keep every read inside
+    a point where the loads allow ~350); ``tap_row_sets = 4`` keeps four, for
+    a single vector of candidates with a large patch (prismdepth.rowmatch's
+    refinement: 25 x 25 taps, 2.9 -> 2.4 ms for 4,160 points against two
+    sets). Callers must keep every read inside
     ``dl`` and every write inside ``out``: nothing is bounds-checked.
     """
-    if tap_row_sets not in (1, 2):
-        raise ValueError(f"tap_row_sets must be 1 or 2, got {tap_row_sets}")
+    if tap_row_sets not in (1, 2, 4):
+        raise ValueError(f"tap_row_sets must be 1, 2 or 4, got {tap_row_sets}")
 
     @_intrinsic
     def corr(typingctx, dl, dl_off, ldw, a, size, out, out_off, out_ld):
@@ -606,14 +609,15 @@ def _make_corr_block(n_rows: int, n_vec: int, tap_row_sets: int = 1):
                 with cgutils.for_range(builder, size) as loop_dy:
                     taps(loop_dy.index, 0)
             else:
-                two = ir.Constant(i64, 2)
-                n_pairs = builder.sdiv(size, two)
-                with cgutils.for_range(builder, n_pairs) as loop_p:
-                    dy0 = builder.mul(loop_p.index, two)
-                    taps(dy0, 0)
-                    taps(builder.add(dy0, ir.Constant(i64, 1)), 1)
-                with cgutils.for_range(builder, builder.sub(size, builder.mul(n_pairs, two))):
-                    taps(builder.sub(size, ir.Constant(i64, 1)), 0)
+                n_sets = ir.Constant(i64, tap_row_sets)
+                n_groups = builder.sdiv(size, n_sets)
+                with cgutils.for_range(builder, n_groups) as loop_g:
+                    dy0 = builder.mul(loop_g.index, n_sets)
+                    for j in range(tap_row_sets):
+                        taps(builder.add(dy0, ir.Constant(i64, j)), j)
+                done = builder.mul(n_groups, n_sets)
+                with cgutils.for_range(builder, builder.sub(size, done)) as loop_rest:
+                    taps(builder.add(done, loop_rest.index), 0)
             for rr in range(n_rows):
                 for v in range(n_vec):
                     o = builder.add(builder.add(out_off, builder.mul(ir.Constant(i64, rr), out_ld)),

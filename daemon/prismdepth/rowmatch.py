@@ -91,6 +91,15 @@ _EXTEND_DEGREE = 3
 #: The benchmark rigs need ~22 (a 9-10 px span and a 6 px margin either side); a rig with curves
 #: longer than this, less the margins, is refused by build_rectification.
 MAX_CANDIDATES = 16 * _VW
+#: Largest patch radius of the refinement (row_search's refine_radius_px): 31 x 31 taps.
+MAX_REFINE_RADIUS_PX = 15
+#: The larger patch's parabola is re-centred on its vertex at most this many times, and stops
+#: once it moves less than REFINE_TOLERANCE_PX. One parabola left bench-b's fused medians at
+#: 0.41-0.60 %, two at 0.39-0.50, four at 0.38-0.49 and eight the same (13 px search patch, 25 px
+#: refinement patch; scripts/bench_accuracy.py's planes).
+REFINE_ITERATIONS = 4
+REFINE_TOLERANCE_PX = 0.01
+REFINE_MAX_SHIFT_PX = 1.0
 
 
 def _apply_h(h: NDArray[np.float64], x: NDArray[np.float64], y: NDArray[np.float64]):
@@ -198,12 +207,16 @@ def _sample_grid(table: NDArray[np.float64], grid, u: NDArray[np.float64], v: ND
     return _sample(np.asarray(table, dtype=np.float64)[None], grid, uv)[:, 0].reshape(shape + (table.shape[2],))
 
 
-def build_rectification(t, shape: tuple[int, int], radius_px: int, margin_px: float) -> Rectification:
+def build_rectification(t, shape: tuple[int, int], radius_px: int, margin_px: float,
+                        refine_radius_px: int | None = None) -> Rectification:
     """The :class:`Rectification` of one band's tables (``BandTables``) for frames of ``shape`` (H, W).
 
     ``radius_px`` and ``margin_px`` size the window: every masked pixel's
     patch, and every candidate of its search (its ``s_px`` span plus
     ``margin_px``) with its patch and the SIMD block's overrun, lie inside.
+    The window is padded for ``refine_radius_px`` patches too (default
+    ``radius_px``), so that row_search's larger refinement patch fits
+    wherever the search's does, up to the margin.
     Raises ValueError when the tables give no usable geometry, or curves longer
     than :data:`MAX_CANDIDATES` columns with ``margin_px`` either side.
     """
@@ -261,8 +274,9 @@ def build_rectification(t, shape: tuple[int, int], radius_px: int, margin_px: fl
     k_ref = n_k // 2
     s_nodes = rx - rx[k_ref][None]  # roughly s_k (hr's columns; refined below)
     reach = float(np.nanmax(np.abs(s_nodes))) + margin_px + 1.0
-    pad_x = int(math.ceil(reach)) + radius_px + _VW + 2
-    pad_y = radius_px + 2
+    pad_r = max(radius_px, refine_radius_px or 0)
+    pad_x = int(math.ceil(reach)) + pad_r + _VW + 2
+    pad_y = pad_r + 2
     x0 = int(math.floor(lx.min())) - pad_x
     y0 = int(math.floor(ly.min())) - pad_y
     width = int(math.ceil(lx.max())) + pad_x - x0 + 1
@@ -345,6 +359,48 @@ def remap(channel: NDArray[np.float32], rect_map: NDArray[np.float32], out: NDAr
     if out is None:
         return cv2.remap(channel, rect_map, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return cv2.remap(channel, rect_map, None, cv2.INTER_LINEAR, dst=out, borderMode=cv2.BORDER_REPLICATE)
+
+
+#: flatten_illumination's local mean is blurred by a Gaussian of this many blocks (sigma).
+LOCAL_MEAN_BLUR_BLOCKS = 1.5
+
+
+def flatten_illumination(img: NDArray[np.float32], block_px: int, out: NDArray[np.float32] | None = None
+                         ) -> NDArray[np.float32]:
+    """``img`` divided by its local mean, into ``out`` (may be ``img``).
+
+    The local mean is ``img`` reduced to one pixel per ``block_px`` (a power
+    of two: that many halvings of ``cv2.pyrDown``), blurred by a Gaussian of
+    :data:`LOCAL_MEAN_BLUR_BLOCKS` blocks and resized back bilinearly: a
+    smooth field that follows each half's vignetting and the prism's
+    transmission, which differ between the halves. ZNCC cancels a gain and an
+    offset per patch, not a gain that changes across it; divided by its own
+    local mean, each half has the same (unit) gain everywhere, whatever its
+    optics did. Why it matters (scripts/bench_accuracy.py, rows matcher, both
+    rigs): weak texture under a brightness ratio that drifts across the
+    patch was put 1.3 % too far (fused median, signed), and the larger
+    refinement patch made it worse. The pyramid costs a quarter of an
+    ``INTER_AREA`` reduction at these sizes (0.1 against 0.34 ms for
+    728 x 357 px). Local means below 1e-3 of the brightest one (the dark band
+    between the halves) are raised to it, so nothing is divided by ~0.
+    """
+    levels = int(block_px).bit_length() - 1
+    if img.ndim != 2 or block_px < 2 or block_px != 1 << levels:
+        raise ValueError(f"flatten_illumination needs a 2-D image and block_px a power of two >= 2, got shape "
+                         f"{img.shape} and {block_px}")
+    height, width = img.shape
+    small = img
+    for _ in range(levels):
+        if min(small.shape) < 2:
+            break
+        small = cv2.pyrDown(small)
+    small = cv2.GaussianBlur(small, (0, 0), LOCAL_MEAN_BLUR_BLOCKS)
+    np.maximum(small, np.float32(1e-3 * max(float(small.max()), 1e-30)), out=small)
+    mean = cv2.resize(small, (width, height), dst=scratch("local_mean", (height, width), np.float32),
+                      interpolation=cv2.INTER_LINEAR)
+    if out is None:
+        out = np.empty_like(img)
+    return cv2.divide(img, mean, dst=out)
 
 
 @_nb.njit(_nt.void(_nt.Array(_nt.float32, 2, "C", readonly=True), _nt.float64[:, :, ::1]), cache=True, nogil=True)
@@ -470,6 +526,7 @@ def inv_norms(integ: NDArray[np.float64], radius_px: int, out: NDArray[np.float3
 
 # One row of candidates, two accumulator sets (see prismdepth.match._make_corr_block's tap_row_sets)
 _row_corr_1, _row_corr_2, _row_corr_3, _row_corr_4 = (_make_corr_block(1, n, tap_row_sets=2) for n in (1, 2, 3, 4))
+_row_corr_1_sets4 = _make_corr_block(1, 1, tap_row_sets=4)
 
 
 @_nb.njit(_nt.void(_nt.float32[::1], _nt.int64, _nt.int64, _nt.float32[::1], _nt.int64, _nt.float32[::1],
@@ -528,6 +585,24 @@ def _frac_zncc(cw, j0, integ, xf, y, r, n_pix):  # pragma: no cover - compiled
     return 0.0 if _is_flat(var, s, n_pix) else num / math.sqrt(var)
 
 
+@_nb.njit(cache=True, nogil=True, inline="always")
+def _unit_patch(src, src_integ, x, y, r, out):  # pragma: no cover - compiled
+    """Fill ``out`` with the (2r+1)^2 patch of ``src`` at (x, y), zero-mean and unit-norm; False if flat."""
+    size = 2 * r + 1
+    n_pix = size * size
+    mean = _box(src_integ, 0, x, y, r) / n_pix
+    var = max(_box(src_integ, 1, x, y, r) / n_pix - mean * mean, 0.0)
+    if math.sqrt(var) <= FLAT_REL_STD * abs(mean) + FLAT_ABS_STD:
+        return False
+    mean32 = np.float32(mean)
+    norm32 = np.float32(1.0 / math.sqrt(var * n_pix))
+    for dy in range(size):
+        base = dy * size
+        for dx in range(size):
+            out[base + dx] = (src[y - r + dy, x - r + dx] - mean32) * norm32
+    return True
+
+
 @_nb.njit(
     _nt.void(_F4_2D_RO, _F8_3D_RO, _nt.float32[:, ::1], _F8_3D_RO, _F4_2D_RO, _I8_2D_RO, _F8_2D_RO, _F8_1D_RO,
              _nt.float64[::1], _nt.float32[::1], _nt.int8[::1], _nt.float64[::1]),
@@ -537,7 +612,7 @@ def _row_search_kernel(src, src_integ, dst, integ, inv, pts, ranges, prm, out_x,
                        out_curv):  # pragma: no cover - compiled
     """ZNCC search along one row per point; see row_search (its numpy twin is row_search_numpy).
 
-    ``prm`` = (radius_px, margin_px, min_zncc, uniqueness, refine_px);
+    ``prm`` = (radius_px, margin_px, min_zncc, uniqueness, refine_px, refine_radius_px, refine_iterations);
     ``src_integ`` = integrals(src), ``integ`` = integrals(dst), ``inv`` = inv_norms(integ, r);
     ``pts`` (N, 2) integer (x, y) in src;
     ``ranges`` (N, 2) the curve's ends (x_lo, x_hi) in dst columns.
@@ -547,8 +622,15 @@ def _row_search_kernel(src, src_integ, dst, integ, inv, pts, ranges, prm, out_x,
     min_zncc = prm[2]
     uniq = prm[3]
     fine = prm[4]
+    rb = int(prm[5])
+    n_iter = int(prm[6])
+    max_shift = prm[7]
     size = 2 * r + 1
     n_pix = size * size
+    size_b = 2 * rb + 1
+    n_big = size_b * size_b
+    a_big = np.empty(n_big, dtype=np.float32)
+    cw_big = np.empty(_VW, dtype=np.float32)
     height, width = src.shape
     d_width = dst.shape[1]
     flat = dst.reshape(-1)
@@ -571,17 +653,9 @@ def _row_search_kernel(src, src_integ, dst, integ, inv, pts, ranges, prm, out_x,
             out_reason[i] = 2  # MATCH_SRC_OUTSIDE
             continue
         # --- the source patch, normalised: a_hat = (a - mean) / ||a - mean||
-        mean = _box(src_integ, 0, x, y, r) / n_pix
-        var = max(_box(src_integ, 1, x, y, r) / n_pix - mean * mean, 0.0)
-        if math.sqrt(var) <= FLAT_REL_STD * abs(mean) + FLAT_ABS_STD:
+        if not _unit_patch(src, src_integ, x, y, r, a_hat):
             out_reason[i] = 3  # MATCH_FLAT
             continue
-        mean32 = np.float32(mean)
-        norm32 = np.float32(1.0 / math.sqrt(var * n_pix))
-        for dy in range(size):
-            base = dy * size
-            for dx in range(size):
-                a_hat[base + dx] = (src[y - r + dy, x - r + dx] - mean32) * norm32
         # --- the candidates: every integer column within margin of the curve
         j0 = int(math.ceil(c_lo - margin))
         j1 = int(math.floor(c_hi + margin))
@@ -627,6 +701,32 @@ def _row_search_kernel(src, src_integ, dst, integ, inv, pts, ranges, prm, out_x,
             g_p = _frac_zncc(cw, j0, integ, x_peak + fine, y, r, n_pix)
             x_peak += _vertex(g_m, g_0, g_p, 1.0) * fine
             out_score[i] = max(best, g_m, g_0, g_p)
+        k0 = int(math.floor(x_peak)) - 3  # the refinement patch's 8 columns: k0 .. k0 + 7
+        if (fine > 0.0 and rb > r and x - rb >= 0 and y - rb >= 0 and x + rb < width and y + rb < height
+                and k0 - rb >= 0 and k0 + _VW + rb < d_width and y + rb < dst.shape[0]
+                and _unit_patch(src, src_integ, x, y, rb, a_big)):
+            # The search found the peak; the larger patch places it: its correlations at the eight
+            # columns around it, once, then parabolas through samples refine_px either side of the
+            # estimate, re-centred until they settle (the samples blend those columns).
+            if _PLAIN_CORR:
+                _row_corr(flat, (y - rb) * d_width + (k0 - rb), d_width, a_big, size_b, cw_big, 1)
+            else:
+                _row_corr_1_sets4(flat, (y - rb) * d_width + (k0 - rb), d_width, a_big, size_b, cw_big, 0, 0)
+            x_big = x_peak
+            for _ in range(n_iter):
+                if x_big - fine < k0 or x_big + fine >= k0 + _VW - 1:
+                    break  # walked off the eight columns: keep the estimate so far
+                g_m = _frac_zncc(cw_big, k0, integ, x_big - fine, y, rb, n_big)
+                g_0 = _frac_zncc(cw_big, k0, integ, x_big, y, rb, n_big)
+                g_p = _frac_zncc(cw_big, k0, integ, x_big + fine, y, rb, n_big)
+                step = _vertex(g_m, g_0, g_p, 1.0) * fine
+                x_big += step
+                if abs(step) < REFINE_TOLERANCE_PX:
+                    break
+            # A larger patch that settles far from the search's peak is seeing something else (weak
+            # texture: a feature at its rim); the search's own estimate stands.
+            if abs(x_big - x_peak) <= max_shift:
+                x_peak = x_big
         if x_peak < c_lo or x_peak > c_hi:
             out_reason[i] = 5  # MATCH_OUT_OF_RANGE: the peak is in the margin
             continue
@@ -640,7 +740,8 @@ _CHUNK_PTS = 2048
 
 def row_search(src: NDArray[np.float32], src_integ: NDArray[np.float64], dst: NDArray[np.float32],
                integ: NDArray[np.float64], pts_xy: NDArray[np.int64], ranges: NDArray[np.float64], params: MatchParams,
-               margin_px: float | None = None, threads: int = 1, use_scratch: bool = False):
+               margin_px: float | None = None, threads: int = 1, use_scratch: bool = False,
+               refine_radius_px: int | None = None):
     """Match integer points of ``src`` along their row of ``dst`` by ZNCC, to sub-pixel precision.
 
     For point ``(x, y)`` the ``(2r+1)^2`` patch of ``src`` around it is
@@ -652,6 +753,19 @@ def row_search(src: NDArray[np.float32], src_integ: NDArray[np.float64], dst: ND
     maximum by ``uniqueness``; a parabola through it and its neighbours, a
     second one through samples ``refine_px`` either side of the first vertex
     (columns blended linearly), and the peak must lie within [x_lo, x_hi].
+
+    With ``refine_radius_px`` larger than ``params.radius_px`` the second
+    parabola uses the larger patch (its correlations at the eight columns
+    around the first vertex) and is re-centred on its own vertex until it
+    moves less than :data:`REFINE_TOLERANCE_PX` (at most
+    :data:`REFINE_ITERATIONS` times). Why: the search needs a patch small
+    enough to be cheap at ~20 candidates and distinct on a curved surface, but
+    a sub-pixel position from 13 x 13 pixels carries their noise and texture
+    (scripts/bench_accuracy.py: 25 x 25 took bench-b's fused medians from
+    0.38-0.65 % to 0.38-0.49 %). Where the larger patch does not fit (the
+    window's edge) or is flat, the search's patch refines, as without it; the
+    score is then the best candidate's alone (the larger patch's ZNCC is on
+    another scale).
 
     ``src_integ`` and ``integ`` are :func:`integrals` of ``src`` and ``dst``;
     ``use_scratch`` keeps a per-thread buffer for the norms (see :func:`scratch`). Returns ``(x, score, reason,
@@ -689,7 +803,11 @@ def row_search(src: NDArray[np.float32], src_integ: NDArray[np.float64], dst: ND
     inv = inv_norms(integ, r, out=scratch("inv_norms", dst.shape, np.float32) if use_scratch else None)
     inv = inv.view()
     inv.flags.writeable = False
-    prm = np.array([r, margin, params.min_zncc, params.uniqueness, params.refine_px], dtype=np.float64)
+    rb = r if refine_radius_px is None else int(refine_radius_px)
+    if not 1 <= rb <= MAX_REFINE_RADIUS_PX:
+        raise ValueError(f"row_search needs refine_radius_px in [1, {MAX_REFINE_RADIUS_PX}], got {refine_radius_px}")
+    prm = np.array([r, margin, params.min_zncc, params.uniqueness, params.refine_px, rb, REFINE_ITERATIONS,
+                    REFINE_MAX_SHIFT_PX], dtype=np.float64)
     # Read-only views (the kernel's signature): never the caller's arrays themselves, which may be
     # buffers it fills again next frame.
     pts_xy, ranges, integ, src_integ, prm = (a.view() for a in (pts_xy, ranges, integ, src_integ, prm))
@@ -712,7 +830,8 @@ def row_search(src: NDArray[np.float32], src_integ: NDArray[np.float64], dst: ND
     return out_x, score, reason, curv
 
 
-def row_search_numpy(src, dst, pts_xy, ranges, params: MatchParams, margin_px: float | None = None):
+def row_search_numpy(src, dst, pts_xy, ranges, params: MatchParams, margin_px: float | None = None,
+                     refine_radius_px: int | None = None):
     """Plain-numpy twin of :func:`row_search`: every patch sampled and correlated directly (slow).
 
     It does not model the kernel's SIMD overrun: within 8 px of ``dst``'s right
@@ -720,6 +839,7 @@ def row_search_numpy(src, dst, pts_xy, ranges, params: MatchParams, margin_px: f
     rectification's mask keeps points away from there).
     """
     r = params.radius_px
+    rb = r if refine_radius_px is None else int(refine_radius_px)
     margin = params.margin_px if margin_px is None else float(margin_px)
     src = np.asarray(src, dtype=np.float64)
     dst = np.asarray(dst, dtype=np.float64)
@@ -738,13 +858,16 @@ def row_search_numpy(src, dst, pts_xy, ranges, params: MatchParams, margin_px: f
             return 0.0
         return float((a * b).sum() / np.sqrt((a * a).sum() * bb))
 
-    def patch_at(xf, y):
+    def patch_at(xf, y, r=r):
         x0 = int(math.floor(xf))
         w = xf - x0
         p0 = dst[y - r:y + r + 1, x0 - r:x0 + r + 1]
         if w == 0.0:
             return p0
         return (1 - w) * p0 + w * dst[y - r:y + r + 1, x0 - r + 1:x0 + r + 2]
+
+    def flat(a):
+        return a.std() <= FLAT_REL_STD * abs(a.mean()) + FLAT_ABS_STD
 
     for i, ((x, y), (c_lo, c_hi)) in enumerate(zip(pts_xy, ranges)):
         if not np.isfinite(c_lo) or not np.isfinite(c_hi) or not c_hi > c_lo:
@@ -754,7 +877,7 @@ def row_search_numpy(src, dst, pts_xy, ranges, params: MatchParams, margin_px: f
             reason[i] = 2
             continue
         a = src[y - r:y + r + 1, x - r:x + r + 1]
-        if a.std() <= FLAT_REL_STD * abs(a.mean()) + FLAT_ABS_STD:
+        if flat(a):
             reason[i] = 3
             continue
         j0, j1 = int(math.ceil(c_lo - margin)), int(math.floor(c_hi + margin))
@@ -783,12 +906,28 @@ def row_search_numpy(src, dst, pts_xy, ranges, params: MatchParams, margin_px: f
         curv[i] = c
         delta = float(np.clip(0.5 * (prof[jb - 1] - prof[jb + 1]) / c, -0.5, 0.5)) if c < 0 else 0.0
         xp = j0 + jb + delta
-        if params.refine_px > 0:
-            g = [zncc(a, patch_at(xp + h * params.refine_px, y)) for h in (-1, 0, 1)]
+        fine = params.refine_px
+        if fine > 0:
+            g = [zncc(a, patch_at(xp + h * fine, y)) for h in (-1, 0, 1)]
             c2 = g[0] - 2 * g[1] + g[2]
-            d2 = float(np.clip(0.5 * (g[0] - g[2]) / c2, -1, 1)) if c2 < 0 else 0.0
-            xp += d2 * params.refine_px
+            xp += (float(np.clip(0.5 * (g[0] - g[2]) / c2, -1, 1)) if c2 < 0 else 0.0) * fine
             score[i] = max(best, *g)
+        k0 = int(math.floor(xp)) - 3  # the kernel's eight columns of the larger patch
+        a_big = src[y - rb:y + rb + 1, x - rb:x + rb + 1]
+        if (fine > 0 and rb > r and x - rb >= 0 and y - rb >= 0 and x + rb < src.shape[1] and y + rb < src.shape[0]
+                and k0 - rb >= 0 and k0 + 8 + rb < dst.shape[1] and y + rb < dst.shape[0] and not flat(a_big)):
+            x_big = xp
+            for _ in range(REFINE_ITERATIONS):
+                if x_big - fine < k0 or x_big + fine >= k0 + 7:
+                    break
+                g = [zncc(a_big, patch_at(x_big + h * fine, y, rb)) for h in (-1, 0, 1)]
+                c2 = g[0] - 2 * g[1] + g[2]
+                step = float(np.clip(0.5 * (g[0] - g[2]) / c2, -1, 1)) * fine if c2 < 0 else 0.0
+                x_big += step
+                if abs(step) < REFINE_TOLERANCE_PX:
+                    break
+            if abs(x_big - xp) <= REFINE_MAX_SHIFT_PX:
+                xp = x_big
         if xp < c_lo or xp > c_hi:
             reason[i] = 5
             continue
