@@ -87,6 +87,8 @@ def test_a_frame_too_short_for_exposure_and_readout_is_refused():
     ("camera", "backend", "replay", "the replay backend needs a capture set"),
     ("depth", "edge_tol_rel", 0.0, "expected a value in 0.01..1"),
     ("depth", "patch_radius_px", 1, "[depth] patch_radius_px: expected a value in 2..15"),
+    ("depth", "refine_radius_px", 16, "[depth] refine_radius_px: expected a value in 1..15"),
+    ("depth", "illumination_block_px", 12, "[depth] illumination_block_px: expected one of 0, 2, 4"),
     ("depth", "min_zncc", 1.5, "[depth] min_zncc: expected a value in 0.0..1.0, found 1.5"),
     ("depth", "max_disparity_sigma_px", -0.1, "[depth] max_disparity_sigma_px"),
 ])
@@ -135,6 +137,10 @@ def test_matcher_keys_reach_the_match_params():
 
     p = depth_params(parse_config({"depth": {"patch_radius_px": 4, "min_zncc": 0.7, "max_disparity_sigma_px": 0.25}}))
     assert (p.match.radius_px, p.match.min_zncc, p.max_sigma_px) == (4, 0.7, 0.25)
+    assert p.rows_refine_radius_px == DepthParams().rows_refine_radius_px == 12
+    assert depth_params(parse_config({"depth": {"refine_radius_px": 9}})).rows_refine_radius_px == 9
+    assert p.rows_illumination_block_px == DepthParams().rows_illumination_block_px == 16
+    assert depth_params(parse_config({"depth": {"illumination_block_px": 0}})).rows_illumination_block_px == 0
     assert p.match.margin_px == DepthParams().match.margin_px  # the rest of the matcher keeps its defaults
     assert depth_params(parse_config({"depth": {"max_disparity_sigma_px": 0}})).max_sigma_px is None  # 0: no limit
 

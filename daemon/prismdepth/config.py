@@ -124,8 +124,10 @@ class DepthSection:
     min_bands: int = _key(2, min=1, max=3)
     lr_check: bool = _key(True)
     patch_radius_px: int = _key(6, min=2, max=15)
+    refine_radius_px: int = _key(12, min=1, max=15)
+    illumination_block_px: int = _key(16, choices=(0, 2, 4, 8, 16, 32, 64, 128, 256))
     min_zncc: float = _key(0.8, min=0.0, max=1.0)
-    max_disparity_sigma_px: float = _key(0.4, min=0.0, max=100.0)  # 0: every matched point is fused
+    max_disparity_sigma_px: float = _key(0.2, min=0.0, max=100.0)  # 0: every matched point is fused
     edge_guard: bool = _key(True)
     edge_tol_rel: float = _key(0.10, min=0.01, max=1.0)
 

@@ -142,7 +142,8 @@ def depth_params(cfg: DaemonConfig) -> DepthParams:
     d = cfg.depth
     base = DepthParams()
     return DepthParams(matcher=d.matcher, cell_px=d.cell_px, min_score=d.min_score, min_bands=d.min_bands,
-                       lr_check=d.lr_check,
+                       lr_check=d.lr_check, rows_refine_radius_px=d.refine_radius_px,
+                       rows_illumination_block_px=d.illumination_block_px,
                        match=replace(base.match, radius_px=d.patch_radius_px, min_zncc=d.min_zncc),
                        max_sigma_px=d.max_disparity_sigma_px or None,
                        edge_guard=d.edge_guard, edge_tol_rel=d.edge_tol_rel)

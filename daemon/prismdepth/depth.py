@@ -29,37 +29,45 @@ from .fuse import BandPoints, FusedPoints, fuse_bands
 from .lookup import _sample, lookup_dense_slope
 from .match import (MATCH_OK, Matches, MatchParams, _share, finite_bbox, left_right_check, match_along_curves,
                     select_points, texture_score)
-from .rowmatch import build_rectification, integrals, remap, row_search, scratch
+from .rowmatch import (MAX_REFINE_RADIUS_PX, build_rectification, flatten_illumination, integrals, remap, row_search,
+                       scratch)
 from .tables import Tables
 
 __all__ = ["DepthParams", "BandResult", "depth_band", "depth_cycle", "fuse_results", "match_points",
            "rectified_halves", "select_row_candidates", "match_rows",
-           "disparity_sigma_px", "MATCH_SIGMA_K"]
+           "disparity_sigma_px", "MATCH_SIGMA_K", "REFINED_SIGMA_K"]
 
 #: How a match's correlation peak predicts its disparity error (see disparity_sigma_px). Measured on
 #: both bench rigs (scripts/bench_accuracy.py's renders, every band, true disparity from the renderer):
 #: 1.4826 x the median |disparity error| over the median predictor was 0.29-0.37 on the planes at 650
 #: and 1130 mm and on the low-texture plane, whose predictor and error are both 2-3x the textured planes'.
 MATCH_SIGMA_K = 0.33
+#: The same scale for the rows matcher with its larger refinement patch and the flattened halves
+#: (DepthParams' defaults): its matches are placed better than the search's peak shape says. Measured
+#: as above (bench-a and bench-b, planes at 650 and 1130 mm and the low-texture plane, every band):
+#: 1.4826 x the median |dZ| over the median predicted sigma was 0.27-0.52 (median 0.33) with
+#: MATCH_SIGMA_K, so 0.33 x 0.33. Green's matches are the worst placed (0.42-0.52), red's the best.
+REFINED_SIGMA_K = 0.11
 #: ... and no match is trusted to better than this, px (the predictor's 1 - rho -> 0 without noise).
 MATCH_SIGMA_MIN_PX = 0.01
 
 
-def disparity_sigma_px(score: NDArray, curvature: NDArray) -> NDArray[np.float64]:
+def disparity_sigma_px(score: NDArray, curvature: NDArray, k: float = MATCH_SIGMA_K) -> NDArray[np.float64]:
     """Expected 1-sigma disparity error of matches, px, from the shape of their correlation peak.
 
-    ``MATCH_SIGMA_K * sqrt((1 - rho) / -c)``, with ``rho`` the peak's ZNCC
+    ``k * sqrt((1 - rho) / -c)``, with ``rho`` the peak's ZNCC
     (``Matches.score``) and ``c`` the profile's curvature there
     (``Matches.curvature``, per px^2): a low peak on a flat profile is
     located poorly, a high and sharp one well. The square root is the
     Cramer-Rao form of a correlation peak's location error (noise variance
-    over curvature); the scale is measured (MATCH_SIGMA_K). At least
+    over curvature); the scale ``k`` is measured (:data:`MATCH_SIGMA_K`, or
+    :data:`REFINED_SIGMA_K` for the rows matcher with its larger refinement patch). At least
     MATCH_SIGMA_MIN_PX; inf where the profile does not curve down.
     """
     rho = np.asarray(score, dtype=np.float64)
     c = np.asarray(curvature, dtype=np.float64)
     with np.errstate(invalid="ignore", divide="ignore"):
-        sigma = MATCH_SIGMA_K * np.sqrt(np.maximum(1.0 - rho, 0.0) / -c)
+        sigma = k * np.sqrt(np.maximum(1.0 - rho, 0.0) / -c)
     return np.where(c < 0, np.maximum(sigma, MATCH_SIGMA_MIN_PX), np.inf)
 
 
@@ -84,8 +92,11 @@ class DepthParams:
     #: Band points whose expected disparity error (disparity_sigma_px: from the correlation peak's
     #: height and sharpness) is larger than this, px, are left out of fusion; they stay evidence for
     #: the depth-edge guard, which needs the far surface's points near an edge however poorly they
-    #: match. None: every point is fused (the uncertain ones weigh little).
-    max_sigma_px: float | None = 0.4
+    #: match. None: every point is fused (the uncertain ones weigh little). 0.2 with the rows
+    #: matcher's defaults (REFINED_SIGMA_K): against 0.13, which fuses the points that 0.4 px of the
+    #: search's own scale did, 3-19 % more points on the textured planes and twice as many on the
+    #: low-texture one, medians +0.00-0.07 points, outliers <= 0.46 % (scripts/bench_accuracy.py).
+    max_sigma_px: float | None = 0.2
     lookup: str = "dense"  #: "dense" or "paper"
     #: "rows": both halves rectified once per frame, one row per search (prismdepth.rowmatch);
     #: "curves": the search along each point's calibrated curve with a warped source patch
@@ -106,6 +117,21 @@ class DepthParams:
     #: range (single bands: at most 5 of ~4,500 candidates), at the same cost (three AVX2 vectors
     #: of candidates either way).
     rows_margin_px: float = 6.0
+    #: The rows matcher's second parabola uses a (2 r + 1)^2 patch of this radius, re-centred until
+    #: it settles (prismdepth.rowmatch.row_search); the search keeps match.radius_px. At or below
+    #: match.radius_px the search's patch refines. Fused medians of the benchmark planes (both rigs,
+    #: halves flattened, scripts/bench_accuracy.py): 0.28-0.53 % with the search's 13 x 13 patch,
+    #: 0.20-0.40 % with radius 9, 0.18-0.33 % with 12, 0.17-0.29 % with 15; radius 12 cost about
+    #: 4 ms more CPU per band frame than the search's patch (scripts/bench_speed.py, bench-a).
+    rows_refine_radius_px: int = 12
+    #: The rows matcher divides both rectified halves by their local mean, the image reduced to one
+    #: pixel per this many px (a power of two) and blurred (prismdepth.rowmatch.flatten_illumination);
+    #: 0: not. Each half's vignetting and the prism's transmission differ, so the ratio of the
+    #: halves' brightness changes across a patch, which ZNCC (a gain and an offset per patch) does
+    #: not remove. With the radius-12 refinement it took the planes' fused medians from 0.34-0.49 %
+    #: to 0.18-0.33 % and the low-texture plane's from 2.1 to 0.31 % (both rigs); blocks of 8 and
+    #: 32 px did about as well on the planes, 32 worse on bench-b's low-texture plane (0.83 %).
+    rows_illumination_block_px: int = 16
     fuse_radius_mm: float | None = None  #: None: 1.5 x the anchor band's median point spacing
     #: points must be confirmed by this many bands: a false match in one band
     #: (0.1 % of candidates on a plane beyond z_max) is almost never repeated in another
@@ -124,6 +150,13 @@ class DepthParams:
             raise ValueError(f"DepthParams.matcher must be 'curves' or 'rows', got {self.matcher!r}")
         if not self.rows_margin_px >= 1:
             raise ValueError(f"DepthParams.rows_margin_px must be >= 1 px, got {self.rows_margin_px}")
+        if not 1 <= self.rows_refine_radius_px <= MAX_REFINE_RADIUS_PX:
+            raise ValueError(f"DepthParams.rows_refine_radius_px must be in [1, {MAX_REFINE_RADIUS_PX}] px, got "
+                             f"{self.rows_refine_radius_px}")
+        b = self.rows_illumination_block_px
+        if not (b == 0 or (2 <= b <= 256 and b & (b - 1) == 0)):
+            raise ValueError(f"DepthParams.rows_illumination_block_px must be 0 (off) or a power of two in "
+                             f"[2, 256] px, got {b}")
         if not 0 <= self.rows_refine_px <= 0.5:
             raise ValueError(f"DepthParams.rows_refine_px must be in [0, 0.5] px, got {self.rows_refine_px}")
         if not self.lr_margin_px >= 0:
@@ -449,12 +482,13 @@ def _rectification(t: BandTables, shape: tuple[int, int], params: DepthParams, c
     margin = max(params.rows_margin_px, params.lr_margin_px)
 
     def build():
-        entry = build_rectification(t, shape, params.match.radius_px, margin)
+        entry = build_rectification(t, shape, params.match.radius_px, margin, params.rows_refine_radius_px)
         for a in (entry.left_map, entry.right_map, entry.s_px, entry.mask, entry.h_left):
             a.flags.writeable = False  # shared between threads: read-only by construction
         return entry
 
-    return _cached(cache, ("rows", t.band, shape, params.match.radius_px, margin), build)
+    return _cached(cache, ("rows", t.band, shape, params.match.radius_px, margin, params.rows_refine_radius_px),
+                   build)
 
 
 def _curve_t(s_k: NDArray[np.float64], s: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -479,6 +513,9 @@ def rectified_halves(t: BandTables, ch: "_Channel", params: DepthParams, cache: 
     # This thread's buffers (rowmatch.scratch): the halves live for one frame only
     left = remap(ch.data, rect.left_map, out=scratch("rect_left", rect.shape, np.float32))
     right = remap(ch.data, rect.right_map, out=scratch("rect_right", rect.shape, np.float32))
+    if params.rows_illumination_block_px:
+        flatten_illumination(left, params.rows_illumination_block_px, out=left)
+        flatten_illumination(right, params.rows_illumination_block_px, out=right)
     return rect, left, right
 
 
@@ -517,7 +554,7 @@ def match_rows(t: BandTables, rect, left: NDArray[np.float32], right: NDArray[np
 
     _share(integrate, 2, threads)
     xm, zncc, reason, curv = row_search(left, left_ii, right, right_ii, xy, fwd, mp, threads=threads,
-                                        use_scratch=True)
+                                        use_scratch=True, refine_radius_px=params.rows_refine_radius_px)
     ok = reason == MATCH_OK
     if params.lr_check and ok.any():
         idx = np.flatnonzero(ok)
@@ -594,7 +631,8 @@ def _depth_band(tables: Tables, band: str, image: NDArray, params: DepthParams, 
     else:
         raise ValueError(f"lookup must be 'dense' or 'paper', not {params.lookup!r}")
     calib_rel = _calibration_sigma_rel(tables, band)
-    sigma_d = disparity_sigma_px(m.score[ok], m.curvature[ok])
+    refined = params.matcher == "rows" and params.rows_refine_radius_px > params.match.radius_px
+    sigma_d = disparity_sigma_px(m.score[ok], m.curvature[ok], REFINED_SIGMA_K if refined else MATCH_SIGMA_K)
     sigma = np.hypot(dz_dd * sigma_d, calib_rel * xyz[:, 2])
     # A profile that does not curve down at its best sample locates nothing (sigma_d inf): dropped.
     good = np.all(np.isfinite(xyz), axis=1) & np.isfinite(sigma_d)
