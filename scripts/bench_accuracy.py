@@ -32,7 +32,11 @@ models are the same whatever the scenes. ``--edge-guard off`` and
 model-free rows of the first table only (``DepthParams.edge_guard`` and
 ``edge_radius_px``), ``--min-zncc Z`` their matcher's threshold
 (``MatchParams.min_zncc``) and ``--matcher rows|curves`` the matcher itself
-(``DepthParams.matcher``); the ``--methods`` rows always use the defaults.
+(``DepthParams.matcher``) and ``--refine-radius-px R`` its refinement patch
+(``DepthParams.rows_refine_radius_px``; 6 refines with the search's patch)
+and ``--illumination-block-px B`` its local-mean normalisation
+(``DepthParams.rows_illumination_block_px``; 0: off);
+the ``--methods`` rows always use the defaults.
 
     python scripts/bench_accuracy.py [--rigs bench-a,bench-b] [--scenes S,...] [--size 1640x1232]
                                      [--methods all|none|M,...] [--json|--markdown]
@@ -152,7 +156,9 @@ def run(rig_name: str, work: Path, size: tuple[int, int] | None, log, baselines:
                    "method": f"model-free-{lookup}",
                    **_score(rel[np.isfinite(rel)] if kind == "inside" else np.full(len(fused), np.inf)),
                    "cycle_ms": ms, "edge_guard": prm.edge_guard, "edge_radius_px": prm.edge_radius_px,
-                   "min_zncc": prm.match.min_zncc, "matcher": prm.matcher}
+                   "min_zncc": prm.match.min_zncc, "matcher": prm.matcher,
+                   "rows_refine_radius_px": prm.rows_refine_radius_px,
+                   "rows_illumination_block_px": prm.rows_illumination_block_px}
             if len(fused):
                 row["n_bands_mean"] = float(np.mean(fused.n_bands))
             rows.append(row)
@@ -296,6 +302,11 @@ def main(argv=None) -> int:
                         help="the matcher's lowest accepted ZNCC for the model-free rows (default 0.8)")
     parser.add_argument("--matcher", choices=("curves", "rows"), default=None,
                         help="DepthParams.matcher of the model-free rows (default: DepthParams', rows)")
+    parser.add_argument("--refine-radius-px", type=int, default=None,
+                        help="DepthParams.rows_refine_radius_px of the model-free rows (default: DepthParams')")
+    parser.add_argument("--illumination-block-px", type=int, default=None,
+                        help="DepthParams.rows_illumination_block_px of the model-free rows (default: "
+                             "DepthParams'; 0 off)")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--markdown", action="store_true",
                         help="print the README's comparison tables (markdown) instead of the text table")
@@ -325,7 +336,10 @@ def main(argv=None) -> int:
     for rig in args.rigs.split(","):
         rows += run(rig, Path(args.work), size, log, methods, only,
                     {"edge_guard": args.edge_guard == "on", "edge_radius_px": args.edge_radius_px,
-                     "min_zncc": args.min_zncc, **({"matcher": args.matcher} if args.matcher else {})},
+                     "min_zncc": args.min_zncc, **({"matcher": args.matcher} if args.matcher else {}),
+                     **({"rows_refine_radius_px": args.refine_radius_px} if args.refine_radius_px else {}),
+                     **({"rows_illumination_block_px": args.illumination_block_px}
+                        if args.illumination_block_px is not None else {})},
                     wavelengths=args.wavelengths)
     if args.json:
         print(json.dumps(rows, indent=1))

@@ -31,7 +31,11 @@ memory-mapped) and the peak RSS. ``--json`` prints one object with at least ``pr
 its default). For ``rows``, match + lookup is both rectified halves (one remap
 each), both row searches and the check, the way back to frame coordinates and
 the lookup; the texture score and the selection, on the rectified left half,
-are left out as they are for ``curves``.
+are left out as they are for ``curves``. ``--refine-radius-px R`` sets the rows
+matcher's refinement patch (``DepthParams.rows_refine_radius_px``; 6, the
+search's own radius, times it without the larger patch) and
+``--illumination-block-px B`` its local-mean normalisation
+(``DepthParams.rows_illumination_block_px``; 0: off).
 """
 
 from __future__ import annotations
@@ -100,6 +104,10 @@ def main(argv=None) -> int:
     parser.add_argument("--repeat", type=int, default=15)
     parser.add_argument("--matcher", choices=("curves", "rows"), default=DepthParams().matcher,
                         help="DepthParams.matcher (default: its default)")
+    parser.add_argument("--refine-radius-px", type=int, default=DepthParams().rows_refine_radius_px,
+                        help="DepthParams.rows_refine_radius_px (default: its default)")
+    parser.add_argument("--illumination-block-px", type=int, default=DepthParams().rows_illumination_block_px,
+                        help="DepthParams.rows_illumination_block_px (default: its default; 0 off)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     warnings.simplefilter("ignore", RuntimeWarning)
@@ -113,8 +121,11 @@ def main(argv=None) -> int:
     load_ms = 1000 * (time.perf_counter() - t0)
     cs = read_capture_set(root / "scenes" / args.scene)
     frames = cs.scene_cycles()[0]
-    params = DepthParams(matcher=args.matcher)
+    params = DepthParams(matcher=args.matcher, rows_refine_radius_px=args.refine_radius_px,
+                         rows_illumination_block_px=args.illumination_block_px)
     result: dict = {"image": f"{cs.width}x{cs.height}", "rig": args.rig, "scene": args.scene, "matcher": args.matcher,
+                    "rows_refine_radius_px": args.refine_radius_px,
+                    "rows_illumination_block_px": args.illumination_block_px,
                     "machine": f"{platform.machine()}, {os.cpu_count()} cores", "repeat": args.repeat,
                     "table_load_ms": load_ms, "bands": {}}
     cache: dict = {}
