@@ -94,11 +94,17 @@ MAX_CANDIDATES = 16 * _VW
 #: Largest patch radius of the refinement (row_search's refine_radius_px): 31 x 31 taps.
 MAX_REFINE_RADIUS_PX = 15
 #: The larger patch's parabola is re-centred on its vertex at most this many times, and stops
-#: once it moves less than REFINE_TOLERANCE_PX. One parabola left bench-b's fused medians at
-#: 0.41-0.60 %, two at 0.39-0.50, four at 0.38-0.49 and eight the same (13 px search patch, 25 px
-#: refinement patch; scripts/bench_accuracy.py's planes).
+#: once it moves less than REFINE_TOLERANCE_PX. Before the halves were flattened, one parabola
+#: left bench-b's planes' fused medians at 0.41-0.60 %, two at 0.39-0.50, four at 0.38-0.49 and
+#: eight the same (13 px search patch, 25 px refinement patch; scripts/bench_accuracy.py); with
+#: them flattened, two against four put the low-texture plane at 0.48 / 0.64 % against
+#: 0.38 / 0.47 % (bench-a / bench-b) for ~0.45 ms less per band frame.
 REFINE_ITERATIONS = 4
 REFINE_TOLERANCE_PX = 0.01
+#: The larger patch's estimate is kept only within this many px of the search's own: one that
+#: settles further away sees something else (a feature at its rim). 0.5 px against 1 px (halves
+#: flattened): the sphere scene's fused outliers 0.23 / 0.13 % against 0.03 / 0.13 % (bench-a /
+#: bench-b), bench-b's low-texture plane 0.53 against 0.47 %.
 REFINE_MAX_SHIFT_PX = 1.0
 
 
@@ -612,7 +618,8 @@ def _row_search_kernel(src, src_integ, dst, integ, inv, pts, ranges, prm, out_x,
                        out_curv):  # pragma: no cover - compiled
     """ZNCC search along one row per point; see row_search (its numpy twin is row_search_numpy).
 
-    ``prm`` = (radius_px, margin_px, min_zncc, uniqueness, refine_px, refine_radius_px, refine_iterations);
+    ``prm`` = (radius_px, margin_px, min_zncc, uniqueness, refine_px, refine_radius_px, refine_iterations,
+    refine_max_shift_px);
     ``src_integ`` = integrals(src), ``integ`` = integrals(dst), ``inv`` = inv_norms(integ, r);
     ``pts`` (N, 2) integer (x, y) in src;
     ``ranges`` (N, 2) the curve's ends (x_lo, x_hi) in dst columns.
@@ -754,18 +761,19 @@ def row_search(src: NDArray[np.float32], src_integ: NDArray[np.float64], dst: ND
     second one through samples ``refine_px`` either side of the first vertex
     (columns blended linearly), and the peak must lie within [x_lo, x_hi].
 
-    With ``refine_radius_px`` larger than ``params.radius_px`` the second
-    parabola uses the larger patch (its correlations at the eight columns
-    around the first vertex) and is re-centred on its own vertex until it
-    moves less than :data:`REFINE_TOLERANCE_PX` (at most
-    :data:`REFINE_ITERATIONS` times). Why: the search needs a patch small
-    enough to be cheap at ~20 candidates and distinct on a curved surface, but
-    a sub-pixel position from 13 x 13 pixels carries their noise and texture
-    (scripts/bench_accuracy.py: 25 x 25 took bench-b's fused medians from
-    0.38-0.65 % to 0.38-0.49 %). Where the larger patch does not fit (the
-    window's edge) or is flat, the search's patch refines, as without it; the
-    score is then the best candidate's alone (the larger patch's ZNCC is on
-    another scale).
+    With ``refine_radius_px`` larger than ``params.radius_px`` a third stage
+    places the match with the larger patch: its correlations at the eight
+    columns around the second vertex, then parabolas through samples
+    ``refine_px`` either side of the estimate, re-centred until a step is
+    under :data:`REFINE_TOLERANCE_PX` (at most :data:`REFINE_ITERATIONS`
+    times); kept if it settles within :data:`REFINE_MAX_SHIFT_PX` of the
+    second vertex. Why: the search needs a patch small enough to be cheap at
+    ~20 candidates and distinct on a curved surface, but a sub-pixel position
+    from 13 x 13 pixels carries their noise and texture
+    (scripts/bench_accuracy.py, halves flattened: 25 x 25 took the benchmark
+    planes' fused medians from 0.28-0.53 % to 0.18-0.33 %). Where the larger
+    patch does not fit (the window's edge) or is flat, the second vertex
+    stands. Scores and curvatures are the search patch's either way.
 
     ``src_integ`` and ``integ`` are :func:`integrals` of ``src`` and ``dst``;
     ``use_scratch`` keeps a per-thread buffer for the norms (see :func:`scratch`). Returns ``(x, score, reason,
