@@ -121,8 +121,9 @@ class DepthParams:
     #: it settles (prismdepth.rowmatch.row_search); the search keeps match.radius_px. At or below
     #: match.radius_px the search's patch refines. Fused medians of the benchmark planes (both rigs,
     #: halves flattened, scripts/bench_accuracy.py): 0.28-0.53 % with the search's 13 x 13 patch,
-    #: 0.20-0.40 % with radius 9, 0.18-0.33 % with 12, 0.17-0.29 % with 15; radius 12 cost about
-    #: 4 ms more CPU per band frame than the search's patch (scripts/bench_speed.py, bench-a).
+    #: 0.20-0.40 % with radius 9, 0.18-0.33 % with 12, 0.17-0.29 % with 15. Radius 12 and the
+    #: flattening together: +45 % CPU for match + lookup on bench-a, +70 % on bench-b
+    #: (scripts/bench_speed.py; the forward search alone 3.4 -> 7.4 ms, radius 9 6.2 ms).
     rows_refine_radius_px: int = 12
     #: The rows matcher divides both rectified halves by their local mean, the image reduced to one
     #: pixel per this many px (a power of two) and blurred (prismdepth.rowmatch.flatten_illumination);
