@@ -592,6 +592,18 @@ def _frac_zncc(cw, j0, integ, xf, y, r, n_pix):  # pragma: no cover - compiled
 
 
 @_nb.njit(cache=True, nogil=True, inline="always")
+def _refine_step(cw, j0, integ, x, y, r, n_pix, fine):  # pragma: no cover - compiled
+    """One parabola through the ZNCCs at ``x`` and ``fine`` px either side (see _frac_zncc's ``cw``, ``j0``).
+
+    Returns the move to its vertex, px (within +-fine), and the best of the three samples.
+    """
+    g_m = _frac_zncc(cw, j0, integ, x - fine, y, r, n_pix)
+    g_0 = _frac_zncc(cw, j0, integ, x, y, r, n_pix)
+    g_p = _frac_zncc(cw, j0, integ, x + fine, y, r, n_pix)
+    return _vertex(g_m, g_0, g_p, 1.0) * fine, max(g_m, g_0, g_p)
+
+
+@_nb.njit(cache=True, nogil=True, inline="always")
 def _unit_patch(src, src_integ, x, y, r, out):  # pragma: no cover - compiled
     """Fill ``out`` with the (2r+1)^2 patch of ``src`` at (x, y), zero-mean and unit-norm; False if flat."""
     size = 2 * r + 1
@@ -703,11 +715,9 @@ def _row_search_kernel(src, src_integ, dst, integ, inv, pts, ranges, prm, out_x,
         out_curv[i] = f_m - 2.0 * best + f_p
         x_peak = j0 + j_best + _vertex(f_m, best, f_p, 0.5)
         if fine > 0.0:
-            g_m = _frac_zncc(cw, j0, integ, x_peak - fine, y, r, n_pix)
-            g_0 = _frac_zncc(cw, j0, integ, x_peak, y, r, n_pix)
-            g_p = _frac_zncc(cw, j0, integ, x_peak + fine, y, r, n_pix)
-            x_peak += _vertex(g_m, g_0, g_p, 1.0) * fine
-            out_score[i] = max(best, g_m, g_0, g_p)
+            step, g_best = _refine_step(cw, j0, integ, x_peak, y, r, n_pix, fine)
+            x_peak += step
+            out_score[i] = max(best, g_best)
         k0 = int(math.floor(x_peak)) - 3  # the refinement patch's 8 columns: k0 .. k0 + 7
         if (fine > 0.0 and rb > r and x - rb >= 0 and y - rb >= 0 and x + rb < width and y + rb < height
                 and k0 - rb >= 0 and k0 + _VW + rb < d_width and y + rb < dst.shape[0]
@@ -723,10 +733,7 @@ def _row_search_kernel(src, src_integ, dst, integ, inv, pts, ranges, prm, out_x,
             for _ in range(n_iter):
                 if x_big - fine < k0 or x_big + fine >= k0 + _VW - 1:
                     break  # walked off the eight columns: keep the estimate so far
-                g_m = _frac_zncc(cw_big, k0, integ, x_big - fine, y, rb, n_big)
-                g_0 = _frac_zncc(cw_big, k0, integ, x_big, y, rb, n_big)
-                g_p = _frac_zncc(cw_big, k0, integ, x_big + fine, y, rb, n_big)
-                step = _vertex(g_m, g_0, g_p, 1.0) * fine
+                step, _g_best = _refine_step(cw_big, k0, integ, x_big, y, rb, n_big, fine)
                 x_big += step
                 if abs(step) < REFINE_TOLERANCE_PX:
                     break
@@ -877,6 +884,11 @@ def row_search_numpy(src, dst, pts_xy, ranges, params: MatchParams, margin_px: f
     def flat(a):
         return a.std() <= FLAT_REL_STD * abs(a.mean()) + FLAT_ABS_STD
 
+    def refine_step(a, xc, y, rr, fine):  # the kernel's _refine_step
+        g = [zncc(a, patch_at(xc + h * fine, y, rr)) for h in (-1, 0, 1)]
+        c2 = g[0] - 2 * g[1] + g[2]
+        return (float(np.clip(0.5 * (g[0] - g[2]) / c2, -1, 1)) if c2 < 0 else 0.0) * fine, max(g)
+
     for i, ((x, y), (c_lo, c_hi)) in enumerate(zip(pts_xy, ranges)):
         if not np.isfinite(c_lo) or not np.isfinite(c_hi) or not c_hi > c_lo:
             reason[i] = MATCH_NAN
@@ -916,10 +928,9 @@ def row_search_numpy(src, dst, pts_xy, ranges, params: MatchParams, margin_px: f
         xp = j0 + jb + delta
         fine = params.refine_px
         if fine > 0:
-            g = [zncc(a, patch_at(xp + h * fine, y)) for h in (-1, 0, 1)]
-            c2 = g[0] - 2 * g[1] + g[2]
-            xp += (float(np.clip(0.5 * (g[0] - g[2]) / c2, -1, 1)) if c2 < 0 else 0.0) * fine
-            score[i] = max(best, *g)
+            step, g_best = refine_step(a, xp, y, r, fine)
+            xp += step
+            score[i] = max(best, g_best)
         k0 = int(math.floor(xp)) - 3  # the kernel's eight columns of the larger patch
         a_big = src[y - rb:y + rb + 1, x - rb:x + rb + 1]
         if (fine > 0 and rb > r and x - rb >= 0 and y - rb >= 0 and x + rb < src.shape[1] and y + rb < src.shape[0]
@@ -928,9 +939,7 @@ def row_search_numpy(src, dst, pts_xy, ranges, params: MatchParams, margin_px: f
             for _ in range(REFINE_ITERATIONS):
                 if x_big - fine < k0 or x_big + fine >= k0 + 7:
                     break
-                g = [zncc(a_big, patch_at(x_big + h * fine, y, rb)) for h in (-1, 0, 1)]
-                c2 = g[0] - 2 * g[1] + g[2]
-                step = float(np.clip(0.5 * (g[0] - g[2]) / c2, -1, 1)) * fine if c2 < 0 else 0.0
+                step, _g_best = refine_step(a_big, x_big, y, rb, fine)
                 x_big += step
                 if abs(step) < REFINE_TOLERANCE_PX:
                     break
