@@ -555,8 +555,8 @@ def _make_corr_block(n_rows: int, n_vec: int, tap_row_sets: int = 1):
     FMA waited for the one before on the same sum (13 x 13 taps: ~850 cycles
     a point where the loads allow ~350); ``tap_row_sets = 4`` keeps four, for
     a single vector of candidates with a large patch (prismdepth.rowmatch's
-    refinement: 25 x 25 taps, 2.9 -> 2.4 ms for 4,160 points against two
-    sets). Callers must keep every read inside
+    refinement: 25 x 25 taps; its added time for 4,160 points went from
+    2.9 to 2.4 ms against two sets). Callers must keep every read inside
     ``dl`` and every write inside ``out``: nothing is bounds-checked.
     """
     if tap_row_sets not in (1, 2, 4):
