@@ -534,7 +534,7 @@ def _zncc_at(flat, width, x, y, r, a_hat, offsets):  # pragma: no cover - compil
 _VW = 8  #: float32 lanes of one AVX2 vector
 
 
-def _make_corr_block(n_rows: int, n_vec: int, tap_row_sets: int = 1):
+def _make_corr_block(n_rows: int, n_vec: int, tap_row_sets: int = 1, strided_patch: bool = False):
     """An intrinsic computing ``n_rows`` x ``8 n_vec`` integer-position correlations.
 
     ``corr(dl, dl_off, ldw, a, size, out, out_off, out_ld)`` does, readably::
@@ -558,6 +558,15 @@ def _make_corr_block(n_rows: int, n_vec: int, tap_row_sets: int = 1):
     refinement: 25 x 25 taps; its added time for 4,160 points went from
     2.9 to 2.4 ms against two sets). Callers must keep every read inside
     ``dl`` and every write inside ``out``: nothing is bounds-checked.
+
+    ``strided_patch = True`` makes ``corr(dl, dl_off, ldw, a, a_off, a_ld,
+    a_mean, a_scale, size, out, out_off, out_ld)``: the patch is read in
+    place, ``a[a_off + dy * a_ld + dx]`` (an image's pixels, ``a_ld`` its
+    row length), each tap less ``a_mean``, the sums times ``a_scale`` (both
+    float32): the correlations with the unit patch, without first copying
+    it out normalised (prismdepth.rowmatch, whose source patches are whole
+    pixels; numba's copy loop, with its negative-index checks, cost more
+    than the correlations of a 25 x 25 patch).
     """
     if tap_row_sets not in (1, 2, 4):
         raise ValueError(f"tap_row_sets must be 1, 2 or 4, got {tap_row_sets}")
@@ -565,73 +574,91 @@ def _make_corr_block(n_rows: int, n_vec: int, tap_row_sets: int = 1):
     @_intrinsic
     def corr(typingctx, dl, dl_off, ldw, a, size, out, out_off, out_ld):
         sig = _nt.void(dl, dl_off, ldw, a, size, out, out_off, out_ld)
+        return sig, _codegen
 
-        def codegen(context, builder, signature, args):
-            from llvmlite import ir
-            from numba.core import cgutils
+    @_intrinsic
+    def corr_strided(typingctx, dl, dl_off, ldw, a, a_off, a_ld, a_mean, a_scale, size, out, out_off, out_ld):
+        sig = _nt.void(dl, dl_off, ldw, a, a_off, a_ld, a_mean, a_scale, size, out, out_off, out_ld)
+        return sig, _codegen
 
-            st = signature.args
-            i64 = ir.IntType(64)
-            vec = ir.VectorType(ir.FloatType(), _VW)
+    def _codegen(context, builder, signature, args):
+        from llvmlite import ir
+        from numba.core import cgutils
 
-            def as_i64(k):
-                return context.cast(builder, args[k], st[k], _nt.int64)
+        st = signature.args
+        i64 = ir.IntType(64)
+        vec = ir.VectorType(ir.FloatType(), _VW)
 
-            dl_data = context.make_array(st[0])(context, builder, args[0]).data
-            a_data = context.make_array(st[3])(context, builder, args[3]).data
-            out_data = context.make_array(st[5])(context, builder, args[5]).data
-            dl_off, ldw, size, out_off, out_ld = as_i64(1), as_i64(2), as_i64(4), as_i64(6), as_i64(7)
-            fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [vec, vec, vec]),
-                                                 "llvm.fma.v8f32")
-            undef = ir.Constant(vec, ir.Undefined)
-            splat = ir.Constant(ir.VectorType(ir.IntType(32), _VW), [0] * _VW)
-            acc = [[[cgutils.alloca_once_value(builder, ir.Constant(vec, [0.0] * _VW)) for _ in range(n_vec)]
-                    for _ in range(n_rows)] for _ in range(tap_row_sets)]
+        def as_i64(k):
+            return context.cast(builder, args[k], st[k], _nt.int64)
 
-            def taps(dy, which):
-                row = builder.add(dl_off, builder.mul(dy, ldw))
-                a_row = builder.mul(dy, size)
-                with cgutils.for_range(builder, size) as loop_dx:
-                    dx = loop_dx.index
-                    w = builder.load(builder.gep(a_data, [builder.add(a_row, dx)]))
-                    wv = builder.shuffle_vector(builder.insert_element(undef, w, ir.Constant(ir.IntType(32), 0)),
-                                                undef, splat)
-                    base = builder.add(row, dx)
-                    for rr in range(n_rows):
-                        rbase = builder.add(base, builder.mul(ir.Constant(i64, rr), ldw))
-                        for v in range(n_vec):
-                            p = builder.gep(dl_data, [builder.add(rbase, ir.Constant(i64, _VW * v))])
-                            x = builder.load(builder.bitcast(p, vec.as_pointer()), align=4, typ=vec)
-                            slot = acc[which][rr][v]
-                            builder.store(builder.call(fma, [wv, x, builder.load(slot, typ=vec)]), slot)
+        if strided_patch:  # (dl, dl_off, ldw, a, a_off, a_ld, a_mean, a_scale, size, out, out_off, out_ld)
+            i_out = 9
+            a_off, a_ld, size = as_i64(4), as_i64(5), as_i64(8)
+            a_mean = context.cast(builder, args[6], st[6], _nt.float32)
+            a_scale = context.cast(builder, args[7], st[7], _nt.float32)
+        else:  # (dl, dl_off, ldw, a, size, out, out_off, out_ld)
+            i_out = 5
+            a_off, a_ld, size = ir.Constant(i64, 0), as_i64(4), as_i64(4)
+        dl_data = context.make_array(st[0])(context, builder, args[0]).data
+        a_data = context.make_array(st[3])(context, builder, args[3]).data
+        out_data = context.make_array(st[i_out])(context, builder, args[i_out]).data
+        dl_off, ldw, out_off, out_ld = as_i64(1), as_i64(2), as_i64(i_out + 1), as_i64(i_out + 2)
+        fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [vec, vec, vec]),
+                                             "llvm.fma.v8f32")
+        undef = ir.Constant(vec, ir.Undefined)
+        splat = ir.Constant(ir.VectorType(ir.IntType(32), _VW), [0] * _VW)
+        acc = [[[cgutils.alloca_once_value(builder, ir.Constant(vec, [0.0] * _VW)) for _ in range(n_vec)]
+                for _ in range(n_rows)] for _ in range(tap_row_sets)]
 
-            if tap_row_sets == 1:
-                with cgutils.for_range(builder, size) as loop_dy:
-                    taps(loop_dy.index, 0)
-            else:
-                n_sets = ir.Constant(i64, tap_row_sets)
-                n_groups = builder.sdiv(size, n_sets)
-                with cgutils.for_range(builder, n_groups) as loop_g:
-                    dy0 = builder.mul(loop_g.index, n_sets)
-                    for j in range(tap_row_sets):
-                        taps(builder.add(dy0, ir.Constant(i64, j)), j)
-                done = builder.mul(n_groups, n_sets)
-                with cgutils.for_range(builder, builder.sub(size, done)) as loop_rest:
-                    taps(builder.add(done, loop_rest.index), 0)
-            for rr in range(n_rows):
-                for v in range(n_vec):
-                    o = builder.add(builder.add(out_off, builder.mul(ir.Constant(i64, rr), out_ld)),
-                                    ir.Constant(i64, _VW * v))
-                    p = builder.gep(out_data, [o])
-                    total = builder.load(acc[0][rr][v], typ=vec)
-                    for extra in acc[1:]:
-                        total = builder.fadd(total, builder.load(extra[rr][v], typ=vec))
-                    builder.store(total, builder.bitcast(p, vec.as_pointer()), align=4)
-            return context.get_dummy_value()
+        def taps(dy, which):
+            row = builder.add(dl_off, builder.mul(dy, ldw))
+            a_row = builder.add(a_off, builder.mul(dy, a_ld))
+            with cgutils.for_range(builder, size) as loop_dx:
+                dx = loop_dx.index
+                w = builder.load(builder.gep(a_data, [builder.add(a_row, dx)]))
+                if strided_patch:
+                    w = builder.fsub(w, a_mean)
+                wv = builder.shuffle_vector(builder.insert_element(undef, w, ir.Constant(ir.IntType(32), 0)),
+                                            undef, splat)
+                base = builder.add(row, dx)
+                for rr in range(n_rows):
+                    rbase = builder.add(base, builder.mul(ir.Constant(i64, rr), ldw))
+                    for v in range(n_vec):
+                        p = builder.gep(dl_data, [builder.add(rbase, ir.Constant(i64, _VW * v))])
+                        x = builder.load(builder.bitcast(p, vec.as_pointer()), align=4, typ=vec)
+                        slot = acc[which][rr][v]
+                        builder.store(builder.call(fma, [wv, x, builder.load(slot, typ=vec)]), slot)
 
-        return sig, codegen
+        if tap_row_sets == 1:
+            with cgutils.for_range(builder, size) as loop_dy:
+                taps(loop_dy.index, 0)
+        else:
+            n_sets = ir.Constant(i64, tap_row_sets)
+            n_groups = builder.sdiv(size, n_sets)
+            with cgutils.for_range(builder, n_groups) as loop_g:
+                dy0 = builder.mul(loop_g.index, n_sets)
+                for j in range(tap_row_sets):
+                    taps(builder.add(dy0, ir.Constant(i64, j)), j)
+            done = builder.mul(n_groups, n_sets)
+            with cgutils.for_range(builder, builder.sub(size, done)) as loop_rest:
+                taps(builder.add(done, loop_rest.index), 0)
+        for rr in range(n_rows):
+            for v in range(n_vec):
+                o = builder.add(builder.add(out_off, builder.mul(ir.Constant(i64, rr), out_ld)),
+                                ir.Constant(i64, _VW * v))
+                p = builder.gep(out_data, [o])
+                total = builder.load(acc[0][rr][v], typ=vec)
+                for extra in acc[1:]:
+                    total = builder.fadd(total, builder.load(extra[rr][v], typ=vec))
+                if strided_patch:
+                    scale = builder.shuffle_vector(
+                        builder.insert_element(undef, a_scale, ir.Constant(ir.IntType(32), 0)), undef, splat)
+                    total = builder.fmul(total, scale)
+                builder.store(total, builder.bitcast(p, vec.as_pointer()), align=4)
+        return context.get_dummy_value()
 
-    return corr
+    return corr_strided if strided_patch else corr
 
 
 _corr_1x1, _corr_1x2, _corr_1x3, _corr_1x4 = (_make_corr_block(1, n) for n in (1, 2, 3, 4))

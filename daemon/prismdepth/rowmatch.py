@@ -530,30 +530,34 @@ def inv_norms(integ: NDArray[np.float64], radius_px: int, out: NDArray[np.float3
     return out
 
 
-# One row of candidates, two accumulator sets (see prismdepth.match._make_corr_block's tap_row_sets)
-_row_corr_1, _row_corr_2, _row_corr_3, _row_corr_4 = (_make_corr_block(1, n, tap_row_sets=2) for n in (1, 2, 3, 4))
-_row_corr_1_sets4 = _make_corr_block(1, 1, tap_row_sets=4)
+# One row of candidates, two accumulator sets (see prismdepth.match._make_corr_block's tap_row_sets), the
+# source patch read in place from the source half (strided_patch)
+_row_corr_1, _row_corr_2, _row_corr_3, _row_corr_4 = (_make_corr_block(1, n, tap_row_sets=2, strided_patch=True)
+                                                      for n in (1, 2, 3, 4))
+_row_corr_1_sets4 = _make_corr_block(1, 1, tap_row_sets=4, strided_patch=True)
 
 
-@_nb.njit(_nt.void(_nt.float32[::1], _nt.int64, _nt.int64, _nt.float32[::1], _nt.int64, _nt.float32[::1],
-                   _nt.int64), cache=True, nogil=True)
-def _row_corr(dl, dl_off, ldw, a, size, out, n_vec):  # pragma: no cover - compiled
-    """``8 n_vec`` (n_vec 1..4) correlations of one row: ``out[x] = sum(a * dl[patch at column x])``."""
+@_nb.njit(_nt.void(_nt.float32[::1], _nt.int64, _nt.int64, _nt.Array(_nt.float32, 1, "C", readonly=True), _nt.int64,
+                   _nt.int64, _nt.float32, _nt.float32, _nt.int64, _nt.float32[::1], _nt.int64),
+          cache=True, nogil=True)
+def _row_corr(dl, dl_off, ldw, a, a_off, a_ld, a_mean, a_scale, size, out, n_vec):  # pragma: no cover - compiled
+    """``8 n_vec`` (n_vec 1..4) correlations of one row with the unit patch of ``a`` at ``a_off`` (rows ``a_ld``
+    apart): ``out[x] = a_scale * sum((a[patch] - a_mean) * dl[patch at column x])``."""
     if _PLAIN_CORR:
         for x in range(_VW * n_vec):
             s = np.float32(0.0)
             for dy in range(size):
                 for dx in range(size):
-                    s += a[dy * size + dx] * dl[dl_off + dy * ldw + dx + x]
-            out[x] = s
+                    s += (a[a_off + dy * a_ld + dx] - a_mean) * dl[dl_off + dy * ldw + dx + x]
+            out[x] = s * a_scale
     elif n_vec == 4:
-        _row_corr_4(dl, dl_off, ldw, a, size, out, 0, 0)
+        _row_corr_4(dl, dl_off, ldw, a, a_off, a_ld, a_mean, a_scale, size, out, 0, 0)
     elif n_vec == 3:
-        _row_corr_3(dl, dl_off, ldw, a, size, out, 0, 0)
+        _row_corr_3(dl, dl_off, ldw, a, a_off, a_ld, a_mean, a_scale, size, out, 0, 0)
     elif n_vec == 2:
-        _row_corr_2(dl, dl_off, ldw, a, size, out, 0, 0)
+        _row_corr_2(dl, dl_off, ldw, a, a_off, a_ld, a_mean, a_scale, size, out, 0, 0)
     else:
-        _row_corr_1(dl, dl_off, ldw, a, size, out, 0, 0)
+        _row_corr_1(dl, dl_off, ldw, a, a_off, a_ld, a_mean, a_scale, size, out, 0, 0)
 
 
 _F4_2D_RO = _nt.Array(_nt.float32, 2, "C", readonly=True)
@@ -604,21 +608,16 @@ def _refine_step(cw, j0, integ, x, y, r, n_pix, fine):  # pragma: no cover - com
 
 
 @_nb.njit(cache=True, nogil=True, inline="always")
-def _unit_patch(src, src_integ, x, y, r, out):  # pragma: no cover - compiled
-    """Fill ``out`` with the (2r+1)^2 patch of ``src`` at (x, y), zero-mean and unit-norm; False if flat."""
+def _patch_norm(src_integ, x, y, r):  # pragma: no cover - compiled
+    """``(mean, 1 / norm)`` of the (2r+1)^2 patch of the source at (x, y), float32, from its integrals;
+    ``(mean, 0)`` if it is flat. With them _row_corr correlates the zero-mean, unit-norm patch in place."""
     size = 2 * r + 1
     n_pix = size * size
     mean = _box(src_integ, 0, x, y, r) / n_pix
     var = max(_box(src_integ, 1, x, y, r) / n_pix - mean * mean, 0.0)
     if math.sqrt(var) <= FLAT_REL_STD * abs(mean) + FLAT_ABS_STD:
-        return False
-    mean32 = np.float32(mean)
-    norm32 = np.float32(1.0 / math.sqrt(var * n_pix))
-    for dy in range(size):
-        base = dy * size
-        for dx in range(size):
-            out[base + dx] = (src[y - r + dy, x - r + dx] - mean32) * norm32
-    return True
+        return np.float32(mean), np.float32(0.0)
+    return np.float32(mean), np.float32(1.0 / math.sqrt(var * n_pix))
 
 
 @_nb.njit(
@@ -648,12 +647,11 @@ def _row_search_kernel(src, src_integ, dst, integ, inv, pts, ranges, prm, out_x,
     n_pix = size * size
     size_b = 2 * rb + 1
     n_big = size_b * size_b
-    a_big = np.empty(n_big, dtype=np.float32)
     cw_big = np.empty(_VW, dtype=np.float32)
     height, width = src.shape
     d_width = dst.shape[1]
     flat = dst.reshape(-1)
-    a_hat = np.empty(n_pix, dtype=np.float32)
+    src_flat = src.reshape(-1)  # the source patches are read in place (_row_corr)
     cw = np.empty(MAX_CANDIDATES, dtype=np.float32)
     prof = np.empty(MAX_CANDIDATES)
     all_valid = np.ones(MAX_CANDIDATES, dtype=np.bool_)  # every candidate of a row search is inside dst
@@ -671,8 +669,9 @@ def _row_search_kernel(src, src_integ, dst, integ, inv, pts, ranges, prm, out_x,
         if x < r or y < r or x + r >= width or y + r >= height:
             out_reason[i] = 2  # MATCH_SRC_OUTSIDE
             continue
-        # --- the source patch, normalised: a_hat = (a - mean) / ||a - mean||
-        if not _unit_patch(src, src_integ, x, y, r, a_hat):
+        # --- the source patch's mean and norm: _row_corr correlates (a - mean) / ||a - mean||
+        a_mean, a_scale = _patch_norm(src_integ, x, y, r)
+        if a_scale == 0.0:
             out_reason[i] = 3  # MATCH_FLAT
             continue
         # --- the candidates: every integer column within margin of the curve
@@ -690,7 +689,8 @@ def _row_search_kernel(src, src_integ, dst, integ, inv, pts, ranges, prm, out_x,
             out_reason[i] = 4  # MATCH_DST_OUTSIDE
             continue
         for c0 in range(0, n_vec * _VW, 4 * _VW):
-            _row_corr(flat, (y - r) * d_width + (j0 - r) + c0, d_width, a_hat, size, cw[c0:],
+            _row_corr(flat, (y - r) * d_width + (j0 - r) + c0, d_width, src_flat, (y - r) * width + (x - r), width,
+                      a_mean, a_scale, size, cw[c0:],
                       min(4, n_vec - c0 // _VW))
         best = -np.inf
         j_best = -1
@@ -719,16 +719,21 @@ def _row_search_kernel(src, src_integ, dst, integ, inv, pts, ranges, prm, out_x,
             x_peak += step
             out_score[i] = max(best, g_best)
         k0 = int(math.floor(x_peak)) - 3  # the refinement patch's 8 columns: k0 .. k0 + 7
+        b_scale = np.float32(0.0)
         if (fine > 0.0 and rb > r and x - rb >= 0 and y - rb >= 0 and x + rb < width and y + rb < height
-                and k0 - rb >= 0 and k0 + _VW + rb < d_width and y + rb < dst.shape[0]
-                and _unit_patch(src, src_integ, x, y, rb, a_big)):
+                and k0 - rb >= 0 and k0 + _VW + rb < d_width and y + rb < dst.shape[0]):
+            b_mean, b_scale = _patch_norm(src_integ, x, y, rb)  # b_scale 0: the larger patch is flat
+        if b_scale != 0.0:
             # The search found the peak; the larger patch places it: its correlations at the eight
             # columns around it, once, then parabolas through samples refine_px either side of the
             # estimate, re-centred until they settle (the samples blend those columns).
+            b_off = (y - rb) * width + (x - rb)
             if _PLAIN_CORR:
-                _row_corr(flat, (y - rb) * d_width + (k0 - rb), d_width, a_big, size_b, cw_big, 1)
+                _row_corr(flat, (y - rb) * d_width + (k0 - rb), d_width, src_flat, b_off, width, b_mean, b_scale,
+                          size_b, cw_big, 1)
             else:
-                _row_corr_1_sets4(flat, (y - rb) * d_width + (k0 - rb), d_width, a_big, size_b, cw_big, 0, 0)
+                _row_corr_1_sets4(flat, (y - rb) * d_width + (k0 - rb), d_width, src_flat, b_off, width, b_mean,
+                                  b_scale, size_b, cw_big, 0, 0)
             x_big = x_peak
             for _ in range(n_iter):
                 if x_big - fine < k0 or x_big + fine >= k0 + _VW - 1:
