@@ -378,3 +378,42 @@ def combine_rows_reference(z, sig, reject_sigma):
     for i in np.flatnonzero(n_b >= 2):
         spread[i] = np.std(z[i, keep[i]], ddof=1) / np.sqrt(n_b[i])
     return z_f, np.maximum(sigma, spread), n_b
+
+
+# ---------------------------------------------------------------------------
+# prismdepth.rowmatch: around the searches (the numpy the kernels replaced)
+
+
+def row_spans_reference(rect, pts_xy):
+    """Each point's offsets at the calibrated distances (N, K) and its span x + (min, max) (N, 2)."""
+    x, y = pts_xy[:, 0], pts_xy[:, 1]
+    s_k = np.ascontiguousarray(rect.s_px[:, y, x].T, dtype=np.float64)
+    return s_k, np.column_stack([x + s_k.min(axis=1), x + s_k.max(axis=1)])
+
+
+def curve_param_reference(s_k, s):
+    """Fractional index (N,) where each row of monotonic offsets ``s_k`` (N, K) reaches ``s`` (N,); NaN outside."""
+    sign = np.where(s_k[:, -1] >= s_k[:, 0], 1.0, -1.0)
+    a = s_k * sign[:, None]
+    v = s * sign
+    out = np.full(s.shape, np.nan)
+    for k in range(s_k.shape[1] - 1):
+        lo, hi = a[:, k], a[:, k + 1]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            inside = (v >= lo) & (v <= hi) & (hi > lo) & np.isnan(out)
+            out = np.where(inside, k + (v - lo) / (hi - lo), out)
+    return out
+
+
+def frame_matches_reference(rect, pts_xy, x_match, s_k, epi, grid):
+    """rowmatch.frame_matches: the points' frame (u, v), the match's curve parameter and frame position."""
+    from prismdepth.lookup import _sample  # the tables' bilinear read (its own twin is lattice.bilinear)
+
+    x = pts_xy[:, 0].astype(np.float64)
+    pts = rect.to_frame(x, pts_xy[:, 1].astype(np.float64))
+    t = curve_param_reference(s_k, x_match - x)
+    curves = _sample(epi, grid, pts)  # (N, K, 2): each point's own curve
+    k0 = np.clip(np.floor(np.nan_to_num(t)).astype(np.int64), 0, s_k.shape[1] - 2)
+    w = (t - k0)[:, None]
+    rows = np.arange(pts.shape[0])
+    return pts, t, curves[rows, k0] * (1 - w) + curves[rows, k0 + 1] * w

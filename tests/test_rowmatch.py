@@ -11,8 +11,11 @@ import pytest
 from prismdepth.depth import DepthParams, depth_band, depth_cycle
 from prismdepth.match import (MATCH_AMBIGUOUS, MATCH_FLAT, MATCH_LOW_SCORE, MATCH_OK, MATCH_OUT_OF_RANGE,
                               MatchParams)
-from prismdepth.rowmatch import (REFINE_TOLERANCE_PX, build_rectification, flatten_illumination, integrals,
-                                 integrals_numpy, inv_norms, release_scratch, row_search, row_search_numpy, scratch)
+from prismdepth.depth import _band_cache
+from prismdepth.rowmatch import (REFINE_TOLERANCE_PX, build_rectification, flatten_illumination, frame_matches,
+                                 integrals, integrals_numpy, inv_norms, release_scratch, row_search, row_search_numpy,
+                                 row_spans, scratch)
+from reference import frame_matches_reference, row_spans_reference
 
 from test_depth import FUSED_MEDIAN_BOUND, _cycle, plane_sets  # noqa: F401 (plane_sets is a fixture)
 
@@ -229,6 +232,38 @@ def test_rectification_puts_the_calibrated_curves_on_rows(small_calibration):
     uv = rect.to_frame(np.array([w / 2, w / 2 + 10.0]), np.array([h / 2, h / 2 + 10.0]))
     step = np.hypot(*(uv[1] - uv[0]))
     assert step == pytest.approx(np.hypot(10, 10), rel=0.1)
+
+
+def test_the_spans_and_the_matches_in_the_frame_agree_with_their_twins(small_calibration):
+    t = small_calibration.tables.bands["green"]
+    shape = (616, 820)
+    rect = build_rectification(t, shape, radius_px=6, margin_px=6.0)
+    rng = np.random.default_rng(7)
+    ys, xs = np.nonzero(rect.mask)
+    pick = rng.choice(ys.size, 400, replace=False)
+    xy = np.column_stack([xs[pick], ys[pick]]).astype(np.int64)
+    xy[:5] = [[0, 0], [1, 2], [rect.shape[1] - 1, 0], [3, rect.shape[0] - 1], [2, 2]]  # unmasked: NaN offsets
+    s_k, spans = row_spans(rect, xy)
+    s_ref, spans_ref = row_spans_reference(rect, xy)
+    np.testing.assert_array_equal(s_k, s_ref)
+    np.testing.assert_array_equal(spans, spans_ref)
+    assert np.isnan(spans[:5]).any() and np.isfinite(spans[5:]).all()
+    # Matches anywhere along the span and beyond it either way, and none (NaN)
+    frac = rng.uniform(-0.3, 1.3, xy.shape[0])
+    x_match = spans[:, 0] + frac * (spans[:, 1] - spans[:, 0])
+    x_match[5:25] = np.nan
+    epi = _band_cache(t, shape, DepthParams(), {}).epi
+    got = frame_matches(rect, xy, x_match, s_k, epi, t.grid)
+    want = frame_matches_reference(rect, xy, x_match, s_k, epi, t.grid)
+    for a, b in zip(got, want):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+    pts_uv, t_par, match_uv = got
+    inside = (frac >= 0) & (frac <= 1) & np.isfinite(x_match)
+    inside[:5] = False
+    assert np.isfinite(t_par[inside]).all() and np.isnan(t_par[~inside & np.isfinite(x_match)]).all()
+    assert np.isfinite(match_uv[inside]).all()
+    with pytest.raises(ValueError, match="outside the"):
+        row_spans(rect, np.array([[rect.shape[1], 0]]))
 
 
 def test_rectification_refuses_tables_without_curves(small_calibration):

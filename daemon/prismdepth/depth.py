@@ -29,8 +29,8 @@ from .fuse import BandPoints, FusedPoints, fuse_bands
 from .lookup import _sample, lookup_dense_slope
 from .match import (MATCH_OK, Matches, MatchParams, _share, finite_bbox, left_right_check, match_along_curves,
                     select_points, texture_score)
-from .rowmatch import (MAX_REFINE_RADIUS_PX, build_rectification, flatten_illumination, integrals, remap, row_search,
-                       scratch)
+from .rowmatch import (MAX_REFINE_RADIUS_PX, build_rectification, flatten_illumination, frame_matches, integrals,
+                       remap, row_search, row_spans, scratch)
 from .tables import Tables
 
 __all__ = ["DepthParams", "BandResult", "depth_band", "depth_cycle", "fuse_results", "match_points",
@@ -420,7 +420,7 @@ def select_candidates(t: BandTables, channel: NDArray[np.float32], params: Depth
 def _banded_texture_score(region: NDArray[np.float32], r: int, threads: int | None) -> NDArray[np.float32]:
     """texture_score of ``region`` in _SCORE_BANDS bands of rows, each with a halo, shared by ``threads``."""
     score = np.empty(region.shape, dtype=np.float32)
-    cuts = np.linspace(0, region.shape[0], _SCORE_BANDS + 1).astype(int)
+    cuts = [region.shape[0] * k // _SCORE_BANDS for k in range(_SCORE_BANDS + 1)]
     halo = r + 2  # the Sobel's row and the window's r rows, and one to spare
 
     def run(k):
@@ -492,20 +492,6 @@ def _rectification(t: BandTables, shape: tuple[int, int], params: DepthParams, c
                    build)
 
 
-def _curve_t(s_k: NDArray[np.float64], s: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Fractional curve parameter (N,) of rectified offsets ``s`` (N,) on each row's monotonic ``s_k`` (N, K)."""
-    sign = np.where(s_k[:, -1] >= s_k[:, 0], 1.0, -1.0)
-    a = s_k * sign[:, None]
-    v = s * sign
-    out = np.full(s.shape, np.nan)
-    for k in range(s_k.shape[1] - 1):
-        lo, hi = a[:, k], a[:, k + 1]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            inside = (v >= lo) & (v <= hi) & (hi > lo) & np.isnan(out)
-            out = np.where(inside, k + (v - lo) / (hi - lo), out)
-    return out
-
-
 def rectified_halves(t: BandTables, ch: "_Channel", params: DepthParams, cache: dict):
     """The band's rectification (cached) and both rectified halves of this frame: ``(rect, left, right)``."""
     rect = _rectification(t, ch.data.shape, params, cache)
@@ -542,9 +528,7 @@ def match_rows(t: BandTables, rect, left: NDArray[np.float32], right: NDArray[np
     c = _band_cache(t, rect.frame_shape, params, cache)
     threads = 1 if threads is None else int(threads)
     x, y = xy[:, 0], xy[:, 1]
-    s_k = np.ascontiguousarray(rect.s_px[:, y, x].T, dtype=np.float64)  # (N, K)
-    s_lo, s_hi = s_k.min(axis=1), s_k.max(axis=1)
-    fwd = np.column_stack([x + s_lo, x + s_hi])
+    s_k, fwd = row_spans(rect, xy)  # (N, K) offsets at the calibrated distances, (N, 2) the search spans
     # step_px = 1: the rows matcher's candidates are whole columns (MatchParams checks refine_px against it)
     mp = replace(params.match, step_px=1.0, refine_px=params.rows_refine_px, margin_px=params.rows_margin_px)
     ii_shape = (3, left.shape[0] + 1, left.shape[1] + 1)
@@ -561,20 +545,15 @@ def match_rows(t: BandTables, rect, left: NDArray[np.float32], right: NDArray[np
         idx = np.flatnonzero(ok)
         xr = np.rint(xm[idx]).astype(np.int64)
         back_xy = np.column_stack([xr, y[idx]])
-        back_rng = np.column_stack([xr - s_hi[idx], xr - s_lo[idx]])
+        back_rng = xr[:, None] - (fwd[idx, ::-1] - x[idx, None])  # the same span, seen from the match
         xb, _zb, reason_b, _cb = row_search(right, right_ii, left, left_ii, back_xy, back_rng, mp,
                                             margin_px=params.lr_margin_px, threads=threads, use_scratch=True)
         # Mutual: the reverse search from the match's pixel lands on the point, within the tolerance
         with np.errstate(invalid="ignore"):
             ok[idx] = ((reason_b == MATCH_OK)
                        & (np.abs((xr - xb) - (xm[idx] - x[idx])) <= params.match.lr_tolerance_px))
-    pts = rect.to_frame(x.astype(np.float64), y.astype(np.float64))
-    t_par = _curve_t(s_k, xm - x)
-    curves = _sample(c.epi, t.grid, pts)  # (N, K, 2): the point's own curve in the frame
-    k0 = np.clip(np.floor(np.nan_to_num(t_par)).astype(np.int64), 0, s_k.shape[1] - 2)
-    w = (t_par - k0)[:, None]
-    rows = np.arange(pts.shape[0])
-    right_uv = curves[rows, k0] * (1 - w) + curves[rows, k0 + 1] * w
+    # The point and, on its own calibrated curve in the frame, its match.
+    pts, t_par, right_uv = frame_matches(rect, xy, xm, s_k, c.epi, t.grid)
     good = reason == MATCH_OK
     ok &= good & np.all(np.isfinite(right_uv), axis=1)
     m = Matches(u_px=right_uv[:, 0], v_px=right_uv[:, 1], t=t_par, score=zncc, ok=good, reason=reason,
@@ -631,7 +610,7 @@ def _depth_band(tables: Tables, band: str, image: NDArray, params: DepthParams, 
         dz_dd = np.abs(xyz2[:, 2] - xyz[:, 2]) / 0.1
     else:
         raise ValueError(f"lookup must be 'dense' or 'paper', not {params.lookup!r}")
-    calib_rel = _calibration_sigma_rel(tables, band)
+    calib_rel = _cached(cache, ("calibration_sigma_rel", band), lambda: _calibration_sigma_rel(tables, band))
     refined = params.matcher == "rows" and params.rows_refine_radius_px > params.match.radius_px
     sigma_d = disparity_sigma_px(m.score[ok], m.curvature[ok], REFINED_SIGMA_K if refined else MATCH_SIGMA_K)
     sigma = np.hypot(dz_dd * sigma_d, calib_rel * xyz[:, 2])

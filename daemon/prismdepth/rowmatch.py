@@ -45,12 +45,13 @@ import numpy as np
 from numba import types as _nt
 from numpy.typing import NDArray
 
+from ._arrays import readonly as _readonly
 from .lookup import _sample
 from .match import (_PLAIN_CORR, _VW, FLAT_ABS_STD, FLAT_REL_STD, MATCH_DST_OUTSIDE, MATCH_NAN, MATCH_OK,
                     MATCH_OUT_OF_RANGE, MatchParams, _make_corr_block, _second_peak, _share, _vertex)
 
-__all__ = ["Rectification", "build_rectification", "row_search", "row_search_numpy", "integrals", "integrals_numpy",
-           "inv_norms", "remap", "scratch", "release_scratch"]
+__all__ = ["Rectification", "build_rectification", "row_search", "row_search_numpy", "row_spans", "frame_matches",
+           "integrals", "integrals_numpy", "inv_norms", "remap", "scratch", "release_scratch"]
 
 # Per thread: buffers reused from frame to frame (see scratch). A fresh 6 MB array per frame is mapped,
 # faulted in and unmapped each time, and two daemon workers doing that at once serialise on the
@@ -70,8 +71,8 @@ def scratch(name: str, shape: tuple[int, ...], dtype) -> NDArray:
     bufs = getattr(_SCRATCH, "bufs", None)
     if bufs is None:
         bufs = _SCRATCH.bufs = {}
-    key = (name, np.dtype(dtype).str)
-    n = int(np.prod(shape))
+    key = (name, np.dtype(dtype))
+    n = math.prod(shape)  # not np.prod: this runs a dozen times a frame, holding the GIL
     buf = bufs.get(key)
     if buf is None or buf.size < n:
         buf = bufs[key] = np.empty(n, dtype=dtype)
@@ -837,9 +838,11 @@ def row_search(src: NDArray[np.float32], src_integ: NDArray[np.float64], dst: ND
     score = np.empty(n, dtype=np.float32)
     reason = np.empty(n, dtype=np.int8)
     curv = np.empty(n)
-    n_chunks = max(1, -(-n // _CHUNK_PTS))
+    # One kernel call per thread's share; with one thread one call (each call holds the GIL while
+    # numba checks its twelve arguments).
+    n_chunks = max(1, -(-n // _CHUNK_PTS)) if threads > 1 else 1
     n_chunks += n_chunks % 2 if n_chunks > 1 else 0
-    bounds = np.linspace(0, n, n_chunks + 1).astype(np.int64)
+    bounds = [n * k // n_chunks for k in range(n_chunks + 1)]
 
     def run(k):
         lo, hi = bounds[k], bounds[k + 1]
@@ -848,6 +851,148 @@ def row_search(src: NDArray[np.float32], src_integ: NDArray[np.float64], dst: ND
 
     _share(run, n_chunks, threads)
     return out_x, score, reason, curv
+
+
+# ---------------------------------------------------------------------------
+# Around the searches: each point's span before, its match on its calibrated curve in the frame after.
+# One kernel each, not a dozen numpy passes: those held the GIL ~3.5 ms a band frame, and the other
+# worker waited for it (tests/reference.py has the numpy twins).
+
+_F4_3D_RO = _nt.Array(_nt.float32, 3, "C", readonly=True)
+_F8_4D_RO = _nt.Array(_nt.float64, 4, "C", readonly=True)
+
+
+def _readonly_f8(a):
+    return _readonly(a, np.float64)
+
+
+def _readonly_i8(a):
+    return _readonly(a, np.int64)
+
+
+@_nb.njit(_nt.void(_F4_3D_RO, _I8_2D_RO, _nt.float64[:, ::1], _nt.float64[:, ::1]), cache=True, nogil=True)
+def _row_spans_kernel(s_px, pts, s_k, ranges):  # pragma: no cover - compiled
+    """``s_k[i] = s_px[:, y, x]`` of point i = (x, y); ``ranges[i]`` = x + (min, max) of it (NaN if any is)."""
+    n_k = s_px.shape[0]
+    for i in range(pts.shape[0]):
+        x = pts[i, 0]
+        y = pts[i, 1]
+        lo = math.inf
+        hi = -math.inf
+        for k in range(n_k):
+            v = np.float64(s_px[k, y, x])
+            s_k[i, k] = v
+            if math.isnan(v):
+                lo = hi = math.nan
+            elif not math.isnan(lo):
+                lo = min(lo, v)
+                hi = max(hi, v)
+        ranges[i, 0] = x + lo
+        ranges[i, 1] = x + hi
+
+
+def row_spans(rect: Rectification, pts_xy: NDArray[np.int64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Each window point's calibrated offsets ``s_k`` (N, K) and its search span ``ranges`` (N, 2), dst columns.
+
+    ``pts_xy`` (N, 2) integer window (x, y), inside the window (unchecked
+    beyond numba's own: the caller's points come from ``rect.mask``).
+    """
+    pts_xy = np.ascontiguousarray(pts_xy, dtype=np.int64)
+    if pts_xy.ndim != 2 or pts_xy.shape[1] != 2:
+        raise ValueError(f"row_spans needs points of shape (N, 2), got {pts_xy.shape}")
+    h, w = rect.shape
+    if pts_xy.size and not (0 <= pts_xy[:, 0].min() and pts_xy[:, 0].max() < w
+                            and 0 <= pts_xy[:, 1].min() and pts_xy[:, 1].max() < h):
+        raise ValueError(f"row_spans: points outside the {w} x {h} window")
+    n = pts_xy.shape[0]
+    s_k = np.empty((n, rect.s_px.shape[0]))
+    ranges = np.empty((n, 2))
+    _row_spans_kernel(_readonly(rect.s_px, np.float32), _readonly_i8(pts_xy), s_k, ranges)
+    return s_k, ranges
+
+
+@_nb.njit(cache=True, nogil=True, inline="always")
+def _curve_param(s_k, i, s):  # pragma: no cover - compiled
+    """Fractional index along point i's monotonic offsets ``s_k[i]`` where they reach ``s``; NaN outside."""
+    n_k = s_k.shape[1]
+    sign = 1.0 if s_k[i, n_k - 1] >= s_k[i, 0] else -1.0
+    v = s * sign
+    for k in range(n_k - 1):
+        lo = s_k[i, k] * sign
+        hi = s_k[i, k + 1] * sign
+        if v >= lo and v <= hi and hi > lo:
+            return k + (v - lo) / (hi - lo)
+    return math.nan
+
+
+@_nb.njit(_nt.void(_I8_2D_RO, _F8_1D_RO, _F8_2D_RO, _F8_2D_RO, _F8_1D_RO, _F8_4D_RO, _F8_1D_RO,
+                   _nt.float64[:, ::1], _nt.float64[::1], _nt.float64[:, ::1]), cache=True, nogil=True)
+def _frame_matches_kernel(pts, x_match, s_k, h_inv, origin, epi, grid, out_uv, out_t,
+                          out_match_uv):  # pragma: no cover - compiled
+    """Per point: its frame position, the match's parameter on its curve and the match's frame position."""
+    n_k, nv, nu, _ = epi.shape
+    for i in range(pts.shape[0]):
+        xw = pts[i, 0] + origin[0]
+        yw = pts[i, 1] + origin[1]
+        wh = h_inv[2, 0] * xw + h_inv[2, 1] * yw + h_inv[2, 2]
+        u = (h_inv[0, 0] * xw + h_inv[0, 1] * yw + h_inv[0, 2]) / wh
+        v = (h_inv[1, 0] * xw + h_inv[1, 1] * yw + h_inv[1, 2]) / wh
+        out_uv[i, 0] = u
+        out_uv[i, 1] = v
+        t = _curve_param(s_k, i, x_match[i] - pts[i, 0])
+        out_t[i] = t
+        out_match_uv[i, 0] = math.nan
+        out_match_uv[i, 1] = math.nan
+        fu = (u - grid[0]) / grid[2]
+        fv = (v - grid[1]) / grid[2]
+        if math.isnan(t) or not (fu >= 0.0 and fv >= 0.0 and fu <= nu - 1 and fv <= nv - 1):
+            continue
+        # The point's own curve (the node table read bilinearly at the point, as lookup._sample) at its
+        # two calibrated distances either side of t, blended linearly.
+        k0 = min(max(int(math.floor(t)), 0), n_k - 2)
+        wt = t - k0
+        r = min(int(math.floor(fv)), nv - 2)
+        c = min(int(math.floor(fu)), nu - 2)
+        wv = fv - r
+        wu = fu - c
+        for d in range(2):
+            at = np.empty(2)
+            for j in range(2):
+                k = k0 + j
+                at[j] = ((epi[k, r, c, d] * (1 - wu) + epi[k, r, c + 1, d] * wu) * (1 - wv)
+                         + (epi[k, r + 1, c, d] * (1 - wu) + epi[k, r + 1, c + 1, d] * wu) * wv)
+            out_match_uv[i, d] = at[0] * (1 - wt) + at[1] * wt
+
+
+def frame_matches(rect: Rectification, pts_xy: NDArray[np.int64], x_match: NDArray[np.float64],
+                  s_k: NDArray[np.float64], epi: NDArray[np.float64], grid
+                  ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """The window points and their row matches in the frame: ``(pts_uv, t, match_uv)``.
+
+    ``pts_uv`` (N, 2): each point's frame (u, v) (``rect.to_frame``);
+    ``t`` (N,): the fractional index of its match ``x_match`` (dst column,
+    NaN for none) along its offsets ``s_k`` (:func:`row_spans`), NaN outside
+    them; ``match_uv`` (N, 2): the point's calibrated curve, the tables'
+    ``epi`` (K, nv, nu, 2) read bilinearly at ``pts_uv`` on ``grid``, at
+    ``t``: the match in frame coordinates (NaN where ``t`` is, off the grid,
+    or beside a NaN node).
+    """
+    pts_xy = np.ascontiguousarray(pts_xy, dtype=np.int64)
+    n = pts_xy.shape[0]
+    x_match = np.ascontiguousarray(x_match, dtype=np.float64)
+    s_k = np.ascontiguousarray(s_k, dtype=np.float64)
+    if pts_xy.shape != (n, 2) or x_match.shape != (n,) or s_k.ndim != 2 or s_k.shape[0] != n:
+        raise ValueError(f"frame_matches needs pts_xy (N, 2), x_match (N,) and s_k (N, K), got {pts_xy.shape}, "
+                         f"{x_match.shape} and {s_k.shape}")
+    if epi.ndim != 4 or epi.shape[0] != s_k.shape[1] or epi.shape[3] != 2:
+        raise ValueError(f"frame_matches needs epi of shape (K={s_k.shape[1]}, nv, nu, 2), got {epi.shape}")
+    out_uv, out_t, out_match = np.empty((n, 2)), np.empty(n), np.empty((n, 2))
+    h_inv = _readonly_f8(np.linalg.inv(rect.h_left))
+    origin = _readonly_f8(np.asarray(rect.origin, dtype=np.float64))
+    grid_f8 = _readonly_f8(np.array([grid.u0, grid.v0, grid.step], dtype=np.float64))
+    _frame_matches_kernel(_readonly_i8(pts_xy), _readonly_f8(x_match), _readonly_f8(s_k), h_inv, origin,
+                          _readonly_f8(epi), grid_f8, out_uv, out_t, out_match)
+    return out_uv, out_t, out_match
 
 
 def row_search_numpy(src, dst, pts_xy, ranges, params: MatchParams, margin_px: float | None = None,
