@@ -546,8 +546,11 @@ def match_rows(t: BandTables, rect, left: NDArray[np.float32], right: NDArray[np
         xr = np.rint(xm[idx]).astype(np.int64)
         back_xy = np.column_stack([xr, y[idx]])
         back_rng = xr[:, None] - (fwd[idx, ::-1] - x[idx, None])  # the same span, seen from the match
-        xb, _zb, reason_b, _cb = row_search(right, right_ii, left, left_ii, back_xy, back_rng, mp,
-                                            margin_px=params.lr_margin_px, threads=threads, use_scratch=True)
+        # The first parabola only: the check's 1 px tolerance does not need the second's tenths of a
+        # pixel (without it: the same fused medians on every bench_accuracy scene, <= 1 % fewer points).
+        xb, _zb, reason_b, _cb = row_search(right, right_ii, left, left_ii, back_xy, back_rng,
+                                            replace(mp, refine_px=0.0), margin_px=params.lr_margin_px,
+                                            threads=threads, use_scratch=True)
         # Mutual: the reverse search from the match's pixel lands on the point, within the tolerance
         with np.errstate(invalid="ignore"):
             ok[idx] = ((reason_b == MATCH_OK)

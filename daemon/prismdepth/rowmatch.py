@@ -38,6 +38,7 @@ from __future__ import annotations
 import math
 import threading
 from dataclasses import dataclass
+from functools import cached_property
 
 import cv2
 import numba as _nb
@@ -200,10 +201,17 @@ class Rectification:
     def shape(self) -> tuple[int, int]:
         return self.mask.shape
 
+    @cached_property
+    def h_left_inv(self) -> NDArray[np.float64]:
+        """Rectified (x, y) -> frame (u, v) of the left half, read-only (once: numpy's inv of a 3 x 3 is ~20 us)."""
+        inv = np.linalg.inv(self.h_left)
+        inv.flags.writeable = False
+        return inv
+
     def to_frame(self, x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
         """Frame (u, v) (N, 2) of rectified left pixels given as *window* coordinates (x, y)."""
-        inv = np.linalg.inv(self.h_left)
-        u, v = _apply_h(inv, np.asarray(x, np.float64) + self.origin[0], np.asarray(y, np.float64) + self.origin[1])
+        u, v = _apply_h(self.h_left_inv, np.asarray(x, np.float64) + self.origin[0],
+                        np.asarray(y, np.float64) + self.origin[1])
         return np.column_stack([u, v])
 
 
@@ -987,7 +995,7 @@ def frame_matches(rect: Rectification, pts_xy: NDArray[np.int64], x_match: NDArr
     if epi.ndim != 4 or epi.shape[0] != s_k.shape[1] or epi.shape[3] != 2:
         raise ValueError(f"frame_matches needs epi of shape (K={s_k.shape[1]}, nv, nu, 2), got {epi.shape}")
     out_uv, out_t, out_match = np.empty((n, 2)), np.empty(n), np.empty((n, 2))
-    h_inv = _readonly_f8(np.linalg.inv(rect.h_left))
+    h_inv = rect.h_left_inv
     origin = _readonly_f8(np.asarray(rect.origin, dtype=np.float64))
     grid_f8 = _readonly_f8(np.array([grid.u0, grid.v0, grid.step], dtype=np.float64))
     _frame_matches_kernel(_readonly_i8(pts_xy), _readonly_f8(x_match), _readonly_f8(s_k), h_inv, origin,
