@@ -27,7 +27,10 @@ alone) after a warm-up; ``--lr-check on|off`` sets the daemon's
 ``[depth] lr_check`` (default: the packaged config's), and ``--depth KEY=VALUE``
 (repeatable; VALUE as TOML writes it) any other ``[depth]`` key, e.g.
 ``--depth refine_radius_px=6 --depth illumination_block_px=0`` for the rows
-matcher without its larger refinement patch and flattening.
+matcher without its larger refinement patch and flattening; ``--pipeline
+KEY=VALUE`` likewise for ``[pipeline]`` (not workers, frame_threads,
+queue_frames, queue_take: the rows set those), e.g. ``--pipeline
+cpu_wakeup_latency_us=-1`` without the CPU wake-up latency request.
 """
 
 from __future__ import annotations
@@ -147,8 +150,10 @@ def _spawn(cmd: list[str], env: dict, log_path: Path) -> subprocess.Popen:
 
 def _config(path: Path, *, captures: Path, tables: Path, fps: float, endpoint: str, device: str,
             workers: int = 2, frame_threads: int = 1, queue_frames: int = 3, queue_take: str = "newest",
-            lr_check: bool | None = None, depth_keys: tuple[str, ...] = ()) -> None:
+            lr_check: bool | None = None, depth_keys: tuple[str, ...] = (),
+            pipeline_keys: tuple[str, ...] = ()) -> None:
     lines = ([] if lr_check is None else [f"lr_check = {'true' if lr_check else 'false'}"]) + list(depth_keys)
+    pipeline_extra = "".join(f"{line}\n" for line in pipeline_keys)
     depth = "[depth]\n" + "".join(f"{line}\n" for line in lines) if lines else ""
     path.write_text(depth + f"""
 [device]
@@ -171,7 +176,7 @@ workers = {workers}
 frame_threads = {frame_threads}
 queue_frames = {queue_frames}
 queue_take = "{queue_take}"
-[status]
+{pipeline_extra}[status]
 interval_s = 1.0
 """)
 
@@ -186,7 +191,7 @@ def _run_mode(args, name: str, fps: float, numba_cache: Path, seconds: float, wa
         cfg = Path(tmp) / "daemon.toml"
         _config(cfg, captures=args.captures, tables=args.tables, fps=fps, endpoint=endpoint, device=device,
                 workers=workers, frame_threads=frame_threads, queue_frames=queue_frames, queue_take=queue_take,
-                lr_check=lr_check, depth_keys=tuple(args.depth))
+                lr_check=lr_check, depth_keys=tuple(args.depth), pipeline_keys=tuple(args.pipeline))
         env = {**os.environ, "NUMBA_CACHE_DIR": str(numba_cache), "XDG_STATE_HOME": tmp}
         t_spawn = time.monotonic()
         log_path = Path(tmp) / "daemon.log"
@@ -214,7 +219,7 @@ def _run_mode(args, name: str, fps: float, numba_cache: Path, seconds: float, wa
     return {
         "mode": name, "replay_fps": fps or None, "workers": workers, "frame_threads": frame_threads,
         "queue_frames": queue_frames, "queue_take": queue_take, "lr_check": args.lr_check,
-        "depth": list(args.depth),
+        "depth": list(args.depth), "pipeline": list(args.pipeline),
         "seconds": round(dt, 1),
         "band_frames_per_s": round((done1 - done0) / dt, 2),
         "frames_in_per_s": round((s1["frames_in"] - s0["frames_in"]) / dt, 2),
@@ -256,6 +261,9 @@ def main(argv=None) -> int:
                         help="[depth] lr_check of the daemon (default: the packaged config's)")
     parser.add_argument("--depth", action="append", default=[], metavar="KEY=VALUE",
                         help="a [depth] key of the daemon's config, VALUE in TOML (repeatable)")
+    parser.add_argument("--pipeline", action="append", default=[], metavar="KEY=VALUE",
+                        help="another [pipeline] key of the daemon's config, VALUE in TOML (repeatable), e.g. "
+                             "cpu_wakeup_latency_us=-1")
     parser.add_argument("--rows", choices=("all", "default"), default="all",
                         help="default: only the 30 fps and flat-out rows of the default layout and queue")
     parser.add_argument("--layout", default=(2, 1), type=_layout, metavar="WORKERSxTHREADS",
@@ -263,9 +271,10 @@ def main(argv=None) -> int:
                              "threads 0: two while the other worker is idle)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
-    bad = [d for d in args.depth if "=" not in d or not d.split("=", 1)[0].strip()]
-    if bad:
-        parser.error(f"--depth expects KEY=VALUE (a [depth] key, VALUE as TOML writes it), found {bad}")
+    for flag, section, given in (("--depth", "[depth]", args.depth), ("--pipeline", "[pipeline]", args.pipeline)):
+        bad = [d for d in given if "=" not in d or not d.split("=", 1)[0].strip()]
+        if bad:
+            parser.error(f"{flag} expects KEY=VALUE (a {section} key, VALUE as TOML writes it), found {bad}")
     root = Path(args.work) / args.rig
     args.captures = (root / "scenes" / args.scene).resolve()
     args.tables = (root / "tables").resolve()

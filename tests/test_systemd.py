@@ -31,6 +31,8 @@ MAX_EXPOSURE = 2.5
 # The devices the daemon must still reach under DevicePolicy=closed, as
 # systemd lists them after resolving the unit (/proc/devices group names).
 CAMERA_AND_GPIO = ("char-video4linux:rw", "char-media:rw", "char-dma_heap:rw", "char-gpiochip:rw")
+#: and, write only, the CPU wake-up latency request ([pipeline] cpu_wakeup_latency_us)
+PM_QOS = ("/dev/cpu_dma_latency:w",)
 
 
 def unit_directives(text: str) -> list[tuple[str, str, str]]:
@@ -92,13 +94,13 @@ def test_device_policy_still_reaches_camera_and_gpio():
     rows = {row["name"]: row for row in json.loads(proc.stdout)}
     # systemd's own reading of DevicePolicy=closed + DeviceAllow=.
     device_acl = rows["DeviceAllow="]["description"]
-    for allowance in CAMERA_AND_GPIO:
+    for allowance in CAMERA_AND_GPIO + PM_QOS:
         assert allowance in device_acl, f"{allowance} missing from {device_acl!r}"
     # PrivateDevices=yes would give the service a /dev without these nodes.
     assert rows["PrivateDevices="]["set"] is False
     assert values("PrivateDevices") == ["no"]
     assert values("DevicePolicy") == ["closed"]
-    assert sorted(values("DeviceAllow")) == sorted(a.replace(":", " ") for a in CAMERA_AND_GPIO)
+    assert sorted(values("DeviceAllow")) == sorted(a.replace(":", " ") for a in CAMERA_AND_GPIO + PM_QOS)
     assert values("SupplementaryGroups") == ["video gpio"]
 
 
@@ -197,8 +199,12 @@ def test_installer_places_unit_config_and_venv(installed_root):
     assert where.returncode == 0, where.stderr
     assert Path(where.stdout.strip()).is_relative_to(venv)
     assert (root / "var" / "lib" / "prismdepth").is_dir() and (root / "var" / "cache" / "prismdepth").is_dir()
+    # The group may write the CPU wake-up latency request's device ([pipeline] cpu_wakeup_latency_us).
+    rule = (root / "etc" / "udev" / "rules.d" / "60-prismdepth.rules").read_text()
+    assert re.search(r'^KERNEL=="cpu_dma_latency", GROUP="prismdepth", MODE="0660"$', rule, re.M), rule
     # What would change the machine is shown, not done.
     for step in ("useradd --system --user-group", "usermod --append --groups video,gpio prismdepth",
+                 "udevadm control --reload", "udevadm trigger --sysname-match=cpu_dma_latency",
                  "systemctl daemon-reload", "systemctl enable prismdepth.service",
                  "chown prismdepth:prismdepth /var/lib/prismdepth /var/cache/prismdepth"):
         assert re.search(rf"^skipped \(--root\): {re.escape(step)}", output, re.M), step
@@ -219,6 +225,7 @@ def test_installer_again_keeps_config_and_venv(installed_root):
     assert venv_cfg.stat().st_ino == inode
     assert "prismdepth.toml exists: keeping it" in proc.stdout
     assert "prismdepth.service is up to date" in proc.stdout
+    assert "60-prismdepth.rules is up to date" in proc.stdout
     assert f"venv {root}/opt/prismdepth exists: keeping it" in proc.stdout
 
 
@@ -237,6 +244,7 @@ def test_dry_run_shows_every_step_and_does_none(tmp_path):
         f"{root}/opt/prismdepth/bin/python -m pip install --upgrade",
         f"install -D -m 0644 {UNIT} {root}/etc/systemd/system/prismdepth.service",
         f"{root}/opt/prismdepth/bin/prismdepth config default > {root}/etc/prismdepth/prismdepth.toml",
+        f"write {root}/etc/udev/rules.d/60-prismdepth.rules",
         "systemctl daemon-reload",
         "systemctl enable prismdepth.service",
         "systemctl restart prismdepth.service",

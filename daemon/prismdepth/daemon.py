@@ -43,6 +43,7 @@ from typing import Any, Callable, Iterator
 
 from . import __version__
 from .config import DaemonConfig, apply_overrides, config_to_dict, load_config
+from .cpulatency import CpuLatencyRequest
 from .depth import DepthParams
 from .errors import ConfigError, PrismDepthError
 from .tables import Tables, load_tables
@@ -254,6 +255,7 @@ class _Parts:
     scheduler: Any = None
     outlet: Any = None
     pipeline: Any = None
+    cpu_latency: Any = None  #: the prismdepth.cpulatency.CpuLatencyRequest held while this configuration runs
     closers: list[Callable[[], None]] = field(default_factory=list)
 
     def close(self) -> None:
@@ -323,6 +325,10 @@ class Daemon:
         try:
             cam = cfg.camera
             check_config_fits(cfg, tables)
+            # First: the warm-up's kernels run at the same wake-up latency as the frames will.
+            parts.cpu_latency = CpuLatencyRequest(cfg.pipeline.cpu_wakeup_latency_us)
+            parts.cpu_latency.open()
+            parts.closers.append(parts.cpu_latency.close)
             params = depth_params(cfg)
             cache: dict = {}
             self.notifier.status("compiling kernels and filling caches")
@@ -439,6 +445,7 @@ class Daemon:
             "restarts": self.restarts, "reloads": self.reloads, "status_errors": self.status_errors, **rates, **pipe,
             "cpu_percent": round(cpu, 1), "rss_mb": round(_rss_mb(), 1),
             "cpu_temperature_c": read_cpu_temperature_c(), "throttled": read_throttled(),
+            "cpu_latency": parts.cpu_latency.as_dict() if parts and parts.cpu_latency else None,
             "tables": {"id": parts.tables.table_id, "tables_json_sha256": parts.tables.meta.get("_sha256")}
             if parts else None,
             "first_points_s": self.first_points_s,
