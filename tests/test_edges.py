@@ -53,6 +53,20 @@ def test_conflict_count_includes_points_exactly_at_the_radius():
     assert edge_conflicts(np.zeros((2, 2)), np.ones(2), np.zeros((0, 2)), np.zeros(0), 5.0, 0.1).tolist() == [0, 0]
 
 
+def test_depths_at_the_tolerance_are_counted_as_the_twin_counts_them(rng):
+    # Cells are skipped by their depth range; one with depths at (or a hair past) the query's
+    # tolerance must still be read point by point.
+    q_z = 1000.0
+    ref_uv = rng.uniform(-10, 10, (400, 2))
+    ref_z = rng.choice([q_z, q_z * 1.1, q_z * 0.9, np.nextafter(q_z * 1.1, np.inf), np.nan,
+                        np.nextafter(q_z * 0.9, 0.0), q_z * 1.0999999], 400)
+    q_uv = rng.uniform(-8, 8, (50, 2))
+    got = edge_conflicts(q_uv, np.full(50, q_z), ref_uv, ref_z, 6.0, 0.1)
+    want = edge_conflicts_reference(q_uv, np.full(50, q_z), ref_uv, ref_z, 6.0, 0.1)
+    np.testing.assert_array_equal(got, want)
+    assert got.max() > 0
+
+
 @pytest.mark.parametrize("kwargs, pattern", [
     ({"radius_px": 0.0}, "radius must be a finite number of px > 0"),
     ({"radius_px": float("nan")}, "radius must be a finite number of px > 0"),

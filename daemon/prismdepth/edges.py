@@ -89,7 +89,8 @@ def _conflicts_kernel(ref_uv, ref_z, q_uv, q_z, radius, tol_rel, out):  # pragma
     Buckets the references in square cells, row by row (a counting sort), so
     that the cells of one row that the query's disc reaches are one span of
     consecutive points; reads, in each row of cells within reach, the span
-    under the disc's chord at the row's nearest v. Squared distances:
+    under the disc's chord at the row's nearest v, skipping each cell whose
+    depth range lies within the tolerance of the query's. Squared distances:
     ``du^2 + dv^2 <= radius^2``, as the twin computes them. A point whose
     u or v is not finite is nobody's neighbour (a query: count 0); a NaN
     depth never counts, as every comparison with it is false. (All in one
@@ -126,11 +127,20 @@ def _conflicts_kernel(ref_uv, ref_z, q_uv, q_z, radius, tol_rel, out):  # pragma
     su = np.empty(start[-1])
     sv = np.empty(start[-1])
     sz = np.empty(start[-1])
+    # Each cell's depth range (NaN depths left out: they never count): a query whose tolerance band
+    # holds a cell's whole range needs none of its points, which on a smooth surface is most cells.
+    z_lo = np.full(nx * ny, np.inf)
+    z_hi = np.full(nx * ny, -np.inf)
     for j in range(n_ref):
         k = key[j]
         if k >= 0:
             su[fill[k]], sv[fill[k]], sz[fill[k]] = ref_uv[j, 0], ref_uv[j, 1], ref_z[j]
             fill[k] += 1
+            z = ref_z[j]
+            if z < z_lo[k]:
+                z_lo[k] = z
+            if z > z_hi[k]:
+                z_hi[k] = z
     reach = int(math.ceil(radius / side))
     r2 = radius * radius
     # The spans are widened by a hair so that rounding cannot skip a point at exactly ``radius``.
@@ -145,6 +155,10 @@ def _conflicts_kernel(ref_uv, ref_z, q_uv, q_z, radius, tol_rel, out):  # pragma
         b = int(math.floor(fv))
         ov = pv - (v_lo + b * side)  # the query's offset within its row of cells, px
         limit = tol_rel * abs(pz)
+        # A cell is skipped only when its range is inside the band by more than rounding: one with a
+        # depth at the very limit is tested point by point, as the twin does.
+        z_ok_lo = pz - limit * (1.0 - 1e-9)
+        z_ok_hi = pz + limit * (1.0 - 1e-9)
         count = 0
         for cb in range(max(b - reach, 0), min(b + reach, ny - 1) + 1):
             db = cb - b
@@ -158,13 +172,17 @@ def _conflicts_kernel(ref_uv, ref_z, q_uv, q_z, radius, tol_rel, out):  # pragma
             ca_hi = min(int(math.floor((pu + half - u_lo) / side)), nx - 1)
             if ca_lo > ca_hi:
                 continue
-            for s in range(start[cb * nx + ca_lo], start[cb * nx + ca_hi + 1]):
-                # The depth test first: it is false for most neighbours, which then need no distance.
-                if abs(sz[s] - pz) > limit:
-                    du = su[s] - pu
-                    dv = sv[s] - pv
-                    if du * du + dv * dv <= r2:
-                        count += 1
+            for ca in range(ca_lo, ca_hi + 1):
+                k = cb * nx + ca
+                if z_lo[k] >= z_ok_lo and z_hi[k] <= z_ok_hi:
+                    continue  # no depth in this cell differs by more than the tolerance (or it is empty)
+                for s in range(start[k], start[k + 1]):
+                    # The depth test first: it is false for most neighbours, which then need no distance.
+                    if abs(sz[s] - pz) > limit:
+                        du = su[s] - pu
+                        dv = sv[s] - pv
+                        if du * du + dv * dv <= r2:
+                            count += 1
         out[i] = count
 
 
