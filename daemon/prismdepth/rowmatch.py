@@ -728,7 +728,7 @@ def _row_search_kernel(src, src_integ, dst, integ, inv, pts, ranges, prm, out_x,
             x_peak += step
             out_score[i] = max(best, g_best)
         k0 = int(math.floor(x_peak)) - 3  # the refinement patch's 8 columns: k0 .. k0 + 7
-        b_scale = np.float32(0.0)
+        b_mean = b_scale = np.float32(0.0)
         if (fine > 0.0 and rb > r and x - rb >= 0 and y - rb >= 0 and x + rb < width and y + rb < height
                 and k0 - rb >= 0 and k0 + _VW + rb < d_width and y + rb < dst.shape[0]):
             b_mean, b_scale = _patch_norm(src_integ, x, y, rb)  # b_scale 0: the larger patch is flat
