@@ -870,14 +870,6 @@ _F4_3D_RO = _nt.Array(_nt.float32, 3, "C", readonly=True)
 _F8_4D_RO = _nt.Array(_nt.float64, 4, "C", readonly=True)
 
 
-def _readonly_f8(a):
-    return _readonly(a, np.float64)
-
-
-def _readonly_i8(a):
-    return _readonly(a, np.int64)
-
-
 @_nb.njit(_nt.void(_F4_3D_RO, _I8_2D_RO, _nt.float64[:, ::1], _nt.float64[:, ::1]), cache=True, nogil=True)
 def _row_spans_kernel(s_px, pts, s_k, ranges):  # pragma: no cover - compiled
     """``s_k[i] = s_px[:, y, x]`` of point i = (x, y); ``ranges[i]`` = x + (min, max) of it (NaN if any is)."""
@@ -911,11 +903,12 @@ def row_spans(rect: Rectification, pts_xy: NDArray[np.int64]) -> tuple[NDArray[n
     h, w = rect.shape
     if pts_xy.size and not (0 <= pts_xy[:, 0].min() and pts_xy[:, 0].max() < w
                             and 0 <= pts_xy[:, 1].min() and pts_xy[:, 1].max() < h):
-        raise ValueError(f"row_spans: points outside the {w} x {h} window")
+        raise ValueError(f"row_spans: points outside the {w} x {h} rectified window; pass window (x, y) of "
+                         f"pixels in rect.mask, as select_row_candidates gives them")
     n = pts_xy.shape[0]
     s_k = np.empty((n, rect.s_px.shape[0]))
     ranges = np.empty((n, 2))
-    _row_spans_kernel(_readonly(rect.s_px, np.float32), _readonly_i8(pts_xy), s_k, ranges)
+    _row_spans_kernel(_readonly(rect.s_px, np.float32), _readonly(pts_xy, np.int64), s_k, ranges)
     return s_k, ranges
 
 
@@ -996,10 +989,10 @@ def frame_matches(rect: Rectification, pts_xy: NDArray[np.int64], x_match: NDArr
         raise ValueError(f"frame_matches needs epi of shape (K={s_k.shape[1]}, nv, nu, 2), got {epi.shape}")
     out_uv, out_t, out_match = np.empty((n, 2)), np.empty(n), np.empty((n, 2))
     h_inv = rect.h_left_inv
-    origin = _readonly_f8(np.asarray(rect.origin, dtype=np.float64))
-    grid_f8 = _readonly_f8(np.array([grid.u0, grid.v0, grid.step], dtype=np.float64))
-    _frame_matches_kernel(_readonly_i8(pts_xy), _readonly_f8(x_match), _readonly_f8(s_k), h_inv, origin,
-                          _readonly_f8(epi), grid_f8, out_uv, out_t, out_match)
+    origin = _readonly(rect.origin, np.float64)
+    grid_f8 = _readonly([grid.u0, grid.v0, grid.step], np.float64)
+    _frame_matches_kernel(_readonly(pts_xy, np.int64), _readonly(x_match, np.float64), _readonly(s_k, np.float64),
+                          h_inv, origin, _readonly(epi, np.float64), grid_f8, out_uv, out_t, out_match)
     return out_uv, out_t, out_match
 
 
