@@ -148,6 +148,10 @@ def _spawn(cmd: list[str], env: dict, log_path: Path) -> subprocess.Popen:
                                 stderr=subprocess.STDOUT, text=True)
 
 
+#: [pipeline] keys each row's config sets (--pipeline may not repeat them: TOML refuses a key twice)
+ROW_PIPELINE_KEYS = ("workers", "frame_threads", "queue_frames", "queue_take")
+
+
 def _config(path: Path, *, captures: Path, tables: Path, fps: float, endpoint: str, device: str,
             workers: int = 2, frame_threads: int = 1, queue_frames: int = 3, queue_take: str = "newest",
             lr_check: bool | None = None, depth_keys: tuple[str, ...] = (),
@@ -275,6 +279,10 @@ def main(argv=None) -> int:
         bad = [d for d in given if "=" not in d or not d.split("=", 1)[0].strip()]
         if bad:
             parser.error(f"{flag} expects KEY=VALUE (a {section} key, VALUE as TOML writes it), found {bad}")
+    taken = [d for d in args.pipeline if d.split("=", 1)[0].strip() in ROW_PIPELINE_KEYS]
+    if taken:
+        parser.error(f"--pipeline cannot set {', '.join(taken)}: every row sets {', '.join(ROW_PIPELINE_KEYS)} "
+                     f"itself; use --layout WORKERSxTHREADS for the --rows default rows")
     root = Path(args.work) / args.rig
     args.captures = (root / "scenes" / args.scene).resolve()
     args.tables = (root / "tables").resolve()

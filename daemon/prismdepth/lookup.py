@@ -103,6 +103,13 @@ def lookup_dense_slope(t: BandTables, u_px: NDArray[np.float64], v_px: NDArray[n
 # Bilinear reads of the per-node tables (the curves, the Jacobians) at frame points
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _bilinear_at(table, layer, i, j, wu, wv, c):  # pragma: no cover - compiled
+    """``table[layer, :, :, c]`` (L, nv, nu, D) read bilinearly in cell (i, j) at weights (wu, wv)."""
+    return ((table[layer, i, j, c] * (1 - wu) + table[layer, i, j + 1, c] * wu) * (1 - wv)
+            + (table[layer, i + 1, j, c] * (1 - wu) + table[layer, i + 1, j + 1, c] * wu) * wv)
+
+
 @nb.njit(
     types.void(types.Array(types.float64, 4, "C", readonly=True), types.Array(types.float64, 1, "C", readonly=True),
              types.Array(types.float64, 2, "C", readonly=True), types.float64[:, :, ::1]),
@@ -129,8 +136,7 @@ def _bilinear_kernel(table, grid, uv, out):  # pragma: no cover - compiled
         wu = fu - j
         for layer in range(n_layers):
             for c in range(n_dim):
-                out[n, layer, c] = ((table[layer, i, j, c] * (1 - wu) + table[layer, i, j + 1, c] * wu) * (1 - wv)
-                                    + (table[layer, i + 1, j, c] * (1 - wu) + table[layer, i + 1, j + 1, c] * wu) * wv)
+                out[n, layer, c] = _bilinear_at(table, layer, i, j, wu, wv, c)
 
 
 def _sample(table: NDArray[np.float64], grid, uv: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -47,7 +47,7 @@ from numba import types as _nt
 from numpy.typing import NDArray
 
 from ._arrays import readonly as _readonly
-from .lookup import _sample
+from .lookup import _bilinear_at, _sample
 from .match import (_PLAIN_CORR, _VW, FLAT_ABS_STD, FLAT_REL_STD, MATCH_DST_OUTSIDE, MATCH_NAN, MATCH_OK,
                     MATCH_OUT_OF_RANGE, MatchParams, _make_corr_block, _second_peak, _share, _vertex)
 
@@ -957,12 +957,8 @@ def _frame_matches_kernel(pts, x_match, s_k, h_inv, origin, epi, grid, out_uv, o
         wv = fv - r
         wu = fu - c
         for d in range(2):
-            at = np.empty(2)
-            for j in range(2):
-                k = k0 + j
-                at[j] = ((epi[k, r, c, d] * (1 - wu) + epi[k, r, c + 1, d] * wu) * (1 - wv)
-                         + (epi[k, r + 1, c, d] * (1 - wu) + epi[k, r + 1, c + 1, d] * wu) * wv)
-            out_match_uv[i, d] = at[0] * (1 - wt) + at[1] * wt
+            out_match_uv[i, d] = (_bilinear_at(epi, k0, r, c, wu, wv, d) * (1 - wt)
+                                  + _bilinear_at(epi, k0 + 1, r, c, wu, wv, d) * wt)
 
 
 def frame_matches(rect: Rectification, pts_xy: NDArray[np.int64], x_match: NDArray[np.float64],
