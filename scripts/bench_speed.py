@@ -19,7 +19,10 @@ plane at 980 mm, times in this one process, JIT warm, medians over
   same two half-images: the rows and the left half's columns of the
   calibrated region, and the right half's columns that hold their matches,
   cropped so that the disparity range covers the calibrated 600..1200 mm
-  (numDisparities 16) with the same patch size.
+  (numDisparities 16) with the same patch size; StereoBM also with
+  OpenCV's thread pool limited to one thread (``opencv_bm_1thread_ms``,
+  ``ratio_bm_match_lookup_1thread``: one core each, as prismdepth's
+  single-threaded figures are).
 
 Also the fastest CPU time of each (``*_cpu_ms``: the process's, all threads,
 so OpenCV's own threads count), the table set's load time (SHA-256 checked,
@@ -41,6 +44,7 @@ search's own radius, times it without the larger patch) and
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
@@ -94,6 +98,17 @@ def _cpu_ms(fn, repeat: int) -> float:
         fn()
         best = min(best, 1000 * (time.process_time() - t0))
     return best
+
+
+@contextlib.contextmanager
+def _opencv_threads(n: int):
+    """OpenCV's thread pool limited to ``n`` threads inside the block (its previous size restored)."""
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(n)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before)
 
 
 def main(argv=None) -> int:
@@ -193,6 +208,10 @@ def main(argv=None) -> int:
                                      P2=32 * block * block, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
         bm_ms = _median_ms(lambda: bm.compute(right, left), args.repeat)
         sgbm_ms = _median_ms(lambda: sgbm.compute(right, left), args.repeat)
+        # Like for like with prismdepth's one thread: OpenCV's pool (one thread per core by default)
+        # limited to one.
+        with _opencv_threads(1):
+            bm_1thread_ms = _median_ms(lambda: bm.compute(right, left), args.repeat)
         cpu = {"prismdepth_frame_cpu_ms": _cpu_ms(lambda: depth_band(tables, band, image, params, cache), args.repeat),
                "prismdepth_match_lookup_cpu_ms": _cpu_ms(match_lookup, args.repeat),
                "prismdepth_forward_lookup_cpu_ms": _cpu_ms(forward_lookup, args.repeat),
@@ -202,7 +221,8 @@ def main(argv=None) -> int:
                                  "prismdepth_frame_2threads_ms": frame2_ms,
                                  "prismdepth_match_lookup_2threads_ms": match2_ms,
                                  "prismdepth_forward_lookup_ms": forward_ms,
-                                 "opencv_bm_ms": bm_ms, "opencv_sgbm_ms": sgbm_ms, "points": points,
+                                 "opencv_bm_ms": bm_ms, "opencv_bm_1thread_ms": bm_1thread_ms,
+                                 "opencv_sgbm_ms": sgbm_ms, "points": points,
                                  "candidates": int(n_candidates), "opencv_image": f"{right.shape[1]}x{right.shape[0]}",
                                  **cpu}
     # Two daemon-style workers: two band frames at once, one thread each (depth_band releases the GIL).
@@ -221,6 +241,8 @@ def main(argv=None) -> int:
     result["prismdepth_match_lookup_ms"] = statistics.median(x["prismdepth_match_lookup_ms"] for x in b)
     result["opencv_bm_ms"] = statistics.median(x["opencv_bm_ms"] for x in b)
     result["opencv_sgbm_ms"] = statistics.median(x["opencv_sgbm_ms"] for x in b)
+    result["opencv_bm_1thread_ms"] = statistics.median(x["opencv_bm_1thread_ms"] for x in b)
+    result["ratio_bm_match_lookup_1thread"] = result["prismdepth_match_lookup_ms"] / result["opencv_bm_1thread_ms"]
     result["ratio_bm"] = result["prismdepth_ms"] / result["opencv_bm_ms"]
     result["ratio_sgbm"] = result["prismdepth_ms"] / result["opencv_sgbm_ms"]
     result["ratio_bm_match_lookup"] = result["prismdepth_match_lookup_ms"] / result["opencv_bm_ms"]
@@ -251,6 +273,8 @@ def main(argv=None) -> int:
         print(f"  two workers, per band frame      {result['pool2_band_frame_ms']:8.2f} ms (wall)")
         print(f"  fuse_results, one cycle          {result['fuse_ms']:8.2f} ms ({result['fuse_points_in']} points in)")
         print(f"  OpenCV StereoBM                  {result['opencv_bm_ms']:8.2f} ms   ratio {result['ratio_bm']:.2f}")
+        print(f"  OpenCV StereoBM, one thread      {result['opencv_bm_1thread_ms']:8.2f} ms   "
+              f"match + lookup / BM, one thread each {result['ratio_bm_match_lookup_1thread']:.2f}")
         print(f"  OpenCV StereoSGBM (3-way)        {result['opencv_sgbm_ms']:8.2f} ms   "
               f"ratio {result['ratio_sgbm']:.2f}")
         print(f"  CPU (fastest run, all threads)   frame {result['prismdepth_frame_cpu_ms']:.2f} ms, match + lookup "
