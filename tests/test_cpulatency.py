@@ -50,3 +50,11 @@ def test_minus_one_makes_no_request_and_bad_limits_are_refused(tmp_path):
     for bad in (1.5, 2**31):
         with pytest.raises(ValueError, match="whole number of us"):
             CpuLatencyRequest(bad)
+
+
+@pytest.mark.skipif(not os.access("/dev/full", os.W_OK), reason="/dev/full not writable here")
+def test_a_device_that_refuses_the_write_is_reported_and_not_fatal():
+    req = CpuLatencyRequest(0, "/dev/full")  # opens, and every write fails (ENOSPC)
+    assert req.open() is False and not req.held
+    assert "/dev/full" in req.error and "cpu_wakeup_latency_us = -1" in req.error
+    req.close()  # nothing held: nothing to close

@@ -237,12 +237,12 @@ def test_in_process_peer_leaves_and_returns_and_leds_end_off(small_calibration, 
         # The default scene's nearest object is the box (X = +20, Y = -110 mm, front face at 650 mm).
         box = nearest[-1]
         assert box["found"] and box["points"] >= 20
+        assert abs(box["centroid_mm"][0] - 20) < 30 and abs(box["centroid_mm"][1] + 110) < 30, box
+        assert 600 < box["near_mm"] < 700, box
         # The packaged default asks for a 0 us CPU wake-up latency; held where the device is writable.
         lat = daemon.status()["cpu_latency"]
         assert lat["requested_us"] == 0
         assert lat["held"] == os.access("/dev/cpu_dma_latency", os.W_OK), lat
-        assert abs(box["centroid_mm"][0] - 20) < 30 and abs(box["centroid_mm"][1] + 110) < 30, box
-        assert 600 < box["near_mm"] < 700, box
         # Nobody listens: capture goes on, matching pauses.
         frames = daemon._parts.pipeline.stats.frames_in
         skipped = daemon._parts.pipeline.stats.skipped_no_subscriber

@@ -8,10 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from prismdepth.depth import DepthParams, depth_band, depth_cycle
+from prismdepth.depth import DepthParams, _band_cache, depth_band, depth_cycle
 from prismdepth.match import (MATCH_AMBIGUOUS, MATCH_FLAT, MATCH_LOW_SCORE, MATCH_OK, MATCH_OUT_OF_RANGE,
                               MatchParams)
-from prismdepth.depth import _band_cache
 from prismdepth.rowmatch import (REFINE_TOLERANCE_PX, build_rectification, flatten_illumination, frame_matches,
                                  integrals, integrals_numpy, inv_norms, release_scratch, row_search, row_search_numpy,
                                  row_spans, scratch)

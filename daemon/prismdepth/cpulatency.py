@@ -70,7 +70,10 @@ class CpuLatencyRequest:
             os.write(fd, struct.pack("=i", self.max_us))
         except OSError as exc:
             os.close(fd)
-            self.error = f"cannot write the CPU wake-up latency request to {self.path}: {exc.strerror}"
+            self.error = (f"cannot write the CPU wake-up latency request to {self.path} ({exc.strerror}): "
+                          f"running without it, so band frames after an idle pause run slower; check that "
+                          f"{self.path} is the kernel's PM QoS device (a 32-bit write of the limit in us), "
+                          f"or set [pipeline] cpu_wakeup_latency_us = -1 to stop asking")
             log.warning("%s", self.error)
             return False
         self._fd = fd
