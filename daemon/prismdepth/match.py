@@ -607,7 +607,13 @@ def _make_corr_block(n_rows: int, n_vec: int, tap_row_sets: int = 1, strided_pat
         fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [vec, vec, vec]),
                                              "llvm.fma.v8f32")
         undef = ir.Constant(vec, ir.Undefined)
-        splat = ir.Constant(ir.VectorType(ir.IntType(32), _VW), [0] * _VW)
+        lane0 = ir.Constant(ir.IntType(32), 0)
+        zeros = ir.Constant(ir.VectorType(ir.IntType(32), _VW), [0] * _VW)
+
+        def broadcast(x):  # a float32 in every lane
+            return builder.shuffle_vector(builder.insert_element(undef, x, lane0), undef, zeros)
+
+        scale = broadcast(a_scale) if strided_patch else None
         acc = [[[cgutils.alloca_once_value(builder, ir.Constant(vec, [0.0] * _VW)) for _ in range(n_vec)]
                 for _ in range(n_rows)] for _ in range(tap_row_sets)]
 
@@ -619,8 +625,7 @@ def _make_corr_block(n_rows: int, n_vec: int, tap_row_sets: int = 1, strided_pat
                 w = builder.load(builder.gep(a_data, [builder.add(a_row, dx)]))
                 if strided_patch:
                     w = builder.fsub(w, a_mean)
-                wv = builder.shuffle_vector(builder.insert_element(undef, w, ir.Constant(ir.IntType(32), 0)),
-                                            undef, splat)
+                wv = broadcast(w)
                 base = builder.add(row, dx)
                 for rr in range(n_rows):
                     rbase = builder.add(base, builder.mul(ir.Constant(i64, rr), ldw))
@@ -652,8 +657,6 @@ def _make_corr_block(n_rows: int, n_vec: int, tap_row_sets: int = 1, strided_pat
                 for extra in acc[1:]:
                     total = builder.fadd(total, builder.load(extra[rr][v], typ=vec))
                 if strided_patch:
-                    scale = builder.shuffle_vector(
-                        builder.insert_element(undef, a_scale, ir.Constant(ir.IntType(32), 0)), undef, splat)
                     total = builder.fmul(total, scale)
                 builder.store(total, builder.bitcast(p, vec.as_pointer()), align=4)
         return context.get_dummy_value()
