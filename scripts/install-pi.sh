@@ -248,18 +248,12 @@ fi
 
 # The daemon holds a CPU wake-up latency request ([pipeline] cpu_wakeup_latency_us)
 # on /dev/cpu_dma_latency, root's only by default: its group may write it.
+rules_src=$repo_root/systemd/60-prismdepth.rules
 rules_dest=$root/etc/udev/rules.d/60-prismdepth.rules
-rules_text='# prismdepth: the service holds a CPU wake-up latency request (PM QoS) on this device.
-KERNEL=="cpu_dma_latency", GROUP="prismdepth", MODE="0660"'
-if [ -e "$rules_dest" ] && [ "$(cat "$rules_dest")" = "$rules_text" ]; then
+if cmp -s "$rules_src" "$rules_dest"; then
     say "$rules_dest is up to date"
-elif [ "$dry_run" = 1 ]; then
-    printf 'dry-run: write %s\n' "$rules_dest"
 else
-    printf '+ write %s\n' "$rules_dest"
-    install -d -m 0755 "$(dirname "$rules_dest")"
-    printf '%s\n' "$rules_text" >"$build_dir/60-prismdepth.rules"
-    install -m 0644 "$build_dir/60-prismdepth.rules" "$rules_dest"
+    run install -D -m 0644 "$rules_src" "$rules_dest"
 fi
 run_system udevadm control --reload
 run_system udevadm trigger --sysname-match=cpu_dma_latency

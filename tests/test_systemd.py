@@ -22,6 +22,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 UNIT = REPO / "systemd" / "prismdepth.service"
+RULES = REPO / "systemd" / "60-prismdepth.rules"
 INSTALLER = REPO / "scripts" / "install-pi.sh"
 SYSTEMD_ANALYZE = shutil.which("systemd-analyze")
 needs_analyze = pytest.mark.skipif(
@@ -244,7 +245,7 @@ def test_dry_run_shows_every_step_and_does_none(tmp_path):
         f"{root}/opt/prismdepth/bin/python -m pip install --upgrade",
         f"install -D -m 0644 {UNIT} {root}/etc/systemd/system/prismdepth.service",
         f"{root}/opt/prismdepth/bin/prismdepth config default > {root}/etc/prismdepth/prismdepth.toml",
-        f"write {root}/etc/udev/rules.d/60-prismdepth.rules",
+        f"install -D -m 0644 {RULES} {root}/etc/udev/rules.d/60-prismdepth.rules",
         "systemctl daemon-reload",
         "systemctl enable prismdepth.service",
         "systemctl restart prismdepth.service",
