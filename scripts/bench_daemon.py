@@ -141,11 +141,33 @@ def _shutdown(proc: subprocess.Popen, rx: "_Receiver | None") -> None:
         proc.kill()
 
 
+#: Run by the child before it becomes ``prismdepth``: asks the kernel for SIGTERM when the process that
+#: started it dies (prctl PR_SET_PDEATHSIG, 1; kept across the exec), then execs ``prismdepth.cli``. Why:
+#: a benchmark killed outright runs no ``finally``, and its daemon went on for its whole ``--duration``
+#: (soak.py: minutes), loading the CPUs the next benchmark measures. Not preexec_fn: the benchmark has
+#: Zenoh's threads running when it starts the later rows, and preexec_fn is not safe with threads.
+#: Its cost: one more interpreter start, 14-27 ms here, inside the rows' first_points_s.
+_DIE_WITH_PARENT = """import ctypes, os, signal, sys
+if ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM) != 0:
+    sys.exit(f"prctl(PR_SET_PDEATHSIG) failed: {os.strerror(ctypes.get_errno())}")
+if os.getppid() != int(sys.argv[1]):
+    sys.exit("the benchmark that started this daemon has already exited")
+os.execv(sys.executable, [sys.executable, "-m", "prismdepth.cli", *sys.argv[2:]])
+"""
+
+
 def _spawn(cmd: list[str], env: dict, log_path: Path) -> subprocess.Popen:
-    """``prismdepth <cmd>`` as a subprocess logging to a file (a pipe nobody reads could block it)."""
+    """``prismdepth <cmd>`` as a subprocess logging to a file (a pipe nobody reads could block it).
+
+    On Linux it is sent SIGTERM if this process dies first (see _DIE_WITH_PARENT). Call it from the
+    main thread: the kernel ties that signal to the thread that started the child.
+    """
+    if sys.platform.startswith("linux"):
+        argv = [sys.executable, "-c", _DIE_WITH_PARENT, str(os.getpid()), *cmd]
+    else:
+        argv = [sys.executable, "-m", "prismdepth.cli", *cmd]
     with open(log_path, "w") as log:
-        return subprocess.Popen([sys.executable, "-m", "prismdepth.cli", *cmd], env=env, stdout=log,
-                                stderr=subprocess.STDOUT, text=True)
+        return subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT, text=True)
 
 
 #: [pipeline] keys each row's config sets (--pipeline may not repeat them: TOML refuses a key twice)
