@@ -23,6 +23,17 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     echo "$want" > "$stamp"
 fi
 export PATH="$venv/bin:$PATH"
-# One numba cache per checkout, so JIT results survive between runs.
-export NUMBA_CACHE_DIR="${NUMBA_CACHE_DIR:-$repo_root/.venv/numba-cache}"
+# numba's cache, so JIT results survive between runs: one per state of the package's sources. numba
+# notices a change to a kernel's own file only, not to the files whose functions it compiles in (the
+# correlation intrinsics of match.py and lookup.py's bilinear read, inside rowmatch.py's kernels): with
+# one cache for every state, a changed intrinsic went on being tested in its old form. Caches of other
+# states unused for an hour are removed.
+if [ -z "${NUMBA_CACHE_DIR:-}" ]; then
+    cache_root="$repo_root/.venv/numba-cache"
+    sources=$(cat "$repo_root"/daemon/prismdepth/*.py | sha256sum | cut -c1-16)
+    if [ -d "$cache_root" ]; then
+        find "$cache_root" -mindepth 1 -maxdepth 1 ! -name "$sources" -mmin +60 -exec rm -rf {} +
+    fi
+    export NUMBA_CACHE_DIR="$cache_root/$sources"
+fi
 cd "$repo_root"
