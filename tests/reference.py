@@ -292,15 +292,20 @@ def near_any_reference(xy, ref, radius):
     return near
 
 
-def median_spacing_reference(xy):
-    """Median distance from each point to its nearest neighbour (0 for fewer than 2 points)."""
+def median_spacing_reference(xy, sample=1024):
+    """Median distance from every k-th point (k = ceil(N / sample)) to its nearest neighbour (0 for fewer
+    than 2 points)."""
     if xy.shape[0] < 2:
         return 0.0
     span = np.ptp(xy, axis=0)
     cell = max(float(np.sqrt(span[0] * span[1] / xy.shape[0])), 1e-3) if np.all(span > 0) else 1.0
     buckets = _grid_index_reference(xy, cell)
+    step = max(1, -(-xy.shape[0] // sample))
     nearest = np.full(xy.shape[0], np.inf)
     for i, p in enumerate(xy):
+        if i % step:
+            nearest[i] = np.nan  # not sampled
+            continue
         a, b = (int(x) for x in np.floor(p / cell))
         for ring in (1, 2, 3):
             cand = [j for da in range(-ring, ring + 1) for db in range(-ring, ring + 1)

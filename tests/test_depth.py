@@ -129,6 +129,10 @@ def test_fusion_averages_agreeing_bands_and_rejects_an_outlier_band(rng):
         z = z_true + rng.normal(0, 4.5, n) + bias
         bands.append(_band(name, np.column_stack([xy, z])))
     fused = fuse_bands(bands, radius_mm=0.5)
+    # Two threads share the neighbour searches: the same points.
+    shared = fuse_bands(bands, radius_mm=0.5, threads=2)
+    for name in ("u_px", "v_px", "xyz_mm", "n_bands", "sigma_mm", "source"):
+        np.testing.assert_array_equal(getattr(shared, name), getattr(fused, name))
     anchor = fused.source == 0
     err_fused = np.abs(fused.xyz_mm[anchor, 2] - z_true)
     err_green = np.abs(bands[0].xyz_mm[:, 2] - z_true)
@@ -206,6 +210,12 @@ def test_fusion_searches_match_reference(rng, radius_mm):
     again, _ = _near_any(query[::-1], band.xyz_mm[:, :2], radius_mm, cells)
     np.testing.assert_array_equal(again, near_any_reference(query[::-1], band.xyz_mm[:, :2], radius_mm))
     assert _median_spacing(band.xyz_mm[:, :2]) == pytest.approx(median_spacing_reference(band.xyz_mm[:, :2]))
+    for sample in (100, 899, 5000):  # every 9th point, every 2nd, all of them
+        assert _median_spacing(band.xyz_mm[:, :2], sample) == pytest.approx(
+            median_spacing_reference(band.xyz_mm[:, :2], sample))
+    # Sampled, the median stays the median of all (900 points on a jittered grid): within a few per cent.
+    assert _median_spacing(band.xyz_mm[:, :2], 100) == pytest.approx(_median_spacing(band.xyz_mm[:, :2], 900),
+                                                                     rel=0.1)
 
 
 def test_combining_the_bands_matches_reference():

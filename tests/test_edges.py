@@ -40,6 +40,11 @@ def test_conflict_counts_match_reference(rng, radius_px):
     assert np.all(got[:10] == 0) and np.all(got[20:25] == 0)  # NaN depth or position; far away
     if radius_px >= 7.0:
         assert np.count_nonzero(got) > 10  # the step at u = 120 is seen (28 of 900 queries at 7 px)
+    # Shared by threads (contiguous chunks of the queries, each bucketing the references itself): the same.
+    q_many = np.concatenate([q_uv] * 3)
+    z_many = np.concatenate([q_z] * 3)
+    np.testing.assert_array_equal(edge_conflicts(q_many, z_many, ref_uv, ref_z, radius_px, 0.10, threads=2),
+                                  np.concatenate([got] * 3))
 
 
 def test_conflict_count_includes_points_exactly_at_the_radius():

@@ -424,3 +424,30 @@ def test_auto_frame_threads_give_a_lone_frame_two_threads(small_calibration, sma
         finally:
             pipe.stop()
         assert set(seen) == want, (frame_threads, seen)
+
+
+def test_auto_fuse_threads_take_the_idle_core(small_calibration, small_scene, warm_cache, monkeypatch):
+    # [pipeline] fuse_threads = 0 (the default): a cycle fused while no other worker is on a band frame
+    # takes two threads (one worker: always), one fused beside another frame takes one; a number is used as is.
+    import prismdepth.pipeline as pipeline_module
+
+    real = pipeline_module.fuse_results
+    seen = []
+
+    def spy(*args, threads=1, **kw):
+        seen.append(threads)
+        return real(*args, threads=threads, **kw)
+
+    monkeypatch.setattr(pipeline_module, "fuse_results", spy)
+    for workers, fuse_threads, allowed in ((1, 0, {2}), (2, 0, {1, 2}), (2, 1, {1}), (1, 3, {3})):
+        seen.clear()
+        outlet = RecordingOutlet()
+        camera = ReplayCamera(small_scene.captures, fps=None, loop=True)
+        pipe = Pipeline(camera=camera, scheduler=BandScheduler(None), tables=small_calibration.tables,
+                        outlet=outlet, workers=workers, fuse_threads=fuse_threads, paced=True, cache=warm_cache)
+        pipe.start()
+        try:
+            assert wait_for(lambda: len(outlet.messages) >= 3, 90), pipe.status()
+        finally:
+            pipe.stop()
+        assert seen and set(seen) <= allowed, (workers, fuse_threads, seen)

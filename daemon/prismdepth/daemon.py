@@ -364,6 +364,7 @@ class Daemon:
                                       publish_bands=cfg.pipeline.publish_bands,
                                       paced=cam.backend == "replay" and not cfg.replay.fps,
                                       frame_threads=cfg.pipeline.frame_threads,
+                                      fuse_threads=cfg.pipeline.fuse_threads,
                                       nearest_band_mm=cfg.pipeline.nearest_band_mm if cfg.pipeline.publish_nearest
                                       else None,
                                       heartbeat=self._heartbeat, cache=cache)

@@ -639,13 +639,16 @@ def depth_cycle(tables: Tables, images: dict[str, NDArray], params: DepthParams 
     return fuse_results(per_band, params), per_band
 
 
-def fuse_results(per_band: dict[str, BandResult], params: DepthParams = DepthParams()) -> FusedPoints:
+def fuse_results(per_band: dict[str, BandResult], params: DepthParams = DepthParams(),
+                 threads: int = 1) -> FusedPoints:
     """Fuse the band results of one R/G/B cycle (green anchors the groups).
 
     Split from :func:`depth_cycle` so that the daemon, which computes the bands
     on different workers, fuses the same way. Then, unless
     ``params.edge_guard`` is off, the points at depth edges are dropped
-    (:func:`prismdepth.edges.guard_depth_edges`).
+    (:func:`prismdepth.edges.guard_depth_edges`). ``threads`` share the
+    neighbour searches of both (their kernels release the GIL); the result
+    does not depend on it.
     """
     order = [b for b in ("green", "red", "blue") if b in per_band]
     pts = []  # every band point: the edge guard's evidence
@@ -662,7 +665,8 @@ def fuse_results(per_band: dict[str, BandResult], params: DepthParams = DepthPar
             keep = r.disparity_sigma_px <= params.max_sigma_px
             certain.append(BandPoints(b, r.u_px[keep], r.v_px[keep], r.xyz_mm[keep], p.sigma_rel,
                                       sigma_mm=r.sigma_mm[keep]))
-    fused = fuse_bands(certain, radius_mm=params.fuse_radius_mm, min_bands=min(params.min_bands, len(certain)))
+    fused = fuse_bands(certain, radius_mm=params.fuse_radius_mm, min_bands=min(params.min_bands, len(certain)),
+                       threads=threads)
     if not params.edge_guard:
         return fused
     # Imported here: this function is the guard's one caller.
@@ -671,4 +675,5 @@ def fuse_results(per_band: dict[str, BandResult], params: DepthParams = DepthPar
     # near an edge they are often the only points of the far surface.
     radius = (params.edge_radius_px if params.edge_radius_px is not None
               else default_guard_radius_px(params.match.radius_px, params.cell_px))
-    return fused.select(guard_depth_edges(fused, pts, radius, params.edge_tol_rel, params.edge_min_points))
+    return fused.select(guard_depth_edges(fused, pts, radius, params.edge_tol_rel, params.edge_min_points,
+                                          threads=threads))

@@ -55,6 +55,7 @@ from numpy.typing import NDArray
 
 from ._arrays import readonly as _ro
 from .fuse import BandPoints, FusedPoints
+from .match import _share
 
 __all__ = ["default_guard_radius_px", "edge_conflicts", "guard_depth_edges"]
 
@@ -79,6 +80,8 @@ _F8_2D_RO = _nt.Array(_nt.float64, 2, "C", readonly=True)
 _CELLS_PER_RADIUS = 2
 #: ... but no more than this many cells across, so that a tiny radius cannot ask for a huge grid.
 _MAX_CELLS_ACROSS = 2000
+#: edge_conflicts gives a thread at least this many queries: below, the thread costs more than it saves.
+_MIN_CHUNK_QUERIES = 500
 
 
 @_nb.njit(_nt.void(_F8_2D_RO, _F8_1D_RO, _F8_2D_RO, _F8_1D_RO, _nt.float64, _nt.float64, _nt.int64[::1]),
@@ -187,7 +190,8 @@ def _conflicts_kernel(ref_uv, ref_z, q_uv, q_z, radius, tol_rel, out):  # pragma
 
 
 def edge_conflicts(q_uv_px: NDArray[np.float64], q_z_mm: NDArray[np.float64], ref_uv_px: NDArray[np.float64],
-                   ref_z_mm: NDArray[np.float64], radius_px: float, tol_rel: float) -> NDArray[np.int64]:
+                   ref_z_mm: NDArray[np.float64], radius_px: float, tol_rel: float,
+                   threads: int = 1) -> NDArray[np.int64]:
     """Count, per query point, the reference points of another depth within ``radius_px`` in the image.
 
     Parameters
@@ -204,6 +208,10 @@ def edge_conflicts(q_uv_px: NDArray[np.float64], q_z_mm: NDArray[np.float64], re
         Neighbourhood radius in the image, px (> 0).
     tol_rel : float
         A reference point counts when ``|z_ref - z_q| > tol_rel * |z_q|`` (> 0).
+    threads : int
+        Threads sharing the queries, in contiguous chunks (each chunk's kernel
+        buckets the references itself: ~0.1 ms at 14,000 of them, against
+        ~2 ms for 6,000 queries). The counts do not depend on it.
 
     Returns
     -------
@@ -223,15 +231,24 @@ def edge_conflicts(q_uv_px: NDArray[np.float64], q_z_mm: NDArray[np.float64], re
     if not (tol_rel > 0 and math.isfinite(tol_rel)):
         raise ValueError(f"edge guard tolerance must be a finite fraction of the depth > 0, got {tol_rel!r}; "
                          f"the default is {DEFAULT_TOL_REL}")
-    out = np.empty(q_uv.shape[0], dtype=np.int64)
-    if q_uv.shape[0]:
-        _conflicts_kernel(_ro(ref_uv, np.float64), _ro(ref_z, np.float64), _ro(q_uv, np.float64),
-                          _ro(q_z, np.float64), float(radius_px), float(tol_rel), out)
+    n = q_uv.shape[0]
+    out = np.empty(n, dtype=np.int64)
+    ref_uv, ref_z, q_uv, q_z = (_ro(a, np.float64) for a in (ref_uv, ref_z, q_uv, q_z))
+    n_chunks = max(1, min(int(threads), n // _MIN_CHUNK_QUERIES))
+    bounds = [n * k // n_chunks for k in range(n_chunks + 1)]
+
+    def run(k):
+        lo, hi = bounds[k], bounds[k + 1]
+        if hi > lo:
+            _conflicts_kernel(ref_uv, ref_z, q_uv[lo:hi], q_z[lo:hi], float(radius_px), float(tol_rel), out[lo:hi])
+
+    _share(run, n_chunks, int(threads))
     return out
 
 
 def guard_depth_edges(fused: FusedPoints, bands: list[BandPoints], radius_px: float,
-                      tol_rel: float = DEFAULT_TOL_REL, min_points: int | None = None) -> NDArray[np.bool_]:
+                      tol_rel: float = DEFAULT_TOL_REL, min_points: int | None = None,
+                      threads: int = 1) -> NDArray[np.bool_]:
     """Which fused points to keep: those with fewer than ``min_points`` band points of another depth near.
 
     Parameters
@@ -247,6 +264,8 @@ def guard_depth_edges(fused: FusedPoints, bands: list[BandPoints], radius_px: fl
     min_points : int, optional
         Drop a fused point when at least this many band points within
         ``radius_px`` are another surface. Default: the number of bands + 1.
+    threads : int
+        Threads sharing the count (:func:`edge_conflicts`); the result does not depend on it.
 
     Returns
     -------
@@ -269,5 +288,5 @@ def guard_depth_edges(fused: FusedPoints, bands: list[BandPoints], radius_px: fl
     ref_uv = np.concatenate([np.column_stack([b.u_px, b.v_px]) for b in bands]).astype(np.float64)
     ref_z = np.concatenate([b.xyz_mm[:, 2] for b in bands]).astype(np.float64)
     counts = edge_conflicts(np.column_stack([fused.u_px, fused.v_px]), fused.xyz_mm[:, 2], ref_uv, ref_z,
-                            radius_px, tol_rel)
+                            radius_px, tol_rel, threads)
     return counts < int(min_points)

@@ -23,7 +23,7 @@ from numba import types as _nt
 from numpy.typing import NDArray
 
 from ._arrays import readonly as _ro
-from .match import finite_bbox
+from .match import _share, finite_bbox
 
 __all__ = ["BandPoints", "FusedPoints", "fuse_bands"]
 
@@ -76,7 +76,7 @@ class FusedPoints:
 
 
 def fuse_bands(points: list[BandPoints], radius_mm: float | None = None, reject_sigma: float = 3.0,
-               min_bands: int = 1) -> FusedPoints:
+               min_bands: int = 1, threads: int = 1) -> FusedPoints:
     """Fuse the bands at the anchor band's points (see module docstring).
 
     Each anchor point (the first band's) takes, from every other band, the
@@ -104,6 +104,10 @@ def fuse_bands(points: list[BandPoints], radius_mm: float | None = None, reject_
         Outlier threshold in expected sigmas.
     min_bands : int
         Points with fewer agreeing bands are not reported.
+    threads : int
+        Threads sharing the neighbour searches (each other band's depths at
+        the anchor points, and which of its points have an anchor near): the
+        kernels release the GIL. The result does not depend on it.
     """
     if not points:
         return FusedPoints(np.zeros(0, np.float32), np.zeros(0, np.float32), np.zeros((0, 3), np.float32),
@@ -112,14 +116,26 @@ def fuse_bands(points: list[BandPoints], radius_mm: float | None = None, reject_
     n = len(anchor)
     if radius_mm is None:
         radius_mm = max(1.0, 1.5 * _median_spacing(anchor.xyz_mm[:, :2]))
+    anchor_xy = _ro(anchor.xyz_mm[:, :2], np.float64)
+    others = points[1:]
+    # One grid of the anchor's points serves every other band's look-up; built before the tasks share it.
+    anchor_cells = _anchor_cells(anchor_xy, radius_mm) if others else None
+    depth_at: list = [None] * len(others)
+    near: list = [None] * len(others)
+
+    def task(k):  # 2 per other band: its depths at the anchor points, then which of its points have one near
+        b, which = divmod(k, 2)
+        if which == 0:
+            depth_at[b] = _depth_at(others[b], anchor_xy, radius_mm)
+        else:
+            near[b] = _near_any(others[b].xyz_mm[:, :2], anchor_xy, radius_mm, anchor_cells)[0]
+
+    _share(task, 2 * len(others), int(threads))
     zs = [anchor.xyz_mm[:, 2].astype(np.float64)]
     sigs = [anchor.sigmas_mm()]
-    used_other = []
-    for other in points[1:]:
-        z_at, sig_at, used = _depth_at(other, anchor.xyz_mm[:, :2], radius_mm)
+    for z_at, sig_at, _used in depth_at:
         zs.append(z_at)
         sigs.append(np.where(np.isfinite(sig_at), sig_at, 1.0))  # 1.0 where z_at is NaN: never kept
-        used_other.append(used)
     z = np.stack(zs, axis=1)  # (n, B)
     sig = np.stack(sigs, axis=1)
     z_f, sigma, n_b = _combine_rows(z, sig, float(reject_sigma))
@@ -132,10 +148,8 @@ def fuse_bands(points: list[BandPoints], radius_mm: float | None = None, reject_
     out_n = [n_b]
     out_sigma = [sigma]
     out_src = [np.zeros(n, dtype=np.uint8)]
-    anchor_cells = None  # one grid of the anchor's points serves every other band's look-up
-    for b, (other, used) in enumerate(zip(points[1:], used_other), start=1):
-        near, anchor_cells = _near_any(other.xyz_mm[:, :2], anchor.xyz_mm[:, :2], radius_mm, anchor_cells)
-        alone = ~used & ~near
+    for b, (other, (_z, _s, used), near_b) in enumerate(zip(others, depth_at, near), start=1):
+        alone = ~used & ~near_b
         u.append(other.u_px[alone])
         v.append(other.v_px[alone])
         out_xyz.append(other.xyz_mm[alone])
@@ -413,11 +427,12 @@ def _near_any_kernel(rxy, order, start, geo, qxy, radius, out):  # pragma: no co
                         break
 
 
-@_nb.njit(_nt.void(_F8_2D_RO, _I8_1D_RO, _I8_1D_RO, _F8_1D_RO, _nt.float64[::1]), cache=True, nogil=True)
-def _nearest_kernel(xy, order, start, geo, out):  # pragma: no cover - compiled
-    """Per point: distance to the nearest other point in the first ring of cells (1..3) that has one, else inf."""
-    for i in range(xy.shape[0]):
-        out[i] = np.inf
+@_nb.njit(_nt.void(_F8_2D_RO, _I8_1D_RO, _I8_1D_RO, _F8_1D_RO, _nt.int64, _nt.float64[::1]), cache=True, nogil=True)
+def _nearest_kernel(xy, order, start, geo, step, out):  # pragma: no cover - compiled
+    """Per ``step``-th point (into ``out[i // step]``): distance to the nearest other point in the first ring of
+    cells (1..3) that has one, else inf."""
+    for i in range(0, xy.shape[0], step):
+        out[i // step] = np.inf
         px, py = xy[i, 0], xy[i, 1]
         a, b = _cell_of(px, py, geo)
         for ring in range(1, 4):
@@ -432,7 +447,7 @@ def _nearest_kernel(xy, order, start, geo, out):  # pragma: no cover - compiled
                             dy = xy[j, 1] - py
                             best = min(best, dx * dx + dy * dy)
             if best < np.inf:
-                out[i] = math.sqrt(best)
+                out[i // step] = math.sqrt(best)
                 break
 
 
@@ -461,6 +476,14 @@ def _depth_at(band: BandPoints, xy: NDArray[np.float64],
     return out, out_sig, used
 
 
+def _anchor_cells(ref: NDArray[np.float64], radius: float) -> tuple | None:
+    """The cells of ``ref`` that :func:`_near_any` builds for ``radius`` (None for no points), to pass to it."""
+    if ref.shape[0] == 0:
+        return None
+    ref = _ro(ref, np.float64)
+    return _cells(ref, max(radius, max(_span_max(ref)) / 2000.0))
+
+
 def _near_any(xy: NDArray[np.float64], ref: NDArray[np.float64], radius: float,
               ref_cells: tuple | None = None) -> tuple[NDArray[np.bool_], tuple | None]:
     """Which of the points ``xy`` have a point of ``ref`` within ``radius``; and ``ref``'s cells, to pass back in.
@@ -472,21 +495,29 @@ def _near_any(xy: NDArray[np.float64], ref: NDArray[np.float64], radius: float,
         return near, ref_cells
     ref = _ro(ref, np.float64)
     if ref_cells is None:
-        ref_cells = _cells(ref, max(radius, max(_span_max(ref)) / 2000.0))
+        ref_cells = _anchor_cells(ref, radius)
     order, start, geo = ref_cells
     _near_any_kernel(ref, order, start, geo, _ro(xy, np.float64), float(radius), near)
     return near, ref_cells
 
 
-def _median_spacing(xy: NDArray[np.float64]) -> float:
-    """Median distance from each point to its nearest neighbour (0 for fewer than 2 points)."""
+#: _median_spacing's median is taken over at most about this many points (every k-th, all the others
+#: searched): its nearest-neighbour searches were 1 ms of a bench-a cycle's ~7 ms of fusion, and the
+#: median of a thousand spacings is the median of all to a few per cent.
+SPACING_SAMPLE = 1024
+
+
+def _median_spacing(xy: NDArray[np.float64], sample: int = SPACING_SAMPLE) -> float:
+    """Median distance from a point to its nearest neighbour (0 for fewer than 2 points), over every k-th point
+    (k = ceil(N / sample)) and each one's nearest among all."""
     if xy.shape[0] < 2:
         return 0.0
     span = _span_max(xy)
     cell = max(float(np.sqrt(span[0] * span[1] / xy.shape[0])), 1e-3) if span[0] > 0 and span[1] > 0 else 1.0
     xy = _ro(xy, np.float64)
     order, start, geo = _cells(xy, cell)
-    nearest = np.empty(xy.shape[0])
-    _nearest_kernel(xy, order, start, geo, nearest)
+    step = max(1, -(-xy.shape[0] // max(1, int(sample))))
+    nearest = np.empty(-(-xy.shape[0] // step))
+    _nearest_kernel(xy, order, start, geo, step, nearest)
     finite = nearest[np.isfinite(nearest)]
     return float(np.median(finite)) if finite.size else 0.0

@@ -218,7 +218,7 @@ class Pipeline:
                  bands: tuple[str, ...] = ("red", "green", "blue"), workers: int = 2, queue_frames: int = 3,
                  queue_take: str = "newest",
                  max_cycle_ns: int = 200_000_000, publish_bands: bool = False, paced: bool = False,
-                 frame_threads: int = 1, nearest_band_mm: float | None = None,
+                 frame_threads: int = 1, fuse_threads: int = 0, nearest_band_mm: float | None = None,
                  heartbeat: Callable[[], None] | None = None, clock: Callable[[], int] = time.monotonic_ns,
                  cache: dict | None = None):
         missing = [b for b in bands if b not in tables.bands]
@@ -231,6 +231,8 @@ class Pipeline:
         #: whose frames would otherwise be read (and dropped) hundreds of times a second
         self.paced = paced
         self.frame_threads = frame_threads
+        #: threads fusing a cycle; 0: two while no other worker is on a band frame, else one
+        self.fuse_threads = fuse_threads
         #: publish the nearest object of every fused message (None: off), within the calibrated z range
         self.nearest_band_mm = nearest_band_mm
         z = tables.meta.get("z_mm", {})
@@ -486,8 +488,11 @@ class Pipeline:
             for b in self.bands:
                 self._fused_t_ns[b], group[b] = self._newest.pop(b)
             t_latest = max(times)
+            # The fusing worker is one of the busy ones: alone, it takes the idle core too (at 30 fps the
+            # frame that completes a cycle usually runs alone, and its fusion is on the latency's path).
+            fuse_threads = self.fuse_threads or (2 if self._busy <= 1 else 1)
         t0 = time.perf_counter()
-        fused = fuse_results(group, self.params)
+        fused = fuse_results(group, self.params, threads=fuse_threads)
         self.fuse_ms.add(1000 * (time.perf_counter() - t0))
         # seq is taken where the message is put, so subscribers see it increase by one per message
         # even when two workers fuse at once.
