@@ -23,17 +23,8 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     echo "$want" > "$stamp"
 fi
 export PATH="$venv/bin:$PATH"
-# numba's cache, so JIT results survive between runs: one per state of the package's sources. numba
-# notices a change to a kernel's own file only, not to the files whose functions it compiles in (the
-# correlation intrinsics of match.py and lookup.py's bilinear read, inside rowmatch.py's kernels): with
-# one cache for every state, a changed intrinsic went on being tested in its old form. Caches of other
-# states unused for an hour are removed.
-if [ -z "${NUMBA_CACHE_DIR:-}" ]; then
-    cache_root="$repo_root/.venv/numba-cache"
-    sources=$(cat "$repo_root"/daemon/prismdepth/*.py | sha256sum | cut -c1-16)
-    if [ -d "$cache_root" ]; then
-        find "$cache_root" -mindepth 1 -maxdepth 1 ! -name "$sources" -mmin +60 -exec rm -rf {} +
-    fi
-    export NUMBA_CACHE_DIR="$cache_root/$sources"
-fi
+# numba's cache, so JIT results survive between runs. The package keys it by the state of its sources
+# (prismdepth/_numbacache.py: $NUMBA_CACHE_DIR/<hash of daemon/prismdepth/*.py>) and removes other states'
+# caches after an hour unused; here only the root is chosen.
+export NUMBA_CACHE_DIR="${NUMBA_CACHE_DIR:-$repo_root/.venv/numba-cache}"
 cd "$repo_root"

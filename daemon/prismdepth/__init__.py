@@ -9,3 +9,8 @@ command).
 """
 
 __version__ = "0.1.0"
+
+# Before any kernel module is imported: numba picks its cache directory when a function is decorated.
+from . import _numbacache  # noqa: E402
+
+_numbacache.use_keyed_cache()
