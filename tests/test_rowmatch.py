@@ -233,6 +233,27 @@ def test_rectification_puts_the_calibrated_curves_on_rows(small_calibration):
     assert step == pytest.approx(np.hypot(10, 10), rel=0.1)
 
 
+@pytest.mark.parametrize("cell_px", [5, 7, 16])
+def test_points_are_selected_as_if_the_whole_half_were_scored(small_calibration, cell_px):
+    # select_row_candidates scores the mask's bounding box only (with a halo), cut on the half's own cell
+    # grid: the same points, in the same order, as scoring and tiling the whole rectified half.
+    from prismdepth.depth import _banded_texture_score, select_row_candidates
+    from prismdepth.match import select_points
+
+    t = small_calibration.tables.bands["green"]
+    rect = build_rectification(t, (616, 820), radius_px=6, margin_px=6.0)
+    y0, y1, x0, x1 = rect.mask_box
+    assert rect.mask[y0:y1, x0:x1].sum() == rect.mask.sum() and (y1 - y0) * (x1 - x0) < rect.mask.size
+    assert x0 % cell_px or y0 % cell_px or cell_px == 16  # the box starts inside a cell: the alignment matters
+    left = _texture(np.random.default_rng(cell_px), rect.shape, 1.0) + 0.2
+    params = DepthParams(cell_px=cell_px)
+    whole = select_points(_banded_texture_score(left, 6, None), rect.mask, cell_px, params.min_score)
+    got = select_row_candidates(rect, left, params)
+    assert len(got) > 50
+    np.testing.assert_array_equal(got, whole)
+    assert got.dtype == np.int64
+
+
 def test_the_spans_and_the_matches_in_the_frame_agree_with_their_twins(small_calibration):
     t = small_calibration.tables.bands["green"]
     shape = (616, 820)

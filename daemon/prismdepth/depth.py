@@ -509,9 +509,28 @@ def rectified_halves(t: BandTables, ch: "_Channel", params: DepthParams, cache: 
 def select_row_candidates(rect, left: NDArray[np.float32], params: DepthParams,
                           threads: int | None = None) -> NDArray[np.int64]:
     """Recognisable points (N, 2) of the rectified left half, integer window (x, y): :func:`select_candidates`'s
-    counterpart for the rows matcher (the same texture score and cells, on the rectified pixels)."""
-    score = _banded_texture_score(left, params.match.radius_px, threads)
-    return select_points(score, rect.mask, params.cell_px, params.min_score).astype(np.int64)
+    counterpart for the rows matcher (the same texture score and cells, on the rectified pixels).
+
+    The score is computed over the mask's bounding box only, with a halo that
+    its window and Sobel reach (a quarter to a third of the window lies
+    outside the box: the searches' margins), and the cells are cut from a
+    corner on the half's own cell grid, so the points are those of scoring
+    and tiling the whole half.
+    """
+    box = rect.mask_box
+    if box is None:
+        return np.zeros((0, 2), dtype=np.int64)
+    y0, y1, x0, x1 = box
+    cell = params.cell_px
+    height, width = left.shape
+    halo = params.match.radius_px + 2  # the window's r, the Sobel's pixel, and one to spare
+    ya, xa = y0 // cell * cell, x0 // cell * cell  # the first cells holding masked pixels, as whole cells
+    sy0, sx0 = max(0, min(ya, y0 - halo)), max(0, min(xa, x0 - halo))
+    sy1, sx1 = min(height, y1 + halo), min(width, x1 + halo)
+    score = _banded_texture_score(left[sy0:sy1, sx0:sx1], params.match.radius_px, threads)
+    pts = select_points(score[ya - sy0:y1 - sy0, xa - sx0:x1 - sx0], rect.mask[ya:y1, xa:x1], cell,
+                        params.min_score).astype(np.int64)
+    return pts + np.array([xa, ya], dtype=np.int64)
 
 
 def match_rows(t: BandTables, rect, left: NDArray[np.float32], right: NDArray[np.float32], xy: NDArray[np.int64],

@@ -208,6 +208,16 @@ class Rectification:
         inv.flags.writeable = False
         return inv
 
+    @cached_property
+    def mask_box(self) -> tuple[int, int, int, int] | None:
+        """``(y0, y1, x0, x1)``: the smallest window rows [y0, y1) and columns [x0, x1) holding every masked
+        pixel; None if none is masked."""
+        rows = np.flatnonzero(self.mask.any(axis=1))
+        cols = np.flatnonzero(self.mask.any(axis=0))
+        if rows.size == 0:
+            return None
+        return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+
     def to_frame(self, x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
         """Frame (u, v) (N, 2) of rectified left pixels given as *window* coordinates (x, y)."""
         u, v = _apply_h(self.h_left_inv, np.asarray(x, np.float64) + self.origin[0],
