@@ -61,13 +61,20 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+#: The subscriber's Zenoh config: its connection to the starting daemon is retried every 50 ms. With
+#: Zenoh's default retry (1 s, then doubling up to 4 s) a daemon that began listening just after a try
+#: waited for the next one: first points at 3.1 s or at 7.2 s after start, by which side of a try the
+#: daemon's listen fell, not by the daemon (a daemon skips its work until someone subscribes).
+_RECEIVER_ZENOH = "{connect: {retry: {period_init_ms: 50, period_max_ms: 50, period_increase_factor: 1.0}}}\n"
+
+
 class _Receiver:
     """Subscribes to the daemon's points and status; records receipt latency and the first arrival."""
 
-    def __init__(self, endpoint: str, device: str):
-        self.session = open_session(ZenohSettings(config_file=None, mode="peer", connect=[endpoint], listen=[],
-                                                  prefix="prismdepth", device=device, publish_bands=False,
-                                                  multicast_scouting=False))
+    def __init__(self, endpoint: str, device: str, zenoh_config: Path | None = None):
+        self.session = open_session(ZenohSettings(config_file=zenoh_config, mode="peer", connect=[endpoint],
+                                                  listen=[], prefix="prismdepth", device=device,
+                                                  publish_bands=False, multicast_scouting=False))
         self.lock = threading.Lock()
         self.latency_ms: list[float] = []
         self.points: list[int] = []
@@ -113,11 +120,13 @@ def _connect(proc: subprocess.Popen, endpoint: str, device: str, timeout_s: floa
             raise RuntimeError(f"no points from the daemon within {timeout_s:.0f} s: {log_path.read_text()[-2000:]}")
 
     deadline = time.monotonic() + timeout_s
+    zenoh_config = log_path.with_name("receiver-zenoh.json5")
+    zenoh_config.write_text(_RECEIVER_ZENOH)
     rx = None
     while rx is None:
         check()
         try:
-            rx = _Receiver(endpoint, device)
+            rx = _Receiver(endpoint, device, zenoh_config)
         except Exception:  # noqa: BLE001  (the daemon is not listening yet)
             time.sleep(0.05)
     try:
