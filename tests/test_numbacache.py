@@ -42,18 +42,22 @@ def test_the_directory_is_under_the_given_root_or_the_user_cache(tmp_path):
 
 def test_stale_caches_of_other_states_are_pruned(tmp_path):
     now = time.time()
-    keep, old, fresh = "0" * 16, "a" * 16, "b" * 16
-    for name in (keep, old, fresh, "not-a-key", "c" * 15):
+    keep, old, fresh, foreign = "0" * 16, "a" * 16, "b" * 16, "e" * 16
+    for name in (keep, old, fresh, foreign, "not-a-key", "c" * 15):
         (tmp_path / name).mkdir()
         (tmp_path / name / "kernel.nbi").write_text("x")
-    for name in (keep, old, "not-a-key", "c" * 15):
-        os.utime(tmp_path / name, (now - 7200, now - 7200))
+        if name != foreign:  # another program's directory that happens to look like a key: no marker
+            (tmp_path / name / _numbacache.MARKER).touch()
+    for name in (keep, old, foreign, "not-a-key", "c" * 15):
+        for path in (tmp_path / name / _numbacache.MARKER, tmp_path / name):
+            if path.exists():
+                os.utime(path, (now - 7200, now - 7200))
     (tmp_path / ("d" * 16)).write_text("a file, not a cache")
     os.utime(tmp_path / ("d" * 16), (now - 7200, now - 7200))
     removed = _numbacache.prune(tmp_path, keep, older_than_s=3600, now=now)
     assert removed == [tmp_path / old]
     left = sorted(p.name for p in tmp_path.iterdir())
-    assert left == sorted([keep, fresh, "not-a-key", "c" * 15, "d" * 16])
+    assert left == sorted([keep, fresh, foreign, "not-a-key", "c" * 15, "d" * 16])
     assert _numbacache.prune(tmp_path / "missing", keep) == []  # no root: nothing to do, no error
 
 
@@ -85,10 +89,12 @@ def test_importing_the_package_points_numba_at_the_keyed_directory(tmp_path):
     (tmp_path / "kernel_mod.py").write_text(_KERNEL)
     stale = tmp_path / "root" / ("e" * 16)
     stale.mkdir(parents=True)
-    os.utime(stale, (time.time() - 7200, time.time() - 7200))
+    (stale / _numbacache.MARKER).touch()
+    os.utime(stale / _numbacache.MARKER, (time.time() - 7200, time.time() - 7200))
     assert (_import_in_subprocess({**env, "NUMBA_CACHE_DIR": str(tmp_path / "root")}, tmp_path)
             == str(tmp_path / "root" / key))
-    assert (tmp_path / "root" / key).is_dir() and not stale.exists()  # made, and the stale state pruned
+    assert (tmp_path / "root" / key / _numbacache.MARKER).is_file()  # made and marked in use ...
+    assert not stale.exists()  # ... and the stale state pruned
     # A child of that process inherits the keyed directory and keeps it
     assert (_import_in_subprocess({**env, "NUMBA_CACHE_DIR": str(tmp_path / "root" / key)}, tmp_path)
             == str(tmp_path / "root" / key))

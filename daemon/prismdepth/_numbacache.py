@@ -15,7 +15,10 @@ package: ``$NUMBA_CACHE_DIR/<key>`` (the systemd unit sets
 directory, whatever numba's stamps say. :func:`use_keyed_cache` runs when the
 package is imported, before any kernel module (numba reads the directory when
 a function is decorated). Directories of other states unused for
-:data:`PRUNE_AFTER_S` are removed, so that upgrades do not pile up caches.
+:data:`PRUNE_AFTER_S` are removed, so that upgrades do not pile up caches:
+only those holding :data:`MARKER` (written on each use, its mtime the time of
+last use), so a ``NUMBA_CACHE_DIR`` that points at a shared directory never
+loses anything of another program's.
 """
 
 from __future__ import annotations
@@ -32,6 +35,8 @@ from pathlib import Path
 KEY_LENGTH = 16
 #: Caches of other source states not used for this long are removed (s).
 PRUNE_AFTER_S = 3600.0
+#: The file in each keyed directory that says it is one of ours, touched on each use.
+MARKER = ".prismdepth-numba-cache"
 
 _KEY_NAME = re.compile(rf"^[0-9a-f]{{{KEY_LENGTH}}}$")
 
@@ -68,9 +73,10 @@ def keyed_cache_dir(key: str, environ: dict | None = None) -> Path:
 
 
 def prune(root: Path, keep: str, older_than_s: float = PRUNE_AFTER_S, now: float | None = None) -> list[Path]:
-    """Remove the keyed directories in ``root`` other than ``keep`` whose mtime is older than ``older_than_s``.
+    """Remove the keyed directories in ``root`` other than ``keep`` last used more than ``older_than_s`` ago.
 
-    Only names that look like a key are touched; anything that cannot be removed is left. Returns what was removed.
+    Only directories named like a key and holding :data:`MARKER` are touched (its mtime is the last use);
+    anything that cannot be removed is left. Returns what was removed.
     """
     now = time.time() if now is None else now
     removed = []
@@ -80,8 +86,10 @@ def prune(root: Path, keep: str, older_than_s: float = PRUNE_AFTER_S, now: float
         return removed
     for entry in entries:
         try:
-            if (entry.name == keep or not _KEY_NAME.match(entry.name) or not entry.is_dir()
-                    or now - entry.stat().st_mtime < older_than_s):
+            if entry.name == keep or not _KEY_NAME.match(entry.name) or not entry.is_dir():
+                continue
+            marker = entry / MARKER
+            if not marker.is_file() or now - marker.stat().st_mtime < older_than_s:
                 continue
             shutil.rmtree(entry)
             removed.append(entry)
@@ -109,7 +117,8 @@ def use_keyed_cache() -> Path | None:
         numba_config.CACHE_DIR = str(cache_dir)
     try:
         cache_dir.mkdir(parents=True, exist_ok=True)
-        os.utime(cache_dir)  # in use: a run with a warm cache writes nothing, and would look stale to prune
+        # In use: a run with a warm cache writes nothing else, and would look stale to prune
+        (cache_dir / MARKER).touch()
     except OSError:
         return cache_dir
     prune(cache_dir.parent, key)

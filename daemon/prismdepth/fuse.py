@@ -114,9 +114,9 @@ def fuse_bands(points: list[BandPoints], radius_mm: float | None = None, reject_
                            np.zeros(0, np.uint8), np.zeros(0, np.float32), np.zeros(0, np.uint8))
     anchor = points[0]
     n = len(anchor)
-    if radius_mm is None:
-        radius_mm = max(1.0, 1.5 * _median_spacing(anchor.xyz_mm[:, :2]))
     anchor_xy = _ro(anchor.xyz_mm[:, :2], np.float64)
+    if radius_mm is None:
+        radius_mm = max(1.0, 1.5 * _median_spacing(anchor_xy))
     others = points[1:]
     # One grid of the anchor's points serves every other band's look-up; built before the tasks share it.
     anchor_cells = _anchor_cells(anchor_xy, radius_mm) if others else None
