@@ -289,6 +289,37 @@ def test_channel_converted_where_read_gives_the_same_points(small_calibration, p
             np.testing.assert_array_equal(getattr(lazy, name), getattr(full, name), err_msg=f"{band} {name}")
 
 
+def test_band_frames_do_not_depend_on_threads_nor_on_each_other(small_calibration, plane_sets):
+    # Threads share the channel's conversion, the rectified halves, their integrals and norms, the texture
+    # score and the searches. Pool threads fill the calling thread's buffers, so two callers sharing the
+    # pool at once (the daemon's two workers) must each get their own frame's points.
+    from concurrent.futures import ThreadPoolExecutor
+
+    from prismdepth.depth import depth_band
+
+    images, _ = _cycle(plane_sets[820.0])
+    tables = small_calibration.tables
+    names = ("u_px", "v_px", "disparity_px", "xyz_mm", "sigma_mm")
+    for params in (DepthParams(), DepthParams(lr_check=False)):
+        one = {b: depth_band(tables, b, images[b], params, {}, threads=1) for b in ("green", "blue")}
+        assert all(len(r.u_px) > 100 for r in one.values())
+        for threads in (2, 3):
+            for b, want in one.items():
+                got = depth_band(tables, b, images[b], params, {}, threads=threads)
+                for name in names:
+                    np.testing.assert_array_equal(getattr(got, name), getattr(want, name),
+                                                  err_msg=f"{b} {name} threads={threads} lr_check={params.lr_check}")
+    cache: dict = {}
+    order = ["green", "blue"] * 4
+    with ThreadPoolExecutor(2) as callers:
+        results = list(callers.map(lambda b: depth_band(tables, b, images[b], DepthParams(), cache, threads=2), order))
+    want = {b: depth_band(tables, b, images[b], DepthParams(), {}, threads=1) for b in ("green", "blue")}
+    for b, got in zip(order, results):
+        for name in names:
+            np.testing.assert_array_equal(getattr(got, name), getattr(want[b], name),
+                                          err_msg=f"{b} {name}, two callers")
+
+
 def test_channel_kernel_matches_band_channel(rng):
     from prismdepth.calib import band_channel
     from prismdepth.depth import _Channel

@@ -213,6 +213,23 @@ def test_row_search_checks_its_inputs(rng):
     with pytest.raises(ValueError, match=r"refine_px.*\[0, 0.5\].*got 1.0"):
         row_search(img, ii, img, ii, np.zeros((1, 2), np.int64), np.zeros((1, 2)),
                    MatchParams(step_px=2.0, refine_px=1.0))
+    # Norms computed by the caller must be those of dst's windows, in the kernel's layout.
+    with pytest.raises(ValueError, match=r"dst_inv must be inv_norms\(\).*float32 of shape \(30, 40\).*float64"):
+        row_search(img, ii, img, ii, np.zeros((1, 2), np.int64), np.zeros((1, 2)), PARAMS,
+                   dst_inv=np.zeros((30, 40)))
+
+
+def test_row_search_with_the_callers_norms_matches_its_own(rng):
+    src = _texture(rng, (60, 120))
+    dst = np.roll(src, 3, axis=1)
+    pts = np.column_stack([rng.integers(20, 90, 40), rng.integers(8, 52, 40)]).astype(np.int64)
+    ranges = np.column_stack([pts[:, 0] + 1.0, pts[:, 0] + 5.0])
+    own = row_search(src, integrals(src), dst, integrals(dst), pts, ranges, PARAMS)
+    given = row_search(src, integrals(src), dst, integrals(dst), pts, ranges, PARAMS,
+                       dst_inv=inv_norms(integrals(dst), PARAMS.radius_px))
+    assert (own[2] == MATCH_OK).sum() > 20
+    for a, b in zip(own, given):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_rectification_puts_the_calibrated_curves_on_rows(small_calibration):

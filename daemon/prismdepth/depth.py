@@ -30,7 +30,7 @@ from .lookup import _sample, lookup_dense_slope
 from .match import (MATCH_OK, Matches, MatchParams, _share, finite_bbox, left_right_check, match_along_curves,
                     select_points, texture_score)
 from .rowmatch import (MAX_REFINE_RADIUS_PX, build_rectification, flatten_illumination, frame_matches, integrals,
-                       remap, row_search, row_spans, scratch)
+                       inv_norms, remap, row_search, row_spans, scratch)
 from .tables import Tables
 
 __all__ = ["DepthParams", "BandResult", "depth_band", "depth_cycle", "fuse_results", "match_points",
@@ -297,8 +297,18 @@ class _Channel:
 
     def need(self, u_lo: float, u_hi: float, v_lo: float, v_hi: float) -> None:
         """Convert (at least) the pixels with u_lo <= u <= u_hi and v_lo <= v <= v_hi, clipped to the frame."""
+        self.convert(self.claim(u_lo, u_hi, v_lo, v_hi))
+
+    def claim(self, u_lo: float, u_hi: float, v_lo: float, v_hi: float) -> list[tuple[int, int, int, int]]:
+        """The pieces (v0, v1, u0, u1) of the rectangle that no earlier one claimed, now claimed.
+
+        :meth:`convert` them before reading the rectangle: :meth:`need` does
+        both; a caller that shares the conversion between threads claims on
+        its own thread (the bookkeeping is not thread-safe) and converts the
+        pieces on any, as they are disjoint.
+        """
         if self._image is None:
-            return
+            return []
         h, w = self.data.shape
         u0, u1 = max(0, int(math.floor(u_lo))), min(w, int(math.ceil(u_hi)) + 1)
         v0, v1 = max(0, int(math.floor(v_lo))), min(h, int(math.ceil(v_hi)) + 1)
@@ -307,9 +317,13 @@ class _Channel:
         # convert only what no earlier rectangle did.
         for done in self._done:
             pieces = [p for piece in pieces for p in _rect_minus(piece, done)]
+        self._done.extend(pieces)
+        return pieces
+
+    def convert(self, pieces: list[tuple[int, int, int, int]]) -> None:
+        """Convert the claimed ``pieces`` (see :meth:`claim`); the kernel releases the GIL."""
         for v0, v1, u0, u1 in pieces:
             _channel_kernel(self._image, self._c, self._scale, v0, v1, u0, u1, self.data)
-            self._done.append((v0, v1, u0, u1))
 
     def need_around(self, uv: NDArray[np.float64], pad_px: float) -> None:
         """Convert the bounding box of the finite points ``uv`` (..., 2), widened by ``pad_px``."""
@@ -492,18 +506,32 @@ def _rectification(t: BandTables, shape: tuple[int, int], params: DepthParams, c
                    build)
 
 
-def rectified_halves(t: BandTables, ch: "_Channel", params: DepthParams, cache: dict):
-    """The band's rectification (cached) and both rectified halves of this frame: ``(rect, left, right)``."""
+def rectified_halves(t: BandTables, ch: "_Channel", params: DepthParams, cache: dict, threads: int | None = None):
+    """The band's rectification (cached) and both rectified halves of this frame: ``(rect, left, right)``.
+
+    ``threads`` share the channel's conversion, then one half each (its remap
+    and flattening; the kernels and OpenCV release the GIL). The result does
+    not depend on it.
+    """
     rect = _rectification(t, ch.data.shape, params, cache)
-    for box in rect.read_boxes:
-        ch.need(*box)
-    # This thread's buffers (rowmatch.scratch): the halves live for one frame only
-    left = remap(ch.data, rect.left_map, out=scratch("rect_left", rect.shape, np.float32))
-    right = remap(ch.data, rect.right_map, out=scratch("rect_right", rect.shape, np.float32))
-    if params.rows_illumination_block_px:
-        flatten_illumination(left, params.rows_illumination_block_px, out=left)
-        flatten_illumination(right, params.rows_illumination_block_px, out=right)
-    return rect, left, right
+    # This thread's buffers (rowmatch.scratch): the halves live for one frame only. Taken here, on the
+    # calling thread, also when pool threads fill them: a pool thread's own buffers may be another
+    # caller's by the time this frame reads them.
+    halves = (scratch("rect_left", rect.shape, np.float32), scratch("rect_right", rect.shape, np.float32))
+    maps = (rect.left_map, rect.right_map)
+    pieces = [ch.claim(*box) for box in rect.read_boxes]
+    block = params.rows_illumination_block_px
+
+    def rectify(k):
+        remap(ch.data, maps[k], out=halves[k])
+        if block:
+            flatten_illumination(halves[k], block, out=halves[k])
+
+    threads = 1 if threads is None else int(threads)
+    # Two steps: a half's map may read pixels of the other half's rectangle (they overlap at the centre).
+    _share(lambda k: ch.convert(pieces[k]), len(pieces), threads)
+    _share(rectify, 2, threads)
+    return rect, halves[0], halves[1]
 
 
 def select_row_candidates(rect, left: NDArray[np.float32], params: DepthParams,
@@ -551,14 +579,21 @@ def match_rows(t: BandTables, rect, left: NDArray[np.float32], right: NDArray[np
     # step_px = 1: the rows matcher's candidates are whole columns (MatchParams checks refine_px against it)
     mp = replace(params.match, step_px=1.0, refine_px=params.rows_refine_px, margin_px=params.rows_margin_px)
     ii_shape = (3, left.shape[0] + 1, left.shape[1] + 1)
-    left_ii, right_ii = scratch("integ_left", ii_shape, np.float64), scratch("integ_right", ii_shape, np.float64)
+    halves = (left, right)
+    # This thread's buffers, also when a pool thread fills them (see rectified_halves)
+    ii = (scratch("integ_left", ii_shape, np.float64), scratch("integ_right", ii_shape, np.float64))
+    inv = (scratch("inv_norms_left", left.shape, np.float32), scratch("inv_norms_right", left.shape, np.float32))
+    check = params.lr_check
 
-    def integrate(k):
-        integrals(left, out=left_ii) if k == 0 else integrals(right, out=right_ii)
+    def integrate(k):  # a half's integral images, and its window norms where it is searched
+        integrals(halves[k], out=ii[k])
+        if k == 1 or check:  # the left half is searched by the reverse search only
+            inv_norms(ii[k], mp.radius_px, out=inv[k])
 
     _share(integrate, 2, threads)
+    left_ii, right_ii = ii
     xm, zncc, reason, curv = row_search(left, left_ii, right, right_ii, xy, fwd, mp, threads=threads,
-                                        use_scratch=True, refine_radius_px=params.rows_refine_radius_px)
+                                        refine_radius_px=params.rows_refine_radius_px, dst_inv=inv[1])
     ok = reason == MATCH_OK
     if params.lr_check and ok.any():
         idx = np.flatnonzero(ok)
@@ -569,7 +604,7 @@ def match_rows(t: BandTables, rect, left: NDArray[np.float32], right: NDArray[np
         # pixel (without it: the same fused medians on every bench_accuracy scene, <= 1 % fewer points).
         xb, _zb, reason_b, _cb = row_search(right, right_ii, left, left_ii, back_xy, back_rng,
                                             replace(mp, refine_px=0.0), margin_px=params.lr_margin_px,
-                                            threads=threads, use_scratch=True)
+                                            threads=threads, dst_inv=inv[0])
         # Mutual: the reverse search from the match's pixel lands on the point, within the tolerance
         with np.errstate(invalid="ignore"):
             ok[idx] = ((reason_b == MATCH_OK)
@@ -611,7 +646,7 @@ def _depth_band(tables: Tables, band: str, image: NDArray, params: DepthParams, 
     cache = {} if cache is None else cache
     c = _band_cache(t, channel.shape, params, cache)
     if params.matcher == "rows":
-        rect, left, right = rectified_halves(t, ch, params, cache)
+        rect, left, right = rectified_halves(t, ch, params, cache, threads)
         xy = select_row_candidates(rect, left, params, threads)
         pts, m, ok = match_rows(t, rect, left, right, xy, params, cache, threads)
         n_cand = pts.shape[0]
