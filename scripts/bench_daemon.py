@@ -9,7 +9,8 @@ endpoint. Runs, per mode:
 * ``30fps``: replay paced at 30 band frames/s (the camera's rate);
 * ``max``: replay as fast as the pipeline takes frames (drops counted);
 
-each with 2 workers x 1 thread and 1 x 2, with the default queue (one slot
+each with 2 workers x auto threads (two for a frame that runs alone, the
+default), 2 x 1 and 1 x 2, with the default queue (one slot
 per band, newest first); at 30 fps also with first in, first out and with a
 single slot (``queue_take``, ``queue_frames`` in each row). And, for
 start-up, a cold numba cache (an empty NUMBA_CACHE_DIR) and a warm one.
@@ -22,7 +23,7 @@ from process start to the first points received.
 
 ``--json`` prints one object per mode plus ``startup``. ``--rows default``
 runs only the 30 fps and flat-out rows of one layout (``--layout``, default
-2x1, the packaged config's; threads 0 is two threads for a frame that runs
+2x0, the packaged config's; threads 0 is two threads for a frame that runs
 alone) after a warm-up; ``--lr-check on|off`` sets the daemon's
 ``[depth] lr_check`` (default: the packaged config's), and ``--depth KEY=VALUE``
 (repeatable; VALUE as TOML writes it) any other ``[depth]`` key, e.g.
@@ -184,7 +185,7 @@ ROW_PIPELINE_KEYS = ("workers", "frame_threads", "queue_frames", "queue_take")
 
 
 def _config(path: Path, *, captures: Path, tables: Path, fps: float, endpoint: str, device: str,
-            workers: int = 2, frame_threads: int = 1, queue_frames: int = 3, queue_take: str = "newest",
+            workers: int = 2, frame_threads: int = 0, queue_frames: int = 3, queue_take: str = "newest",
             lr_check: bool | None = None, depth_keys: tuple[str, ...] = (),
             pipeline_keys: tuple[str, ...] = ()) -> None:
     lines = ([] if lr_check is None else [f"lr_check = {'true' if lr_check else 'false'}"]) + list(depth_keys)
@@ -217,7 +218,7 @@ interval_s = 1.0
 
 
 def _run_mode(args, name: str, fps: float, numba_cache: Path, seconds: float, warmup_s: float,
-              workers: int = 2, frame_threads: int = 1, queue_frames: int = 3, queue_take: str = "newest") -> dict:
+              workers: int = 2, frame_threads: int = 0, queue_frames: int = 3, queue_take: str = "newest") -> dict:
     lr_check = {"on": True, "off": False}.get(args.lr_check)
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -301,8 +302,8 @@ def main(argv=None) -> int:
                              "cpu_wakeup_latency_us=-1")
     parser.add_argument("--rows", choices=("all", "default"), default="all",
                         help="default: only the 30 fps and flat-out rows of the default layout and queue")
-    parser.add_argument("--layout", default=(2, 1), type=_layout, metavar="WORKERSxTHREADS",
-                        help="[pipeline] workers x frame_threads of the --rows default rows (default 2x1; "
+    parser.add_argument("--layout", default=(2, 0), type=_layout, metavar="WORKERSxTHREADS",
+                        help="[pipeline] workers x frame_threads of the --rows default rows (default 2x0; "
                              "threads 0: two while the other worker is idle)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)

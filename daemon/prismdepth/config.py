@@ -106,7 +106,7 @@ class TablesSection:
 @dataclass(frozen=True)
 class PipelineSection:
     workers: int = _key(0, min=0, max=16)  # 0: daemon.pipeline_workers picks one per usable CPU, at most 4
-    frame_threads: int = _key(1, min=0, max=16)  # 0: 2 while the other workers are idle, else 1
+    frame_threads: int = _key(0, min=0, max=16)  # 0: 2 while the other workers are idle, else 1
     fuse_threads: int = _key(0, min=0, max=16)  # 0: 2 while the other workers are idle, else 1
     cpu_wakeup_latency_us: int = _key(0, min=-1, max=1_000_000)  # PM QoS request held while running; -1: none
     queue_frames: int = _key(3, min=1, max=256)

@@ -218,7 +218,7 @@ class Pipeline:
                  bands: tuple[str, ...] = ("red", "green", "blue"), workers: int = 2, queue_frames: int = 3,
                  queue_take: str = "newest",
                  max_cycle_ns: int = 200_000_000, publish_bands: bool = False, paced: bool = False,
-                 frame_threads: int = 1, fuse_threads: int = 0, nearest_band_mm: float | None = None,
+                 frame_threads: int = 0, fuse_threads: int = 0, nearest_band_mm: float | None = None,
                  heartbeat: Callable[[], None] | None = None, clock: Callable[[], int] = time.monotonic_ns,
                  cache: dict | None = None):
         missing = [b for b in bands if b not in tables.bands]
@@ -230,6 +230,7 @@ class Pipeline:
         #: read the next frame only when the queue has room: for a replay "as fast as possible",
         #: whose frames would otherwise be read (and dropped) hundreds of times a second
         self.paced = paced
+        #: threads matching one band frame; 0: two while no other worker is on a band frame, else one
         self.frame_threads = frame_threads
         #: threads fusing a cycle; 0: two while no other worker is on a band frame, else one
         self.fuse_threads = fuse_threads
