@@ -9,7 +9,7 @@ low-texture plane and a sphere and a box before a wall -- and score every
 band and the fused points against the renderer's per-pixel ground truth,
 with the dense table and with the paper's lookup.
 
-Renders and tables are cached under ``--work`` (default ``out/bench``), so a
+Renders and tables are cached under ``--work`` (default the checkout's ``out/bench``), so a
 second run only recomputes depth. Prints a table, or with ``--json`` a list of
 rows with ``rig``, ``scene``, ``band`` (or ``fused``), ``lookup``, ``points``,
 ``median_rel``, ``rms_rel``, ``outlier_frac`` (|dZ|/Z > 5 %).
@@ -65,6 +65,10 @@ from prismdepth.rig import load_rig
 from prismdepth.scene import Plane, Scene, Texture, load_scene
 from prismdepth.simulate import simulate_calibration, simulate_scene
 from prismdepth.tables import load_tables
+
+#: The cache of renders and tables the benchmark scripts share: this checkout's out/bench, wherever a script is
+#: run from (relative to the working directory, a run from elsewhere re-rendered everything, ~9 min).
+DEFAULT_WORK = Path(__file__).resolve().parent.parent / "out" / "bench"
 
 CAL_Z = [600.0, 700.0, 800.0, 900.0, 1000.0, 1100.0, 1200.0]
 
@@ -285,7 +289,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rigs", default="bench-a,bench-b")
     parser.add_argument("--size", default=None, help="render size WxH (default: the rigs' 1640x1232)")
-    parser.add_argument("--work", default="out/bench", help="cache of renders and tables (default out/bench)")
+    parser.add_argument("--work", default=str(DEFAULT_WORK),
+                        help="cache of renders and tables (default: the checkout's out/bench)")
     parser.add_argument("--methods", default="all",
                         help=f"comma-separated methods to compare (default all: {', '.join(METHODS)}); "
                              f"'none' gives the model-free rows only")

@@ -77,7 +77,8 @@ def true_disparity(truth_xyz_mm: np.ndarray, pts_uv: np.ndarray, curves_uv: np.n
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rig", default="bench-a")
-    parser.add_argument("--work", default="out/bench", help="bench_accuracy's cache (tables per rig)")
+    parser.add_argument("--work", default=str(bench_accuracy.DEFAULT_WORK),
+                        help="bench_accuracy's cache (tables per rig)")
     parser.add_argument("--scene", default="plane-980", choices=sorted(bench_accuracy.scenes()))
     parser.add_argument("--band", default="green", choices=("red", "green", "blue"))
     parser.add_argument("--no-noise", action="store_true", help="render without sensor noise")

@@ -2,7 +2,7 @@
 """Speed of prismdepth's matcher + lookup against OpenCV StereoBM and StereoSGBM on the same frames.
 
 Uses the renders and tables of scripts/bench_accuracy.py (``--work``, default
-``out/bench``; they are made if missing). For each band frame of a textured
+the checkout's ``out/bench``; they are made if missing). For each band frame of a textured
 plane at 980 mm, times in this one process, JIT warm, medians over
 ``--repeat`` runs:
 
@@ -114,7 +114,7 @@ def _opencv_threads(n: int):
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rig", default="bench-a")
-    parser.add_argument("--work", default="out/bench")
+    parser.add_argument("--work", default=str(bench_accuracy.DEFAULT_WORK))
     parser.add_argument("--scene", default="plane-980")
     parser.add_argument("--repeat", type=int, default=15)
     parser.add_argument("--matcher", choices=("curves", "rows"), default=DepthParams().matcher,

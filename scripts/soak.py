@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_accuracy import DEFAULT_WORK  # noqa: E402
 from bench_daemon import _config, _connect, _free_port, _shutdown, _spawn  # noqa: E402
 
 
@@ -34,7 +35,8 @@ def main(argv=None) -> int:
     parser.add_argument("--every", type=float, default=10.0, help="seconds between samples")
     parser.add_argument("--warmup", type=float, default=20.0, help="seconds before the first counted sample")
     parser.add_argument("--rig", default="bench-a")
-    parser.add_argument("--work", default="out/bench")
+    parser.add_argument("--work", default=str(DEFAULT_WORK),
+                        help="bench_accuracy's cache (default: the checkout's out/bench)")
     parser.add_argument("--scene", default="sphere-box-wall")
     parser.add_argument("--sim", action="store_true", help="sim camera and calib_tables/sim-default instead of replay")
     parser.add_argument("--json", action="store_true")
