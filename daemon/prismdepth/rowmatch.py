@@ -845,7 +845,8 @@ def row_search(src: NDArray[np.float32], src_integ: NDArray[np.float64], dst: ND
         inv = inv_norms(integ, r, out=scratch("inv_norms", dst.shape, np.float32) if use_scratch else None)
     elif dst_inv.shape != dst.shape or dst_inv.dtype != np.float32 or not dst_inv.flags.c_contiguous:
         raise ValueError(f"dst_inv must be inv_norms() of dst's integrals: C-contiguous float32 of shape {dst.shape}, "
-                         f"got {dst_inv.dtype} of shape {dst_inv.shape}")
+                         f"got {dst_inv.dtype} of shape {dst_inv.shape}"
+                         f"{'' if dst_inv.flags.c_contiguous else ', not C-contiguous'}")
     else:
         inv = dst_inv
     inv = inv.view()
