@@ -778,8 +778,8 @@ _CHUNK_PTS = 2048
 
 def row_search(src: NDArray[np.float32], src_integ: NDArray[np.float64], dst: NDArray[np.float32],
                integ: NDArray[np.float64], pts_xy: NDArray[np.int64], ranges: NDArray[np.float64], params: MatchParams,
-               margin_px: float | None = None, threads: int = 1, use_scratch: bool = False,
-               refine_radius_px: int | None = None, dst_inv: NDArray[np.float32] | None = None):
+               margin_px: float | None = None, threads: int = 1, refine_radius_px: int | None = None,
+               dst_inv: NDArray[np.float32] | None = None):
     """Match integer points of ``src`` along their row of ``dst`` by ZNCC, to sub-pixel precision.
 
     For point ``(x, y)`` the ``(2r+1)^2`` patch of ``src`` around it is
@@ -808,8 +808,8 @@ def row_search(src: NDArray[np.float32], src_integ: NDArray[np.float64], dst: ND
 
     ``src_integ`` and ``integ`` are :func:`integrals` of ``src`` and ``dst``;
     ``dst_inv``, if given, is ``inv_norms(integ, params.radius_px)``, computed
-    by the caller (e.g. beside the integrals, on another thread); else it is
-    computed here, into a per-thread buffer with ``use_scratch`` (see :func:`scratch`). Returns ``(x, score, reason,
+    by the caller (e.g. beside the integrals, on another thread, into its
+    :func:`scratch` buffer); else it is computed here. Returns ``(x, score, reason,
     curvature)``: the sub-pixel dst column (NaN where rejected), the best ZNCC
     sampled, the ``MATCH_*`` code and the integer profile's second
     difference at its best sample (per px^2).
@@ -842,7 +842,7 @@ def row_search(src: NDArray[np.float32], src_integ: NDArray[np.float64], dst: ND
             want = (3, img.shape[0] + 1, img.shape[1] + 1)
             raise ValueError(f"{name} must be integrals() of its image, shape {want}, got {ii.shape}")
     if dst_inv is None:
-        inv = inv_norms(integ, r, out=scratch("inv_norms", dst.shape, np.float32) if use_scratch else None)
+        inv = inv_norms(integ, r)
     elif dst_inv.shape != dst.shape or dst_inv.dtype != np.float32 or not dst_inv.flags.c_contiguous:
         raise ValueError(f"dst_inv must be inv_norms() of dst's integrals: C-contiguous float32 of shape {dst.shape}, "
                          f"got {dst_inv.dtype} of shape {dst_inv.shape}"
