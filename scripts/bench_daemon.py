@@ -52,7 +52,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_accuracy import DEFAULT_WORK  # noqa: E402  (its renders and tables)
+import bench_accuracy  # noqa: E402  (its renders and tables)
 from prismdepth.wire import decode_points  # noqa: E402
 from prismdepth.zenoh_io import ZenohSettings, open_session  # noqa: E402
 
@@ -290,7 +290,7 @@ def _layout(text: str) -> tuple[int, int]:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rig", default="bench-a")
-    parser.add_argument("--work", default=str(DEFAULT_WORK),
+    parser.add_argument("--work", default=str(bench_accuracy.DEFAULT_WORK),
                         help="bench_accuracy's cache (default: the checkout's out/bench)")
     parser.add_argument("--scene", default="sphere-box-wall")
     parser.add_argument("--seconds", type=float, default=20.0, help="measured seconds per mode")
@@ -321,8 +321,6 @@ def main(argv=None) -> int:
     args.captures = (root / "scenes" / args.scene).resolve()
     args.tables = (root / "tables").resolve()
     if not (args.captures / "capture.json").exists() or not (args.tables / "tables.json").exists():
-        import bench_accuracy  # the renders' and tables' maker, needed only now
-
         print("making renders and tables first (scripts/bench_accuracy.py) ...", file=sys.stderr)
         bench_accuracy.run(args.rig, Path(args.work), None, lambda m: print(m, file=sys.stderr))
     rows = []
