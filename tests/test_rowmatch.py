@@ -230,6 +230,10 @@ def test_row_search_with_the_callers_norms_matches_its_own(rng):
     assert (own[2] == MATCH_OK).sum() > 20
     for a, b in zip(own, given):
         np.testing.assert_array_equal(a, b)
+    # ... and they are the norms it uses: zero norms (every window flat) leave no match.
+    none = row_search(src, integrals(src), dst, integrals(dst), pts, ranges, PARAMS,
+                      dst_inv=np.zeros(dst.shape, np.float32))
+    assert not (none[2] == MATCH_OK).any()
 
 
 def test_rectification_puts_the_calibrated_curves_on_rows(small_calibration):
