@@ -583,11 +583,10 @@ def match_rows(t: BandTables, rect, left: NDArray[np.float32], right: NDArray[np
     # This thread's buffers, also when a pool thread fills them (see rectified_halves)
     ii = (scratch("integ_left", ii_shape, np.float64), scratch("integ_right", ii_shape, np.float64))
     inv = (scratch("inv_norms_left", left.shape, np.float32), scratch("inv_norms_right", left.shape, np.float32))
-    check = params.lr_check
 
     def integrate(k):  # a half's integral images, and its window norms where it is searched
         integrals(halves[k], out=ii[k])
-        if k == 1 or check:  # the left half is searched by the reverse search only
+        if k == 1 or params.lr_check:  # the left half is searched by the reverse search only
             inv_norms(ii[k], mp.radius_px, out=inv[k])
 
     _share(integrate, 2, threads)
