@@ -115,6 +115,23 @@ def test_default_depth_section_gives_the_offline_defaults():
     assert depth_params(parse_config({})) == DepthParams()
 
 
+def test_default_pipeline_section_gives_the_pipeline_defaults():
+    # Pipeline() built without the config (tests, benchmarks, embedding) must run as the daemon does
+    # by default: a default changed in one place only would make every such measurement a different setup.
+    import inspect
+
+    from prismdepth.pipeline import Pipeline
+
+    cfg = load_config(None).pipeline
+    defaults = {name: p.default for name, p in inspect.signature(Pipeline).parameters.items()}
+    # Not the same meaning: workers 0 is the daemon's "one per usable CPU", which it resolves before
+    # Pipeline sees a count; nearest_band_mm reaches Pipeline only with publish_nearest on (None: off).
+    shared = [f.name for f in dataclasses.fields(cfg) if f.name in defaults and f.name not in
+              ("workers", "nearest_band_mm")]
+    assert {"frame_threads", "fuse_threads", "queue_frames", "queue_take", "publish_bands"} <= set(shared)
+    assert {k: getattr(cfg, k) for k in shared} == {k: defaults[k] for k in shared}
+    assert defaults["max_cycle_ns"] == int(cfg.max_cycle_ms * 1e6)
+
 def test_workers_0_means_one_per_usable_cpu_at_most_4(monkeypatch):
     import os
 
