@@ -97,8 +97,8 @@ class Sensor:
     bit_depth: int = 10
     #: DN per electron at unit analogue gain is (2**bit_depth - 1) / full_well_e
     analogue_gain: float = 1.0
-    #: bits per channel of the stored RGB image: 8 as picamera2's RGB888 main
-    #: stream gives, or 16 (the ADC value shifted to the top bits)
+    #: bits per channel of the stored RGB image: 8 as picamera2's BGR888 main
+    #: stream gives (ordered [R, G, B]), or 16 (the ADC value shifted to the top bits)
     output_bits: int = 8
     shot_noise: bool = True
     bayer: bool = False
