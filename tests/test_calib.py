@@ -298,11 +298,42 @@ def test_no_or_foreign_tables_json(tmp_path, tables_copy):
     meta = json.loads((tables_copy / "tables.json").read_text())
     meta["format"] = "something/9"
     (tables_copy / "tables.json").write_text(json.dumps(meta))
-    with pytest.raises(TablesError, match="expected format 'prismdepth.tables/1', found 'something/9'"):
+    with pytest.raises(TablesError,
+                       match="expected an object of format 'prismdepth.tables/1', found format 'something/9'"):
+        load_tables(tables_copy)
+    (tables_copy / "tables.json").write_text("[1, 2, 3]")
+    with pytest.raises(TablesError, match="found a JSON list, not an object; this is not a prismdepth table set's "
+                                          "tables.json: recalibrate"):
         load_tables(tables_copy)
     (tables_copy / "tables.json").write_text("{not json")
     with pytest.raises(TablesError, match="not JSON"):
         load_tables(tables_copy)
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(TablesError, match="afile: is a file; expected a table set's directory"):
+        load_tables(tmp_path / "afile")
+
+
+def test_a_malformed_key_is_named_with_what_was_expected(tables_copy):
+    # The audit of 2026-12-14: "missing or malformed key (invalid literal for int() ...)" named neither.
+    good = json.loads((tables_copy / "tables.json").read_text())
+    for change, needle in ((lambda m: m["image"].update(width="wide"), r"image\.width: expected a whole number of px, "
+                            r"found a malformed value \('wide'\); recalibrate"),
+                           (lambda m: m.pop("band_tables"), r"band_tables: missing; expected an object of band"),
+                           (lambda m: m.update(bands="red"), r"bands: expected a list of band names")):
+        meta = json.loads(json.dumps(good))
+        change(meta)
+        (tables_copy / "tables.json").write_text(json.dumps(meta))
+        with pytest.raises(TablesError, match=needle):
+            load_tables(tables_copy)
+
+
+def test_a_text_file_under_a_npy_name_is_not_offered_to_unpickling(tables_copy):
+    # np.load reads a file without the .npy header as a pickle and its error suggests allow_pickle=True.
+    (tables_copy / "cz.npy").write_text("600 700 800\n")
+    with pytest.raises(TablesError, match=r"cz\.npy: not a \.npy file \(it does not start with NumPy's \.npy "
+                                          r"header\)") as info:
+        load_tables(tables_copy)
+    assert "pickle" not in str(info.value)
 
 
 def test_an_interrupted_calibration_keeps_the_good_tables(small_calibration, tables_copy, monkeypatch):

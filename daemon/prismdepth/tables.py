@@ -227,6 +227,31 @@ def _grid_from(d: Any, where: str, problems: list[str]) -> GridSpec | None:
     return g
 
 
+def _whole(value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value) or value < 1:
+        raise ValueError(f"{value!r}")
+    return int(value)
+
+
+def _list(value: Any) -> list:
+    if not isinstance(value, list):
+        raise TypeError(f"a JSON {type(value).__name__}, not a list")
+    return list(value)
+
+
+def _numpy_would_unpickle(path: Path) -> bool:
+    """Whether np.load would take ``path`` for a pickle: neither .npy (magic string) nor .npz (zip), nor empty.
+
+    Unreadable files are left to np.load, whose error the loader reports.
+    """
+    try:
+        with open(path, "rb") as f:
+            head = f.read(6)
+    except OSError:
+        return False
+    return len(head) > 0 and not head.startswith((b"\x93NUMPY", b"PK\x03\x04"))
+
+
 def load_tables(path: str | Path, *, verify_hashes: bool = True) -> Tables:
     """Load and validate a table set; arrays are memory-mapped read-only.
 
@@ -239,6 +264,9 @@ def load_tables(path: str | Path, *, verify_hashes: bool = True) -> Tables:
     """
     root = Path(path)
     meta_path = root / "tables.json"
+    if root.is_file():
+        raise TablesError("is a file; expected a table set's directory (the one holding tables.json), as "
+                          "prismdepth calibrate --out writes it", path=str(root))
     try:
         raw = meta_path.read_bytes()
         meta = json.loads(raw)
@@ -248,22 +276,36 @@ def load_tables(path: str | Path, *, verify_hashes: bool = True) -> Tables:
     except (OSError, ValueError) as exc:
         raise TablesError(f"unreadable or not JSON ({exc}); recalibrate to rebuild it", path=str(meta_path)) from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
-        raise TablesError(f"expected format {FORMAT!r}, found {found!r}", path=str(meta_path))
+        found = (f"format {meta.get('format')!r}" if isinstance(meta, dict)
+                 else f"a JSON {type(meta).__name__}, not an object")
+        raise TablesError(f"expected an object of format {FORMAT!r}, found {found}; this is not a prismdepth "
+                          f"table set's tables.json: recalibrate (prismdepth calibrate) to rebuild it",
+                          path=str(meta_path))
     meta["_sha256"] = hashlib.sha256(raw).hexdigest()
     if isinstance(meta.get("quality"), dict):
         # Sets written since the figures are strict JSON hold null for NaN; older ones bare NaN (both load).
         meta["quality"] = _nan_for_null(meta["quality"])
     problems: list[str] = []
-    try:
-        width, height = int(meta["image"]["width"]), int(meta["image"]["height"])
-        bands = list(meta["bands"])
-        target = Target.from_json(meta["target"])
-        files = dict(meta["files"])
-        band_meta = dict(meta["band_tables"])
-        z_values = np.asarray(meta["z_mm"]["values"], dtype=np.float64)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise TablesError(f"missing or malformed key ({exc}); recalibrate to rebuild it", path=str(meta_path)) from None
+    def field(key: str, expected: str, parse):
+        try:
+            return parse()
+        except KeyError:
+            raise TablesError(f"{key}: missing; expected {expected}; recalibrate to rebuild it",
+                              path=str(meta_path)) from None
+        except (TypeError, ValueError) as exc:
+            raise TablesError(f"{key}: expected {expected}, found a malformed value ({exc}); recalibrate to "
+                              f"rebuild it", path=str(meta_path)) from None
+
+    width = field("image.width", "a whole number of px", lambda: _whole(meta["image"]["width"]))
+    height = field("image.height", "a whole number of px", lambda: _whole(meta["image"]["height"]))
+    bands = field("bands", "a list of band names", lambda: _list(meta["bands"]))
+    target = field("target", "the board's description (rows, cols, pitch_mm, ...)",
+                   lambda: Target.from_json(meta["target"]))
+    files = field("files", "an object of file name -> shape, dtype, sha256", lambda: dict(meta["files"]))
+    band_meta = field("band_tables", "an object of band -> its tables' grids and steps",
+                      lambda: dict(meta["band_tables"]))
+    z_values = field("z_mm.values", "a list of distances in mm",
+                     lambda: np.asarray(meta["z_mm"]["values"], dtype=np.float64))
     bad_bands = [b for b in bands if b not in BANDS]
     if bad_bands or not bands:
         raise TablesError(f"bands must be some of {list(BANDS)}, found {bands}", path=str(meta_path))
@@ -273,6 +315,11 @@ def load_tables(path: str | Path, *, verify_hashes: bool = True) -> Tables:
         p = root / name
         if not p.is_file():
             problems.append(f"{name}: missing (listed in tables.json)")
+            continue
+        if _numpy_would_unpickle(p):
+            # np.load would take it for a pickle and suggest allow_pickle=True: loading untrusted data.
+            problems.append(f"{name}: not a .npy file (it does not start with NumPy's .npy header); expected a "
+                            f".npy array as tables.json lists it")
             continue
         try:
             arr = np.load(p, mmap_mode="r", allow_pickle=False)
