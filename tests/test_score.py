@@ -69,11 +69,20 @@ def test_files_that_are_not_depth_files_are_refused_clearly(scene, tmp_path, cap
     with pytest.raises(PrismDepthError, match=r"other.npz: no seq, u, v, .*sigma_mm array\(s\); .*found xyz"):
         score_depth(tmp_path / "other.npz", captures)
     np.save(tmp_path / "one.npy", np.zeros(3))
-    with pytest.raises(PrismDepthError, match=r"a single .npy array, not a depth file"):
+    with pytest.raises(PrismDepthError, match=r"one.npy: not a depth file \(a single .npy array\)"):
         score_depth(tmp_path / "one.npy", captures)
     (tmp_path / "text.npz").write_text("seq,u,v\n")
-    with pytest.raises(PrismDepthError, match=r"text.npz: not a depth file"):
+    with pytest.raises(PrismDepthError, match=r"text.npz: not a depth file \(not a zip archive\)") as info:
         score_depth(tmp_path / "text.npz", captures)
+    assert "pickle" not in str(info.value)  # numpy's own error would suggest allow_pickle=True
+    save_depth(tmp_path / "good.npz", depth_arrays([100.0], [100.0], [900.0]))
+    (tmp_path / "cut.npz").write_bytes((tmp_path / "good.npz").read_bytes()[:300])
+    with pytest.raises(PrismDepthError, match=r"cut.npz: a truncated or corrupt depth file \(BadZipFile"):
+        score_depth(tmp_path / "cut.npz", captures)
+    words = depth_arrays([1.0], [1.0], [900.0])
+    np.savez(tmp_path / "words.npz", **{**words, "z_mm": np.array(["900"])})
+    with pytest.raises(PrismDepthError, match=r"expected numeric arrays .*found \{'z_mm': '<U3'\}"):
+        score_depth(tmp_path / "words.npz", captures)
     ragged = depth_arrays([1.0, 2.0], [1.0, 2.0], [900.0, 900.0])
     np.savez(tmp_path / "ragged.npz", **{**ragged, "z_mm": np.ones(3)})
     with pytest.raises(PrismDepthError, match=r"expected equal-length 1-D arrays"):
@@ -81,7 +90,33 @@ def test_files_that_are_not_depth_files_are_refused_clearly(scene, tmp_path, cap
     save_depth(tmp_path / "seq7.npz", depth_arrays([100.0], [100.0], [900.0], seq=7))
     with pytest.raises(PrismDepthError, match=r"points of seq 7, but .* has cycles 0 only"):
         score_depth(tmp_path / "seq7.npz", captures)
-    # and the command says so in one line, exit 2, no traceback
+    # and the command says so in one line, exit 2, no traceback (the audit of 2026-12-14 found four that did not)
     assert main(["score", "--depth", str(tmp_path / "missing.npz"), "--captures", str(captures)]) == 2
     err = capsys.readouterr().err
     assert err.startswith("prismdepth score: error: ") and "no such depth file" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("damage", ["missing", "junk", "no xyz_mm"])
+def test_a_missing_or_corrupt_ground_truth_file_is_named(scene, tmp_path, damage):
+    # The audit of 2026-12-14: a deleted truth file was a FileNotFoundError traceback, a junk one numpy's
+    # "pickled data" ValueError.
+    import shutil
+
+    from prismdepth.capture import read_capture_set
+    from prismdepth.errors import CaptureError
+
+    captures = tmp_path / "scene"
+    shutil.copytree(scene[0], captures)
+    cs = read_capture_set(captures)
+    green = next(iter(cs.scene_cycles().values()))["green"][0]
+    truth = captures / cs.extra["simulation"]["truth"][green.file]
+    if damage == "missing":
+        truth.unlink()
+    elif damage == "junk":
+        truth.write_text("junk")
+    else:
+        np.savez(truth, xyz=np.zeros((2, 2, 3)))
+    save_depth(tmp_path / "d.npz", depth_arrays([100.0], [100.0], [900.0]))
+    with pytest.raises((CaptureError, PrismDepthError), match=rf"{truth.name}: .*expected the ground truth of "
+                                                              rf"{green.file} .*simulate the scene again"):
+        score_depth(tmp_path / "d.npz", captures)

@@ -8,6 +8,7 @@ that frame's ground truth at (u, v).
 
 from __future__ import annotations
 
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -24,17 +25,7 @@ DEPTH_KEYS = ("seq", "u", "v", "x_mm", "y_mm", "z_mm", "n_bands", "sigma_mm")
 def _read_depth(path: Path) -> dict[str, np.ndarray]:
     """The arrays of a depth file (FORMATS.md's), checked; PrismDepthError naming what is wrong."""
     what = "expected the .npz that `prismdepth depth --out FILE.npz` writes"
-    try:
-        f = np.load(path)
-    except FileNotFoundError:
-        raise PrismDepthError(f"{path}: no such depth file; {what}") from None
-    except (OSError, ValueError, EOFError) as exc:
-        raise PrismDepthError(f"{path}: not a depth file ({exc}); {what}") from None
-    if not isinstance(f, np.lib.npyio.NpzFile):
-        raise PrismDepthError(f"{path}: a single .npy array, not a depth file; {what}")
-    # Read every array once: an NpzFile re-reads (and inflates) an array from the zip on each f[key].
-    with f:
-        d = {k: f[k] for k in f.files}
+    d = _read_npz(path, what, "depth file")
     missing = [k for k in DEPTH_KEYS if k not in d]
     if missing:
         raise PrismDepthError(f"{path}: no {', '.join(missing)} array(s); {what} (arrays {', '.join(DEPTH_KEYS)}), "
@@ -42,7 +33,45 @@ def _read_depth(path: Path) -> dict[str, np.ndarray]:
     shapes = {k: d[k].shape for k in DEPTH_KEYS}
     if len(set(shapes.values())) != 1 or len(shapes["seq"]) != 1:
         raise PrismDepthError(f"{path}: expected equal-length 1-D arrays, found shapes {shapes}")
+    not_numbers = {k: str(d[k].dtype) for k in DEPTH_KEYS if d[k].dtype.kind not in "iuf"}
+    if not_numbers:
+        raise PrismDepthError(f"{path}: expected numeric arrays (FORMATS.md: seq int32, n_bands uint8, the rest "
+                              f"float32), found {not_numbers}; {what}")
     return d
+
+
+def _read_npz(path: Path, what: str, kind: str) -> dict[str, np.ndarray]:
+    """Every array of the .npz at ``path``; PrismDepthError (``kind``, ``what`` was expected) if it is not one."""
+    # Not np.load's guess: a file that is neither .npy nor zip it takes for a pickle, and its error suggests
+    # allow_pickle=True, i.e. running whatever the file holds.
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4)
+    except FileNotFoundError:
+        raise PrismDepthError(f"{path}: no such {kind}; {what}") from None
+    except OSError as exc:
+        raise PrismDepthError(f"{path}: cannot read the {kind} ({exc.strerror or exc}); {what}") from None
+    if head != b"PK\x03\x04":
+        found = "an empty file" if not head else "a single .npy array" if head == b"\x93NUM" else "not a zip archive"
+        raise PrismDepthError(f"{path}: not a {kind} ({found}); {what}")
+    try:
+        with np.load(path) as f:
+            # Every array read once: an NpzFile re-reads (and inflates) an array from the zip on each f[key].
+            return {k: f[k] for k in f.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zipfile.LargeZipFile) as exc:
+        raise PrismDepthError(f"{path}: a truncated or corrupt {kind} ({type(exc).__name__}: {exc}); {what}") \
+            from None
+
+
+def _read_truth(path: Path, frame: str, captures: str | Path) -> np.ndarray:
+    what = (f"expected the ground truth of {frame} (xyz_mm, H x W x 3) that prismdepth simulate scene writes; "
+            f"simulate the scene again (without --no-truth)")
+    d = _read_npz(path, what, f"ground-truth file of {captures}")
+    xyz = d.get("xyz_mm")
+    if xyz is None or xyz.ndim != 3 or xyz.shape[2] != 3 or xyz.dtype.kind != "f":
+        found = "no xyz_mm" if xyz is None else f"xyz_mm {xyz.dtype} {xyz.shape}"
+        raise CaptureError(f"{path}: found {found}; {what}")
+    return xyz
 
 
 def score_depth(depth_npz: str | Path, captures: str | Path) -> list[dict]:
@@ -68,7 +97,7 @@ def score_depth(depth_npz: str | Path, captures: str | Path) -> list[dict]:
         if entry.file not in truth_files:
             raise CaptureError(f"{captures}: simulation.truth has no ground-truth file for {entry.file}, the "
                                f"{band} frame of cycle {seq}")
-        truth = np.load(cs.root / truth_files[entry.file])["xyz_mm"]
+        truth = _read_truth(cs.root / truth_files[entry.file], entry.file, captures)
         sel = d["seq"] == seq
         u, v = np.rint(d["u"][sel]), np.rint(d["v"][sel])
         # Without this, a negative pixel (or NaN, cast to int) indexed the truth from the other edge: a wrong score.
