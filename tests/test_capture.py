@@ -587,12 +587,16 @@ def test_image_is_a_directory(good_set: Path) -> None:
         read_capture_set(good_set)
 
 
-def test_corrupt_png_body_is_caught_by_load_image(good_set: Path) -> None:
+def test_corrupt_png_body_is_caught_by_load_image(good_set: Path, capfd: pytest.CaptureFixture[str]) -> None:
     path = good_set / "z0600_red.png"
-    path.write_bytes(path.read_bytes()[:60])  # header intact, pixel data cut off
+    whole = path.read_bytes()
+    path.write_bytes(whole[:60])  # header intact, pixel data cut off
     cs = read_capture_set(good_set)  # the header check cannot see this
     with pytest.raises(CaptureError, match=r"could not be decoded .*truncated or corrupt"):
         cs.load_image(cs.frames[0])
+    assert "libpng" not in capfd.readouterr().err  # only our message: libpng is not asked to decode it
+    path.write_bytes(whole + b"\0" * 16)  # bytes after the IEND chunk do not make it corrupt
+    assert cs.load_image(cs.frames[0]).shape == (H, W, 3)
 
 
 # --------------------------------------------------------------------------
@@ -686,7 +690,8 @@ def test_sidecar_travels_with_the_set_and_readers_ignore_it(tmp_path: Path, rng:
 def test_overwrite_false_refuses(good_set: Path, rng: np.random.Generator) -> None:
     before = (good_set / "capture.json").read_bytes()
     with pytest.raises(CaptureError,
-                       match=r"already exists; pass overwrite=True \(--overwrite on the command line\) to replace it"):
+                       match=r"already exists and holds a capture set; pass overwrite=True "
+                             r"\(--overwrite on the command line\) to replace it"):
         write_capture_set(good_set, width=W, height=H, frames=[(FrameEntry("a.png", "red", seq=0), _image(rng))])
     assert (good_set / "capture.json").read_bytes() == before
     assert sorted(p.name for p in good_set.parent.iterdir()) == ["set"]
@@ -708,12 +713,26 @@ def test_overwrite_never_replaces_something_that_is_not_a_capture_set(tmp_path: 
     precious = tmp_path / "home"
     precious.mkdir()
     (precious / "thesis.tex").write_text("years of work")
-    with pytest.raises(CaptureError, match=r"exists but is not a capture set directory .*will not replace it"):
+    with pytest.raises(CaptureError, match=r"exists \(a directory\) and is not a capture set directory "
+                                           r".*will not replace it"):
         write_capture_set(
             precious, width=W, height=H, frames=[(FrameEntry("a.png", "red", seq=0), _image(rng))], overwrite=True
         )
     assert (precious / "thesis.tex").read_text() == "years of work"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["home"]
+
+
+@pytest.mark.parametrize("overwrite", [False, True])
+def test_a_file_in_the_way_is_refused_without_advice_that_cannot_work(tmp_path: Path, rng: np.random.Generator,
+                                                                      overwrite: bool) -> None:
+    # The audit of 2026-12-14: without overwrite the error said "pass overwrite=True", which was then refused.
+    notes = tmp_path / "notes.txt"
+    notes.write_text("keep me")
+    with pytest.raises(CaptureError, match=r"exists \(a file\) and is not a capture set directory") as info:
+        write_capture_set(notes, width=W, height=H, frames=[(FrameEntry("a.png", "red", seq=0), _image(rng))],
+                          overwrite=overwrite)
+    assert "pass overwrite" not in str(info.value)
+    assert notes.read_text() == "keep me"
 
 
 @pytest.mark.parametrize("overwrite", [False, True])
@@ -851,8 +870,12 @@ def test_depth_file_refuses_a_seq_beyond_int32_and_counts_extra_frames(tmp_path:
     cs = write_capture_set(tmp_path / "s", width=W, height=H, frames=frames)
     seen: list[dict] = []
     summary = write_cycles(cs, tmp_path / "d.npz", lambda imgs: seen.append(imgs) or _fake_depth(imgs))
-    assert summary == {"points": 2, "cycles": 1, "ignored_frames": 3}
+    assert summary == {"points": 2, "cycles": 1, "ignored_frames": 3, "incomplete": {}}
     assert np.array_equal(seen[0]["red"], cs.load_image(cs.scene_cycles()[3]["red"][0]))  # the first listed
+    short = [(FrameEntry(f"{b}{s}.png", b, seq=s), _image(rng)) for s in (0, 1) for b in BANDS if (s, b) != (1, "blue")]
+    cs = write_capture_set(tmp_path / "short", width=W, height=H, frames=short)
+    summary = write_cycles(cs, tmp_path / "short.npz", _fake_depth)
+    assert summary["incomplete"] == {1: ["blue"]} and summary["cycles"] == 2  # fused from what it has, and said
     big = [(FrameEntry(f"{b}.png", b, seq=2**31), _image(rng)) for b in BANDS]
     cs = write_capture_set(tmp_path / "big", width=W, height=H, frames=big)
     with pytest.raises(CaptureError, match=r"seq 2147483648 does not fit the depth file's int32 seq "

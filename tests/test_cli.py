@@ -444,3 +444,98 @@ def test_durations_and_timeouts_must_be_positive_and_finite(capsys: pytest.Captu
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
     assert proc.returncode == 2, proc.stderr
     assert "expected a positive, finite number" in proc.stderr and "Traceback" not in proc.stderr
+
+
+# --------------------------------------------------------------------------
+# The bad-input audit of 2026-12-14: each of these was a traceback (or exit 0) before.
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["design", "--precision", "-1"], "argument --precision: expected a positive, finite number, got '-1'"),
+    (["simulate", "calibration", "--z", "600:1200:300", "--seed", "-1"],
+     "argument --seed: expected a whole number 0 or more, found '-1'"),
+    (["simulate", "calibration", "--z", "600:1200:300", "--bands", "red,yellow"],
+     "argument --bands: expected a comma-separated list of distinct bands from red,green,blue, found 'red,yellow'"),
+    (["simulate", "calibration", "--z", "600:1200:300", "--bands", ","], "argument --bands"),
+    (["simulate", "calibration", "--z", "600:1200:300", "--size", "164000x123200"],
+     "argument --size: expected WIDTHxHEIGHT with sides of at most 10000 px"),
+])
+def test_bad_values_are_refused_by_the_parser_before_any_work(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                               argv: list[str], needle: str) -> None:
+    if argv[0] == "simulate":
+        argv = [*argv, "--out", str(tmp_path / "x")]
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 2
+    assert needle in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("scene", ["board:abc", "board:-600", "board:600,700"])
+def test_a_bad_board_distance_for_render_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                     scene: str) -> None:
+    status, _, err = _run(capsys, "render", "--scene", scene, "--size", SIZE, "--out", str(tmp_path / "r.png"))
+    assert status == 2 and "Traceback" not in err
+    assert err.startswith(f"prismdepth render: error: --scene {scene}: ") and "such as board:900" in err
+    assert not (tmp_path / "r.png").exists()
+
+
+@pytest.mark.parametrize("out", ["", "a_dir", "a_file/depth.npz"])
+def test_depth_refuses_an_out_that_cannot_be_a_file_before_matching(small_calibration, small_scene, tmp_path: Path,
+                                                                    capsys: pytest.CaptureFixture[str],
+                                                                    monkeypatch, out: str) -> None:
+    import prismdepth.depthfile as depthfile
+
+    (tmp_path / "a_dir").mkdir()
+    (tmp_path / "a_file").write_text("keep me")
+    monkeypatch.chdir(tmp_path)
+    matched = []
+    monkeypatch.setattr(depthfile, "depth_cycle", lambda *a, **k: matched.append(1))
+    status, _, err = _run(capsys, "depth", "--tables", str(small_calibration.tables_dir),
+                          "--captures", str(small_scene.captures), "--out", out)
+    assert status == 2 and "Traceback" not in err, err
+    assert {"": "expected a file name for the depth file", "a_dir": "a_dir: is a directory; expected a file name",
+            "a_file/depth.npz": "a_file is a file, not a directory"}[out] in err
+    assert matched == []  # refused before the first cycle
+    assert (tmp_path / "a_file").read_text() == "keep me" and not any((tmp_path / "a_dir").iterdir())
+
+
+def test_depth_says_which_frames_it_did_not_use(small_calibration, small_scene, tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    # A blue frame labelled green: the cycle has two greens and no blue. Before, exit 0 and not a word.
+    import json
+    import shutil
+
+    captures = tmp_path / "scene"
+    shutil.copytree(small_scene.captures, captures)
+    for p in [captures, *captures.iterdir()]:
+        p.chmod(0o755 if p.is_dir() else 0o644)
+    doc = json.loads((captures / "capture.json").read_text())
+    for f in doc["frames"]:
+        if f["band"] == "blue":
+            f["band"] = "green"
+    (captures / "capture.json").write_text(json.dumps(doc))
+    status, out, err = _run(capsys, "depth", "--tables", str(small_calibration.tables_dir),
+                            "--captures", str(captures), "--out", str(tmp_path / "d.npz"))
+    assert status == 0, err
+    assert "note: 1 frame(s) not used: a cycle (seq) held more than one frame of a band, and only the first " \
+           "listed in capture.json was" in err
+    assert "wrote" in out
+
+
+def test_calibrate_refuses_a_scene_set_saying_what_it_needs(small_scene, tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    status, _, err = _run(capsys, "calibrate", "--captures", str(small_scene.captures), "--out", str(tmp_path / "t"))
+    assert status == 2 and "Traceback" not in err
+    assert "z =  mm" not in err  # the progress line came first, with no distances
+    assert "not a calibration set (no target in capture.json: its frames carry seq, a scene's); expected the " \
+           "board's frames at known distances (z_mm)" in err
+    assert not (tmp_path / "t").exists()
+
+
+def test_a_config_path_that_is_a_directory_says_what_is_expected(tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    status, _, err = _run(capsys, "config", "check", str(tmp_path))
+    assert status == 2
+    assert "cannot read the config file (it is a directory); expected a TOML file such as " \
+           "`prismdepth config default > FILE` writes" in err

@@ -240,8 +240,7 @@ def collect_samples(cs: CaptureSet, focal_px_hint: float | None = None,
     :class:`CalibrationError` when the set lacks a band or a distance, or any
     (z, band) has no reference dot or too few shared dots.
     """
-    if cs.target is None:
-        raise CalibrationError(f"{cs.root}: not a calibration set (no target in capture.json)")
+    cs.calibration_target()
     zs = cs.distances_mm()
     if len(zs) < 3:
         raise CalibrationError(f"{cs.root}: {len(zs)} calibration distance(s) {list(zs)}; need at least 3 "

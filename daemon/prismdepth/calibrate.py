@@ -92,6 +92,7 @@ def run_calibration(captures: str | Path, out: str | Path, *, grid_step_px: floa
             f"--poses), which is a set for `--method virtual-stereo`; the model-free tables need the board "
             f"fronto-parallel at known distances: render one with `prismdepth simulate calibration --z ...` "
             f"(without --poses) and calibrate from that")
+    cs.calibration_target()  # a scene set is refused before the progress line, which would show no z
     if progress:
         progress(f"calibrating from {captures}: {len(cs.frames)} frames, {cs.width}x{cs.height}, "
                  f"z = {', '.join(f'{z:g}' for z in cs.distances_mm())} mm")

@@ -72,6 +72,9 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # Signature, then the IHDR chunk: length (4), type (4), width (4), height (4),
 # bit depth (1), colour type (1). That is all the header check needs.
 _PNG_HEADER_BYTES = 26
+#: Every PNG ends with this empty IEND chunk (length 0, type, CRC). Checked before decoding: libpng reports
+#: a truncated file on stderr itself ("libpng error: ..."), beside our own message.
+_PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 _PNG_RGB = 2
 _PNG_COLOUR_TYPES = {
     0: "grayscale",
@@ -838,7 +841,9 @@ class CaptureSet:
         problems = _png_problems(data[:_PNG_HEADER_BYTES], entry.file, self.width, self.height)
         if problems:
             raise _problems_error(problems, self.root)
-        bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+        # Trailing bytes after IEND are allowed (some writers pad); a file cut short has no IEND at all.
+        complete = _PNG_IEND in data[-64:]
+        bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED) if complete else None
         # The header said RGB at the right size; the decoder disagreeing means
         # the file is damaged past its header.
         if (
@@ -852,6 +857,17 @@ class CaptureSet:
                 path=os.fspath(self.root),
             )
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+    def calibration_target(self) -> Target:
+        """The board of a calibration set; :class:`~prismdepth.errors.CalibrationError` for any other set."""
+        if self.target is None:
+            from .errors import CalibrationError
+
+            kind = "its frames carry seq, a scene's" if any(e.seq is not None for e in self.frames) else "no board"
+            raise CalibrationError(f"{self.root}: not a calibration set (no target in capture.json: {kind}); "
+                                   f"expected the board's frames at known distances (z_mm), as prismdepth "
+                                   f"simulate calibration or calibrate --live writes them")
+        return self.target
 
     def distances_mm(self) -> tuple[float, ...]:
         """The target distances of the calibration frames, sorted, each once.
@@ -1106,17 +1122,19 @@ def _check_destination(path: Path, overwrite: bool) -> None:
     """Refuse a destination that exists, unless it is a capture set and overwrite is set."""
     if not (path.exists() or path.is_symlink()):
         return
-    if not overwrite:
+    if not _is_capture_set_dir(path):
+        # overwrite=True must never rmtree an arbitrary directory (or file) a typo pointed at: said before
+        # the advice to pass it, which would only lead to this refusal.
+        what = "a directory" if path.is_dir() and not path.is_symlink() else "a file" if path.is_file() else "there"
         raise CaptureError(
-            "already exists; pass overwrite=True (--overwrite on the command line) to replace it "
-            "or choose another path",
+            f"exists ({what}) and is not a capture set directory (no {CAPTURE_JSON} inside), so "
+            f"overwrite=True (--overwrite) will not replace it; remove it yourself or choose another path",
             path=os.fspath(path),
         )
-    if not _is_capture_set_dir(path):
-        # overwrite=True must never rmtree an arbitrary directory a typo pointed at.
+    if not overwrite:
         raise CaptureError(
-            f"exists but is not a capture set directory (no {CAPTURE_JSON} inside), so "
-            f"overwrite=True will not replace it; remove it yourself or choose another path",
+            "already exists and holds a capture set; pass overwrite=True (--overwrite on the command line) to "
+            "replace it or choose another path",
             path=os.fspath(path),
         )
 

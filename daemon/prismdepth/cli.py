@@ -35,6 +35,11 @@ from .errors import PrismDepthError
 __all__ = ["main"]
 
 
+#: The largest frame side --size takes, px: above any Pi camera's (the 64 MP sensors are 9152 wide); a typo
+#: such as 164000x123200 would otherwise try to allocate hundreds of GiB before it fails.
+MAX_SIZE_PX = 10_000
+
+
 def _size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(p) for p in text.lower().split("x"))
@@ -42,7 +47,31 @@ def _size(text: str) -> tuple[int, int]:
             raise ValueError
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 820x616, found {text!r}") from None
+    if max(w, h) > MAX_SIZE_PX:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT with sides of at most {MAX_SIZE_PX} px, "
+                                         f"such as 1640x1232, found {text!r}")
     return w, h
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a whole number 0 or more, found {text!r}")
+    return value
+
+
+def _bands(text: str) -> list[str]:
+    from .rig import BANDS
+
+    bands = [b.strip() for b in text.split(",") if b.strip()]
+    bad = [b for b in bands if b not in BANDS]
+    if bad or not bands or len(set(bands)) != len(bands):
+        raise argparse.ArgumentTypeError(f"expected a comma-separated list of distinct bands from "
+                                         f"{','.join(BANDS)}, found {text!r}")
+    return bands
 
 
 def _positive_float(text: str) -> float:
@@ -97,7 +126,8 @@ def _parser() -> argparse.ArgumentParser:
     # A string default: argparse converts it only when `design` runs, so building the parser
     # (every command, echo's start-up included) does not import the simulator and numba.
     d.add_argument("--z", type=_z_list, default="600:1200:100", help="distances, mm (default 600:1200:100)")
-    d.add_argument("--precision", type=float, default=0.1, help="matching precision Delta d, px (default 0.1)")
+    d.add_argument("--precision", type=_positive_float, default=0.1,
+                   help="matching precision Delta d, px (default 0.1)")
     d.add_argument("--size", type=_size, help="image size WxH (default: the rig's)")
     d.add_argument("--plot", metavar="FILE.png", help="also draw the binocular region and disparity curves")
     d.add_argument("--json", action="store_true", help="print the figures as JSON")
@@ -108,15 +138,15 @@ def _parser() -> argparse.ArgumentParser:
     common.add_argument("--rig", default="default", help="rig file or packaged rig name (default: %(default)s)")
     common.add_argument("--out", required=True, help="capture set directory to write")
     common.add_argument("--size", type=_size, help="render size WxH, same aspect as the rig (default: the rig's)")
-    common.add_argument("--seed", type=int, default=0, help="noise seed (default 0): same seed, same bytes")
+    common.add_argument("--seed", type=_seed, default=0, help="noise seed (default 0): same seed, same bytes")
     common.add_argument("--overwrite", action="store_true", help="replace an existing capture set at --out")
     common.add_argument("--reuse", action="store_true",
                         help="keep a set at --out simulated from the same rig, request and seed (else render it)")
     sc = ssub.add_parser("calibration", parents=[common], help="the dot board at known distances, each band")
     sc.add_argument("--z", type=_z_list, help="distances, mm: START:STOP:STEP or Z1,Z2,... (unless --poses)")
     sc.add_argument("--poses", help="tilted/shifted board poses instead of --z, for virtual-stereo calibration: "
-                    "'standard' (12 poses) or a JSON list of {z_mm, offset_mm, tilt_deg}")
-    sc.add_argument("--bands", default="red,green,blue", help="bands to render (default red,green,blue)")
+                    "'standard' (12 poses) or a JSON file holding a list of {z_mm, offset_mm, tilt_deg}")
+    sc.add_argument("--bands", type=_bands, default="red,green,blue", help="bands to render (default red,green,blue)")
     sc.add_argument("--frames", type=int, default=1, help="frames per (distance, band) (default 1)")
     sc.add_argument("--truth", action="store_true", help="also save per-pixel ground truth (large)")
     ss = ssub.add_parser("scene", parents=[common], help="R/G/B cycles of a scene")
@@ -192,7 +222,7 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--scene", default="default", help="scene file, packaged scene name, or board:Z_MM")
     r.add_argument("--band", choices=("red", "green", "blue"), default="green")
     r.add_argument("--size", type=_size)
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--seed", type=_seed, default=0)
     r.add_argument("--out", required=True, help="PNG file to write")
 
     # echo and snapshot: Zenoh subscribers of a running daemon (prismdepth.zenoh_io)
@@ -251,7 +281,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             raise PrismDepthError("simulate calibration needs --z START:STOP:STEP (or --poses standard)")
         cs = simulate_calibration(rig, args.z or [], args.out, frames=args.frames, width=w, height=h, seed=args.seed,
                                   truth=args.truth, overwrite=args.overwrite or args.reuse, reuse=args.reuse,
-                                  poses=poses, bands=[b for b in args.bands.split(",") if b])
+                                  poses=poses, bands=args.bands)
     else:
         if args.cycles < 1:
             raise PrismDepthError(f"--cycles: expected 1 or more, found {args.cycles}")
@@ -302,6 +332,7 @@ def _cmd_depth(args: argparse.Namespace) -> int:
                                            args.out, correct=args.correct)
         print(f"wrote {summary['points']} points from {summary['cycles']} cycle(s) to {args.out} "
               f"({summary['method']}{', corrected' if summary['corrected'] else ''})")
+        _warn_unused_frames(summary)
     else:
         from .depth import DepthParams
 
@@ -309,12 +340,26 @@ def _cmd_depth(args: argparse.Namespace) -> int:
                                     params=DepthParams(lookup=args.lookup, matcher=args.matcher))
         print(f"wrote {summary['points']} points from {summary['cycles']} cycle(s) to {args.out} "
               f"({summary['per_band']})")
+    _warn_unused_frames(summary)
     if args.nearest:
         from .methods import nearest_per_cycle
 
         for row in nearest_per_cycle(args.out):
             print(json.dumps(row))
     return 0
+
+
+def _warn_unused_frames(summary: dict) -> None:
+    """Say on stderr what the depth file leaves out: extra frames of a band in a cycle, cycles short of a band."""
+    if summary.get("ignored_frames"):
+        print(f"note: {summary['ignored_frames']} frame(s) not used: a cycle (seq) held more than one frame of a "
+              f"band, and only the first listed in capture.json was", file=sys.stderr)
+    incomplete = summary.get("incomplete") or {}
+    if incomplete:
+        shown = ", ".join(f"seq {s} without {'/'.join(b)}" for s, b in list(incomplete.items())[:5])
+        more = f" and {len(incomplete) - 5} more" if len(incomplete) > 5 else ""
+        print(f"note: {len(incomplete)} cycle(s) fused from fewer bands than the set holds ({shown}{more}); "
+              f"check the frames' band labels in capture.json", file=sys.stderr)
 
 
 def _cmd_score(args: argparse.Namespace) -> int:
@@ -336,7 +381,14 @@ def _cmd_render(args: argparse.Namespace) -> int:
         raise PrismDepthError(f"--out {args.out}: expected a file name ending in .png (frames are stored as PNG)")
     rig = load_rig(args.rig)
     if args.scene.startswith("board:"):
-        scene = calibration_scene(DEFAULT_TARGET, _z_list(args.scene[6:])[0])
+        try:
+            z_mm = _z_list(args.scene[6:])
+        except argparse.ArgumentTypeError as exc:
+            raise PrismDepthError(f"--scene {args.scene}: {exc}; board:Z_MM takes one distance, such as board:900") \
+                from None
+        if len(z_mm) != 1:
+            raise PrismDepthError(f"--scene {args.scene}: board:Z_MM takes one distance, such as board:900")
+        scene = calibration_scene(DEFAULT_TARGET, z_mm[0])
     else:
         scene = load_scene(args.scene)
     w, h = args.size or (None, None)

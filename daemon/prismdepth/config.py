@@ -333,7 +333,9 @@ def load_config(path: str | Path | None) -> DaemonConfig:
         raise ConfigError("no such config file; `prismdepth config default > FILE` writes a commented one",
                           path=str(p)) from None
     except OSError as e:
-        raise ConfigError(f"cannot read the config file: {e.strerror}", path=str(p)) from None
+        what = "it is a directory" if p.is_dir() else e.strerror
+        raise ConfigError(f"cannot read the config file ({what}); expected a TOML file such as "
+                          f"`prismdepth config default > FILE` writes", path=str(p)) from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:

@@ -17,13 +17,31 @@ import numpy as np
 
 from .capture import read_capture_set
 from .depth import DepthParams, depth_cycle
-from .errors import CaptureError
+from .errors import CaptureError, PrismDepthError
 from .tables import load_tables
 
-__all__ = ["depth_capture_set", "write_cycles", "save_depth", "DEPTH_KEYS"]
+__all__ = ["depth_capture_set", "write_cycles", "save_depth", "check_depth_out", "DEPTH_KEYS"]
 
 DEPTH_KEYS = {"seq": np.int32, "u": np.float32, "v": np.float32, "x_mm": np.float32, "y_mm": np.float32,
               "z_mm": np.float32, "n_bands": np.uint8, "sigma_mm": np.float32}
+
+
+def check_depth_out(path: str | Path) -> Path:
+    """Refuse an output path that cannot take the depth file, before the minutes of matching.
+
+    Returns the path. An existing file there is fine: it is replaced, atomically, once the new one is written.
+    """
+    text = os.fspath(path)
+    p = Path(text)
+    if not text or p.name in ("", ".", ".."):
+        raise PrismDepthError(f"--out {text!r}: expected a file name for the depth file, such as depth.npz")
+    if p.is_dir():
+        raise PrismDepthError(f"--out {text}: is a directory; expected a file name for the depth file, "
+                              f"such as {p / 'depth.npz'}")
+    for parent in p.parents:
+        if parent.exists() and not parent.is_dir():
+            raise PrismDepthError(f"--out {text}: {parent} is a file, not a directory; choose another --out")
+    return p
 
 
 def save_depth(path: str | Path, arrays: dict[str, np.ndarray]) -> None:
@@ -51,9 +69,12 @@ def write_cycles(cs, out: str | Path, depth_of_cycle: Callable[[dict[str, np.nda
 
     A cycle is one R/G/B triple: where a ``seq`` holds several frames of one band,
     the first listed in ``capture.json`` is used and the others are counted in the
-    returned ``ignored_frames``. ``seq`` is stored as int32 (FORMATS.md), so a
-    ``seq`` outside its range is refused rather than wrapped.
+    returned ``ignored_frames``, and a cycle without some band of the set is
+    fused from the bands it has and named in ``incomplete`` (seq -> the bands
+    missing). ``seq`` is stored as int32 (FORMATS.md), so a ``seq`` outside its
+    range is refused rather than wrapped.
     """
+    check_depth_out(out)
     cycles = cs.scene_cycles()
     if not cycles:
         raise CaptureError(f"{cs.root}: no scene frames (frames with seq); depth needs a scene capture set, "
@@ -64,6 +85,8 @@ def write_cycles(cs, out: str | Path, depth_of_cycle: Callable[[dict[str, np.nda
         raise CaptureError(f"{cs.root}: seq {too_big[0]} does not fit the depth file's int32 seq "
                            f"({i32.min}..{i32.max}); renumber the scene frames")
     ignored = sum(len(entries) - 1 for frames in cycles.values() for entries in frames.values())
+    bands = {b for frames in cycles.values() for b in frames}
+    incomplete = {seq: sorted(bands - set(frames)) for seq, frames in sorted(cycles.items()) if bands - set(frames)}
     cols: dict[str, list[np.ndarray]] = {k: [] for k in DEPTH_KEYS}
     for seq, frames in sorted(cycles.items()):
         p = depth_of_cycle({band: cs.load_image(entries[0]) for band, entries in frames.items()})
@@ -74,7 +97,8 @@ def write_cycles(cs, out: str | Path, depth_of_cycle: Callable[[dict[str, np.nda
             cols[k].append(v)
     arrays = {k: np.concatenate(v) if v else np.zeros(0) for k, v in cols.items()}
     save_depth(out, arrays)
-    return {"points": int(arrays["seq"].size), "cycles": len(cycles), "ignored_frames": ignored}
+    return {"points": int(arrays["seq"].size), "cycles": len(cycles), "ignored_frames": ignored,
+            "incomplete": incomplete}
 
 
 def depth_capture_set(tables_dir: str | Path, captures: str | Path, out: str | Path,

@@ -90,9 +90,7 @@ def detect_views(cs: CaptureSet, band: str = "green") -> tuple[list[View], tuple
 
     Returns the views and the dark band's (first, last) columns (of the last frame).
     """
-    if cs.target is None:
-        raise CalibrationError(f"{cs.root}: not a calibration set (no target in capture.json)")
-    t = cs.target
+    t = cs.calibration_target()
     views = []
     split = (0, 0)
     rr, cc = np.mgrid[0:t.rows, 0:t.cols]
