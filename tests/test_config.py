@@ -257,3 +257,13 @@ def test_endpoints_the_session_would_refuse_are_refused_by_the_config_check(endp
         apply_overrides(load_config(None), zenoh__connect=[endpoint])
     good = parse_config({"zenoh": {"connect": ["tcp/127.0.0.1:7447", "udp/[::1]:7447", "tcp/host:1#iface=lo"]}})
     zenoh_config(zenoh_settings(good))  # what the config accepts, the session accepts
+
+
+def test_a_config_file_that_is_not_utf8_is_a_config_error(tmp_path):
+    # A UnicodeDecodeError (a ValueError, not a ConfigError) escaped load_config: a traceback at start,
+    # and on SIGHUP the end of a running daemon.
+    path = tmp_path / "latin1.toml"
+    path.write_bytes(b"# caf\xe9\n[device]\nname = \"x\"\n")
+    with pytest.raises(ConfigError, match=r"latin1.toml: not UTF-8 text \(byte 5: invalid continuation byte\); "
+                                          r"TOML files are UTF-8"):
+        load_config(path)

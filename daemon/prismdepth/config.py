@@ -332,6 +332,9 @@ def load_config(path: str | Path | None) -> DaemonConfig:
     except FileNotFoundError:
         raise ConfigError("no such config file; `prismdepth config default > FILE` writes a commented one",
                           path=str(p)) from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"not UTF-8 text (byte {e.start}: {e.reason}); TOML files are UTF-8: save it as such",
+                          path=str(p)) from None
     except OSError as e:
         what = "it is a directory" if p.is_dir() else e.strerror
         raise ConfigError(f"cannot read the config file ({what}); expected a TOML file such as "
