@@ -308,8 +308,18 @@ def test_sighup_reloads_a_good_config_and_keeps_running_on_a_bad_one(small_calib
     proc = _start(config, tmp_path, notify)
     try:
         assert notify.wait_for("READY=1", 240), proc.poll()
+        before = Subscriber(port)
+        try:
+            assert wait_for(lambda: len(before.points) >= 1, 120)
+        finally:
+            before.close()
         good = config.read_text()
         config.write_text(good + "\n[nonsense]\n")
+        proc.send_signal(signal.SIGHUP)
+        time.sleep(1.0)
+        assert proc.poll() is None and not any("RELOADING=1" in m for m in notify.drain())
+        # Not UTF-8: UnicodeDecodeError, no PrismDepthError, escaped the reload and killed the daemon.
+        config.write_bytes(good.encode() + b"# caf\xe9\n")
         proc.send_signal(signal.SIGHUP)
         time.sleep(1.0)
         assert proc.poll() is None and not any("RELOADING=1" in m for m in notify.drain())
@@ -321,13 +331,16 @@ def test_sighup_reloads_a_good_config_and_keeps_running_on_a_bad_one(small_calib
             assert wait_for(lambda: len(sub.points) >= 1, 120)
         finally:
             sub.close()
+        # seq counts fused messages since the daemon started (wire format): not from 1 again after a reload.
+        assert sub.points[0][0].seq > before.points[0][0].seq
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(10) == 0
     finally:
         if proc.poll() is None:
             proc.kill()
         notify.close()
-    assert "keeping the running config" in _log(proc)
+    log_text = _log(proc)
+    assert "keeping the running config" in log_text and "not UTF-8 text" in log_text
 
 
 def test_the_watchdog_is_fed_while_a_reload_outlasts_it(small_calibration, sim_cache, tmp_path, monkeypatch):

@@ -451,3 +451,152 @@ def test_auto_fuse_threads_take_the_idle_core(small_calibration, small_scene, wa
         finally:
             pipe.stop()
         assert seen and set(seen) <= allowed, (workers, fuse_threads, seen)
+
+
+# --------------------------------------------------------------------------
+# A review of the runtime (2026-12-14): failures that kept the daemon looking alive, or spun a core.
+
+
+class DyingCamera:
+    """A replay camera whose reads fail at once after ``frames`` frames, as a camera whose frame thread died."""
+
+    def __init__(self, captures, frames: int):
+        from prismdepth.camera import CameraError
+
+        self._inner = ReplayCamera(captures, fps=100.0, loop=True)
+        self._left = frames
+        self._error = CameraError
+        self.reads = 0
+
+    def start(self):
+        self._inner.start()
+
+    def stop(self):
+        self._inner.stop()
+
+    def read(self, timeout_s):
+        self.reads += 1
+        if self._left <= 0:
+            raise self._error("the frame thread is gone")
+        self._left -= 1
+        return self._inner.read(timeout_s)
+
+
+def test_a_camera_that_fails_at_once_backs_off_and_ends_the_run(small_calibration, small_scene, warm_cache,
+                                                                monkeypatch):
+    # Before: every failed read was "a timeout" and the loop went straight on: 300,000 reads and as many
+    # log lines in 3 s, and the run never ended (only systemd's watchdog, with SIGABRT, stopped it).
+    monkeypatch.setattr(Pipeline, "MAX_CAMERA_SILENCE_S", 1.0)
+    camera = DyingCamera(small_scene.captures, frames=6)
+    pipe = Pipeline(camera=camera, scheduler=BandScheduler(None), tables=small_calibration.tables,
+                    outlet=RecordingOutlet(), workers=1, cache=warm_cache)
+    pipe.start()
+    try:
+        assert wait_for(lambda: pipe.fatal is not None, 10), pipe.status()
+    finally:
+        pipe.stop()
+    assert pipe.fatal.startswith("no frame from the camera for 1 s (") and "the frame thread is gone" in pipe.fatal
+    failed = camera.reads - 6
+    # One retry per CAMERA_RETRY_S (0.1 s) over the 1 s of silence, not a spin.
+    assert 3 <= failed <= 1.0 / Pipeline.CAMERA_RETRY_S + 5, failed
+
+
+def test_band_frames_failing_in_a_row_are_fatal(small_calibration, small_scene, warm_cache, monkeypatch):
+    # Before: a matcher failing on every frame was counted and logged, the queue drained so the stall
+    # check never fired, the watchdog stayed fed, and the daemon published nothing for ever.
+    import prismdepth.pipeline as pipeline_module
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("kernel failed")
+
+    monkeypatch.setattr(pipeline_module, "depth_band", broken)
+    monkeypatch.setattr(Pipeline, "MAX_WORKER_ERRORS_IN_A_ROW", 5)
+    camera = ReplayCamera(small_scene.captures, fps=None, loop=True)
+    pipe = Pipeline(camera=camera, scheduler=BandScheduler(None), tables=small_calibration.tables,
+                    outlet=RecordingOutlet(), workers=2, paced=True, cache=warm_cache)
+    pipe.start()
+    try:
+        assert wait_for(lambda: pipe.fatal is not None, 10), pipe.status()
+    finally:
+        pipe.stop()
+    assert pipe.fatal.startswith("5 band frames failed in a row") and "RuntimeError: kernel failed" in pipe.fatal
+
+
+def test_a_paced_replay_waits_for_a_subscriber_instead_of_using_up_its_frames(small_calibration, small_scene,
+                                                                               warm_cache):
+    # Before: read and skipped flat out (8,452 frames in 2 s, a whole core); a set without loop was used up
+    # before a subscriber could connect, and the run ended having published nothing.
+    outlet = RecordingOutlet(subscribed=False)
+    camera = ReplayCamera(small_scene.captures, fps=None, loop=False)
+    pipe = Pipeline(camera=camera, scheduler=BandScheduler(None), tables=small_calibration.tables, outlet=outlet,
+                    workers=1, paced=True, cache=warm_cache)
+    pipe.start()
+    try:
+        threading.Event().wait(0.5)
+        assert pipe.status()["frames_in"] == 0 and pipe.ended is None
+        outlet.subscribed = True
+        assert wait_for(lambda: pipe.ended is not None and pipe.idle, 60), pipe.status()
+    finally:
+        pipe.stop()
+    fused = [m for b, m in outlet.messages if b is None]
+    assert len(fused) == 1 and pipe.status()["skipped_no_subscriber"] == 0  # the set's one cycle, published
+
+
+class NearestOnlyOutlet(RecordingOutlet):
+    """Nobody subscribes to points; someone does to nearest."""
+
+    def __init__(self):
+        super().__init__(subscribed=False)
+        self.nearest = []
+
+    def wants_nearest(self):
+        return True
+
+    def put_nearest(self, nearest):
+        with self.lock:
+            self.nearest.append(nearest)
+
+
+def test_a_subscriber_to_nearest_alone_gets_it(small_calibration, small_scene, warm_cache):
+    # Before: the skip check looked at the points keys only, so a nearest-only subscriber got nothing.
+    outlet = NearestOnlyOutlet()
+    camera = ReplayCamera(small_scene.captures, fps=None, loop=True)
+    pipe = Pipeline(camera=camera, scheduler=BandScheduler(None), tables=small_calibration.tables, outlet=outlet,
+                    workers=2, paced=True, nearest_band_mm=150.0, cache=warm_cache)
+    pipe.start()
+    try:
+        assert wait_for(lambda: len(outlet.nearest) >= 2, 60), pipe.status()
+    finally:
+        pipe.stop()
+    assert outlet.messages == []  # no points put where nobody wants them
+    assert [n["seq"] for n in outlet.nearest[:2]] == [1, 2] and outlet.nearest[0]["points"] > 0
+
+
+def test_seq_goes_on_from_first_seq(small_calibration, small_scene, warm_cache):
+    # A reload builds a new pipeline: it starts where the old one stopped (the daemon passes its seq).
+    outlet = RecordingOutlet()
+    camera = ReplayCamera(small_scene.captures, fps=None, loop=True)
+    pipe = Pipeline(camera=camera, scheduler=BandScheduler(None), tables=small_calibration.tables, outlet=outlet,
+                    workers=1, paced=True, cache=warm_cache, first_seq=41)
+    assert pipe.seq == 41
+    pipe.start()
+    try:
+        assert wait_for(lambda: len(outlet.messages) >= 2, 60), pipe.status()
+    finally:
+        pipe.stop()
+    assert [m.seq for b, m in outlet.messages[:2]] == [42, 43] and pipe.seq >= 43
+
+
+def test_queue_is_not_idle_between_a_get_and_its_task_done():
+    # Before: idle read "no items and no busy worker" while a worker had taken the last item but not yet
+    # counted itself busy; the daemon could end a replay before its last frame was published.
+    from prismdepth.pipeline import _DropOldestQueue
+
+    q = _DropOldestQueue(3)
+    assert q.idle
+    q.put("frame", key="red")
+    assert not q.idle
+    assert q.get(0.1) == "frame"
+    assert not q.idle  # taken, not finished
+    q.task_done()
+    assert q.idle

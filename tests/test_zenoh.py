@@ -226,6 +226,26 @@ def test_wants_points_follows_subscribers(outlet, peer, endpoint, device):
         assert always.wants_points(None) and not always.wants_points("red")
 
 
+def test_wants_nearest_follows_its_own_subscribers(endpoint, device):
+    # The review of 2026-12-14: a subscriber to nearest alone got nothing, as only the points keys were asked.
+    s = daemon_settings(endpoint, device, publish_nearest=True)
+    with Outlet(open_session(s), s) as o:
+        session = open_session(client_settings(endpoint))
+        try:
+            assert not o.wants_nearest()
+            sub = session.declare_subscriber(o.keys.nearest, lambda sample: None)
+            assert wait_for(o.wants_nearest)
+            assert not o.wants_points(None)  # nearest's subscriber is not the points'
+            sub.undeclare()
+            assert wait_for(lambda: not o.wants_nearest())
+        finally:
+            session.close()
+    assert not o.wants_nearest()  # closed
+    off = daemon_settings(endpoint, device + "-off")
+    with Outlet(open_session(off), off) as o:
+        assert not o.wants_nearest()  # publish_nearest off: never
+
+
 def test_subscriber_leaves_and_returns(outlet, endpoint):
     for round_ in range(2):
         session = open_session(client_settings(endpoint))

@@ -315,7 +315,7 @@ class Daemon:
         if self._stop.is_set():
             raise StartupInterrupted("stop requested")
 
-    def _open(self, cfg: DaemonConfig, tables: Tables) -> _Parts:
+    def _open(self, cfg: DaemonConfig, tables: Tables, first_seq: int = 0) -> _Parts:
         from .bandsync import BandScheduler
         from .leds import BandLeds, make_pin_factory
         from .pipeline import Pipeline, warm_up
@@ -367,7 +367,7 @@ class Daemon:
                                       fuse_threads=cfg.pipeline.fuse_threads,
                                       nearest_band_mm=cfg.pipeline.nearest_band_mm if cfg.pipeline.publish_nearest
                                       else None,
-                                      heartbeat=self._heartbeat, cache=cache)
+                                      heartbeat=self._heartbeat, cache=cache, first_seq=first_seq)
             if parts.leds is not None:
                 parts.scheduler.start()  # lights the first band; switches once frames show the timing
             parts.pipeline.start()
@@ -552,8 +552,9 @@ class Daemon:
                 # Everything that could fail only once the hardware is opened, checked while the running
                 # pipeline still runs: a config that cannot work must not take a working sensor down.
                 check_config_fits(cfg, tables)
-            except PrismDepthError as exc:
-                log.error("SIGHUP: keeping the running config; the new one is refused: %s", exc)
+            except Exception as exc:  # noqa: BLE001  (whatever is wrong with the new file, the running config works)
+                why = str(exc) if isinstance(exc, PrismDepthError) else f"{type(exc).__name__}: {exc}"
+                log.error("SIGHUP: keeping the running config; the new one is refused: %s", why)
                 return
             self._check_stop()
             self.notifier.reloading()
@@ -562,12 +563,15 @@ class Daemon:
             # through a reload; the warm-up alone can outlast WatchdogSec= with a cold numba cache.
             with _watchdog_fed(self.notifier, RELOAD_WATCHDOG_LIMIT_S, "reload"):
                 old_cfg, old_tables = self.cfg, self._parts.tables
+                old_pipeline = self._parts.pipeline
                 self._close_parts(self._parts)
                 self._parts = None
+                # Read once the old pipeline has stopped: its last message is counted.
+                seq = old_pipeline.seq if old_pipeline is not None else 0
                 self.cfg = cfg
                 self._check_stop()
                 try:
-                    self._parts = self._open(cfg, tables)
+                    self._parts = self._open(cfg, tables, first_seq=seq)
                 except StartupInterrupted:
                     raise
                 except Exception as exc:  # noqa: BLE001  (whatever failed, the old config worked until now)
@@ -579,7 +583,7 @@ class Daemon:
                     log.error("SIGHUP: the new config failed to start (%s); reopening the running config", refused)
                     self._check_stop()
                     try:
-                        self._parts = self._open(old_cfg, old_tables)
+                        self._parts = self._open(old_cfg, old_tables, first_seq=seq)
                     except StartupInterrupted:
                         raise
                     except Exception as again:

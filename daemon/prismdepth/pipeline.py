@@ -58,6 +58,8 @@ class Outlet(Protocol):
 
     def put_nearest(self, nearest: dict) -> None: ...  # only called with nearest_band_mm set
 
+    def wants_nearest(self) -> bool: ...  # only called with nearest_band_mm set
+
 
 class _DropOldestQueue:
     """A bounded queue whose ``put`` never blocks; it drops the *stale* item instead.
@@ -86,6 +88,7 @@ class _DropOldestQueue:
         self._clock = clock
         self._cond = threading.Condition()
         self._n = 0
+        self._in_flight = 0  # taken by get() and not yet task_done()
         self.dropped = 0
         #: clock time since which the queue has held items without a break (None while empty)
         self.nonempty_since_ns: int | None = None
@@ -117,10 +120,22 @@ class _DropOldestQueue:
             else:
                 k = next(reversed(self._items))
             item = self._items.pop(k)[1]
+            self._in_flight += 1
             if not self._items:
                 self.nonempty_since_ns = None
             self._cond.notify_all()
             return item
+
+    def task_done(self) -> None:
+        """The item of a ``get`` is finished (``idle`` counts it until then)."""
+        with self._cond:
+            self._in_flight -= 1
+
+    @property
+    def idle(self) -> bool:
+        """Nothing waiting and nothing taken but unfinished: read under one lock, so no item is between the two."""
+        with self._cond:
+            return not self._items and self._in_flight == 0
 
     def wait_for_room(self, timeout_s: float) -> bool:
         """Block until the queue has room (replay as fast as possible: paced by the workers)."""
@@ -220,7 +235,7 @@ class Pipeline:
                  max_cycle_ns: int = 200_000_000, publish_bands: bool = False, paced: bool = False,
                  frame_threads: int = 0, fuse_threads: int = 0, nearest_band_mm: float | None = None,
                  heartbeat: Callable[[], None] | None = None, clock: Callable[[], int] = time.monotonic_ns,
-                 cache: dict | None = None):
+                 cache: dict | None = None, first_seq: int = 0):
         missing = [b for b in bands if b not in tables.bands]
         if missing:
             raise ValueError(f"the tables hold no {', '.join(missing)} band; the band order needs {list(bands)}")
@@ -268,11 +283,14 @@ class Pipeline:
         self._publish_lock = threading.Lock()
         self._newest: dict[str, tuple[int, BandResult]] = {}  # band -> (t_ns, result) not yet fused
         self._fused_t_ns: dict[str, int] = {}  # band -> t_ns of its frame in the last fused message
-        self._seq = 0
+        #: the last fused message's seq: a reload's new pipeline starts where the old one stopped (first_seq),
+        #: so subscribers see seq count on across it (the wire format: fused messages since the daemon started)
+        self._seq = int(first_seq)
         self._first_frame = threading.Event()
         self._last_done_ns = time.monotonic_ns()
         self._first_points = threading.Event()
         self._busy = 0  # workers on a band frame (under _fuse_lock)
+        self._worker_errors_in_a_row = 0  # band frames that failed since the last that did not (under _fuse_lock)
         #: why the pipeline cannot go on (a dead thread, the LED thread failed), or None; the daemon
         #: polls it and exits non-zero, so systemd restarts it
         self.fatal: str | None = None
@@ -300,6 +318,12 @@ class Pipeline:
     @property
     def published(self) -> bool:
         return self._first_points.is_set()
+
+    @property
+    def seq(self) -> int:
+        """The seq of the last fused message (``first_seq`` before the first)."""
+        with self._publish_lock:
+            return self._seq
 
     def stop(self, timeout_s: float = 1.5) -> None:
         """Stop the threads (each finishes at most the band frame it is on) and the camera."""
@@ -335,9 +359,8 @@ class Pipeline:
 
     @property
     def idle(self) -> bool:
-        """No band frame waiting and none being worked on."""
-        with self._fuse_lock:
-            return len(self._queue) == 0 and self._busy == 0
+        """No band frame waiting and none being worked on (nor taken by a worker that has not started it)."""
+        return self._queue.idle
 
     def _set_fatal(self, why: str) -> None:
         if self.fatal is None:
@@ -348,6 +371,16 @@ class Pipeline:
 
     #: Failed capture iterations in a row (not camera timeouts) after which the capture thread gives up.
     MAX_CAPTURE_ERRORS_IN_A_ROW = 30
+    #: Band frames failing in a row (every worker's) after which the pipeline gives up: a matcher that fails
+    #: on every frame would otherwise look healthy to the watchdog (the queue drains) and publish nothing.
+    MAX_WORKER_ERRORS_IN_A_ROW = 30
+    #: Once frames have come, this long without one ends the run (exit 1, LEDs off, systemd restarts it)
+    #: before systemd's watchdog (WatchdogSec=20s) would kill the process with SIGABRT.
+    MAX_CAMERA_SILENCE_S = 10.0
+    #: A camera read that fails sooner than this is failing at once (a dead frame thread, a closed
+    #: device): the loop waits CAMERA_RETRY_S before the next, instead of spinning a core on errors.
+    CAMERA_FAST_FAIL_S = 0.05
+    CAMERA_RETRY_S = 0.1
 
     def _capture_loop(self) -> None:
         try:
@@ -365,10 +398,18 @@ class Pipeline:
 
         st = self.stats
         errors_in_a_row = 0
+        camera_errors_in_a_row = 0
+        last_frame_s: float | None = None  # monotonic time of the last frame; None before the first
         while not self._stop.is_set():
             try:
                 if self.paced and not self._queue.wait_for_room(0.5):
                     continue
+                if self.paced and not self._wanted(None):
+                    # A replay as fast as possible waits for a subscriber instead of reading (and skipping)
+                    # its frames flat out: a set without loop would be used up before anyone listened.
+                    self._stop.wait(0.05)
+                    continue
+                t_read_s = time.monotonic()
                 try:
                     frame = self.camera.read(timeout_s=0.5)
                 except EndOfFrames as exc:
@@ -379,11 +420,24 @@ class Pipeline:
                 except CameraError as exc:
                     if self._stop.is_set():
                         break
-                    # No heartbeat: if the camera stays silent, the watchdog restarts us.
+                    # No heartbeat: if the camera stays silent, the watchdog restarts us (or, once frames
+                    # have come, the silence limit below ends the run in order first).
                     st.camera_timeouts += 1
+                    camera_errors_in_a_row += 1
                     st.last_error = f"camera: {exc}"
-                    log.warning("camera: %s", exc)
+                    if camera_errors_in_a_row & (camera_errors_in_a_row - 1) == 0:  # 1st, 2nd, 4th, ...
+                        log.warning("camera: %s (%d in a row)", exc, camera_errors_in_a_row)
+                    now_s = time.monotonic()
+                    if last_frame_s is not None and now_s - last_frame_s > self.MAX_CAMERA_SILENCE_S:
+                        self._set_fatal(f"no frame from the camera for {now_s - last_frame_s:.0f} s "
+                                        f"({camera_errors_in_a_row} failed reads), last: {exc}")
+                        log.error("%s", self.fatal)
+                        return
+                    if now_s - t_read_s < self.CAMERA_FAST_FAIL_S:
+                        self._stop.wait(self.CAMERA_RETRY_S)
                     continue
+                last_frame_s = time.monotonic()
+                camera_errors_in_a_row = 0
                 self._take_frame(frame)
                 errors_in_a_row = 0
             except SwitchingFailed as exc:
@@ -418,10 +472,17 @@ class Pipeline:
         if band is None or band not in st.band_frames_in:
             return
         st.band_frames_in[band] += 1
-        if not (self.outlet.wants_points(None) or (self.publish_bands and self.outlet.wants_points(band))):
+        if not self._wanted(band):
             st.skipped_no_subscriber += 1
             return
         self._queue.put((frame, band, t_read_ns), key=band)
+
+    def _wanted(self, band: str | None) -> bool:
+        """Whether a frame of ``band`` (None: of any band) feeds something a subscriber (or no-skip) wants."""
+        o = self.outlet
+        if o.wants_points(None) or (self.nearest_band_mm is not None and o.wants_nearest()):
+            return True
+        return self.publish_bands and any(o.wants_points(b) for b in ((band,) if band else self.bands))
 
     def _worker_loop(self) -> None:
         try:
@@ -433,16 +494,25 @@ class Pipeline:
                     self._busy += 1
                 try:
                     self._work(*item)
+                    with self._fuse_lock:
+                        self._worker_errors_in_a_row = 0
                 except Exception as exc:  # noqa: BLE001  (one bad frame must not stop the daemon)
                     with self._fuse_lock:
                         self.stats.worker_errors += 1
                         n = self.stats.worker_errors
-                    self.stats.last_error = f"worker ({item[1]} frame): {type(exc).__name__}: {exc}"
+                        self._worker_errors_in_a_row += 1
+                        in_a_row = self._worker_errors_in_a_row
+                    why = f"{type(exc).__name__}: {exc}"
+                    self.stats.last_error = f"worker ({item[1]} frame): {why}"
                     if n & (n - 1) == 0:  # the 1st, 2nd, 4th, 8th ...: a persistent error does not flood the log
                         log.exception("a %s frame failed (worker error %d)", item[1], n)
+                    if in_a_row >= self.MAX_WORKER_ERRORS_IN_A_ROW:
+                        self._set_fatal(f"{in_a_row} band frames failed in a row, last: {why}")
+                        log.error("%s", self.fatal)
                 finally:
                     with self._fuse_lock:
                         self._busy -= 1
+                    self._queue.task_done()
         except BaseException as exc:  # noqa: BLE001  (outside a frame: the worker itself is gone)
             self._set_fatal(f"{threading.current_thread().name} died: {type(exc).__name__}: {exc}")
             log.exception("a worker died")
@@ -507,7 +577,7 @@ class Pipeline:
                 self.stats.fused_out += 1
                 self.stats.points_out += int(fused.u_px.size)
                 self._first_points.set()
-        if self.nearest_band_mm is not None:
+        if self.nearest_band_mm is not None and self.outlet.wants_nearest():
             z_min, z_max = self._nearest_z_mm
             obj = nearest_object(fused.xyz_mm[:, 0], fused.xyz_mm[:, 1], fused.xyz_mm[:, 2],
                                  z_min_mm=z_min, z_max_mm=z_max, band_mm=self.nearest_band_mm)

@@ -52,6 +52,8 @@ BANDS = ("red", "green", "blue")
 _MODES = ("peer", "client", "router")
 #: The last chunk of each key ``Keys`` builds (``points/<band>`` has ``points`` before the band).
 _SUFFIXES = ("points", "status", "info", "alive", "nearest")
+#: The nearest key's entry among the matching states, which are otherwise keyed by band (None: fused).
+_NEAREST = "nearest"
 #: A Zenoh endpoint, ``<protocol>/<address>`` (``[zenoh] connect``/``listen`` in the config are checked with it too).
 ENDPOINT = re.compile(r"[a-z0-9+-]+/\S+")
 _POINTS_ENCODING = zenoh.Encoding.APPLICATION_OCTET_STREAM.with_schema(FORMAT)
@@ -273,6 +275,7 @@ class Outlet:
         self.settings = settings
         self._info = info
         self._pubs: dict[str | None, zenoh.Publisher] = {}
+        # Keyed by band (None: fused points), and _NEAREST for the nearest key.
         self._matching: dict[str | None, bool] = {}
         self._matching_listeners: dict[str | None, Any] = {}
         self._matching_lock = threading.Lock()
@@ -293,6 +296,7 @@ class Outlet:
                 self._nearest_pub = session.declare_publisher(self.keys.nearest, encoding=_JSON_ENCODING,
                                                               congestion_control=zenoh.CongestionControl.DROP)
                 self._declared.append(self._nearest_pub)
+                self._watch_matching(_NEAREST, self._nearest_pub)
             self._queryable = session.declare_queryable(self.keys.info, zenoh.handlers.RingChannel(16))
             self._declared.append(self._queryable)
             # Declared last, so that "alive" means every other key is in place.
@@ -314,6 +318,10 @@ class Outlet:
         self._declared.append(pub)
         self._pubs[band] = pub
         self._sent[band] = 0
+        self._watch_matching(band, pub)
+
+    def _watch_matching(self, key: str | None, pub: zenoh.Publisher) -> None:
+        """Follow whether ``pub`` has subscribers, as ``self._matching[key]`` (see ``_refresh_matching``)."""
         # No Python callbacks here (nor for the queryable): zenoh-python runs each callback on a
         # non-daemon thread that keeps the interpreter from exiting until the session is closed, so
         # a daemon that dies without close() would hang instead of exiting. A ring channel keeps the
@@ -322,9 +330,9 @@ class Outlet:
         # The listener is declared before the first status is read, so no change falls between the two.
         listener = pub.declare_matching_listener(zenoh.handlers.RingChannel(4))
         self._declared.append(listener)
-        self._matching_listeners[band] = listener
+        self._matching_listeners[key] = listener
         st = pub.matching_status  # a MatchingStatus in 1.10 (the stub says bool)
-        self._matching[band] = bool(getattr(st, "matching", st))
+        self._matching[key] = bool(getattr(st, "matching", st))
 
     def _refresh_matching(self, band: str | None) -> bool:
         with self._matching_lock:  # drained by several pipeline threads: keep the order of changes
@@ -373,6 +381,12 @@ class Outlet:
         if self._closed or band not in self._pubs:
             return False
         return not self.settings.skip_without_subscribers or self._refresh_matching(band)
+
+    def wants_nearest(self) -> bool:
+        """Whether the nearest object is worth computing: ``publish_nearest`` on, and a subscriber or no skipping."""
+        if self._closed or self._nearest_pub is None:
+            return False
+        return not self.settings.skip_without_subscribers or self._refresh_matching(_NEAREST)
 
     def put_points(self, msg: PointsMessage, band: str | None = None) -> bool:
         """Publish ``msg`` on ``points`` (``band`` None) or ``points/<band>``; True if it was handed to Zenoh.
