@@ -685,3 +685,48 @@ def test_calibrate_cli_replaces_a_set_only_with_overwrite(small_calibration, tab
     with pytest.raises(SystemExit):
         main(args + ["--overwrite", "--focal-px", "-3"])
     assert "expected a positive, finite number" in capsys.readouterr().err
+
+
+def _loo_row(band, z, points, rel=0.002):
+    nan = math.nan
+    return {"band": band, "z_mm": z, "points": points, "median_rel": rel if points else nan,
+            "rms_rel": rel if points else nan, "max_abs_mm": 1.0 if points else nan,
+            "rms_xy_mm": 0.5 if points else nan}
+
+
+def test_an_interior_distance_nothing_could_be_predicted_at_is_named_not_called_an_end(tmp_path):
+    # The calibration review of 2026-12-14: every row without points was printed as "an end of the range",
+    # and the check let an interior distance without a single predicted dot pass while another had some.
+    from prismdepth.calibrate import _check_quality, format_loo
+
+    rows = [_loo_row("red", 600, 0), _loo_row("red", 800, 0), _loo_row("red", 1000, 40), _loo_row("red", 1200, 0)]
+    text = format_loo(rows).splitlines()
+    assert "an end of the range" in text[2] and "an end of the range" in text[5]
+    assert "800" in text[3] and "(no dot could be predicted from the other distances)" in text[3]
+    with pytest.raises(CalibrationError, match=r"red at 800 mm: no dot could be predicted from the other "
+                                               r"distances") as info:
+        _check_quality(tmp_path / "t", {"red": 0.3}, rows, 0.01, 0.05)
+    assert "1000" not in str(info.value) and "nothing was written" in str(info.value)
+    _check_quality(tmp_path / "t", {"red": 0.3}, [rows[0], rows[2], rows[3]], 0.01, 0.05)  # ends alone: fine
+
+
+def test_a_frame_labelled_with_the_wrong_band_is_refused(small_calibration, tmp_path):
+    # The calibration review of 2026-12-14: red and green swapped in capture.json calibrated "fine"
+    # (leave-one-out 0.35 %) into tables under which no real red or green point got a depth.
+    import shutil
+
+    from prismdepth.calibrate import run_calibration
+
+    captures = tmp_path / "captures"
+    shutil.copytree(small_calibration.captures, captures)
+    for p in [captures, *captures.iterdir()]:
+        p.chmod(0o755 if p.is_dir() else 0o644)
+    doc = json.loads((captures / "capture.json").read_text())
+    swap = {"red": "green", "green": "red"}
+    for f in doc["frames"]:
+        f["band"] = swap.get(f["band"], f["band"])
+    (captures / "capture.json").write_text(json.dumps(doc))
+    with pytest.raises(CalibrationError, match=r"z0600_green\.png \(z = 600 mm\): labelled red but lit by green, "
+                                               r"to judge by its colours .*fix its band in capture\.json"):
+        run_calibration(captures, tmp_path / "t", progress=None, plots=False)
+    assert not (tmp_path / "t").exists()

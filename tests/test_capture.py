@@ -207,6 +207,17 @@ def test_extra_keys_are_kept_in_order(tmp_path: Path, rng: np.random.Generator) 
 # Queries
 
 
+def test_float_noise_in_z_is_one_distance(good_set: Path) -> None:
+    # The calibration review of 2026-12-14: 700 and 700.0000000000001 (0.7 * 1000 style arithmetic) were two
+    # distances, each given every frame of both: "z = 600, 700, 700" and tables calibrated from nothing.
+    _edit(good_set, lambda d: d["frames"][3].update(z_mm=700.0000000000001))
+    cs = read_capture_set(good_set)
+    assert cs.distances_mm() == (600.0, 700.0)
+    assert len(cs.calibration_frames(z_mm=700.0)) == 3 and len(cs.calibration_frames(z_mm=600.0)) == 3
+    _edit(good_set, lambda d: d["frames"][3].update(z_mm=700.001))  # a micrometre: another distance
+    assert read_capture_set(good_set).distances_mm() == (600.0, 700.0, 700.001)
+
+
 def test_queries(good_set: Path) -> None:
     cs = read_capture_set(good_set)
     assert cs.distances_mm() == (600.0, 700.0)

@@ -77,8 +77,6 @@ def test_live_calibration_refuses_too_few_distances(tmp_path):
 
 def test_the_pin_factory_live_calibration_made_is_closed_even_when_the_camera_fails(tmp_path, monkeypatch):
     # Regression (review): an lgpio factory opens a gpiochip handle when made; live calibration never closed it.
-    import argparse
-
     from gpiozero.pins.mock import MockFactory
 
     import prismdepth.daemon
@@ -98,10 +96,85 @@ def test_the_pin_factory_live_calibration_made_is_closed_even_when_the_camera_fa
         raise CameraError("no camera here (test)")
 
     monkeypatch.setattr(prismdepth.daemon, "open_daemon_camera", no_camera)
-    args = argparse.Namespace(z=[600.0, 900.0, 1200.0], config=None, sim=True, yes=True, out=str(tmp_path / "t"),
-                              captures=None, frames=1)
+    args = _live_args(tmp_path)
     from prismdepth.livecalib import run_live
 
     with pytest.raises(CameraError, match="no camera here"):
         run_live(args)
     assert closed == [True]
+
+
+def _live_args(tmp_path, **kw):
+    import argparse
+
+    from prismdepth.cli import _parser
+
+    argv = ["calibrate", "--live", "--sim", "--yes", "--z", "600,900,1200", "--frames", "1",
+            "--out", str(tmp_path / "t"), *kw.pop("extra", [])]
+    return argparse.Namespace(**{**vars(_parser().parse_args(argv)), **kw})
+
+
+def test_live_calibration_takes_the_options_calibrate_takes(tmp_path, monkeypatch):
+    # The calibration review of 2026-12-14: run_live ignored --focal-px (the sim rig's focal length was the hint,
+    # even with the real camera), --grid-step, --disp-step, --no-plots and --overwrite.
+    import prismdepth.daemon
+    import prismdepth.livecalib as livecalib
+
+    seen = {}
+
+    class Recording:
+        def __init__(self, **kwargs):
+            seen.update(kwargs)
+            self.camera = kwargs["camera"]
+
+        def run(self):
+            return None
+
+    class NoCamera:
+        def close(self):
+            pass
+
+    monkeypatch.setattr(livecalib, "LiveCalibration", Recording)
+    monkeypatch.setattr(prismdepth.daemon, "open_daemon_camera", lambda *a, **k: NoCamera())
+    args = _live_args(tmp_path, extra=["--focal-px", "2500", "--grid-step", "8", "--disp-step", "0.2",
+                                       "--no-plots", "--overwrite"])
+    assert livecalib.run_live(args) == 0
+    assert (seen["focal_px_hint"], seen["grid_step_px"], seen["disp_step_px"]) == (2500.0, 8.0, 0.2)
+    assert seen["plots"] is False and seen["overwrite_captures"] is True
+    seen.clear()
+    assert livecalib.run_live(_live_args(tmp_path)) == 0
+    assert seen["plots"] is True and seen["overwrite_captures"] is False and seen["grid_step_px"] == 4.0
+    with pytest.raises(CalibrationError, match="grid"):
+        livecalib.run_live(_live_args(tmp_path, extra=["--grid-step", "0"]))
+
+
+def test_live_calibration_keeps_a_capture_set_already_at_captures(tmp_path, sim_cache):
+    # Before, the session's writer replaced it (overwrite=True) without a word once the captures were done.
+    from prismdepth.capture import CaptureError, FrameEntry, write_capture_set
+
+    import numpy as np
+
+    old = tmp_path / "captures"
+    write_capture_set(old, width=8, height=6, frames=[(FrameEntry("a.png", "red", seq=0), np.zeros((6, 8, 3),
+                                                                                                  np.uint8))])
+    before = (old / "capture.json").read_bytes()
+    session = LiveCalibration(camera=_NoFrames(), leds=_NoLeds(), target=DEFAULT_TARGET, z_mm=[600.0, 900.0, 1200.0],
+                              out=tmp_path / "t", captures=old, frames=1, say=lambda m: None)
+    with pytest.raises(CaptureError, match="already exists and holds a capture set; pass overwrite=True"):
+        session.run()
+    assert (old / "capture.json").read_bytes() == before
+
+
+class _NoFrames:
+    width, height = 8, 6
+
+    def start(self):
+        pass
+
+    def stop(self):
+        pass
+
+
+class _NoLeds:
+    def off(self):
+        pass

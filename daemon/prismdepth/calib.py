@@ -117,6 +117,28 @@ class FrameLattices:
         return np.isfinite(self.left[..., 0]) & np.isfinite(self.right[..., 0])
 
 
+def check_band_label(image: NDArray, band: str, where: str) -> None:
+    """Refuse a frame labelled ``band`` whose colours say another LED lit it.
+
+    The dots are found in any channel (a green-lit frame's red channel, at a
+    fifth of the brightness, still shows them), so a swapped label would
+    calibrate without complaint into tables of the wrong band: no point of
+    the real band would then get a depth. The test is the daemon's image
+    check's ratio (:func:`prismdepth.bandsync.channel_dominance`, the band's
+    channel over the largest other, per stripe), taken loosely: only a frame
+    where the labelled channel is outshone and another dominates is refused.
+    """
+    from .bandsync import channel_dominance  # numpy only; not at import (bandsync brings the LEDs' module)
+
+    median = {b: float(np.median(channel_dominance(image, b))) for b in BANDS}
+    lit = max(median, key=median.get)
+    if lit != band and median[band] < 1.0 and median[lit] > 1.0:
+        raise CalibrationError(
+            f"{where}: labelled {band} but lit by {lit}, to judge by its colours (the {lit} channel is "
+            f"{median[lit]:.1f}x the others, {band} {median[band]:.2f}x); expected the {band} LED's frame: fix "
+            f"its band in capture.json or re-capture it")
+
+
 def band_channel(image: NDArray, band: str) -> NDArray[np.float32]:
     """The colour channel the band's LED lights, as float32 in [0, 1]."""
     scale = 1.0 / (65535.0 if image.dtype == np.uint16 else 255.0)
@@ -264,7 +286,9 @@ def collect_samples(cs: CaptureSet, focal_px_hint: float | None = None,
             entries = cs.calibration_frames(z_mm=z, band=band)
             acc = None
             for e in entries:
-                img = band_channel(cs.load_image(e), band)
+                rgb = cs.load_image(e)
+                check_band_label(rgb, band, f"{cs.root}: {e.file} (z = {z:g} mm)")
+                img = band_channel(rgb, band)
                 acc = img if acc is None else acc + img
             channel = acc / len(entries)
             lat = measure_frame(channel, t, f_hint, z, where=f"{cs.root} z={z:g} mm {band}")

@@ -153,9 +153,13 @@ def _check_quality(dest: Path, coverage: dict[str, float], rows: list[dict], min
                             f"(the dots' quads seen by both halves at every distance)")
     for band in coverage:
         predicted = [r for r in rows if r["band"] == band and r["points"]]
-        interior = [r for r in rows if r["band"] == band][1:-1]
+        interior = _interior(rows, band)
         if interior and not predicted:
             problems.append(f"{band}: no dot of any interior distance could be predicted from the others")
+        else:
+            problems += [f"{band} at {r['z_mm']:g} mm: no dot could be predicted from the other distances "
+                         f"(expected the board where the neighbouring distances saw it)"
+                         for r in interior if not r["points"]]
         for r in predicted:
             if not r["median_rel"] <= max_loo_median_rel:
                 problems.append(f"{band} at {r['z_mm']:g} mm: leave-one-distance-out median |dZ|/Z "
@@ -166,6 +170,12 @@ def _check_quality(dest: Path, coverage: dict[str, float], rows: list[dict], min
             f"{dest}: the new tables fail their checks, so they were not installed ({was}):\n  "
             + "\n  ".join(problems) + "\ncheck focus, lighting, that the board was flat, fronto-parallel and at "
             "the stated distances, and that target rows/cols/pitch in capture.json describe the board")
+
+
+def _interior(rows: list[dict], band: str) -> list[dict]:
+    """``band``'s leave-one-distance-out rows but those of its nearest and farthest distance (not predictable)."""
+    own = sorted((r for r in rows if r["band"] == band), key=lambda r: r["z_mm"])
+    return own[1:-1]
 
 
 def _summary(rows: list[dict]) -> dict:
@@ -182,10 +192,14 @@ def format_loo(rows: list[dict]) -> str:
     """The leave-one-distance-out table as text."""
     lines = ["leave-one-distance-out (each interior distance predicted from the others):",
              "band    z (mm)  dots  median |dZ|/Z   RMS |dZ|/Z   max |dZ| (mm)  RMS XY (mm)"]
+    interior = {id(r) for band in {r["band"] for r in rows} for r in _interior(rows, band)}
     for r in rows:
         if r["points"]:
             lines.append(f"{r['band']:<6} {r['z_mm']:7.0f} {r['points']:5d}   {100 * r['median_rel']:8.3f} %"
                          f"    {100 * r['rms_rel']:7.3f} %   {r['max_abs_mm']:10.2f}   {r['rms_xy_mm']:9.2f}")
+        elif id(r) in interior:
+            lines.append(f"{r['band']:<6} {r['z_mm']:7.0f}     0   (no dot could be predicted from the other "
+                         f"distances)")
         else:
             lines.append(f"{r['band']:<6} {r['z_mm']:7.0f}     -   "
                          f"(an end of the range: not predictable without extrapolating)")

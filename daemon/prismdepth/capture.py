@@ -72,6 +72,9 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # Signature, then the IHDR chunk: length (4), type (4), width (4), height (4),
 # bit depth (1), colour type (1). That is all the header check needs.
 _PNG_HEADER_BYTES = 26
+#: Calibration distances closer than this (mm) are one: a nanometre, far below any board's placement,
+#: far above float noise in hand-written or computed z_mm.
+Z_SAME_MM = 1e-6
 #: Every PNG ends with this empty IEND chunk (length 0, type, CRC). Checked before decoding: libpng reports
 #: a truncated file on stderr itself ("libpng error: ..."), beside our own message.
 _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
@@ -876,9 +879,15 @@ class CaptureSet:
         -------
         tuple of float
             Distinct ``z_mm`` values in ascending order, in mm; empty for a
-            scene-only set.
+            scene-only set. Values within :data:`Z_SAME_MM` of each other are
+            one distance (the smallest of them): 800 and 800.0000000000001, as
+            float arithmetic writes them, are the same board position.
         """
-        return tuple(sorted({e.z_mm for e in self.frames if e.z_mm is not None}))
+        out: list[float] = []
+        for z in sorted({e.z_mm for e in self.frames if e.z_mm is not None}):
+            if not out or z - out[-1] > Z_SAME_MM:
+                out.append(z)
+        return tuple(out)
 
     def bands(self) -> tuple[str, ...]:
         """The bands present in the set, in :data:`BANDS` order."""
@@ -894,7 +903,7 @@ class CaptureSet:
         ----------
         z_mm : float, optional
             Keep only frames at this target distance (in mm; compared to
-            within 1e-9 mm, so values from :meth:`distances_mm` always match).
+            within :data:`Z_SAME_MM`, as :meth:`distances_mm` groups them).
         band : str, optional
             Keep only frames lit by this LED.
 
@@ -909,7 +918,7 @@ class CaptureSet:
             e
             for e in self.frames
             if e.z_mm is not None
-            and (z_mm is None or math.isclose(e.z_mm, z_mm, rel_tol=0.0, abs_tol=1e-9))
+            and (z_mm is None or abs(e.z_mm - z_mm) <= Z_SAME_MM)
             and (band is None or e.band == band)
         ]
 

@@ -83,8 +83,8 @@ class LiveCalibration:
     def __init__(self, *, camera, leds, target: Target, z_mm: Sequence[float], out: str | Path,
                  captures: str | Path, frames: int = 3, bands: Sequence[str] = BANDS,
                  focal_px_hint: float = 1357.0, place_board: Callable[[float], object] | None = None,
-                 grid_step_px: float = 4.0, disp_step_px: float = 0.1,
-                 max_loo_median_rel: float = MAX_LOO_MEDIAN_REL,
+                 grid_step_px: float = 4.0, disp_step_px: float = 0.1, plots: bool = True,
+                 overwrite_captures: bool = False, max_loo_median_rel: float = MAX_LOO_MEDIAN_REL,
                  say: Callable[[str], None] = lambda m: print(m, file=sys.stderr, flush=True),
                  stdin=None, read_timeout_s: float = 2.0, max_attempts: int = 5):
         if frames < 1:
@@ -97,6 +97,7 @@ class LiveCalibration:
         self.out, self.captures = Path(out), Path(captures)
         self.focal_px_hint, self.place_board = focal_px_hint, place_board
         self.grid_step_px, self.disp_step_px, self.max_loo = grid_step_px, disp_step_px, max_loo_median_rel
+        self.plots, self.overwrite_captures = plots, overwrite_captures
         self.say, self.stdin = say, stdin if stdin is not None else sys.stdin
         self.read_timeout_s, self.max_attempts = read_timeout_s, max_attempts
 
@@ -163,8 +164,10 @@ class LiveCalibration:
         self.leds.off()
         self.camera.start()
         try:
+            # A capture set already at --captures is another session's frames: kept unless --overwrite
+            # (refused here, before the board is placed even once).
             with CaptureWriter(self.captures, width=self.camera.width, height=self.camera.height,
-                               target=self.target, overwrite=True,
+                               target=self.target, overwrite=self.overwrite_captures,
                                extra={"live_calibration": {"frames_per_band": self.frames,
                                                            "camera": getattr(self.camera, "name", "?")}}) as writer:
                 for z in self.z_mm:
@@ -179,7 +182,7 @@ class LiveCalibration:
         # run_calibration stages, loads back, checks (here against the live bound) and only then swaps in.
         try:
             tables, report = run_calibration(self.captures, self.out, grid_step_px=self.grid_step_px,
-                                             disp_step_px=self.disp_step_px, plots=True, progress=self.say,
+                                             disp_step_px=self.disp_step_px, plots=self.plots, progress=self.say,
                                              overwrite=True, focal_px_hint=self.focal_px_hint,
                                              max_loo_median_rel=self.max_loo)
         except CalibrationError as exc:
@@ -213,8 +216,16 @@ def run_live(args) -> int:
     out = Path(args.out or cfg.tables.dir)
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     captures = Path(args.captures) if args.captures else out.parent / f"captures-{stamp}"
-    rig = load_rig(cfg.sim.rig)
-    focal_px = rig.camera.focal_length_px * cfg.camera.width / rig.camera.width
+    from .calib import check_steps
+
+    check_steps(args.grid_step, args.disp_step)  # before the first board placement, not after the captures
+    if args.focal_px:
+        focal_px = args.focal_px
+    elif cfg.camera.backend == "sim":
+        rig = load_rig(cfg.sim.rig)
+        focal_px = rig.camera.focal_length_px * cfg.camera.width / rig.camera.width
+    else:
+        focal_px = 0.83 * cfg.camera.width  # run_calibration's guess (~62 degrees); --focal-px for other lenses
     target = DEFAULT_TARGET
     factory = make_pin_factory(cfg.leds.pin_factory, pwm=cfg.leds.pwm)
     # A factory made here (lgpio opens a gpiochip handle) is closed with the LEDs, as the daemon's;
@@ -236,7 +247,9 @@ def run_live(args) -> int:
                     current[1] = z_mm
                 return current[0]
         session = LiveCalibration(camera=camera, leds=leds, target=target, z_mm=args.z, out=out,
-                                  captures=captures, frames=args.frames, focal_px_hint=focal_px, place_board=place)
+                                  captures=captures, frames=args.frames, focal_px_hint=focal_px, place_board=place,
+                                  grid_step_px=args.grid_step, disp_step_px=args.disp_step, plots=not args.no_plots,
+                                  overwrite_captures=args.overwrite)
         try:
             session.run()
         finally:
