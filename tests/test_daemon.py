@@ -753,7 +753,10 @@ def test_a_replay_without_loop_ends_the_run_with_exit_0(small_calibration, small
     # logging a camera warning each time; the daemon never exited.
     config = write_config(tmp_path / "d.toml", tables=small_calibration.tables_dir, sim_cache=tmp_path,
                           port=_free_port(), extra=f'[replay]\ncaptures = "{small_scene.captures}"\nfps = 0.0\n'
-                                                   "loop = false\n")
+                                                   "loop = false\n"
+                                                   # Nobody subscribes here: with skipping on, a replay as
+                                                   # fast as possible waits for a subscriber.
+                                                   "[pipeline]\nskip_without_subscribers = false\n")
     config.write_text(config.read_text().replace('backend = "sim"', 'backend = "replay"'))
     notify = NotifySocket(tmp_path / "n.sock")
     rc, err, msgs = _run_to_exit(config, tmp_path, notify, timeout_s=180)

@@ -400,15 +400,21 @@ class Pipeline:
         errors_in_a_row = 0
         camera_errors_in_a_row = 0
         last_frame_s: float | None = None  # monotonic time of the last frame; None before the first
+        waiting = False
         while not self._stop.is_set():
             try:
                 if self.paced and not self._queue.wait_for_room(0.5):
                     continue
-                if self.paced and not self._wanted(None):
+                if self.paced and last_frame_s is not None and not self._wanted(None):
                     # A replay as fast as possible waits for a subscriber instead of reading (and skipping)
-                    # its frames flat out: a set without loop would be used up before anyone listened.
+                    # its frames flat out: a set without loop would be used up before anyone listened. After
+                    # the first frame, which shows the daemon that the camera delivers (READY waits for it).
+                    if not waiting:
+                        log.info("replay as fast as possible: waiting for a subscriber (skip_without_subscribers)")
+                        waiting = True
                     self._stop.wait(0.05)
                     continue
+                waiting = False
                 t_read_s = time.monotonic()
                 try:
                     frame = self.camera.read(timeout_s=0.5)
