@@ -64,6 +64,43 @@ def test_grid_linking_survives_missing_dots_and_curved_rows(seed, drop_fraction,
         assert linked.mean() > 0.9
 
 
+def _squeezed_lattice(rows=21, cols=15, centre_px=(26.0, 24.0), edge_px=(12.0, 11.0)):
+    """A grid whose pitch shrinks from ``centre_px`` (u, v) at its middle to ``edge_px`` at its edges.
+
+    As the prism shows the board at close range: the half's median spacing is well below the spacing
+    around the reference dot (the middle one here).
+    """
+    def axis(n, centre, edge):
+        k = np.abs(np.arange(n - 1) + 0.5 - (n - 1) / 2) / ((n - 1) / 2)  # 0 in the middle, 1 at the ends
+        return np.concatenate(([0.0], np.cumsum(centre + (edge - centre) * k)))
+
+    u = axis(cols, centre_px[0], edge_px[0])
+    v = axis(rows, centre_px[1], edge_px[1])
+    return np.stack(np.meshgrid(u + 40.0, v + 40.0), axis=-1)
+
+
+@pytest.mark.parametrize("missing", [(), ((0, -1), (0, 1)), ((-1, 0), (1, 0)), ((0, -1), (0, 1), (-1, 0))])
+def test_grid_linking_starts_from_the_spacing_around_the_reference(missing):
+    # The calibration review of 2026-12-14: the first lattice vectors took neighbours within 1.4 x the
+    # median spacing of the whole half; at close range the reference's lay beyond that, nothing linked,
+    # and calibration blamed the focus. Likewise when glare hid the reference's side neighbours.
+    lat = _squeezed_lattice()
+    rows, cols = lat.shape[:2]
+    ref_r, ref_c = rows // 2, cols // 2
+    keep = np.ones((rows, cols), bool)
+    for dr, dc in missing:
+        keep[ref_r + dr, ref_c + dc] = False
+    rr, cc = np.nonzero(keep)
+    uv = lat[rr, cc]
+    spacing = np.sort(np.hypot(*(uv[:, None] - uv[None]).transpose(2, 0, 1)), axis=1)[:, 1]
+    assert 1.4 * np.median(spacing) < 24.0  # the reference's nearest neighbours are beyond the old bound
+    ref = int(np.flatnonzero((rr == ref_r) & (cc == ref_c))[0])
+    links = link_grid(uv, ref)
+    linked = links[:, 0] != UNLINKED
+    assert linked.mean() > 0.95
+    assert np.all(links[linked, 0] == rr[linked] - ref_r) and np.all(links[linked, 1] == cc[linked] - ref_c)
+
+
 @settings(max_examples=60, deadline=None)
 @given(st.floats(0.0, 13.0), st.floats(0.0, 9.0))
 def test_lattice_bicubic_invert_round_trip(r, c):

@@ -59,18 +59,14 @@ def link_grid(uv_px: NDArray[np.float64], reference: int, tolerance: float = 0.3
     dist = np.hypot(d[:, 0], d[:, 1])
     dist[reference] = np.inf
     others = np.sqrt(np.sort(np.sum((uv_px[:, None, :] - uv_px[None, :, :]) ** 2, axis=2), axis=1)[:, 1])
-    pitch = float(np.median(others))
-    near = np.flatnonzero(dist < 1.4 * pitch)
-    # Within 27 degrees of the image axes: a diagonal neighbour (when the
-    # direct one is missing) is never taken for a lattice vector.
-    horiz = near[np.abs(d[near, 1]) < 0.5 * np.abs(d[near, 0])]
-    vert = near[np.abs(d[near, 0]) < 0.5 * np.abs(d[near, 1])]
-    a = d[horiz[np.argmin(dist[horiz])]] if horiz.size else None
-    b = d[vert[np.argmin(dist[vert])]] if vert.size else None
-    if a is not None:
-        a = a * np.sign(a[0])
-    if b is not None:
-        b = b * np.sign(b[1])
+    # From the dots around the reference, not the half's median spacing nor the reference's own neighbours
+    # alone: the prism squeezes the grid towards the half's outer edge (at close range the reference's
+    # neighbours lay beyond 1.4 x the half's median spacing: 600 mm, default rig, 23-26 px against 18 px),
+    # and glare from the LEDs can hide the reference's own neighbours.
+    around = np.concatenate(([reference], np.argsort(dist)[:min(_AROUND, n - 1)]))
+    pitch = float(np.median(others[around]))
+    a = _axis_vector(uv_px[around], pitch, axis=0)
+    b = _axis_vector(uv_px[around], pitch, axis=1)
     if a is None and b is not None:
         a = np.array([b[1], -b[0]])
     if b is None and a is not None:
@@ -110,6 +106,28 @@ def link_grid(uv_px: NDArray[np.float64], reference: int, tolerance: float = 0.3
                 heapq.heappush(heap, (float(np.hypot(*(uv_px[j] - uv_px[reference]))), j))
                 break
     return idx
+
+
+#: Dots nearest the reference whose pairs give the first lattice vectors (a 3 x 4 neighbourhood and more).
+_AROUND = 12
+
+
+def _axis_vector(uv_px: NDArray[np.float64], pitch: float, axis: int):
+    """The lattice vector along image ``axis`` (0: u, 1: v) among the dots ``uv_px``, or None.
+
+    The shortest difference between two of them within 27 degrees of the
+    axis (so never a diagonal), and longer than half the ``pitch`` (not one
+    dot found twice); pointing along +u (+v). Any pair of neighbours serves,
+    so a missing neighbour of the reference does not matter.
+    """
+    other = 1 - axis
+    diff = (uv_px[:, None, :] - uv_px[None, :, :]).reshape(-1, 2)
+    length = np.hypot(diff[:, 0], diff[:, 1])
+    ok = (np.abs(diff[:, other]) < 0.5 * np.abs(diff[:, axis])) & (length > 0.5 * pitch)
+    if not ok.any():
+        return None
+    v = diff[np.flatnonzero(ok)[np.argmin(length[ok])]]
+    return v * np.sign(v[axis])
 
 
 def _consistent(uv_px: NDArray[np.float64], owner: dict, key: tuple[int, int], j: int, pitch: float) -> bool:
