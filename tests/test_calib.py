@@ -64,6 +64,29 @@ def test_grid_linking_survives_missing_dots_and_curved_rows(seed, drop_fraction,
         assert linked.mean() > 0.9
 
 
+def test_a_missed_dot_is_filled_from_the_fit_of_its_measured_neighbours():
+    # The calibration review of 2026-12-14: filled with the straight midpoint first and then smoothed, the
+    # filled node went into its neighbours' fits as a measurement and pulled them off where the rows bend.
+    from prismdepth.lattice import fill_small_holes, smooth
+
+    lat = _curved_lattice()  # quadratic: the local cubic fit is exact, a midpoint is not
+    holed = lat.copy()
+    holed[7, 5] = np.nan
+    filled = smooth(holed, fill_holes=True)
+    np.testing.assert_allclose(filled, lat, atol=1e-9)  # the hole and every neighbour on the true map
+    before = smooth(fill_small_holes(holed))
+    # The old order on this map (a 30 px pitch, rows bent as the default rig's): the hole 0.14 px off, its
+    # four neighbours 0.11 px, the diagonal ones 0.09 px.
+    assert np.abs(before[7, 5] - lat[7, 5]).max() > 0.1
+    assert np.abs(before[6, 5] - lat[6, 5]).max() > 0.1 and np.abs(before[6, 4] - lat[6, 4]).max() > 0.05
+    edge = lat.copy()
+    edge[0, 5] = np.nan  # on the edge, between two measured nodes of its row: filled
+    edge[0, 0] = np.nan  # a corner, between none: never extrapolated
+    out = smooth(edge, fill_holes=True)
+    assert np.isnan(out[0, 0, 0]) and np.isfinite(out[0, 5, 0])
+    assert np.isnan(smooth(holed)[7, 5, 0])  # without fill_holes a hole stays a hole
+
+
 def _squeezed_lattice(rows=21, cols=15, centre_px=(26.0, 24.0), edge_px=(12.0, 11.0)):
     """A grid whose pitch shrinks from ``centre_px`` (u, v) at its middle to ``edge_px`` at its edges.
 

@@ -31,7 +31,7 @@ from .capture import BANDS, CaptureSet, Target
 from .dots import detect_dots, find_split
 from .errors import CalibrationError
 from .grid import UNLINKED, centroid_bias_correction, lattice_from_links, link_grid, outside_grid
-from .lattice import bicubic, bilinear, fill_small_holes, invert, invert_cubic, smooth
+from .lattice import bicubic, bilinear, invert, invert_cubic, smooth
 
 __all__ = ["FrameLattices", "BandSamples", "BandTables", "measure_frame", "collect_samples", "check_steps",
            "check_table_size", "table_bytes", "build_band_tables", "leave_one_distance_out", "dense_lookup_numpy",
@@ -292,8 +292,8 @@ def collect_samples(cs: CaptureSet, focal_px_hint: float | None = None,
                 acc = img if acc is None else acc + img
             channel = acc / len(entries)
             lat = measure_frame(channel, t, f_hint, z, where=f"{cs.root} z={z:g} mm {band}")
-            lefts.append(smooth(fill_small_holes(lat.left)))
-            rights.append(smooth(fill_small_holes(lat.right)))
+            lefts.append(smooth(lat.left, fill_holes=True))
+            rights.append(smooth(lat.right, fill_holes=True))
             info["dots"][f"{band}@{z:g}"] = {"left": lat.dots_left, "right": lat.dots_right,
                                              "shared": int(lat.shared.sum()), "frames": len(entries)}
             if progress:

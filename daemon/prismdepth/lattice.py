@@ -172,7 +172,8 @@ def fill_small_holes(lattice: NDArray[np.float64]) -> NDArray[np.float64]:
     return out
 
 
-def smooth(lattice: NDArray[np.float64], radius: int = 2, min_nodes: int = 14) -> NDArray[np.float64]:
+def smooth(lattice: NDArray[np.float64], radius: int = 2, min_nodes: int = 14,
+           fill_holes: bool = False) -> NDArray[np.float64]:
     """Local cubic regression of a lattice over (2 radius + 1)^2 windows of nodes.
 
     The map from board to image is smooth, while each dot's centre carries
@@ -180,6 +181,15 @@ def smooth(lattice: NDArray[np.float64], radius: int = 2, min_nodes: int = 14) -
     cubic in (d_row, d_col) to each node's neighbourhood and keeping the fit
     at the node averages that error down without assuming any optical model.
     Nodes with fewer than ``min_nodes`` valid neighbours keep their value.
+
+    With ``fill_holes``, the nodes :func:`fill_small_holes` would fill (a
+    missed dot with both neighbours along a row or a column) get the fit of
+    the measured nodes around them instead (their midpoint where too few are
+    measured). Filling first and smoothing after fed the straight midpoint to
+    the fits as if it were a measurement: where the rows bend, 0.66 px off
+    for one missed dot (blue, 600 mm), which pulled its neighbours' fits from
+    0.05 to 0.20 px off and the worst lookup from 10 to 25 mm (the
+    calibration review of 2026-12-14).
     """
     rows, cols = lattice.shape[:2]
     dr, dc = np.mgrid[-radius:radius + 1, -radius:radius + 1]
@@ -190,10 +200,13 @@ def smooth(lattice: NDArray[np.float64], radius: int = 2, min_nodes: int = 14) -
     padded = np.full((rows + 2 * radius, cols + 2 * radius, lattice.shape[2]), np.nan)
     padded[radius:radius + rows, radius:radius + cols] = lattice
     out = lattice.copy()
+    midpoints = fill_small_holes(lattice) if fill_holes else lattice
     for i in range(rows):
         for j in range(cols):
             if not np.isfinite(lattice[i, j, 0]):
-                continue
+                if not np.isfinite(midpoints[i, j, 0]):
+                    continue  # not a hole to fill (or filling is off)
+                out[i, j] = midpoints[i, j]
             win = padded[i:i + 2 * radius + 1, j:j + 2 * radius + 1].reshape(-1, lattice.shape[2])
             ok = np.isfinite(win[:, 0])
             n_ok = int(ok.sum())
