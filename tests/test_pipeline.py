@@ -482,19 +482,24 @@ class DyingCamera:
         return self._inner.read(timeout_s)
 
 
+def _run_until_fatal(pipe: Pipeline, timeout_s: float = 10.0) -> Pipeline:
+    """Start ``pipe``, wait until it gives up (``fatal`` set), stop it; returns it."""
+    pipe.start()
+    try:
+        assert wait_for(lambda: pipe.fatal is not None, timeout_s), pipe.status()
+    finally:
+        pipe.stop()
+    return pipe
+
+
 def test_a_camera_that_fails_at_once_backs_off_and_ends_the_run(small_calibration, small_scene, warm_cache,
                                                                 monkeypatch):
     # Before: every failed read was "a timeout" and the loop went straight on: 300,000 reads and as many
     # log lines in 3 s, and the run never ended (only systemd's watchdog, with SIGABRT, stopped it).
     monkeypatch.setattr(Pipeline, "MAX_CAMERA_SILENCE_S", 1.0)
     camera = DyingCamera(small_scene.captures, frames=6)
-    pipe = Pipeline(camera=camera, scheduler=BandScheduler(None), tables=small_calibration.tables,
-                    outlet=RecordingOutlet(), workers=1, cache=warm_cache)
-    pipe.start()
-    try:
-        assert wait_for(lambda: pipe.fatal is not None, 10), pipe.status()
-    finally:
-        pipe.stop()
+    pipe = _run_until_fatal(Pipeline(camera=camera, scheduler=BandScheduler(None), tables=small_calibration.tables,
+                                     outlet=RecordingOutlet(), workers=1, cache=warm_cache))
     assert pipe.fatal.startswith("no frame from the camera for 1 s (") and "the frame thread is gone" in pipe.fatal
     failed = camera.reads - 6
     # One retry per CAMERA_RETRY_S (0.1 s) over the 1 s of silence, not a spin.
@@ -512,13 +517,8 @@ def test_band_frames_failing_in_a_row_are_fatal(small_calibration, small_scene, 
     monkeypatch.setattr(pipeline_module, "depth_band", broken)
     monkeypatch.setattr(Pipeline, "MAX_WORKER_ERRORS_IN_A_ROW", 5)
     camera = ReplayCamera(small_scene.captures, fps=None, loop=True)
-    pipe = Pipeline(camera=camera, scheduler=BandScheduler(None), tables=small_calibration.tables,
-                    outlet=RecordingOutlet(), workers=2, paced=True, cache=warm_cache)
-    pipe.start()
-    try:
-        assert wait_for(lambda: pipe.fatal is not None, 10), pipe.status()
-    finally:
-        pipe.stop()
+    pipe = _run_until_fatal(Pipeline(camera=camera, scheduler=BandScheduler(None), tables=small_calibration.tables,
+                                     outlet=RecordingOutlet(), workers=2, paced=True, cache=warm_cache))
     assert pipe.fatal.startswith("5 band frames failed in a row") and "RuntimeError: kernel failed" in pipe.fatal
 
 
