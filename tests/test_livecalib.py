@@ -150,7 +150,8 @@ def test_live_calibration_takes_the_options_calibrate_takes(tmp_path, monkeypatc
 
 def test_live_calibration_keeps_a_capture_set_already_at_captures(tmp_path, sim_cache):
     # Before, the session's writer replaced it (overwrite=True) without a word once the captures were done.
-    from prismdepth.capture import CaptureError, FrameEntry, write_capture_set
+    from prismdepth.capture import FrameEntry, write_capture_set
+    from prismdepth.errors import CaptureError
 
     import numpy as np
 

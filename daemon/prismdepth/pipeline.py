@@ -132,6 +132,12 @@ class _DropOldestQueue:
             self._in_flight -= 1
 
     @property
+    def in_flight(self) -> int:
+        """Items taken by ``get`` and not yet ``task_done``: the workers on a band frame."""
+        with self._cond:
+            return self._in_flight
+
+    @property
     def idle(self) -> bool:
         """Nothing waiting and nothing taken but unfinished: read under one lock, so no item is between the two."""
         with self._cond:
@@ -289,7 +295,6 @@ class Pipeline:
         self._first_frame = threading.Event()
         self._last_done_ns = time.monotonic_ns()
         self._first_points = threading.Event()
-        self._busy = 0  # workers on a band frame (under _fuse_lock)
         self._worker_errors_in_a_row = 0  # band frames that failed since the last that did not (under _fuse_lock)
         #: why the pipeline cannot go on (a dead thread, the LED thread failed), or None; the daemon
         #: polls it and exits non-zero, so systemd restarts it
@@ -496,8 +501,6 @@ class Pipeline:
                 item = self._queue.get(timeout_s=0.2)
                 if item is None:
                     continue
-                with self._fuse_lock:
-                    self._busy += 1
                 try:
                     self._work(*item)
                     with self._fuse_lock:
@@ -516,8 +519,6 @@ class Pipeline:
                         self._set_fatal(f"{in_a_row} band frames failed in a row, last: {why}")
                         log.error("%s", self.fatal)
                 finally:
-                    with self._fuse_lock:
-                        self._busy -= 1
                     self._queue.task_done()
         except BaseException as exc:  # noqa: BLE001  (outside a frame: the worker itself is gone)
             self._set_fatal(f"{threading.current_thread().name} died: {type(exc).__name__}: {exc}")
@@ -529,7 +530,7 @@ class Pipeline:
         t0 = time.perf_counter()
         # frame_threads 0: two threads while no other worker is busy (a lone frame takes the idle core),
         # else one (two frames in flight already use both; more threads would only contend).
-        threads = self.frame_threads or (2 if self._busy <= 1 else 1)
+        threads = self.frame_threads or (2 if self._queue.in_flight <= 1 else 1)
         result = depth_band(self.tables, band, frame.image, self.params, self.cache, threads=threads)
         self.band_ms.add(1000 * (time.perf_counter() - t0))
         self._last_done_ns = time.monotonic_ns()
@@ -567,7 +568,7 @@ class Pipeline:
             t_latest = max(times)
             # The fusing worker is one of the busy ones: alone, it takes the idle core too (at 30 fps the
             # frame that completes a cycle usually runs alone, and its fusion is on the latency's path).
-            fuse_threads = self.fuse_threads or (2 if self._busy <= 1 else 1)
+            fuse_threads = self.fuse_threads or (2 if self._queue.in_flight <= 1 else 1)
         t0 = time.perf_counter()
         fused = fuse_results(group, self.params, threads=fuse_threads)
         self.fuse_ms.add(1000 * (time.perf_counter() - t0))

@@ -334,15 +334,15 @@ class Outlet:
         st = pub.matching_status  # a MatchingStatus in 1.10 (the stub says bool)
         self._matching[key] = bool(getattr(st, "matching", st))
 
-    def _refresh_matching(self, band: str | None) -> bool:
+    def _refresh_matching(self, key: str | None) -> bool:
         with self._matching_lock:  # drained by several pipeline threads: keep the order of changes
-            listener = self._matching_listeners[band]
+            listener = self._matching_listeners[key]
             try:
                 while (st := listener.try_recv()) is not None:
-                    self._matching[band] = bool(st.matching)
+                    self._matching[key] = bool(st.matching)
             except zenoh.ZError:
                 pass  # undeclared by close()
-            return self._matching[band]
+            return self._matching[key]
 
     def _serve_info(self) -> None:
         # Polls rather than blocks: a daemon thread blocked inside zenoh's recv() aborts the
