@@ -61,7 +61,8 @@ def link_grid(uv_px: NDArray[np.float64], reference: int, tolerance: float = 0.3
     others = np.sqrt(np.sort(np.sum((uv_px[:, None, :] - uv_px[None, :, :]) ** 2, axis=2), axis=1)[:, 1])
     # From the dots around the reference, not the half's median spacing nor the reference's own neighbours
     # alone: the prism squeezes the grid towards the half's outer edge (at close range the reference's
-    # neighbours lay beyond 1.4 x the half's median spacing: 600 mm, default rig, 23-26 px against 18 px),
+    # neighbours lay beyond 1.4 x the half's median spacing: default rig at 820x616, 23-26 px against 18 px
+    # at 600 mm, 28-31 against 19-20 at 500),
     # and glare from the LEDs can hide the reference's own neighbours.
     around = np.concatenate(([reference], np.argsort(dist)[:min(_AROUND, n - 1)]))
     pitch = float(np.median(others[around]))
