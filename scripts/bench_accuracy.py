@@ -15,7 +15,7 @@ rows with ``rig``, ``scene``, ``band`` (or ``fused``), ``lookup``, ``points``,
 ``median_rel``, ``rms_rel``, ``outlier_frac`` (|dZ|/Z > 5 %).
 
 With ``--methods`` (default all) it also runs every method of
-:mod:`prismdepth.methods` -- virtual-stereo SGBM (with pre-filter, WLS when
+:mod:`prismdepth.baselines.methods` -- virtual-stereo SGBM (with pre-filter, WLS when
 opencv-contrib is there), angle-per-pixel linear and circular, model-free
 dense and paper lookup -- raw and with paper 001's error model, on the same
 renders; those rows carry ``method``, ``section`` = ``methods`` and
@@ -28,14 +28,13 @@ per rig, or WLS rows from a venv with opencv-contrib) without recomputing.
 
 ``--scenes`` restricts the scenes (default all); the calibrations and error
 models are the same whatever the scenes. ``--edge-guard off`` and
-``--edge-radius-px R`` change the depth-edge guard (prismdepth.edges) of the
+``--edge-radius-px R`` change the depth-edge guard (prismdepth.depth.edges) of the
 model-free rows of the first table only (``DepthParams.edge_guard`` and
 ``edge_radius_px``), ``--min-zncc Z`` their matcher's threshold
-(``MatchParams.min_zncc``) and ``--matcher rows|curves`` the matcher itself
-(``DepthParams.matcher``) and ``--refine-radius-px R`` its refinement patch
-(``DepthParams.rows_refine_radius_px``; 6 refines with the search's patch)
+(``DepthParams.min_zncc``), ``--refine-radius-px R`` its refinement patch
+(``DepthParams.refine_radius_px``; 6 refines with the search's patch)
 and ``--illumination-block-px B`` its local-mean normalisation
-(``DepthParams.rows_illumination_block_px``; 0: off);
+(``DepthParams.illumination_block_px``; 0: off);
 the ``--methods`` rows always use the defaults.
 
     python scripts/bench_accuracy.py [--rigs bench-a,bench-b] [--scenes S,...] [--size 1640x1232]
@@ -57,14 +56,16 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+from prismdepth.optics.rig import load_rig
 
-from prismdepth.calibrate import run_calibration
-from prismdepth.capture import read_capture_set
-from prismdepth.depth import DepthParams, depth_cycle
-from prismdepth.rig import load_rig
-from prismdepth.scene import Plane, Scene, Texture, load_scene
-from prismdepth.simulate import simulate_calibration, simulate_scene
-from prismdepth.tables import load_tables
+from prismdepth.calib.run import run_calibration
+from prismdepth.baselines.paper_lookup import lookup_paper_band
+from prismdepth.depth.cycle import depth_cycle
+from prismdepth.depth.params import DepthParams
+from prismdepth.formats.capture import read_capture_set
+from prismdepth.formats.tables import load_tables
+from prismdepth.sim.scene import Plane, Scene, Texture, load_scene
+from prismdepth.sim.simulate import simulate_calibration, simulate_scene
 
 #: The cache of renders and tables the benchmark scripts share: this checkout's out/bench, wherever a script is
 #: run from (relative to the working directory, a run from elsewhere re-rendered everything, ~9 min).
@@ -135,17 +136,14 @@ def run(rig_name: str, work: Path, size: tuple[int, int] | None, log, baselines:
         images, truth = _scene_inputs(sdir)
         for lookup in ("dense", "paper"):
             t0 = time.perf_counter()
-            overrides = dict(guard or {})
-            min_zncc = overrides.pop("min_zncc", None)
-            prm = DepthParams(lookup=lookup, **overrides)
-            if min_zncc is not None:
-                prm = dataclasses.replace(prm, match=dataclasses.replace(prm.match, min_zncc=min_zncc))
-            fused, per_band = depth_cycle(tables, images, prm, cache)
+            prm = DepthParams(**{k: v for k, v in (guard or {}).items() if v is not None or k == "edge_radius_px"})
+            fused, per_band = depth_cycle(tables, images, prm, cache,
+                                          lookup=lookup_paper_band if lookup == "paper" else None)
             ms = 1000 * (time.perf_counter() - t0)
             log(f"[{rig_name}] {name} model-free {lookup}: {len(fused)} points, {ms:.0f} ms")
             order = list(per_band)
             for band, r in per_band.items():
-                # The nearest pixel's truth (the rows matcher's points are not on pixel centres)
+                # The nearest pixel's truth (the points are not on pixel centres)
                 zt = truth[band][np.rint(r.v_px).astype(int), np.rint(r.u_px).astype(int), 2]
                 rel = np.abs(r.xyz_mm[:, 2] - zt) / zt if kind == "inside" else np.full(len(r.u_px), np.inf)
                 rows.append({"rig": rig_name, "scene": name, "kind": kind, "band": band, "lookup": lookup,
@@ -160,9 +158,8 @@ def run(rig_name: str, work: Path, size: tuple[int, int] | None, log, baselines:
                    "method": f"model-free-{lookup}",
                    **_score(rel[np.isfinite(rel)] if kind == "inside" else np.full(len(fused), np.inf)),
                    "cycle_ms": ms, "edge_guard": prm.edge_guard, "edge_radius_px": prm.edge_radius_px,
-                   "min_zncc": prm.match.min_zncc, "matcher": prm.matcher,
-                   "rows_refine_radius_px": prm.rows_refine_radius_px,
-                   "rows_illumination_block_px": prm.rows_illumination_block_px}
+                   "min_zncc": prm.min_zncc, "refine_radius_px": prm.refine_radius_px,
+                   "illumination_block_px": prm.illumination_block_px}
             if len(fused):
                 row["n_bands_mean"] = float(np.mean(fused.n_bands))
             rows.append(row)
@@ -205,7 +202,7 @@ def _method_score(pts, truth: dict, kind: str) -> dict:
 
 def run_baselines(rig_name: str, rig, root: Path, tables, size, methods: list[str], log,
                   only: list[str] | None = None) -> list[dict]:
-    """Every method of prismdepth.methods on the same renders, raw and with paper 001's error model.
+    """Every method of prismdepth.baselines.methods on the same renders, raw and with paper 001's error model.
 
     Rows carry ``method`` (``+corrected`` when the error model was applied),
     ``band`` (``fused`` or the one band a method uses) and ``cycle_ms``. The
@@ -215,10 +212,10 @@ def run_baselines(rig_name: str, rig, root: Path, tables, size, methods: list[st
     """
     from dataclasses import replace
 
-    from prismdepth.errormodel import ErrorModelError
-    from prismdepth.methods import calibration_cycles, depth_method, fit_method_error_model
-    from prismdepth.simulate import STANDARD_POSES
-    from prismdepth.virtual_stereo import load_calibration, run_virtual_stereo_calibration, wls_available
+    from prismdepth.baselines.methods import calibration_cycles, depth_method, fit_method_error_model
+    from prismdepth.baselines.virtual_stereo import load_calibration, run_virtual_stereo_calibration, wls_available
+    from prismdepth.errors import ErrorModelError
+    from prismdepth.sim.simulate import STANDARD_POSES
 
     w, h = size or (None, None)
     cycles = calibration_cycles(read_capture_set(root / "calibration"))
@@ -284,7 +281,7 @@ def run_baselines(rig_name: str, rig, root: Path, tables, size, methods: list[st
 
 
 def main(argv=None) -> int:
-    from prismdepth.methods import METHODS
+    from prismdepth.baselines.methods import METHODS
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rigs", default="bench-a,bench-b")
@@ -305,12 +302,10 @@ def main(argv=None) -> int:
                              "renders go to <work>/<rig>-w<N>")
     parser.add_argument("--min-zncc", type=float, default=None,
                         help="the matcher's lowest accepted ZNCC for the model-free rows (default 0.8)")
-    parser.add_argument("--matcher", choices=("curves", "rows"), default=None,
-                        help="DepthParams.matcher of the model-free rows (default: DepthParams', rows)")
     parser.add_argument("--refine-radius-px", type=int, default=None,
-                        help="DepthParams.rows_refine_radius_px of the model-free rows (default: DepthParams')")
+                        help="DepthParams.refine_radius_px of the model-free rows (default: DepthParams')")
     parser.add_argument("--illumination-block-px", type=int, default=None,
-                        help="DepthParams.rows_illumination_block_px of the model-free rows (default: "
+                        help="DepthParams.illumination_block_px of the model-free rows (default: "
                              "DepthParams'; 0 off)")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--markdown", action="store_true",
@@ -341,9 +336,9 @@ def main(argv=None) -> int:
     for rig in args.rigs.split(","):
         rows += run(rig, Path(args.work), size, log, methods, only,
                     {"edge_guard": args.edge_guard == "on", "edge_radius_px": args.edge_radius_px,
-                     "min_zncc": args.min_zncc, **({"matcher": args.matcher} if args.matcher else {}),
-                     **({"rows_refine_radius_px": args.refine_radius_px} if args.refine_radius_px else {}),
-                     **({"rows_illumination_block_px": args.illumination_block_px}
+                     "min_zncc": args.min_zncc,
+                     **({"refine_radius_px": args.refine_radius_px} if args.refine_radius_px else {}),
+                     **({"illumination_block_px": args.illumination_block_px}
                         if args.illumination_block_px is not None else {})},
                     wavelengths=args.wavelengths)
     if args.json:

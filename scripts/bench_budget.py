@@ -37,13 +37,14 @@ import numpy as np
 from scipy import ndimage
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import bench_accuracy  # noqa: E402  (the same scenes and tables)
+from prismdepth.optics.rig import load_rig  # noqa: E402
 
-from prismdepth.depth import DepthParams, _band_cache, _sample, depth_band  # noqa: E402
-from prismdepth.lookup import lookup_dense  # noqa: E402
-from prismdepth.render import render_band  # noqa: E402
-from prismdepth.rig import load_rig  # noqa: E402
-from prismdepth.tables import load_tables  # noqa: E402
+import bench_accuracy  # noqa: E402  (the same scenes and tables)
+from prismdepth.depth.band import depth_band  # noqa: E402
+from prismdepth.depth.lookup import _sample, lookup_dense  # noqa: E402
+from prismdepth.depth.params import DepthParams  # noqa: E402
+from prismdepth.formats.tables import load_tables  # noqa: E402
+from prismdepth.sim.render import render_band  # noqa: E402
 
 #: A point whose nearest curve position is farther than this from its scene point (mm) has no true match
 #: on the curve (occluded in the right half, or off the calibrated curve's ends): it is left out.
@@ -85,8 +86,6 @@ def main(argv=None) -> int:
     parser.add_argument("--wavelengths", type=int, default=None, help="wavelengths per band in the render")
     parser.add_argument("--pre-blur-px", type=float, default=0.0, help="Gaussian sigma applied before matching")
     parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--matcher", default=DepthParams().matcher, choices=("curves", "rows"),
-                        help="DepthParams.matcher (default: its default)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     tables_dir = Path(args.work) / args.rig / "tables"
@@ -106,11 +105,11 @@ def main(argv=None) -> int:
         scale = 65535.0 / (255.0 if image.dtype == np.uint8 else 65535.0)
         blurred = cv2.GaussianBlur(image.astype(np.float32) * np.float32(scale), (0, 0), args.pre_blur_px)
         image = np.clip(np.rint(blurred), 0, 65535).astype(np.uint16)
-    params, cache = DepthParams(matcher=args.matcher), {}
+    params, cache = DepthParams(), {}
     r = depth_band(tables, args.band, image, params, cache)
     pts = np.column_stack([r.u_px, r.v_px])
     z_true = frame.truth_xyz_mm[np.rint(r.v_px).astype(int), np.rint(r.u_px).astype(int), 2].astype(np.float64)
-    curves = _sample(_band_cache(t, frame.image.shape[:2], params, cache).epi, t.grid, pts)
+    curves = _sample(np.asarray(t.epi, dtype=np.float64), t.grid, pts)
     d_true, ok = true_disparity(frame.truth_xyz_mm, pts, curves)
     z_table = lookup_dense(t, r.u_px, r.v_px, d_true)[:, 2]
     rel_total = (r.xyz_mm[:, 2] - z_true) / z_true

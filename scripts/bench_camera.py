@@ -30,9 +30,9 @@ sys.path.insert(0, str(ROOT / "daemon"))
 
 from gpiozero.pins.mock import MockFactory  # noqa: E402
 
-from prismdepth.bandsync import BandScheduler  # noqa: E402
-from prismdepth.camera import SimCamera  # noqa: E402
-from prismdepth.leds import BandLeds  # noqa: E402
+from prismdepth.runtime.bandsync import BandScheduler  # noqa: E402
+from prismdepth.runtime.leds import BandLeds  # noqa: E402
+from prismdepth.sim.camera import SimCamera  # noqa: E402
 
 
 def run(size: tuple[int, int], seconds: float, phase_error_ns: int, cache: Path, realtime: bool = True) -> dict:

@@ -53,8 +53,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_accuracy  # noqa: E402  (its renders and tables)
-from prismdepth.wire import decode_points  # noqa: E402
-from prismdepth.zenoh_io import ZenohSettings, open_session  # noqa: E402
+from prismdepth.formats.wire import decode_points  # noqa: E402
+from prismdepth.runtime.outlet import ZenohSettings, open_session  # noqa: E402
 
 
 def _free_port() -> int:
@@ -153,7 +153,7 @@ def _shutdown(proc: subprocess.Popen, rx: "_Receiver | None") -> None:
 
 
 #: Run by the child before it becomes ``prismdepth``: asks the kernel for SIGTERM when the process that
-#: started it dies (prctl PR_SET_PDEATHSIG, 1; kept across the exec), then execs ``prismdepth.cli``. Why:
+#: started it dies (prctl PR_SET_PDEATHSIG, 1; kept across the exec), then execs ``python -m prismdepth``. Why:
 #: a benchmark killed outright runs no ``finally``, and its daemon went on for its whole ``--duration``
 #: (soak.py: minutes), loading the CPUs the next benchmark measures. Not preexec_fn: the benchmark has
 #: Zenoh's threads running when it starts the later rows, and preexec_fn is not safe with threads.
@@ -163,7 +163,7 @@ if ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM) != 0:
     sys.exit(f"prctl(PR_SET_PDEATHSIG) failed: {os.strerror(ctypes.get_errno())}")
 if os.getppid() != int(sys.argv[1]):
     sys.exit("the benchmark that started this daemon has already exited")
-os.execv(sys.executable, [sys.executable, "-m", "prismdepth.cli", *sys.argv[2:]])
+os.execv(sys.executable, [sys.executable, "-m", "prismdepth", *sys.argv[2:]])
 """
 
 
@@ -176,7 +176,7 @@ def _spawn(cmd: list[str], env: dict, log_path: Path) -> subprocess.Popen:
     if sys.platform.startswith("linux"):
         argv = [sys.executable, "-c", _DIE_WITH_PARENT, str(os.getpid()), *cmd]
     else:
-        argv = [sys.executable, "-m", "prismdepth.cli", *cmd]
+        argv = [sys.executable, "-m", "prismdepth", *cmd]
     with open(log_path, "w") as log:
         return subprocess.Popen(argv, env=env, stdout=log, stderr=subprocess.STDOUT, text=True)
 

@@ -3,8 +3,10 @@
 
 The pair ships with scikit-image (``skimage.data.stereo_motorcycle()``: left,
 right, ground-truth disparity; no download). It is rectified, so
-prismdepth's matcher searches straight rows there: each selected point's
-"curve" is the row segment from d_max to 0 px. Reported per method: the
+prismdepth's row search (:func:`prismdepth.depth.match.row_search`) runs on it
+as it is: each selected point's span is the row segment from d_max to 0 px,
+with DepthParams' patch, margin, thresholds and refinement (no illumination
+flattening: both images have the same gain). Reported per method: the
 points with a disparity, the density (those points over the pixels with
 ground truth) and bad-1 / bad-2 (fraction of reported points more than 1 / 2
 px from the ground truth), and the time.
@@ -38,7 +40,10 @@ def _score(name, d, gt, ms, candidates=None):
 def main(argv=None) -> int:
     from skimage.data import stereo_motorcycle
 
-    from prismdepth.match import MatchParams, match_along_curves, select_points, texture_score
+    from prismdepth.depth.candidates import select_points, texture_score
+    from prismdepth.depth.corr import MAX_CANDIDATES, integrals
+    from prismdepth.depth.match import MATCH_OK, row_search, search_params
+    from prismdepth.depth.params import DepthParams
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--json", action="store_true")
@@ -64,22 +69,31 @@ def main(argv=None) -> int:
     # prismdepth: texture score, one point per 5x5 cell, ZNCC along the row (x - d_max .. x), reverse check skipped.
     fl = gl.astype(np.float32) / 255.0
     fr = gr.astype(np.float32) / 255.0
-    params = MatchParams(radius_px=6, margin_px=4.0)
+    params = DepthParams()
+    search = search_params(params)
+    # The row search takes spans of at most MAX_CANDIDATES columns; the pair's disparities reach ~200 px, so
+    # the span is cut into windows of that length that overlap by twice the margin, and each point keeps
+    # its best accepted match.
     for label, cell in (("prismdepth-matcher", 5), ("prismdepth-matcher-cell1", 1)):
         t0 = time.perf_counter()
-        score = texture_score(fl, params.radius_px)
+        score = texture_score(fl, params.patch_radius_px)
         mask = np.ones_like(fl, dtype=bool)
-        pts = select_points(score, mask, cell, 0.02).astype(np.float64)
+        pts = select_points(score, mask, cell, params.min_score).astype(np.int64)
         n = pts.shape[0]
-        k = d_max + 1
-        curves = np.empty((n, k, 2))
-        curves[:, :, 0] = pts[:, :1] - np.arange(k)[None, :]
-        curves[:, :, 1] = pts[:, 1:2]
-        m = match_along_curves(fl, fr, pts, curves, params)
+        ii_l, ii_r = integrals(fl), integrals(fr)
+        best_x = np.full(n, np.nan)
+        best_z = np.full(n, -np.inf)
+        span = MAX_CANDIDATES - 2 * int(np.ceil(search.margin_px)) - 2
+        for lo in range(0, d_max + 1, span - 2 * int(np.ceil(search.margin_px))):
+            hi = min(d_max, lo + span)
+            ranges = np.column_stack([pts[:, 0] - hi, pts[:, 0] - lo]).astype(np.float64)
+            x, z, reason, _c = row_search(fl, ii_l, fr, ii_r, pts, ranges, search)
+            better = (reason == MATCH_OK) & (z > best_z)
+            best_x[better], best_z[better] = x[better], z[better]
         ms = 1000 * (time.perf_counter() - t0)
         d = np.full((h, w), np.nan)
-        ok = m.ok & np.isfinite(m.u_px)
-        d[pts[ok, 1].astype(int), pts[ok, 0].astype(int)] = pts[ok, 0] - m.u_px[ok]
+        ok = np.isfinite(best_x)
+        d[pts[ok, 1], pts[ok, 0]] = pts[ok, 0] - best_x[ok]
         rows.append(_score(label, d, gt, ms, candidates=int(n)))
     if args.json:
         print(json.dumps(rows, indent=1))

@@ -6,12 +6,13 @@ the checkout's ``out/bench``; they are made if missing). For each band frame of 
 plane at 980 mm, times in this one process, JIT warm, medians over
 ``--repeat`` runs:
 
-* ``prismdepth``: a whole band frame -- texture score, point selection,
-  matching along the calibrated curves, the reverse (left-right) check and
-  the dense lookup (``depth.depth_band``), and the match + lookup part alone
-  (``depth.match_points``: both searches and the left-right check, then the
-  lookup; ``*_forward_*``: the forward search and the lookup only, the
-  figure earlier rounds quoted); each with one thread (the default) and
+* ``prismdepth``: a whole band frame -- both halves rectified, texture
+  score, point selection, the row searches, the reverse (left-right) check
+  and the dense lookup (``depth.band.depth_band``), and the match + lookup
+  part alone (both rectified halves (one remap each), both row searches and
+  the check, the way back to frame coordinates and the lookup; the texture
+  score and the selection, on the rectified left half, are left out;
+  ``*_forward_*``: without the reverse search); each with one thread (the default) and
   with ``threads=2``; then two worker threads running band frames at once
   (as the daemon does: wall time per band frame), and ``fuse_results`` on
   one cycle;
@@ -30,15 +31,10 @@ memory-mapped) and the peak RSS. ``--json`` prints one object with at least ``pr
 ``opencv_bm_ms``, ``opencv_sgbm_ms``, ``ratio_bm``, ``ratio_sgbm``,
 ``points_per_frame``, ``image``.
 
-``--matcher rows|curves`` times either matcher (``DepthParams.matcher``; default
-its default). For ``rows``, match + lookup is both rectified halves (one remap
-each), both row searches and the check, the way back to frame coordinates and
-the lookup; the texture score and the selection, on the rectified left half,
-are left out as they are for ``curves``. ``--refine-radius-px R`` sets the rows
-matcher's refinement patch (``DepthParams.rows_refine_radius_px``; 6, the
-search's own radius, times it without the larger patch) and
-``--illumination-block-px B`` its local-mean normalisation
-(``DepthParams.rows_illumination_block_px``; 0: off).
+``--refine-radius-px R`` sets the matcher's refinement patch
+(``DepthParams.refine_radius_px``; 6, the search's own radius, times it
+without the larger patch) and ``--illumination-block-px B`` its local-mean
+normalisation (``DepthParams.illumination_block_px``; 0: off).
 """
 
 from __future__ import annotations
@@ -63,15 +59,29 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_accuracy  # noqa: E402  (same renders, same tables)
+from prismdepth.depth.band import _Channel, depth_band, rectified_halves  # noqa: E402
+from prismdepth.depth.candidates import select_row_candidates  # noqa: E402
+from prismdepth.depth.cycle import fuse_results  # noqa: E402
+from prismdepth.depth.lookup import lookup_dense  # noqa: E402
+from prismdepth.depth.match import match_rows  # noqa: E402
+from prismdepth.depth.params import DepthParams  # noqa: E402
+from prismdepth.formats.bands import BANDS, band_channel  # noqa: E402
+from prismdepth.formats.capture import read_capture_set  # noqa: E402
+from prismdepth.formats.tables import load_tables  # noqa: E402
 
-from prismdepth.calib import band_channel  # noqa: E402
-from prismdepth.capture import read_capture_set  # noqa: E402
-from prismdepth.depth import (DepthParams, _affines, _band_cache, _Channel, _inverse2, _sample,  # noqa: E402
-                              depth_band, fuse_results, match_points, match_rows, rectified_halves,
-                              select_candidates, select_row_candidates)
-from prismdepth.lookup import lookup_dense  # noqa: E402
-from prismdepth.match import match_along_curves  # noqa: E402
-from prismdepth.tables import load_tables  # noqa: E402
+
+def _calibrated_rows(t, shape: tuple[int, int], pad: int) -> slice:
+    """The frame rows whose pixels have four calibrated grid nodes around them, widened by ``pad``."""
+    g = t.grid
+    ok = np.isfinite(t.disp0)
+    quad = ok[:-1, :-1] & ok[1:, :-1] & ok[:-1, 1:] & ok[1:, 1:]
+    v, u = np.mgrid[0:shape[0], 0:shape[1]]
+    fu, fv = (u - g.u0) / g.step, (v - g.v0) / g.step
+    inside = (fu >= 0) & (fv >= 0) & (fu < g.nu - 1) & (fv < g.nv - 1)
+    mask = np.zeros(shape, dtype=bool)
+    mask[inside] = quad[fv[inside].astype(int), fu[inside].astype(int)]
+    rows = np.flatnonzero(mask.any(axis=1))
+    return slice(max(0, rows[0] - pad), rows[-1] + pad + 1) if rows.size else slice(0, 0)
 
 
 def _median_ms(fn, repeat: int) -> float:
@@ -117,12 +127,10 @@ def main(argv=None) -> int:
     parser.add_argument("--work", default=str(bench_accuracy.DEFAULT_WORK))
     parser.add_argument("--scene", default="plane-980")
     parser.add_argument("--repeat", type=int, default=15)
-    parser.add_argument("--matcher", choices=("curves", "rows"), default=DepthParams().matcher,
-                        help="DepthParams.matcher (default: its default)")
-    parser.add_argument("--refine-radius-px", type=int, default=DepthParams().rows_refine_radius_px,
-                        help="DepthParams.rows_refine_radius_px (default: its default)")
-    parser.add_argument("--illumination-block-px", type=int, default=DepthParams().rows_illumination_block_px,
-                        help="DepthParams.rows_illumination_block_px (default: its default; 0 off)")
+    parser.add_argument("--refine-radius-px", type=int, default=DepthParams.refine_radius_px,
+                        help="DepthParams.refine_radius_px (default: its default)")
+    parser.add_argument("--illumination-block-px", type=int, default=DepthParams.illumination_block_px,
+                        help="DepthParams.illumination_block_px (default: its default; 0 off)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     warnings.simplefilter("ignore", RuntimeWarning)
@@ -136,11 +144,10 @@ def main(argv=None) -> int:
     load_ms = 1000 * (time.perf_counter() - t0)
     cs = read_capture_set(root / "scenes" / args.scene)
     frames = cs.scene_cycles()[0]
-    params = DepthParams(matcher=args.matcher, rows_refine_radius_px=args.refine_radius_px,
-                         rows_illumination_block_px=args.illumination_block_px)
-    result: dict = {"image": f"{cs.width}x{cs.height}", "rig": args.rig, "scene": args.scene, "matcher": args.matcher,
-                    "rows_refine_radius_px": args.refine_radius_px,
-                    "rows_illumination_block_px": args.illumination_block_px,
+    params = DepthParams(refine_radius_px=args.refine_radius_px, illumination_block_px=args.illumination_block_px)
+    result: dict = {"image": f"{cs.width}x{cs.height}", "rig": args.rig, "scene": args.scene,
+                    "refine_radius_px": args.refine_radius_px,
+                    "illumination_block_px": args.illumination_block_px,
                     "machine": f"{platform.machine()}, {os.cpu_count()} cores", "repeat": args.repeat,
                     "table_load_ms": load_ms, "bands": {}}
     cache: dict = {}
@@ -150,37 +157,22 @@ def main(argv=None) -> int:
         channel = band_channel(image, band)
         frame_ms = _median_ms(lambda: depth_band(tables, band, image, params, cache), args.repeat)
         frame2_ms = _median_ms(lambda: depth_band(tables, band, image, params, cache, threads=2), args.repeat)
-        c = _band_cache(t, channel.shape, params, cache)
-        if args.matcher == "rows":
-            # match + lookup = both rectified halves, both row searches and the check, back to the frame,
-            # the lookup; the texture score and the selection (on the rectified left half) are not in it.
-            ch = _Channel(image, band, full=True)
-            rect, left, right = rectified_halves(t, ch, params, cache)
-            xy = select_row_candidates(rect, left, params)
-            n_candidates = len(xy)
+        # match + lookup = both rectified halves, both row searches and the check, back to the frame,
+        # the lookup; the texture score and the selection (on the rectified left half) are not in it.
+        ch = _Channel(image, band, full=True)
+        rect, left, right = rectified_halves(t, ch, params, cache)
+        xy = select_row_candidates(rect, left, params)
+        n_candidates = len(xy)
 
-            def match_lookup(threads=1):
-                _rect, lh, rh = rectified_halves(t, ch, params, cache)
-                p_uv, m, ok = match_rows(t, rect, lh, rh, xy, params, cache, threads)
-                lookup_dense(t, p_uv[ok, 0], p_uv[ok, 1], m.u_px[ok] - p_uv[ok, 0])
+        def match_lookup(threads=1):
+            _rect, lh, rh = rectified_halves(t, ch, params, cache)
+            p_uv, m, ok = match_rows(t, rect, lh, rh, xy, params, cache, threads)
+            lookup_dense(t, p_uv[ok, 0], p_uv[ok, 1], m.u_px[ok] - p_uv[ok, 0])
 
-            def forward_lookup():
-                _rect, lh, rh = rectified_halves(t, ch, params, cache)
-                p_uv, m, ok = match_rows(t, rect, lh, rh, xy, dataclasses.replace(params, lr_check=False), cache)
-                lookup_dense(t, p_uv[ok, 0], p_uv[ok, 1], m.u_px[ok] - p_uv[ok, 0])
-        else:
-            pts = select_candidates(t, channel, params, cache)
-            n_candidates = len(pts)
-            curves = _sample(c.epi, t.grid, pts)
-            aff = _inverse2(_affines(c.jac, t.grid, pts))
-
-            def match_lookup(threads=1):
-                m, ok = match_points(t, channel, pts, params, cache, threads)
-                lookup_dense(t, pts[ok, 0], pts[ok, 1], m.u_px[ok] - pts[ok, 0])
-
-            def forward_lookup():
-                m = match_along_curves(channel, channel, pts, curves, params.match, src_affine=aff)
-                lookup_dense(t, pts[m.ok, 0], pts[m.ok, 1], m.u_px[m.ok] - pts[m.ok, 0])
+        def forward_lookup():
+            _rect, lh, rh = rectified_halves(t, ch, params, cache)
+            p_uv, m, ok = match_rows(t, rect, lh, rh, xy, dataclasses.replace(params, lr_check=False), cache)
+            lookup_dense(t, p_uv[ok, 0], p_uv[ok, 1], m.u_px[ok] - p_uv[ok, 0])
 
         match_ms = _median_ms(match_lookup, args.repeat)
         match2_ms = _median_ms(lambda: match_lookup(2), args.repeat)
@@ -196,13 +188,13 @@ def main(argv=None) -> int:
         shift = int(np.floor(d_min)) - margin
         width = c1 - c0
         img8 = np.clip(channel * 255.0, 0, 255).astype(np.uint8)
-        rows = c.roi[0]  # the calibrated rows, with the patch's reach: no point is matched outside them
+        rows = _calibrated_rows(t, channel.shape, params.patch_radius_px + 2)  # no point is matched outside them
         left = np.ascontiguousarray(img8[rows, c0:c1])
         right = np.ascontiguousarray(img8[rows, c0 + shift:c0 + shift + width + 16])
         left = np.ascontiguousarray(np.pad(left, ((0, 0), (0, right.shape[1] - left.shape[1])), mode="edge"))
         # StereoBM wants the match at x - disparity in its second image: the
         # right half's crop goes first.
-        block = 2 * params.match.radius_px + 1
+        block = 2 * params.patch_radius_px + 1
         bm = cv2.StereoBM_create(numDisparities=16, blockSize=block)
         sgbm = cv2.StereoSGBM_create(minDisparity=0, numDisparities=16, blockSize=block, P1=8 * block * block,
                                      P2=32 * block * block, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
@@ -227,7 +219,7 @@ def main(argv=None) -> int:
                                  **cpu}
     # Two daemon-style workers: two band frames at once, one thread each (depth_band releases the GIL).
     images = {band: cs.load_image(entries[0]) for band, entries in frames.items()}
-    jobs = [b for b in ("red", "green", "blue") if b in images] * 2
+    jobs = [b for b in BANDS if b in images] * 2
     with ThreadPoolExecutor(max_workers=2) as pool:
         def two_workers():
             list(pool.map(lambda b: depth_band(tables, b, images[b], params, cache), jobs))

@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "daemon"))
-from prismdepth.wire import PointsMessage, decode_points, encode_points  # noqa: E402
-from prismdepth.zenoh_io import Outlet, ZenohSettings, open_session  # noqa: E402
+from prismdepth.formats.wire import PointsMessage, decode_points, encode_points  # noqa: E402
+from prismdepth.runtime.outlet import Outlet, ZenohSettings, open_session  # noqa: E402
 
 
 def _median_us(fn, runs: int) -> float:

@@ -1,39 +1,17 @@
-"""Shared fixtures: the packaged rig, small render sizes, seeded generators.
+"""Shared fixtures: the packaged rig, seeded generators, a small calibration and scene built once.
 
-Renders at the full 1640x1232 take seconds each, so tests use reduced sizes
-(same field of view) wherever the size does not matter.
+The constants and helpers the test modules import are in ``helpers.py`` (a
+conftest is not imported by name); the numpy twins of the kernels are in
+``reference.py``. ``pyproject.toml`` puts this directory on ``sys.path``.
 """
 
 from __future__ import annotations
 
-import threading
-import time
-
 import numpy as np
 import pytest
-from gpiozero.pins.mock import MockPin
 
-from prismdepth.rig import load_rig
-
-#: The three LED tables every rig file needs; the rest of a rig file is optional.
-LEDS = """
-[leds.red]
-centre_nm = 625.0
-fwhm_nm = 18.0
-
-[leds.green]
-centre_nm = 525.0
-fwhm_nm = 32.0
-
-[leds.blue]
-centre_nm = 465.0
-fwhm_nm = 22.0
-"""
-
-#: Half the sensor size: dots of 10 mm at 600-1200 mm are 6-11 px across.
-HALF = (820, 616)
-#: A fifth of the sensor size, for tests about geometry rather than detail.
-SMALL = (328, 246)
+from helpers import CALIB_Z, HALF
+from prismdepth.optics.rig import load_rig
 
 
 @pytest.fixture(scope="session")
@@ -48,10 +26,6 @@ def rng(request):
     import zlib
 
     return np.random.default_rng(zlib.crc32(request.node.nodeid.encode()))
-
-
-#: Distances of the small test calibration (820x616 renders of the default rig).
-CALIB_Z = (600.0, 750.0, 900.0, 1050.0, 1200.0)
 
 
 def _read_only(root):
@@ -70,8 +44,8 @@ def small_calibration(tmp_path_factory, rig):
     """
     from types import SimpleNamespace
 
-    from prismdepth.calibrate import run_calibration
-    from prismdepth.simulate import simulate_calibration
+    from prismdepth.calib.run import run_calibration
+    from prismdepth.sim.simulate import simulate_calibration
 
     root = tmp_path_factory.mktemp("small-calibration")
     captures = root / "captures"
@@ -102,9 +76,9 @@ def small_scene(tmp_path_factory, rig):
     """
     from types import SimpleNamespace
 
-    from prismdepth.capture import read_capture_set
-    from prismdepth.scene import load_scene
-    from prismdepth.simulate import simulate_scene
+    from prismdepth.formats.capture import read_capture_set
+    from prismdepth.sim.scene import load_scene
+    from prismdepth.sim.simulate import simulate_scene
 
     root = tmp_path_factory.mktemp("small-scene")
     cs = simulate_scene(rig, load_scene("default"), root / "scene", width=HALF[0], height=HALF[1], seed=5,
@@ -116,39 +90,21 @@ def small_scene(tmp_path_factory, rig):
     return SimpleNamespace(captures=root / "scene", truth_xyz_mm=truth)
 
 
-class BreakablePin(MockPin):
-    """A MockPin whose writes fail once ``broken`` is set, as an lgpio pin does when its chip goes away.
-
-    ``broken`` is shared by every such pin: a test that sets it clears it again when done.
-    """
-
-    broken = threading.Event()
-
-    def _set_state(self, value):
-        if BreakablePin.broken.is_set():
-            raise OSError(5, "GPIO chip went away")
-        super()._set_state(value)
-
-
-def wait_for(predicate, timeout_s: float = 10.0, poll_s: float = 0.01) -> bool:
-    """Poll ``predicate`` until it is true or ``timeout_s`` passes; its last value (be generous: the machine
-    is shared)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(poll_s)
-    return bool(predicate())
-
-
-def z_errors(u, v, z_mm, truth_xyz_mm):
-    """|dZ|/Z of points against a per-pixel truth (NaN truth skipped)."""
-    zt = truth_xyz_mm[np.rint(v).astype(int), np.rint(u).astype(int), 2]
-    ok = np.isfinite(zt)
-    return np.abs(np.asarray(z_mm)[ok] - zt[ok]) / zt[ok]
-
-
 @pytest.fixture(scope="session")
 def sim_cache(tmp_path_factory):
     """Where sim cameras of every test keep their band renders (rendered once per session)."""
     return tmp_path_factory.mktemp("sim-renders")
+
+
+@pytest.fixture(scope="session")
+def plane_sets(rig, tmp_path_factory):
+    """Textured planes at 820 and 1130 mm (between the calibration's distances) and 1450 mm (beyond), half size."""
+    from prismdepth.sim.scene import plane_scene
+    from prismdepth.sim.simulate import simulate_scene
+
+    root = tmp_path_factory.mktemp("planes")
+    out = {}
+    for z in (820.0, 1130.0, 1450.0):
+        out[z] = simulate_scene(rig, plane_scene(z), root / f"plane-{z:g}", width=HALF[0], height=HALF[1],
+                                seed=int(z), progress=None)
+    return out

@@ -12,13 +12,15 @@ import warnings
 
 import numpy as np
 
+from prismdepth.depth.corr import FLAT_ABS_STD, FLAT_REL_STD
+from prismdepth.depth.match import MATCH_DST_OUTSIDE, MATCH_NAN, MATCH_OK, MATCH_OUT_OF_RANGE, REFINE_TOLERANCE_PX
 
 # ---------------------------------------------------------------------------
-# prismdepth.match
+# prismdepth.depth.candidates and prismdepth.depth.corr
 
 
 def select_points_reference(score, mask, cell_px, min_score):
-    """Twin of :func:`prismdepth.match.select_points`: (N, 2) int32 ``(u, v)``, blocks in raster order."""
+    """Twin of :func:`prismdepth.depth.candidates.select_points`: (N, 2) int32 ``(u, v)``, blocks in raster order."""
     score = np.asarray(score, dtype=np.float32)
     mask = np.asarray(mask, dtype=bool)
     height, width = score.shape
@@ -36,202 +38,21 @@ def select_points_reference(score, mask, cell_px, min_score):
     return np.array(out, dtype=np.int32).reshape(-1, 2)
 
 
-def _patch_inside_reference(img, u, v, r):
-    height, width = img.shape
-    return u - r >= 0 and v - r >= 0 and u + r <= width - 1 and v + r <= height - 1
-
-
-def _bilinear_patch_reference(img, u, v, r):
-    """The (2r+1, 2r+1) patch of ``img`` centred on (u, v), bilinear, float64."""
-    height, width = img.shape
-    x0, y0 = math.floor(u), math.floor(v)
-    # On the last column/row the tap pair before it is used (weight 1 on the last pixel).
-    if x0 + r >= width - 1:
-        x0 -= 1
-    if y0 + r >= height - 1:
-        y0 -= 1
-    fx, fy = u - x0, v - y0
-    rows = np.arange(y0 - r, y0 + r + 1)[:, None]
-    cols = np.arange(x0 - r, x0 + r + 1)[None, :]
-    img = img.astype(np.float64)
-    return ((1 - fy) * ((1 - fx) * img[rows, cols] + fx * img[rows, cols + 1])
-            + fy * ((1 - fx) * img[rows + 1, cols] + fx * img[rows + 1, cols + 1]))
-
-
-def warped_patch_reference(img, u, v, r, affine):
-    """The (2r+1, 2r+1) patch of ``img`` sampled bilinearly at (u, v) + A (dx, dy), float64; None if it leaves ``img``.
-
-    Twin of the warped branch of ``prismdepth.match._source_patch`` (before
-    normalisation): ``A = [[a0, a1], [a2, a3]]`` maps the patch offsets
-    (dx, dy) in [-r, r]^2 to ``img``; the parallelogram's corners must lie
-    at least ``_SRC_EDGE_PX`` inside the image's last column and row.
-    """
-    from prismdepth.match import _SRC_EDGE_PX
-
-    a0, a1, a2, a3 = (float(x) for x in affine)
-    height, width = img.shape
-    ext_u, ext_v = r * (abs(a0) + abs(a1)), r * (abs(a2) + abs(a3))
-    if not (u - ext_u >= _SRC_EDGE_PX and v - ext_v >= _SRC_EDGE_PX and u + ext_u < width - 1 - _SRC_EDGE_PX
-            and v + ext_v < height - 1 - _SRC_EDGE_PX):
-        return None
-    oy, ox = np.mgrid[-r:r + 1, -r:r + 1].astype(np.float64)
-    su = u + a0 * ox + a1 * oy
-    sv = v + a2 * ox + a3 * oy
-    x0, y0 = np.floor(su).astype(int), np.floor(sv).astype(int)
-    fx, fy = su - x0, sv - y0
-    img = img.astype(np.float64)
-    return ((1 - fy) * ((1 - fx) * img[y0, x0] + fx * img[y0, x0 + 1])
-            + fy * ((1 - fx) * img[y0 + 1, x0] + fx * img[y0 + 1, x0 + 1]))
-
-
-def _is_flat_reference(patch):
-    from prismdepth.match import FLAT_ABS_STD, FLAT_REL_STD
-
-    return patch.std() <= FLAT_REL_STD * abs(patch.mean()) + FLAT_ABS_STD
-
-
-def _zncc_reference(a, b):
-    a = a - a.mean()
-    b = b - b.mean()
-    return float((a * b).sum() / math.sqrt((a * a).sum() * (b * b).sum()))
-
-
-def _curve_point_reference(curve, s):
-    """(u, v, t) at arc length ``s`` along the polyline ``curve`` (K, 2), extended along its end segments."""
-    seg = np.hypot(*np.diff(curve, axis=0).T)  # (K-1,)
-    cum = np.concatenate([[0.0], np.cumsum(seg)])
-    n_seg = len(seg)
-    if s < 0:
-        k = int(np.flatnonzero(seg > 0)[0])
-        return (*(curve[0] + s * (curve[k + 1] - curve[k]) / seg[k]), s / seg[k])
-    if s > cum[-1]:
-        k = int(np.flatnonzero(seg > 0)[-1])
-        f = (s - cum[-1]) / seg[k]
-        return (*(curve[-1] + f * (curve[k + 1] - curve[k])), n_seg + f)
-    k = min(int(np.searchsorted(cum[1:], s, side="left")), n_seg - 1)  # first k with s <= cum[k+1]
-    f = min((s - cum[k]) / seg[k], 1.0) if seg[k] > 0 else 0.0
-    return (*(curve[k] + f * (curve[k + 1] - curve[k])), k + f)
-
-
-def zncc_along_curve_reference(src, dst, pt_uv, curve_uv, params, affine=None):
-    """Twin of :func:`prismdepth.match.match_along_curves` for ONE point.
-
-    ``affine`` (4,) is the point's row of ``src_affine`` (None: a square
-    patch). Returns ``(u, v, t, score, ok)`` as the kernel fills them (NaN
-    where the kernel leaves NaN), and the profile's curvature at its best sample (per px^2 of arc length;
-    NaN for a point rejected before the sub-pixel stage).
-    """
-    r = params.radius_px
-    nan = (math.nan, math.nan, math.nan, math.nan, False, math.nan)
-    pt_uv = np.asarray(pt_uv, dtype=np.float64)
-    curve = np.asarray(curve_uv, dtype=np.float64)
-    if np.isnan(pt_uv).any() or np.isnan(curve).any():
-        return nan
-    total = float(np.hypot(*np.diff(curve, axis=0).T).sum())
-    if not total > 0:
-        return nan
-    if affine is not None and tuple(affine) != (1.0, 0.0, 0.0, 1.0):
-        a = warped_patch_reference(src, *pt_uv, r, affine)
-        if a is None:
-            return nan
-    else:
-        if not _patch_inside_reference(src, *pt_uv, r):
-            return nan
-        a = _bilinear_patch_reference(src, *pt_uv, r)
-    if _is_flat_reference(a):
-        return nan
-
-    def zncc_at(u, v):
-        b = _bilinear_patch_reference(dst, u, v, r)
-        return 0.0 if _is_flat_reference(b) else _zncc_reference(a, b)
-
-    # Candidates every step of arc length, centred on the curve, reaching margin beyond both ends.
-    n_cand = math.floor((total + 2 * params.margin_px) / params.step_px + 1e-9) + 1
-    s_cand = 0.5 * (total - (n_cand - 1) * params.step_px) + params.step_px * np.arange(n_cand)
-    scores = np.full(n_cand, np.nan)
-    for j, s in enumerate(s_cand):
-        u, v, _ = _curve_point_reference(curve, s)
-        if _patch_inside_reference(dst, u, v, r):
-            scores[j] = zncc_at(u, v)
-    valid = ~np.isnan(scores)
-    if not valid.any():
-        return nan
-    j = int(np.argmax(np.where(valid, scores, -np.inf)))
-    best = scores[j]
-    rejected = (math.nan, math.nan, math.nan, best, False, math.nan)
-    if j == 0 or j == n_cand - 1:
-        return rejected  # still rising at the end of the search
-    if not (valid[j - 1] and valid[j + 1]):
-        return rejected
-    if best < params.min_zncc:
-        return rejected
-    # Uniqueness: any other local maximum of the valid profile.
-    for i in range(n_cand):
-        if i == j or not valid[i]:
-            continue
-        left_ok = i == 0 or not valid[i - 1] or scores[i] > scores[i - 1]
-        right_ok = i == n_cand - 1 or not valid[i + 1] or scores[i] >= scores[i + 1]
-        if left_ok and right_ok and scores[i] > params.uniqueness * best:
-            return rejected
-
-    def vertex(f_m, f_0, f_p):
-        curv = f_m - 2 * f_0 + f_p
-        return 0.5 * (f_m - f_p) / curv if curv < 0 else 0.0
-
-    s_peak = s_cand[j] + float(np.clip(vertex(scores[j - 1], best, scores[j + 1]), -0.5, 0.5)) * params.step_px
-    curvature = (scores[j - 1] - 2 * best + scores[j + 1]) / params.step_px**2
-    rejected = (math.nan, math.nan, math.nan, best, False, curvature)
-    score = best
-    h = params.refine_px
-    if h > 0:
-        fine = [_curve_point_reference(curve, s_peak + d)[:2] for d in (-h, 0.0, h)]
-        if not all(_patch_inside_reference(dst, u, v, r) for u, v in fine):
-            return rejected
-        g = [zncc_at(u, v) for u, v in fine]
-        s_peak += float(np.clip(vertex(*g), -1.0, 1.0)) * h
-        score = max(best, *g)
-    if not 0 <= s_peak <= total:
-        return (math.nan, math.nan, math.nan, score, False, curvature)  # the peak is in the margin
-    u, v, t = _curve_point_reference(curve, s_peak)
-    return u, v, float(np.clip(t, 0, len(curve) - 1)), score, True, curvature
-
-
-def box_sums_reference(img, x_org, y_org, size, shape):
-    """Twin of ``prismdepth.match._box_kernel``: (Hb, Wb, 6) float64 window sums, top-left at (x_org + x, y_org + y).
-
-    The six sums, over the window's pixels q: D, D^2, D(q) D(q+ex), D(q) D(q+ey),
-    D(q) D(q+ex+ey), D(q+ex) D(q+ey); pixels outside the image are 0.
-    """
-    height, width = img.shape
-    hb, wb = shape
-    pad = np.zeros((height + 2 * size + 2, width + 2 * size + 2))
-    o = size  # image pixel (y, x) sits at pad[y + o, x + o]
-    pad[o:o + height, o:o + width] = img
-    out = np.zeros((hb, wb, 6))
-    for y in range(hb):
-        for x in range(wb):
-            ys, xs = y_org + y + o, x_org + x + o
-            d = pad[ys:ys + size, xs:xs + size]
-            dr = pad[ys:ys + size, xs + 1:xs + size + 1]
-            dd = pad[ys + 1:ys + size + 1, xs:xs + size]
-            ddr = pad[ys + 1:ys + size + 1, xs + 1:xs + size + 1]
-            out[y, x] = [d.sum(), (d * d).sum(), (d * dr).sum(), (d * dd).sum(), (d * ddr).sum(), (dr * dd).sum()]
-    return out
-
-
-def corr_rows_reference(dl, dl_off, ldw, a, size, n_rows, width):
-    """Twin of ``prismdepth.match._corr_rows``: (n_rows, width) correlations of the size x size taps ``a``."""
-    out = np.zeros((n_rows, width))
-    taps = np.asarray(a, dtype=np.float64).reshape(size, size)
-    for rr in range(n_rows):
-        for x in range(width):
-            rows = [dl[dl_off + (rr + dy) * ldw + x:dl_off + (rr + dy) * ldw + x + size] for dy in range(size)]
-            out[rr, x] = (taps * np.asarray(rows, dtype=np.float64)).sum()
+def row_corr_reference(dl, dl_off, ldw, a, a_off, a_ld, a_mean, a_scale, size, width):
+    """Twin of ``prismdepth.depth.corr._row_corr``: ``width`` correlations of one row of ``dl`` (flat, rows
+    ``ldw`` apart) with the patch of ``a`` at ``a_off`` (rows ``a_ld`` apart), less ``a_mean``, times ``a_scale``."""
+    dl = np.asarray(dl, dtype=np.float64)
+    a = np.asarray(a, dtype=np.float64)
+    patch = np.array([[a[a_off + dy * a_ld + dx] for dx in range(size)] for dy in range(size)]) - a_mean
+    out = np.empty(width)
+    for x in range(width):
+        win = np.array([[dl[dl_off + dy * ldw + dx + x] for dx in range(size)] for dy in range(size)])
+        out[x] = a_scale * float((patch * win).sum())
     return out
 
 
 # ---------------------------------------------------------------------------
-# prismdepth.fuse: the neighbour searches (the Python loops the kernels replaced)
+# prismdepth.depth.fuse: the neighbour searches (the Python loops the kernels replaced)
 
 
 def _grid_index_reference(xy, cell):
@@ -318,11 +139,11 @@ def median_spacing_reference(xy, sample=1024):
 
 
 # ---------------------------------------------------------------------------
-# prismdepth.edges: the depth-edge guard's neighbour count, every pair (no cells)
+# prismdepth.depth.edges: the depth-edge guard's neighbour count, every pair (no cells)
 
 
 def edge_conflicts_reference(q_uv, q_z, ref_uv, ref_z, radius, tol_rel):
-    """Twin of :func:`prismdepth.edges.edge_conflicts`: per query, the references within ``radius`` (px)
+    """Twin of :func:`prismdepth.depth.edges.edge_conflicts`: per query, the references within ``radius`` (px)
     whose depth differs from the query's by more than ``tol_rel * |z|``; non-finite positions have no
     neighbours, NaN depths never count."""
     q_uv = np.asarray(q_uv, dtype=np.float64).reshape(-1, 2)
@@ -345,7 +166,8 @@ def edge_conflicts_reference(q_uv, q_z, ref_uv, ref_z, radius, tol_rel):
 
 
 def texture_score_reference(img, radius_px):
-    """Twin of ``prismdepth.match.texture_score`` (a numba kernel): OpenCV's Sobel and box filters, then numpy."""
+    """Twin of ``prismdepth.depth.candidates.texture_score`` (a numba kernel): OpenCV's Sobel and box filters,
+    then numpy."""
     import cv2
 
     img = np.asarray(img, dtype=np.float32)
@@ -365,7 +187,7 @@ def texture_score_reference(img, radius_px):
 
 
 def combine_rows_reference(z, sig, reject_sigma):
-    """Twin of ``prismdepth.fuse._combine_kernel``: (z_f, sigma, n_bands) per row, in numpy."""
+    """Twin of ``prismdepth.depth.fuse._combine_kernel``: (z_f, sigma, n_bands) per row, in numpy."""
     with np.errstate(all="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows
         med = np.nanmedian(z, axis=1)
@@ -386,7 +208,7 @@ def combine_rows_reference(z, sig, reject_sigma):
 
 
 # ---------------------------------------------------------------------------
-# prismdepth.rowmatch: around the searches (the numpy the kernels replaced)
+# prismdepth.depth.match: around the searches (the numpy the kernels replaced)
 
 
 def row_spans_reference(rect, pts_xy):
@@ -412,7 +234,7 @@ def curve_param_reference(s_k, s):
 
 def frame_matches_reference(rect, pts_xy, x_match, s_k, epi, grid):
     """rowmatch.frame_matches: the points' frame (u, v), the match's curve parameter and frame position."""
-    from prismdepth.lookup import _sample  # the tables' bilinear read (its own twin is lattice.bilinear)
+    from prismdepth.depth.lookup import _sample  # the tables' bilinear read (its own twin is lattice.bilinear)
 
     x = pts_xy[:, 0].astype(np.float64)
     pts = rect.to_frame(x, pts_xy[:, 1].astype(np.float64))
@@ -422,3 +244,123 @@ def frame_matches_reference(rect, pts_xy, x_match, s_k, epi, grid):
     w = (t - k0)[:, None]
     rows = np.arange(pts.shape[0])
     return pts, t, curves[rows, k0] * (1 - w) + curves[rows, k0 + 1] * w
+
+
+def integrals_numpy(img):
+    """Plain-numpy twin of :func:`prismdepth.depth.corr.integrals`."""
+    a = np.asarray(img, dtype=np.float64)
+    prod = np.empty_like(a)
+    prod[:, :-1] = a[:, :-1] * a[:, 1:]
+    prod[:, -1] = prod[:, -2] if a.shape[1] > 1 else 0.0
+    out = np.zeros((3, a.shape[0] + 1, a.shape[1] + 1))
+    for q, v in enumerate((a, a * a, prod)):
+        out[q, 1:, 1:] = v.cumsum(axis=0).cumsum(axis=1)
+    return out
+
+
+def row_search_numpy(src, dst, pts_xy, ranges, search):
+    """Plain-numpy twin of :func:`prismdepth.depth.match.row_search`: every patch sampled and correlated directly
+    (slow); ``search`` a :class:`~prismdepth.depth.match.SearchParams`.
+
+    It does not model the kernel's SIMD overrun: within 8 px of ``dst``'s right
+    edge the kernel reports ``MATCH_DST_OUTSIDE`` where this one matches (the
+    rectification's mask keeps points away from there).
+    """
+    r = search.radius_px
+    rb = search.refine_radius_px
+    margin = search.margin_px
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    n = len(pts_xy)
+    out_x = np.full(n, np.nan)
+    score = np.full(n, np.nan, dtype=np.float32)
+    reason = np.zeros(n, dtype=np.int8)
+    curv = np.full(n, np.nan)
+
+    def zncc(a, p):
+        a = a - a.mean()
+        b = p - p.mean()
+        bb = (b * b).sum()
+        lim = FLAT_REL_STD * abs(p.mean()) + FLAT_ABS_STD  # the kernel's _is_flat
+        if bb <= max(1e-12 * b.size, b.size * lim * lim):
+            return 0.0
+        return float((a * b).sum() / np.sqrt((a * a).sum() * bb))
+
+    def patch_at(xf, y, r=r):
+        x0 = int(math.floor(xf))
+        w = xf - x0
+        p0 = dst[y - r:y + r + 1, x0 - r:x0 + r + 1]
+        if w == 0.0:
+            return p0
+        return (1 - w) * p0 + w * dst[y - r:y + r + 1, x0 - r + 1:x0 + r + 2]
+
+    def flat(a):
+        return a.std() <= FLAT_REL_STD * abs(a.mean()) + FLAT_ABS_STD
+
+    def refine_step(a, xc, y, rr, fine):  # the kernel's _refine_step
+        g = [zncc(a, patch_at(xc + h * fine, y, rr)) for h in (-1, 0, 1)]
+        c2 = g[0] - 2 * g[1] + g[2]
+        return (float(np.clip(0.5 * (g[0] - g[2]) / c2, -1, 1)) if c2 < 0 else 0.0) * fine, max(g)
+
+    for i, ((x, y), (c_lo, c_hi)) in enumerate(zip(pts_xy, ranges)):
+        if not np.isfinite(c_lo) or not np.isfinite(c_hi) or not c_hi > c_lo:
+            reason[i] = MATCH_NAN
+            continue
+        if x < r or y < r or x + r >= src.shape[1] or y + r >= src.shape[0]:
+            reason[i] = 2
+            continue
+        a = src[y - r:y + r + 1, x - r:x + r + 1]
+        if flat(a):
+            reason[i] = 3
+            continue
+        j0, j1 = int(math.ceil(c_lo - margin)), int(math.floor(c_hi + margin))
+        if j1 - j0 + 1 < 3:
+            reason[i] = MATCH_OUT_OF_RANGE
+            continue
+        if j0 - r < 0 or j1 + r >= dst.shape[1] or y + r >= dst.shape[0]:
+            reason[i] = MATCH_DST_OUTSIDE
+            continue
+        prof = np.array([zncc(a, patch_at(float(cx), y)) for cx in range(j0, j1 + 1)])
+        jb = int(np.argmax(prof))
+        best = prof[jb]
+        score[i] = best
+        if jb in (0, len(prof) - 1):
+            reason[i] = 5
+            continue
+        if best < search.min_zncc:
+            reason[i] = 6
+            continue
+        peaks = [prof[j] for j in range(len(prof)) if j != jb and (j == 0 or prof[j] > prof[j - 1])
+                 and (j == len(prof) - 1 or prof[j] >= prof[j + 1])]
+        if peaks and max(peaks) > search.uniqueness * best:
+            reason[i] = 7
+            continue
+        c = prof[jb - 1] - 2 * best + prof[jb + 1]
+        curv[i] = c
+        delta = float(np.clip(0.5 * (prof[jb - 1] - prof[jb + 1]) / c, -0.5, 0.5)) if c < 0 else 0.0
+        xp = j0 + jb + delta
+        fine = search.refine_px
+        if fine > 0:
+            step, g_best = refine_step(a, xp, y, r, fine)
+            xp += step
+            score[i] = max(best, g_best)
+        k0 = int(math.floor(xp)) - 3  # the kernel's eight columns of the larger patch
+        a_big = src[y - rb:y + rb + 1, x - rb:x + rb + 1]
+        if (fine > 0 and rb > r and x - rb >= 0 and y - rb >= 0 and x + rb < src.shape[1] and y + rb < src.shape[0]
+                and k0 - rb >= 0 and k0 + 8 + rb < dst.shape[1] and y + rb < dst.shape[0] and not flat(a_big)):
+            x_big = xp
+            for _ in range(search.refine_iterations):
+                if x_big - fine < k0 or x_big + fine >= k0 + 7:
+                    break
+                step, _g_best = refine_step(a_big, x_big, y, rb, fine)
+                x_big += step
+                if abs(step) < REFINE_TOLERANCE_PX:
+                    break
+            if abs(x_big - xp) <= search.refine_max_shift_px:
+                xp = x_big
+        if xp < c_lo or xp > c_hi:
+            reason[i] = 5
+            continue
+        out_x[i] = xp
+        reason[i] = MATCH_OK
+    return out_x, score, reason, curv

@@ -47,7 +47,7 @@ time.sleep(120)
         child = int(parent.stdout.readline())
         deadline = time.monotonic() + 60
         # Wait until the launcher has asked for the signal and exec'd prismdepth.
-        while b"prismdepth.cli" not in Path(f"/proc/{child}/cmdline").read_bytes():
+        while b"-m\0prismdepth\0" not in Path(f"/proc/{child}/cmdline").read_bytes():
             assert time.monotonic() < deadline, log.read_text()
             time.sleep(0.05)
         assert _state(child) not in (None, "Z")

@@ -182,7 +182,7 @@ def installed_root(tmp_path_factory):
 
 
 def test_installer_places_unit_config_and_venv(installed_root):
-    from prismdepth.config import default_config_text
+    from prismdepth.runtime.config import default_config_text
 
     root, output, placed = installed_root
     assert placed["/etc/systemd/system/prismdepth.service"] == UNIT.read_bytes()
@@ -194,7 +194,7 @@ def test_installer_places_unit_config_and_venv(installed_root):
     # The venv runs its own copy of the package (not the checkout's editable one).
     _, env = installer_env()
     where = subprocess.run(
-        [str(venv / "bin" / "python"), "-c", "import prismdepth.sdnotify as m; print(m.__file__)"],
+        [str(venv / "bin" / "python"), "-c", "import prismdepth.runtime.sdnotify as m; print(m.__file__)"],
         capture_output=True, text=True, timeout=60, env=dict(os.environ, **env), cwd="/",
     )
     assert where.returncode == 0, where.stderr

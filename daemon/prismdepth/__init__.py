@@ -1,10 +1,10 @@
 """prismdepth: depth from one camera, a right-angle prism and three LEDs.
 
-The data flow, one module per stage: :mod:`~prismdepth.optics` (pure ray
-optics), :mod:`~prismdepth.rig` (the rig description), :mod:`~prismdepth.scene`
-and :mod:`~prismdepth.render` (the simulated rig), :mod:`~prismdepth.capture`
-(the ``prismdepth.capture/1`` interchange format), :mod:`~prismdepth.design`
-(design figures of a rig) and :mod:`~prismdepth.cli` (the ``prismdepth``
+The data flow, one module per stage: :mod:`~prismdepth.optics.prism` (pure ray
+optics), :mod:`~prismdepth.optics.rig` (the rig description), :mod:`~prismdepth.sim.scene`
+and :mod:`~prismdepth.sim.render` (the simulated rig), :mod:`~prismdepth.formats.capture`
+(the ``prismdepth.capture/1`` interchange format), :mod:`~prismdepth.optics.design`
+(design figures of a rig) and :mod:`~prismdepth.cli.main` (the ``prismdepth``
 command).
 """
 

@@ -2,14 +2,14 @@
 
 numba decides whether a cached kernel is still good by the stamp of the file
 that defines it, and only that file. Several kernels compile in functions
-from other modules (rowmatch.py's searches hold match.py's correlation
-intrinsics and lookup.py's bilinear read): after an upgrade that changed
-only match.py, numba would load rowmatch's old machine code, and the daemon
+from other modules (depth/match.py's search holds depth/corr.py's correlation
+intrinsics and depth/lookup.py's bilinear read): after an upgrade that changed
+only corr.py, numba would load match.py's old machine code, and the daemon
 would run the old correlation without a word (measured: a row-search test
 still passed against an intrinsic broken on purpose, with a warm cache).
 
 So the cache directory is keyed by a hash of every ``*.py`` file of the
-package: ``$NUMBA_CACHE_DIR/<key>`` (the systemd unit sets
+package and its subpackages: ``$NUMBA_CACHE_DIR/<key>`` (the systemd unit sets
 ``NUMBA_CACHE_DIR``; unset, ``$XDG_CACHE_HOME/prismdepth/numba/<key>``,
 ``~/.cache`` without XDG). Any change to any source file starts a new
 directory, whatever numba's stamps say. :func:`use_keyed_cache` runs when the
@@ -42,11 +42,12 @@ _KEY_NAME = re.compile(rf"^[0-9a-f]{{{KEY_LENGTH}}}$")
 
 
 def sources_key(package_dir: str | os.PathLike | None = None) -> str:
-    """The first :data:`KEY_LENGTH` hex digits of the SHA-256 of the package's ``*.py`` files (names and bytes)."""
+    """The first :data:`KEY_LENGTH` hex digits of the SHA-256 of the package's ``*.py`` files, subpackages included
+    (their paths relative to the package, and their bytes)."""
     root = Path(package_dir) if package_dir is not None else Path(__file__).resolve().parent
     digest = hashlib.sha256()
-    for path in sorted(root.glob("*.py")):
-        digest.update(path.name.encode() + b"\0")
+    for path in sorted(root.rglob("*.py")):
+        digest.update(path.relative_to(root).as_posix().encode() + b"\0")
         digest.update(path.read_bytes())
         digest.update(b"\0")
     return digest.hexdigest()[:KEY_LENGTH]

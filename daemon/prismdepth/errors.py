@@ -79,3 +79,43 @@ class ZenohError(PrismDepthError, RuntimeError):
     def __init__(self, message: str, *, path: str | None = None):
         super().__init__(f"{path}: {message}" if path else message)
         self.path = path
+
+
+class CameraError(PrismDepthError, RuntimeError):
+    """The camera cannot be opened, gave no frame in time, or gave frames that do not match its settings."""
+
+
+class EndOfFrames(CameraError, EOFError):
+    """A replay without ``loop`` has played its last frame."""
+
+
+class LedError(PrismDepthError, ValueError):
+    """The LEDs cannot be set up or driven as asked (bad pin, pin in use, band missing, closed)."""
+
+
+class SyncError(PrismDepthError, RuntimeError):
+    """The frames leave no time to switch the LEDs, or the scheduler is misused."""
+
+
+class SwitchingFailed(SyncError):
+    """The LED switching thread died (a pin error): no frame can be labelled any more.
+
+    Not recoverable in-process: the daemon stops with a non-zero exit and
+    systemd restarts it (``Restart=on-failure``).
+    """
+
+
+class NotifyError(PrismDepthError, OSError):
+    """``NOTIFY_SOCKET`` or ``WATCHDOG_USEC`` is malformed, or the first message could not be sent.
+
+    Carries the offending ``address`` (the ``NOTIFY_SOCKET`` text as given, or
+    ``None``) as an attribute.
+    """
+
+    def __init__(self, message: str, *, address: str | None = None):
+        super().__init__(message)
+        self.address = address
+
+
+class ErrorModelError(PrismDepthError, ValueError):
+    """An error model cannot be fitted or read."""

@@ -1,0 +1,687 @@
+"""``prismdepth run``: the long-running depth service, from config to Zenoh.
+
+Start-up order matters because systemd's READY=1 is a promise: the tables are
+mapped and validated first (a bad set exits non-zero with the loader's
+message, before anything touches hardware), the numba kernels are compiled or
+loaded from the cache and the per-band caches filled, the LEDs and the camera
+are opened, Zenoh is opened, the pipeline starts, and only when the camera
+has delivered its first frame is READY=1 sent. The systemd watchdog is fed
+from the frame loop (no frames, no WATCHDOG=1), STOPPING=1 precedes shutdown.
+systemd keeps the watchdog armed through a reload, when no frames flow (the old
+pipeline is closed, kernels warmed and the camera restarted for the new one), so
+a thread feeds it then, for at most ``RELOAD_WATCHDOG_LIMIT_S``.
+
+Signals: SIGTERM and SIGINT stop within about 2 s (LEDs off, Zenoh closed,
+exit 0), also during start-up and during a reload (which is then abandoned).
+SIGHUP re-reads the config file: a new config that does not parse, whose
+tables do not load, or that does not fit them or Zenoh (frame size, bands,
+the Zenoh config file) is logged and the running one kept; a good one replaces
+the running pipeline (RELOADING=1 ... READY=1). One that passes those checks but
+fails only once opened (an LED pin gpiozero refuses, a camera or Zenoh endpoint that
+does not open) is logged and the previous config opened again (READY=1); only if
+that fails too does the run end with an error.
+
+The run ends with exit 0 on SIGTERM/SIGINT, at ``--duration`` and when a
+replay without ``loop`` has played its last frame; with exit 1 when the
+pipeline cannot go on (the capture thread or a worker died, the LED switching
+thread failed), so that systemd's ``Restart=on-failure`` restarts it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from .. import __version__
+from ..depth.params import DepthParams
+from ..errors import CameraError, ConfigError, PrismDepthError
+from ..formats.tables import Tables, load_tables
+from ..formats.wire import FORMAT as WIRE_FORMAT
+from .camera import Camera, Picamera2Camera
+from .config import DaemonConfig, apply_overrides, config_to_dict, load_config
+from .cpulatency import CpuLatencyRequest
+from .replay import ReplayCamera
+
+__all__ = ["Daemon", "run", "open_daemon_camera", "zenoh_settings", "check_config_fits", "sim_tables_dir",
+           "read_cpu_temperature_c", "read_throttled"]
+
+log = logging.getLogger("prismdepth")
+
+#: Seconds a first frame may take after the camera starts before start-up fails.
+FIRST_FRAME_TIMEOUT_S = 10.0
+
+#: Longest a reload keeps systemd's watchdog fed, s. systemd gives a reload (RELOADING=1 ... READY=1)
+#: the unit's TimeoutStartSec (180 s in systemd/prismdepth.service), like a start: as long may a cold
+#: numba cache take. A reload hung for longer stops feeding it, and the watchdog restarts the daemon.
+RELOAD_WATCHDOG_LIMIT_S = 180.0
+
+
+def sim_tables_dir() -> Path:
+    """The shipped sim tables (``calib_tables/sim-default`` of the checkout, or $PRISMDEPTH_SIM_TABLES)."""
+    env = os.environ.get("PRISMDEPTH_SIM_TABLES")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[3] / "calib_tables" / "sim-default"
+
+
+def read_cpu_temperature_c(path: str = "/sys/class/thermal/thermal_zone0/temp") -> float | None:
+    """SoC temperature in degC where the kernel exposes it (a Pi does; this machine may not)."""
+    try:
+        return int(Path(path).read_text().strip()) / 1000.0
+    except (OSError, ValueError):
+        return None
+
+
+def read_throttled(path: str = "/sys/devices/platform/soc/soc:firmware/get_throttled") -> int | None:
+    """The Pi firmware's throttling bits (as ``vcgencmd get_throttled``), None off a Pi."""
+    try:
+        return int(Path(path).read_text().strip(), 16)
+    except (OSError, ValueError):
+        return None
+
+
+def _state_dir() -> Path:
+    env = os.environ.get("STATE_DIRECTORY")  # set by systemd's StateDirectory=
+    if env:
+        return Path(env.split(":")[0])
+    return Path(os.environ.get("XDG_STATE_HOME", Path.home() / ".local" / "state")) / "prismdepth"
+
+
+def cache_dir() -> Path:
+    """The daemon's cache directory: systemd's CacheDirectory=, else ``$XDG_CACHE_HOME/prismdepth``."""
+    env = os.environ.get("CACHE_DIRECTORY")  # systemd's CacheDirectory=
+    if env:
+        return Path(env.split(":")[0])
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "prismdepth"
+
+
+def _count_start() -> int:
+    """Restarts of the service since boot: a start counter kept in the state directory, per boot id."""
+    try:
+        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    except OSError:
+        boot = "unknown"
+    path = _state_dir() / "starts.json"
+    try:
+        data = json.loads(path.read_text())
+        starts = data["starts"] + 1 if data.get("boot_id") == boot else 1
+    except (OSError, ValueError, KeyError, TypeError):
+        starts = 1
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"boot_id": boot, "starts": starts}))
+        tmp.replace(path)
+    except OSError as exc:
+        log.warning("cannot record the start count in %s: %s", path, exc)
+    return starts - 1
+
+
+#: ``[pipeline] workers = 0`` starts one worker per usable CPU, but no more than this: a band frame
+#: is matched by one worker, and at 30 frames/s more than four in flight only add latency.
+MAX_AUTO_WORKERS = 4
+
+
+def pipeline_workers(configured: int) -> int:
+    """The number of band-frame workers for ``[pipeline] workers`` (0: one per usable CPU, at most 4)."""
+    if configured > 0:
+        return configured
+    try:
+        cpus = len(os.sched_getaffinity(0))  # what this process may run on (CPUAffinity=, taskset, cgroups)
+    except (AttributeError, OSError):  # not Linux
+        cpus = os.cpu_count() or 1
+    return max(1, min(MAX_AUTO_WORKERS, cpus))
+
+
+def depth_params(cfg: DaemonConfig) -> DepthParams:
+    """The depth parameters of ``[depth]`` (same names, same defaults: :meth:`DepthSection.params`)."""
+    return cfg.depth.params()
+
+
+def tables_info(tables: Tables) -> dict[str, Any]:
+    """What the ``info`` queryable and the status say about the table set."""
+    meta = tables.meta
+    return {
+        "id": tables.table_id,
+        "dir": str(tables.root),
+        "tables_json_sha256": meta.get("_sha256"),  # hashed by load_tables while validating
+        "format": meta.get("format"),
+        "created": meta.get("created"),
+        "image": meta.get("image"),
+        "bands": meta.get("bands"),
+        "z_mm": meta.get("z_mm"),
+        "source": meta.get("source"),
+    }
+
+
+def open_picamera2(cfg: DaemonConfig, leds) -> Camera:
+    """``[camera] backend = "picamera2"``: the Pi's camera, set up from ``[camera]``."""
+    cam = cfg.camera
+    return Picamera2Camera(width=cam.width, height=cam.height, exposure_us=cam.exposure_us,
+                           analogue_gain=cam.analogue_gain, colour_gains=tuple(cam.colour_gains),
+                           frame_duration_us=cam.frame_duration_us, readout_us=cam.readout_us,
+                           camera_num=cam.camera_num, buffer_count=cam.buffer_count)
+
+
+def open_replay(cfg: DaemonConfig, leds) -> Camera:
+    """``[camera] backend = "replay"``: the capture set of ``[replay]`` played as a camera."""
+    r = cfg.replay
+    return ReplayCamera(Path(r.captures), fps=r.fps or None, loop=r.loop)
+
+
+#: ``open(cfg, leds) -> Camera`` for a ``[camera] backend``.
+CameraOpener = Callable[[DaemonConfig, Any], Camera]
+#: The backends the daemon opens by itself. The simulated camera belongs to the simulator
+#: (:func:`prismdepth.sim.camera.open_sim_camera`): the command line adds it
+#: (``camera_backends``), so that the daemon's modules never import the simulator.
+CAMERA_BACKENDS: dict[str, CameraOpener] = {"picamera2": open_picamera2, "replay": open_replay}
+
+
+def open_daemon_camera(cfg: DaemonConfig, leds, backends: Mapping[str, CameraOpener] | None = None) -> Camera:
+    """The camera ``[camera] backend`` names, opened by its entry in ``backends`` (default :data:`CAMERA_BACKENDS`)."""
+    backends = CAMERA_BACKENDS if backends is None else backends
+    opener = backends.get(cfg.camera.backend)
+    if opener is None:
+        hint = (" the simulated camera comes with the simulator: run the daemon with `prismdepth run` (the command "
+                "line adds it), or pass camera_backends={..., \"sim\": prismdepth.sim.camera.open_sim_camera}"
+                if cfg.camera.backend == "sim" else "")
+        raise CameraError(f"[camera] backend = {cfg.camera.backend!r}: expected one of {', '.join(sorted(backends))};"
+                          f"{hint}")
+    return opener(cfg, leds)
+
+
+def zenoh_settings(cfg: DaemonConfig):
+    """The :class:`~prismdepth.runtime.outlet.ZenohSettings` of ``[zenoh]`` and ``[pipeline]``.
+
+    ``mode = ""`` and an absent ``multicast_scouting`` are left to the Zenoh
+    config file (or Zenoh's defaults): only keys that were given override it.
+    """
+    from .outlet import ZenohSettings
+
+    z = cfg.zenoh
+    return ZenohSettings(config_file=Path(z.config_file) if z.config_file else None, mode=z.mode or None,
+                         connect=list(z.connect), listen=list(z.listen), prefix=z.prefix, device=cfg.device.name,
+                         publish_bands=cfg.pipeline.publish_bands,
+                         skip_without_subscribers=cfg.pipeline.skip_without_subscribers,
+                         multicast_scouting=z.multicast_scouting, publish_nearest=cfg.pipeline.publish_nearest)
+
+
+def check_config_fits(cfg: DaemonConfig, tables: Tables) -> None:
+    """What would fail only once the hardware is opened, checked without opening anything.
+
+    The configured frame size against the tables (a replay's own size, from its
+    ``capture.json``), the ``[sync] order`` bands against the tables' bands, and
+    the Zenoh config (the JSON5 file parsed, no session opened). A reload runs
+    this before it tears the running pipeline down.
+
+    Raises
+    ------
+    TablesError, ConfigError, ZenohError, CameraError
+    """
+    from .outlet import zenoh_config
+
+    if cfg.camera.backend == "replay":
+        from ..errors import CameraError, CaptureError
+        from ..formats.capture import read_capture_set
+
+        try:
+            cs = read_capture_set(cfg.replay.captures)
+        except CaptureError as exc:
+            raise CameraError(f"cannot replay {cfg.replay.captures}: {exc}") from None
+        tables.check_frame_size(cs.width, cs.height, f"the replay set {cfg.replay.captures}")
+    else:
+        tables.check_frame_size(cfg.camera.width, cfg.camera.height, "the [camera] width x height")
+    missing = [b for b in cfg.sync.order if b not in tables.bands]
+    if missing:
+        raise ConfigError(f"[sync] order cycles {', '.join(missing)} but the tables in {tables.root} hold only "
+                          f"{', '.join(tables.bands)}; remove {', '.join(missing)} from [sync] order or "
+                          "calibrate with every band", path=cfg.source)
+    zenoh_config(zenoh_settings(cfg))
+
+
+class StartupInterrupted(Exception):
+    """SIGTERM or SIGINT arrived before the daemon was ready, or during a reload."""
+
+
+@dataclass
+class _Parts:
+    """Everything one configuration opened, closed in reverse order."""
+
+    cfg: DaemonConfig
+    tables: Tables
+    leds: Any = None
+    camera: Any = None
+    scheduler: Any = None
+    outlet: Any = None
+    pipeline: Any = None
+    cpu_latency: Any = None  #: the prismdepth.runtime.cpulatency.CpuLatencyRequest held while this configuration runs
+    closers: list[Callable[[], None]] = field(default_factory=list)
+
+    def close(self) -> None:
+        # The LEDs go dark first: stopping the pipeline may take up to its 1.5 s join, and whatever
+        # else is slow or fails afterwards, the light is already off. The scheduler's stop ends its
+        # switching thread before the LEDs go off, so nothing lights them again; frames the capture
+        # thread still labels meanwhile are dark, hence rejected. Its closer runs again below (a no-op).
+        if self.scheduler is not None and self.closers:
+            try:
+                self.scheduler.stop()
+            except Exception:  # noqa: BLE001
+                log.exception("while turning the LEDs off")
+        for close in reversed(self.closers):
+            try:
+                close()
+            except Exception:  # noqa: BLE001  (shutdown goes on; each part reports its own failure)
+                log.exception("while shutting down")
+        self.closers.clear()
+
+
+class Daemon:
+    """The service: see the module docstring. ``run()`` returns the exit status."""
+
+    #: Frames waiting and no band frame finished for this long, s: the watchdog goes unfed.
+    stall_after_s = 10.0
+
+    def __init__(self, cfg: DaemonConfig, *, config_path: str | None = None, overrides: dict | None = None,
+                 duration_s: float | None = None, notifier=None,
+                 camera_backends: Mapping[str, CameraOpener] | None = None):
+        from .sdnotify import Notifier
+
+        self.cfg = cfg
+        self.config_path = config_path
+        self.overrides = overrides or {}
+        self.duration_s = duration_s
+        self.camera_backends = camera_backends
+        self.notifier = notifier or Notifier.from_environment()
+        self._stop = threading.Event()
+        self._reload = threading.Event()
+        self._parts: _Parts | None = None
+        self._t_start = time.monotonic()
+        self.restarts = 0
+        self.reloads = 0
+        self.first_points_s: float | None = None
+        self._last_watchdog = 0.0
+        self._ready = False
+        self._reloading = False
+        self._closing = 0  # > 0 while parts are being closed: a stop signal must not interrupt that
+        self.status_errors = 0  # status messages that could not be built or sent
+        self._status_error_logged = -math.inf
+        self._stall_logged = False
+        self._cpu0 = (time.monotonic(), os.times())
+        self._rate0: tuple[Any, float, int, int] | None = None  # (pipeline, time, frames_in, fused_out)
+
+    # -- building and tearing down one configuration ---------------------------------
+
+    def _check_stop(self) -> None:
+        """Between the steps of a start or a reload: a stop requested meanwhile ends it here."""
+        if self._stop.is_set():
+            raise StartupInterrupted("stop requested")
+
+    def _open(self, cfg: DaemonConfig, tables: Tables, first_seq: int = 0) -> _Parts:
+        from .bandsync import BandScheduler
+        from .leds import BandLeds, make_pin_factory
+        from .outlet import Outlet, open_session
+        from .pipeline import Pipeline, warm_up
+
+        parts = _Parts(cfg, tables)
+        try:
+            cam = cfg.camera
+            check_config_fits(cfg, tables)
+            # First: the warm-up's kernels run at the same wake-up latency as the frames will.
+            parts.cpu_latency = CpuLatencyRequest(cfg.pipeline.cpu_wakeup_latency_us)
+            parts.cpu_latency.open()
+            parts.closers.append(parts.cpu_latency.close)
+            params = depth_params(cfg)
+            cache: dict = {}
+            self.notifier.status("compiling kernels and filling caches")
+            log.info("warm-up (numba JIT or its cache) took %.2f s", warm_up(tables, params, cache))
+            self._check_stop()
+            bands = tuple(cfg.sync.order)
+            if cam.backend != "replay":
+                factory = make_pin_factory(cfg.leds.pin_factory, pwm=cfg.leds.pwm)
+                # A factory made here (lgpio opens a gpiochip handle) is ours to close, with the LEDs;
+                # "default" (None) is gpiozero's shared one, which must stay open.
+                parts.leds = BandLeds(cfg.leds.pins, brightness=cfg.leds.brightness, pwm=cfg.leds.pwm,
+                                      active_high=cfg.leds.active_high, pin_factory=factory,
+                                      close_pin_factory=factory is not None)
+                parts.closers.append(parts.leds.close)
+            parts.camera = open_daemon_camera(cfg, parts.leds, self.camera_backends)
+            parts.closers.append(parts.camera.close)
+            # Every backend knows its real frame size; a replay set's is its own, not [camera]'s.
+            tables.check_frame_size(parts.camera.width, parts.camera.height, f"the {cam.backend} camera's frame")
+            parts.scheduler = BandScheduler(parts.leds, order=bands, guard_us=cfg.sync.guard_us,
+                                            image_check=cfg.sync.image_check)
+            parts.closers.append(parts.scheduler.close)
+            self._check_stop()
+            settings = zenoh_settings(cfg)
+            # The outlet owns the session (its close() closes it; so does a failed init).
+            parts.outlet = Outlet(open_session(settings), settings, info=self.info)
+            parts.closers.append(parts.outlet.close)
+            parts.pipeline = Pipeline(camera=parts.camera, scheduler=parts.scheduler, tables=tables,
+                                      outlet=parts.outlet, params=params, bands=bands,
+                                      workers=pipeline_workers(cfg.pipeline.workers),
+                                      queue_frames=cfg.pipeline.queue_frames,
+                                      queue_take=cfg.pipeline.queue_take,
+                                      max_cycle_ns=int(cfg.pipeline.max_cycle_ms * 1e6),
+                                      publish_bands=cfg.pipeline.publish_bands,
+                                      paced=cam.backend == "replay" and not cfg.replay.fps,
+                                      frame_threads=cfg.pipeline.frame_threads,
+                                      fuse_threads=cfg.pipeline.fuse_threads,
+                                      nearest_band_mm=cfg.pipeline.nearest_band_mm if cfg.pipeline.publish_nearest
+                                      else None,
+                                      heartbeat=self._heartbeat, cache=cache, first_seq=first_seq)
+            if parts.leds is not None:
+                parts.scheduler.start()  # lights the first band; switches once frames show the timing
+            parts.pipeline.start()
+            parts.closers.append(parts.pipeline.stop)
+            deadline = time.monotonic() + FIRST_FRAME_TIMEOUT_S
+            while not parts.pipeline.wait_first_frame(min(0.1, max(0.0, deadline - time.monotonic()))):
+                self._check_stop()
+                if parts.pipeline.ended is not None or parts.pipeline.fatal is not None:
+                    raise PrismDepthError(f"the {cam.backend} camera delivered no frame: "
+                                          f"{parts.pipeline.ended or parts.pipeline.fatal}")
+                if time.monotonic() >= deadline:
+                    raise PrismDepthError(f"the {cam.backend} camera started but delivered no frame within "
+                                          f"{FIRST_FRAME_TIMEOUT_S:.0f} s; check the camera cable and "
+                                          "`rpicam-hello --list-cameras`")
+        except BaseException:
+            self._close_parts(parts)
+            raise
+        return parts
+
+    def _close_parts(self, parts: _Parts) -> None:
+        """Close ``parts`` without a stop signal raising inside a closer (which would leave it half done)."""
+        self._closing += 1
+        try:
+            parts.close()
+        finally:
+            self._closing -= 1
+
+    def _heartbeat(self) -> None:
+        """Called by the capture thread once per frame: feeds systemd's watchdog (rate-limited).
+
+        Frames arriving is not enough: while the workers look hung (frames waiting,
+        none finished for 10 s) the watchdog goes unfed, so systemd restarts us.
+        """
+        now = time.monotonic()
+        if now - self._last_watchdog < 0.5:
+            return
+        self._last_watchdog = now
+        parts = self._parts
+        stall = parts.pipeline.stalled(self.stall_after_s) if parts is not None and parts.pipeline is not None else None
+        if stall is None:
+            self.notifier.watchdog()
+            if self._stall_logged:
+                self._stall_logged = False  # so that a later stall is logged again
+                log.info("the workers finish band frames again: feeding the watchdog")
+        elif not self._stall_logged:
+            self._stall_logged = True
+            log.error("not feeding the watchdog: %s", stall)
+
+    # -- what the outside sees -------------------------------------------------------
+
+    def info(self) -> dict[str, Any]:
+        parts = self._parts
+        return {"version": __version__, "device": self.cfg.device.name, "wire_format": WIRE_FORMAT,
+                "tables": tables_info(parts.tables) if parts else None,
+                "config": config_to_dict(self.cfg), "config_file": self.config_path}
+
+    def status(self) -> dict[str, Any]:
+        parts = self._parts
+        now = time.monotonic()
+        t0, times0 = self._cpu0
+        times1 = os.times()
+        cpu = 100.0 * ((times1.user - times0.user) + (times1.system - times0.system)) / max(1e-9, now - t0)
+        self._cpu0 = (now, times1)
+        pipeline = parts.pipeline if parts else None
+        pipe = pipeline.status() if pipeline else {}
+        frames, fused = pipe.get("frames_in", 0), pipe.get("fused_out", 0)
+        rates = {"frames_per_s": None, "fused_per_s": None}
+        # Only against the same pipeline: a reload's new one counts from 0 again (no rate for that interval).
+        if self._rate0 is not None and self._rate0[0] is pipeline and pipeline is not None and now > self._rate0[1]:
+            dt = now - self._rate0[1]
+            rates = {"frames_per_s": round((frames - self._rate0[2]) / dt, 2),
+                     "fused_per_s": round((fused - self._rate0[3]) / dt, 2)}
+        self._rate0 = (pipeline, now, frames, fused)
+        return {
+            "version": __version__, "device": self.cfg.device.name, "uptime_s": round(now - self._t_start, 3),
+            "restarts": self.restarts, "reloads": self.reloads, "status_errors": self.status_errors, **rates, **pipe,
+            "cpu_percent": round(cpu, 1), "rss_mb": round(_rss_mb(), 1),
+            "cpu_temperature_c": read_cpu_temperature_c(), "throttled": read_throttled(),
+            "cpu_latency": parts.cpu_latency.as_dict() if parts and parts.cpu_latency else None,
+            "tables": {"id": parts.tables.table_id, "tables_json_sha256": parts.tables.meta.get("_sha256")}
+            if parts else None,
+            "first_points_s": self.first_points_s,
+            # The outlet's counters (puts refused by Zenoh, messages sent per key, who subscribes) and the
+            # camera backend's own (picamera2: rejected_settings, timeouts; sim: lost_late, dropped_full).
+            "zenoh": parts.outlet.stats() if parts and parts.outlet else None,
+            "camera": dict(getattr(parts.camera, "stats", {}) or {}) if parts and parts.camera else None,
+        }
+
+    # -- the service -----------------------------------------------------------------
+
+    def _publish_status(self, now: float) -> None:
+        """Put the status message; a failure to build or send it is logged (once a minute), never fatal.
+
+        The status is for people and monitors: a bug in one of its fields, or a value JSON cannot
+        hold, must not stop the points (the run would exit, systemd restart it, and it would fail the
+        same way again).
+        """
+        try:
+            self._parts.outlet.put_status(self.status())
+        except Exception as exc:  # noqa: BLE001
+            self.status_errors += 1
+            if now - self._status_error_logged >= 60.0:
+                self._status_error_logged = now
+                log.exception("the status message could not be built or sent (%d time(s) so far); the points "
+                              "go on: %s", self.status_errors, exc)
+
+    def request_stop(self, *_args) -> None:
+        self._stop.set()
+        if _args and not self._closing and (not self._ready or self._reloading):
+            # A signal during start-up or a reload (tables, JIT, a first sim render can take a minute):
+            # abort it now rather than once it is done; _open closes what it had opened. Never inside a
+            # close: the closer would be left half done (threads running, Zenoh open); the next
+            # _check_stop() after the close ends the start or reload instead.
+            raise StartupInterrupted("stopped by a signal during " + ("a reload" if self._ready else "start-up"))
+
+    def request_reload(self, *_args) -> None:
+        self._reload.set()
+
+    def run(self) -> int:
+        """Run until stopped; the exit status (0: stopped or done, 1: the pipeline failed)."""
+        self.restarts = _count_start()
+        try:
+            tables = load_tables(self.cfg.tables.dir)  # TablesError: caller exits 2 before READY
+            self._check_stop()
+            self._parts = self._open(self.cfg, tables)
+        except StartupInterrupted:
+            log.info("stopped during start-up; nothing was left running")
+            return 0
+        self._ready = True
+        if self._stop.is_set():
+            self._parts.close()
+            return 0
+        self.notifier.ready(status=f"publishing on {self.cfg.zenoh.prefix}/{self.cfg.device.name}/points")
+        log.info("ready after %.2f s: tables %s, camera %s", time.monotonic() - self._t_start,
+                 tables.table_id, self.cfg.camera.backend)
+        deadline = None if self.duration_s is None else time.monotonic() + self.duration_s
+        next_status = time.monotonic()
+        rc = 0
+        try:
+            while not self._stop.is_set():
+                now = time.monotonic()
+                if deadline is not None and now >= deadline:
+                    break
+                pipeline = self._parts.pipeline
+                if pipeline.fatal is not None:
+                    log.error("stopping: %s (exit 1, so that systemd restarts the daemon)", pipeline.fatal)
+                    rc = 1
+                    break
+                if pipeline.ended is not None and pipeline.idle:
+                    log.info("stopping: %s", pipeline.ended)
+                    break
+                if self.first_points_s is None and pipeline.published:
+                    self.first_points_s = round(now - self._t_start, 3)
+                    log.info("first points published %.2f s after start", self.first_points_s)
+                if now >= next_status:
+                    self._publish_status(now)
+                    next_status = now + self.cfg.status.interval_s
+                if self._reload.is_set():
+                    self._reload.clear()
+                    self._do_reload()
+                    if self._parts is None:  # stopped during the reload
+                        break
+                wake = min(next_status, deadline if deadline is not None else next_status)
+                self._stop.wait(max(0.0, min(0.1, wake - time.monotonic())))
+        finally:
+            self.notifier.stopping()
+            t0 = time.monotonic()
+            if self._parts is not None:
+                self._parts.close()
+            log.info("stopped in %.2f s", time.monotonic() - t0)
+        return rc
+
+    def _do_reload(self) -> None:
+        if self.config_path is None:
+            log.warning("SIGHUP: no config file to reload (started without --config)")
+            return
+        self._reloading = True
+        try:
+            try:
+                cfg = apply_overrides(load_config(self.config_path), **self.overrides)
+                tables = load_tables(cfg.tables.dir)
+                # Everything that could fail only once the hardware is opened, checked while the running
+                # pipeline still runs: a config that cannot work must not take a working sensor down.
+                check_config_fits(cfg, tables)
+            except Exception as exc:  # noqa: BLE001  (whatever is wrong with the new file, the running config works)
+                why = str(exc) if isinstance(exc, PrismDepthError) else f"{type(exc).__name__}: {exc}"
+                log.error("SIGHUP: keeping the running config; the new one is refused: %s", why)
+                return
+            self._check_stop()
+            self.notifier.reloading()
+            log.info("SIGHUP: reloading %s", self.config_path)
+            # From here until the new pipeline runs, no frame feeds the watchdog, which systemd keeps armed
+            # through a reload; the warm-up alone can outlast WatchdogSec= with a cold numba cache.
+            with _watchdog_fed(self.notifier, RELOAD_WATCHDOG_LIMIT_S, "reload"):
+                old_cfg, old_tables = self.cfg, self._parts.tables
+                old_pipeline = self._parts.pipeline
+                self._close_parts(self._parts)
+                self._parts = None
+                # Read once the old pipeline has stopped: its last message is counted.
+                seq = old_pipeline.seq if old_pipeline is not None else 0
+                self.cfg = cfg
+                self._check_stop()
+                try:
+                    self._parts = self._open(cfg, tables, first_seq=seq)
+                except StartupInterrupted:
+                    raise
+                except Exception as exc:  # noqa: BLE001  (whatever failed, the old config worked until now)
+                    # What only opening the hardware shows (an LED pin gpiozero refuses, a camera or a Zenoh
+                    # endpoint that does not open): going down would leave systemd restarting us with the same
+                    # file until StartLimitBurst gives up. The running config worked a moment ago: reopen it.
+                    self.cfg = old_cfg
+                    refused = f"{type(exc).__name__}: {exc}"
+                    log.error("SIGHUP: the new config failed to start (%s); reopening the running config", refused)
+                    self._check_stop()
+                    try:
+                        self._parts = self._open(old_cfg, old_tables, first_seq=seq)
+                    except StartupInterrupted:
+                        raise
+                    except Exception as again:
+                        raise PrismDepthError(f"SIGHUP: the new config failed to start ({refused}) and the running "
+                                              f"one could not be reopened: {type(again).__name__}: {again}; fix "
+                                              f"{self.config_path}: systemd restarts the daemon") from again
+                    log.info("SIGHUP: running the previous config again; fix %s and send SIGHUP again",
+                             self.config_path)
+                    self.notifier.ready(status=f"reload refused, running the previous config: {refused}")
+                    return
+        except StartupInterrupted:
+            # SIGTERM mid-reload: the spec's 2 s hold during a reload too; _open closed what it had opened.
+            # run()'s finally closes whatever of the old parts is still open.
+            log.info("SIGHUP: the reload was abandoned: a stop was requested")
+            self._stop.set()
+            return
+        finally:
+            self._reloading = False
+        self.reloads += 1
+        self.notifier.ready(status="reloaded")
+
+
+@contextlib.contextmanager
+def _watchdog_fed(notifier, limit_s: float, what: str) -> Iterator[None]:
+    """Feed systemd's watchdog from a thread while the block runs, for at most ``limit_s`` seconds.
+
+    Pings at once, then every quarter of ``WatchdogSec=`` (half of
+    ``notifier.watchdog_interval_s``); does nothing when the watchdog is off.
+    """
+    interval_s = notifier.watchdog_interval_s
+    if interval_s is None:
+        yield
+        return
+    done = threading.Event()
+
+    def feed() -> None:
+        deadline = time.monotonic() + limit_s
+        while time.monotonic() < deadline:
+            notifier.watchdog()
+            if done.wait(interval_s / 2):
+                return
+        log.error("the %s has run for %g s: no longer feeding the watchdog, so systemd restarts the daemon",
+                  what, limit_s)
+
+    feeder = threading.Thread(target=feed, name=f"prismdepth-{what}-watchdog", daemon=True)
+    feeder.start()
+    try:
+        yield
+    finally:
+        done.set()
+        feeder.join(timeout=1.0)  # it wakes at once on done
+
+
+def _rss_mb() -> float:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+def run(config_path: str | None, *, overrides: dict | None = None, duration_s: float | None = None,
+        sim: bool = False, camera_backends: Mapping[str, CameraOpener] | None = None) -> int:
+    """Load the config, install signal handlers and run the daemon; returns the exit status.
+
+    ``camera_backends`` as :func:`open_daemon_camera`'s (the command line adds the simulated camera).
+    """
+    from .config import sim_overrides
+
+    overrides = dict(overrides or {})
+    if sim:
+        tables = sim_tables_dir()
+        if not (tables / "tables.json").exists():
+            raise PrismDepthError(f"--sim needs the shipped sim tables, expected at {tables}; run from a checkout "
+                                  "of prismdepth, set PRISMDEPTH_SIM_TABLES to a copy of calib_tables/sim-default, "
+                                  "or rebuild them with scripts/make-sim-tables")
+        overrides = {**sim_overrides(str(tables)), **{k: v for k, v in overrides.items() if v is not None}}
+    cfg = apply_overrides(load_config(config_path), **overrides)
+    daemon = Daemon(cfg, config_path=config_path, overrides=overrides, duration_s=duration_s,
+                    camera_backends=camera_backends)
+    signal.signal(signal.SIGTERM, daemon.request_stop)
+    signal.signal(signal.SIGINT, daemon.request_stop)
+    signal.signal(signal.SIGHUP, daemon.request_reload)
+    try:
+        return daemon.run()
+    except StartupInterrupted:
+        log.info("stopped during start-up; nothing was left running")
+        return 0
