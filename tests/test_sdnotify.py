@@ -219,7 +219,9 @@ def test_close_makes_later_sends_noops(path_socket):
 
 def test_threads_sending_at_once_deliver_every_message_whole(path_socket):
     address, sock = path_socket
-    notifier = Notifier(address)
+    # 800 messages against a queue of ~10: on a loaded machine the reader may fall behind for longer
+    # than the default 0.25 s of retrying, and this test is about whole datagrams, not about drops.
+    notifier = Notifier(address, retry_s=60.0)
     n_threads, n_each = 4, 200
     received: list[bytes] = []
 
@@ -290,3 +292,64 @@ def test_watchdog_never_blocks_on_a_full_queue(path_socket):
     sock.setblocking(True)
     assert notifier.watchdog() is True
     assert recv(sock) == b"WATCHDOG=1"
+
+
+def _fill(notifier: Notifier) -> int:
+    """Pings until systemd's (here: the test's) queue is full; how many it took."""
+    queued = 0
+    while notifier.watchdog():
+        queued += 1
+        assert queued < 100_000, "the queue never filled"
+    return queued
+
+
+def test_a_full_queue_never_blocks_a_message_and_is_logged_once(path_socket, caplog):
+    # Regression: READY=1, STATUS=, STOPPING=1 waited in sendto() for as long as nobody read the socket
+    # (libsystemd's behaviour): a test's daemon whose notify socket was not read hung in STOPPING=1 for
+    # the whole pytest timeout. Now they are retried briefly (retry_s), then dropped.
+    address, sock = path_socket
+    notifier = Notifier(address, retry_s=0.05)
+    _fill(notifier)
+    with caplog.at_level(logging.WARNING, logger="prismdepth.sdnotify"):
+        done: list[bool] = []
+        sender = threading.Thread(target=lambda: done.extend([notifier.status("busy"), notifier.ready(),
+                                                              notifier.stopping(), notifier.watchdog()]))
+        sender.start()
+        sender.join(timeout=30)  # a generous bound: each waits 0.05 s
+        assert not sender.is_alive(), "a send blocked on a full queue"
+    assert done == [False, False, False, False]
+    assert notifier.dropped == 1 + 4  # the ping that found the queue full, then these
+    # Once for pings, once for the rest (a lost READY=1 must show even after pings were lost).
+    warnings = [r.getMessage() for r in caplog.records if r.name == "prismdepth.sdnotify"]
+    assert len(warnings) == 2, warnings
+    assert "is full; dropped WATCHDOG=1 after retrying for 0.00 s" in warnings[0]
+    assert "is full; dropped STATUS=busy after retrying for 0.05 s" in warnings[1]
+    # The socket is fine: once there is room, messages go through again.
+    sock.setblocking(False)
+    with pytest.raises(BlockingIOError):
+        while True:
+            sock.recv(4096)
+    sock.setblocking(True)
+    assert notifier.ready() is True and recv(sock) == b"READY=1"
+
+
+def test_a_message_waits_for_room_for_at_most_retry_s(path_socket):
+    # What READY=1 and STOPPING=1 get that a ping does not: a reader that catches up within retry_s
+    # gets them. (No sleeping: whether the sender starts retrying before or after the reader has
+    # made room, READY=1 must arrive, after every ping queued before it.)
+    address, sock = path_socket
+    notifier = Notifier(address, retry_s=60.0)
+    queued = _fill(notifier)
+    sent: list[bool] = []
+    sender = threading.Thread(target=lambda: sent.append(notifier.ready("caught up")))
+    sender.start()
+    received = [recv(sock) for _ in range(queued + 1)]
+    sender.join(timeout=30)
+    assert not sender.is_alive() and sent == [True]
+    assert received == [b"WATCHDOG=1"] * queued + [b"READY=1\nSTATUS=caught up"]
+    assert notifier.dropped == 1  # only the ping that found the queue full
+
+
+def test_retry_s_must_be_a_duration():
+    with pytest.raises(ValueError, match=r"retry_s must be a number of seconds >= 0, got -1"):
+        Notifier(None, retry_s=-1)

@@ -21,6 +21,15 @@ The daemon uses one notifier for its whole life::
 ``watchdog_interval_s`` is how often the daemon must ping at the least (half of
 the unit's ``WatchdogSec=``, as ``sd_watchdog_enabled(3)`` recommends), or
 ``None`` when the watchdog is off.
+
+No send ever blocks for long. systemd's queue for the socket holds only a few
+datagrams (``net.unix.max_dgram_qlen``, 10 by default): libsystemd's
+``sd_notify`` waits while it is full, which would hang the daemon's main thread
+for as long as PID 1 (or a test's socket nobody reads) does not read. Here a
+ping that finds the queue full is dropped (the next one follows within a
+second), and any other message is retried for at most ``retry_s`` (0.25 s)
+before it is dropped too; the first drop of a ping and the first of another
+message are logged, later ones only counted (:attr:`Notifier.dropped`).
 """
 
 from __future__ import annotations
@@ -70,10 +79,18 @@ class Notifier:
         The unit's watchdog timeout in µs (``WATCHDOG_USEC``), or ``None``
         when the watchdog is off.
 
+    retry_s : float
+        How long a message other than a watchdog ping is retried while
+        systemd's queue is full before it is dropped, in s. Bounded so that a
+        stop still ends within its 2 s; raise it only where every message must
+        arrive (a test sending thousands at once).
+
     Notes
     -----
-    Thread-safe: one lock serialises the sends, so the frame loop can ping the
-    watchdog while the main thread reports status. Failures: if the very first
+    Thread-safe: one lock serialises the sends (never held while waiting to
+    retry), so the frame loop can ping the watchdog while the main thread
+    reports status. Every send is non-blocking: see the module docstring for
+    what happens when systemd's queue is full. Failures: if the very first
     message cannot be sent, :class:`NotifyError` is raised (the unit is
     misconfigured and systemd would otherwise kill the service at
     ``TimeoutStartSec`` with no hint why). Once one message got through, a
@@ -81,18 +98,25 @@ class Notifier:
     re-executes itself, and a depth sensor should not stop over that.
     """
 
-    def __init__(self, address: str | None = None, *, watchdog_usec: int | None = None):
+    def __init__(self, address: str | None = None, *, watchdog_usec: int | None = None,
+                 retry_s: float = 0.25):
         self._address_text = address
         self._address: str | bytes | None = None
         self._sock: socket.socket | None = None
         self._lock = threading.Lock()
         self._sent_ok = False
         self._warned = False
+        self._warned_full: set[bool] = set()  # for a ping (True), for any other message (False): logged once each
+        #: messages dropped because systemd's queue stayed full (watchdog pings included)
+        self.dropped = 0
         if watchdog_usec is not None and watchdog_usec <= 0:
             raise NotifyError(
                 f"watchdog_usec must be a positive number of microseconds, got {watchdog_usec}; "
                 "pass None when the watchdog is off"
             )
+        if not retry_s >= 0:
+            raise ValueError(f"retry_s must be a number of seconds >= 0, got {retry_s}")
+        self.retry_s = float(retry_s)
         self._watchdog_usec = watchdog_usec
         if address is None:
             return
@@ -110,7 +134,9 @@ class Notifier:
             )
         # One unconnected socket, sendto() per message: a connected datagram
         # socket would stay tied to a socket file systemd has since replaced.
+        # Non-blocking, so that no send can wait on a full queue (see notify()).
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+        self._sock.setblocking(False)
 
     @classmethod
     def from_environment(
@@ -178,10 +204,10 @@ class Notifier:
     def watchdog(self) -> bool:
         """``WATCHDOG=1``: the pipeline is alive. Call from the frame loop, after each frame.
 
-        Never blocks: when systemd's queue is full the ping is dropped (False)
+        Never waits: when systemd's queue is full the ping is dropped (False)
         and the next one, a frame later, goes through.
         """
-        return self.notify("WATCHDOG=1", wait=False)
+        return self.notify("WATCHDOG=1", retry_s=0.0)
 
     def stopping(self, status: str | None = None) -> bool:
         """``STOPPING=1``: shutting down (on SIGTERM/SIGINT)."""
@@ -214,21 +240,23 @@ class Notifier:
             return self.notify(head)
         return self.notify(f"{head}\nSTATUS={_one_line(status)}")
 
-    def notify(self, message: str, *, wait: bool = True) -> bool:
-        """Send *message* (newline-separated ``KEY=VALUE`` lines) as one datagram.
+    def notify(self, message: str, *, retry_s: float | None = None) -> bool:
+        """Send *message* (newline-separated ``KEY=VALUE`` lines) as one datagram, without blocking.
 
-        A send waits while systemd's receive queue is full, as libsystemd's
-        does. With ``wait=False`` it drops the message instead (returns
-        False): for the watchdog ping from the capture thread, which must not
-        stall. (No socket timeout: CPython implements one by polling, and an
-        unconnected datagram socket always polls writable, so a full peer
-        queue would make it spin until the deadline.)
+        While systemd's receive queue is full the send is retried, with short
+        sleeps, for at most *retry_s* seconds (``None``: :attr:`retry_s`; 0:
+        not at all), then the message is dropped: libsystemd would wait for
+        as long as the queue stays full, and a daemon whose main thread hangs
+        in a status message cannot stop. (Waiting for the socket to become
+        writable instead would not work: an unconnected datagram socket
+        always polls writable, whatever the peer's queue holds.)
 
         Returns
         -------
         bool
             True if it was sent; False for a no-op notifier, after :meth:`close`,
-            or when a send failed after an earlier success (logged once).
+            when the queue stayed full (counted in :attr:`dropped`, the first
+            drop logged) or when a send failed after an earlier success (logged once).
 
         Raises
         ------
@@ -238,37 +266,67 @@ class Notifier:
         if self._sock is None:
             return False
         data = message.encode("utf-8")
-        with self._lock:
-            if self._sock is None:  # closed by another thread meanwhile
-                return False
-            try:
-                if wait:
+        patience_s = self.retry_s if retry_s is None else retry_s
+        deadline = time.monotonic() + patience_s
+        pause_s = 0.001
+        while True:
+            with self._lock:
+                if self._sock is None:  # closed by another thread meanwhile
+                    return False
+                try:
                     self._sock.sendto(data, self._address)
+                except BlockingIOError:
+                    pass  # the queue is full, the socket is fine: retried below, outside the lock
+                except OSError as exc:
+                    return self._failed(exc)
                 else:
-                    self._sock.sendto(data, socket.MSG_DONTWAIT, self._address)
-            except BlockingIOError:
-                # Only with wait=False: the queue is full, the socket is fine.
-                return False
-            except OSError as exc:
-                if not self._sent_ok:
-                    raise NotifyError(
-                        f"cannot send to NOTIFY_SOCKET={self._address_text!r}: "
-                        f"{errno.errorcode.get(exc.errno or 0, exc.errno)} ({exc.strerror}); "
-                        "the socket systemd passed is not there; check that the unit is Type=notify "
-                        "and NotifyAccess=main, or unset NOTIFY_SOCKET to run outside systemd",
-                        address=self._address_text,
-                    ) from exc
-                if not self._warned:
-                    self._warned = True
-                    _log.warning(
-                        "sd_notify: cannot send to %s any more (%s); carrying on without "
-                        "notifications, further failures are not logged",
-                        self._address_text,
-                        exc.strerror,
-                    )
-                return False
-            self._sent_ok = True
-            return True
+                    self._sent_ok = True
+                    return True
+            now = time.monotonic()
+            if now >= deadline:
+                return self._dropped(message, patience_s)
+            time.sleep(min(pause_s, deadline - now))
+            pause_s = min(2 * pause_s, 0.02)
+
+    def _dropped(self, message: str, patience_s: float) -> bool:
+        # Logged once for pings and once for the rest: a lost READY=1 must show in the log even after
+        # pings were dropped, and neither may flood it while PID 1 is busy.
+        kind = message == "WATCHDOG=1"
+        with self._lock:
+            self.dropped += 1
+            first = kind not in self._warned_full
+            self._warned_full.add(kind)
+        if first:
+            _log.warning(
+                "sd_notify: the queue of %s is full; dropped %s after retrying for %.2f s (is "
+                "systemd, or whatever else listens there, reading it?); further drops of %s are only "
+                "counted (Notifier.dropped)",
+                self._address_text,
+                message.split("\n", 1)[0],
+                patience_s,
+                "watchdog pings" if kind else "other messages",
+            )
+        return False
+
+    def _failed(self, exc: OSError) -> bool:
+        """A send failed for another reason than a full queue (called with the lock held)."""
+        if not self._sent_ok:
+            raise NotifyError(
+                f"cannot send to NOTIFY_SOCKET={self._address_text!r}: "
+                f"{errno.errorcode.get(exc.errno or 0, exc.errno)} ({exc.strerror}); "
+                "the socket systemd passed is not there; check that the unit is Type=notify "
+                "and NotifyAccess=main, or unset NOTIFY_SOCKET to run outside systemd",
+                address=self._address_text,
+            ) from exc
+        if not self._warned:
+            self._warned = True
+            _log.warning(
+                "sd_notify: cannot send to %s any more (%s); carrying on without "
+                "notifications, further failures are not logged",
+                self._address_text,
+                exc.strerror,
+            )
+        return False
 
     def close(self) -> None:
         """Close the socket; later messages are dropped silently."""
