@@ -102,27 +102,61 @@ class Subscriber:
         self.session.close()
 
 
+_MARKER = "TEST_MARKER="
+
+
 class NotifySocket:
-    """A real AF_UNIX datagram socket standing in for systemd's notify socket."""
+    """A real AF_UNIX datagram socket standing in for systemd's notify socket, read all the time.
+
+    A reader thread empties it as systemd does: a queue nobody reads holds only
+    ~10 datagrams (net.unix.max_dgram_qlen), after which the daemon's messages
+    are dropped; before the Notifier's sends were non-blocking, one such queue
+    hung a test's daemon (and the suite, until pytest's timeout) in STOPPING=1.
+    ``messages`` is every message so far, ``arrivals`` the same with the
+    monotonic time each came in.
+    """
 
     def __init__(self, path: Path):
         self.path = str(path)
         self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self.sock.bind(self.path)
-        self.sock.settimeout(0.2)
+        self.sock.settimeout(0.1)  # how soon close() ends the reader
         self.messages: list[str] = []
+        self.arrivals: list[tuple[float, str]] = []
+        self._markers: set[str] = set()
+        self._closing = threading.Event()
+        self._reader = threading.Thread(target=self._read, name="test-notify-reader", daemon=True)
+        self._reader.start()
+
+    def _read(self):
+        while not self._closing.is_set():
+            try:
+                message = self.sock.recv(4096).decode()
+            except socket.timeout:
+                continue
+            except OSError:  # closed
+                return
+            if message.startswith(_MARKER):
+                self._markers.add(message)
+                continue
+            self.arrivals.append((time.monotonic(), message))
+            self.messages.append(message)
 
     def drain(self) -> list[str]:
-        while True:
-            try:
-                self.messages.append(self.sock.recv(4096).decode())
-            except socket.timeout:
-                return self.messages
+        """Every message sent before this call, read: a marker sent now is queued, and read, after them."""
+        marker = f"{_MARKER}{len(self._markers)}-{time.monotonic_ns()}"
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as client:
+            client.settimeout(10.0)
+            client.sendto(marker.encode(), self.path)
+        assert wait_for(lambda: marker in self._markers, 10), "the notify socket's reader is stuck"
+        return list(self.messages)
 
     def wait_for(self, needle: str, timeout_s: float) -> bool:
-        return wait_for(lambda: any(needle in m for m in self.drain()), timeout_s)
+        return wait_for(lambda: any(needle in m for m in list(self.messages)), timeout_s)
 
     def close(self):
+        self._closing.set()
+        self._reader.join(5)
         self.sock.close()
 
 
@@ -203,7 +237,7 @@ def test_subprocess_publishes_right_points_and_stops_cleanly_on_sigterm(small_ca
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(10)
         stop_s = time.monotonic() - t0
-        msgs = notify.drain()
+        msgs = notify.drain()  # the process has ended: this is all it sent
     finally:
         if sub is not None:
             sub.close()
@@ -364,16 +398,17 @@ def test_the_watchdog_is_fed_while_a_reload_outlasts_it(small_calibration, sim_c
         assert notify.wait_for("READY=1", 240), notify.messages
         daemon.request_reload()  # what SIGHUP does
         assert reload_held.wait(60)
-        notify.messages.clear()
-        t0 = time.monotonic()
+        t_held = time.monotonic()
         # The daemon's notifier is the only sender; its frame loop is closed while the warm-up is held.
-        fed = wait_for(lambda: sum(m == "WATCHDOG=1" for m in notify.drain()) >= 3
-                    and time.monotonic() - t0 > watchdog_s, 30)
-        held_msgs = list(notify.messages)
+        # What counts is that pings go on for longer than a WatchdogSec, not how many fit in that time
+        # (on a loaded machine the feeder thread may get the CPU late).
+        fed = wait_for(lambda: any(m == "WATCHDOG=1" and t > t_held + watchdog_s for t, m in notify.arrivals), 30)
+        held_msgs = [m for t, m in notify.arrivals if t > t_held]
         release.set()
-        assert fed, f"no watchdog ping while the reload ran: {held_msgs}"
+        assert fed, f"no watchdog ping a WatchdogSec into the held reload: {held_msgs}"
         assert not any("READY=1" in m for m in held_msgs)
-        assert notify.wait_for("READY=1", 120)  # the reload finished
+        # The reload finished (the start's READY=1 came before t_held).
+        assert wait_for(lambda: any("READY=1" in m for t, m in notify.arrivals if t > t_held), 120)
         assert daemon.reloads == 1
     finally:
         release.set()
@@ -398,7 +433,7 @@ def test_reload_watchdog_feeding_stops_at_its_limit(tmp_path, caplog):
                 caplog.at_level("ERROR", logger="prismdepth"), _watchdog_fed(notifier, 0.3, "hung"):
             assert wait_for(lambda: "the hung has run for 0.3 s: no longer feeding the watchdog" in caplog.text, 30)
             assert wait_for(lambda: not feeders(), 10)
-            assert sum(m == "WATCHDOG=1" for m in notify.drain()) >= 2
+            assert "WATCHDOG=1" in notify.drain()  # at least the first ping (how many more: the scheduler's say)
         with Notifier(notify.path) as off, _watchdog_fed(off, 0.3, "hung"):  # no WatchdogSec: nothing to feed
             assert not feeders()
     finally:
