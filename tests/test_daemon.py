@@ -160,8 +160,9 @@ class NotifySocket:
         self.sock.close()
 
 
-def _start(config: Path, tmp_path: Path, notify: NotifySocket | None = None, *args: str) -> subprocess.Popen:
-    env = {**os.environ, "XDG_STATE_HOME": str(tmp_path / "state")}
+def _start(config: Path, tmp_path: Path, notify: NotifySocket | None = None, *args: str,
+           env: dict | None = None) -> subprocess.Popen:
+    env = {**os.environ, "XDG_STATE_HOME": str(tmp_path / "state"), **(env or {})}
     if notify is not None:
         env["NOTIFY_SOCKET"] = notify.path
         env["WATCHDOG_USEC"] = "2000000"
@@ -180,22 +181,33 @@ def _log(proc) -> str:
 
 
 
+class Hold:
+    """Makes the ``nth`` and later calls of ``owner.name`` wait until ``release`` is set, then call through.
+
+    ``held`` is set once a call waits; ``calls`` holds every call's arguments (a method's self first).
+    """
+
+    def __init__(self, monkeypatch, owner, name: str, nth: int = 1, timeout_s: float = 120.0):
+        real = getattr(owner, name)
+        self.held, self.release, self.calls = threading.Event(), threading.Event(), []
+
+        def held(*args, **kwargs):
+            self.calls.append(args)
+            if len(self.calls) >= nth:
+                self.held.set()
+                self.release.wait(timeout_s)
+            return real(*args, **kwargs)
+
+        monkeypatch.setattr(owner, name, held)
+
+
 def _hold_the_reloads_warm_up(monkeypatch, timeout_s: float) -> tuple[threading.Event, threading.Event]:
     """Make the second warm-up (a reload's, not the start's) wait: returns (held, release) events."""
     from prismdepth import pipeline
 
-    real_warm_up = pipeline.warm_up
-    warm_ups, held, release = [], threading.Event(), threading.Event()
+    hold = Hold(monkeypatch, pipeline, "warm_up", nth=2, timeout_s=timeout_s)
+    return hold.held, hold.release
 
-    def warm_up(*args, **kwargs):
-        warm_ups.append(1)
-        if len(warm_ups) > 1:
-            held.set()
-            release.wait(timeout_s)
-        return real_warm_up(*args, **kwargs)
-
-    monkeypatch.setattr(pipeline, "warm_up", warm_up)
-    return held, release
 
 def test_subprocess_publishes_right_points_and_stops_cleanly_on_sigterm(small_calibration, small_scene, sim_cache,
                                                                         tmp_path):
@@ -692,60 +704,144 @@ def _notified_daemon(tmp_path: Path, tables_dir: Path, sim_cache: Path) -> tuple
     return notify, Daemon(load_config(config), config_path=str(config), notifier=Notifier(notify.path))
 
 
-def _run_with_its_sigterm_handler(daemon: Daemon, drive, release: threading.Event, caplog) -> int:
-    """``daemon.run()`` in this (the main) thread with its SIGTERM handler installed, ``drive()`` in another.
+def _signal(signum: int) -> float:
+    """Send ``signum`` to this process, as systemd or a shell would; the monotonic time it was sent."""
+    t = time.monotonic()
+    os.kill(os.getpid(), signum)
+    return t
 
-    The real handler then interrupts whatever the main thread is doing, as it does in the service.
+
+def _run_with_its_signal_handlers(daemon: Daemon, drive, release: threading.Event, caplog) -> tuple[int, float]:
+    """``daemon.run()`` in this (the main) thread with the handlers run() installs, ``drive()`` in another.
+
+    The real handlers then run wherever the main thread is, as in the service. Returns the exit
+    status and the monotonic time run() returned. ``release`` is set at the end, so that nothing a
+    test holds outlives it.
     """
-    previous = signal.signal(signal.SIGTERM, daemon.request_stop)
     driver = threading.Thread(target=drive, daemon=True)
     try:
-        with caplog.at_level("INFO", logger="prismdepth"):
+        with caplog.at_level("INFO", logger="prismdepth"), daemon.handling_signals():
             driver.start()
-            return daemon.run()
+            rc = daemon.run()
+            return rc, time.monotonic()
     finally:
-        signal.signal(signal.SIGTERM, previous)
         release.set()
         driver.join(10)
+
+
+def _kinds(msgs: list[str]) -> list[str]:
+    """The READY/RELOADING/STOPPING lines of sd_notify messages, in order (pings and status left out)."""
+    return [m.split("\n", 1)[0] for m in msgs if m.startswith(("READY=1", "RELOADING=1", "STOPPING=1"))]
+
+
+@pytest.mark.parametrize("step, during", [("tables", "loading the tables"), ("warm-up", "warm-up"),
+                                          ("first render", "opening the camera")])
+def test_sigterm_during_start_up_ends_it_within_2_s(step, during, small_calibration, sim_cache, tmp_path,
+                                                    monkeypatch, recorded_factories, caplog):
+    # Regression: these steps ran on the main thread, where a signal handler runs only between two
+    # bytecodes: a numba compile or a first sim render (a minute, cold) held a SIGTERM for as long
+    # as it took. They run on a worker thread now, which the main thread waits on together with the
+    # wake-up socket and abandons on a stop; what it opens anyway is closed when it ends.
+    import prismdepth.daemon as daemon_module
+    from prismdepth import pipeline
+    from prismdepth.camera import SimCamera
+
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+    owner, name = {"tables": (daemon_module, "load_tables"), "warm-up": (pipeline, "warm_up"),
+                   "first render": (SimCamera, "prepare")}[step]
+    hold = Hold(monkeypatch, owner, name)
+    notify, daemon = _notified_daemon(tmp_path, small_calibration.tables_dir, sim_cache)
+    sent: dict = {}
+
+    def drive():
+        if hold.held.wait(240):
+            sent["at"] = _signal(signal.SIGTERM)
+        else:
+            daemon.request_stop()
+
+    try:
+        rc, ended = _run_with_its_signal_handlers(daemon, drive, hold.release, caplog)
+        msgs = notify.drain()
+    finally:
+        notify.close()
+    assert "at" in sent, caplog.text
+    assert rc == 0 and ended - sent["at"] < 2.0, (ended - sent["at"], caplog.text)
+    assert f"stopped during start-up (SIGTERM, during {during}); nothing was left running" in caplog.text
+    assert _kinds(msgs) == ["STOPPING=1"], msgs
+    assert "while shutting down" not in caplog.text
+    if step == "first render":
+        # The LEDs were open (the sim camera reads their pins): off and closed, their factory with them.
+        assert len(recorded_factories) == 1 and recorded_factories[0].closed
+        # The camera the worker made, released now, is closed by the worker; its frame clock never ran.
+        camera = hold.calls[0][0]
+        assert wait_for(lambda: camera._closed, 60)
+        assert camera._thread is None
+    else:
+        assert recorded_factories == []  # stopped before the LEDs
+
+
+def test_sigterm_during_a_cold_numba_compile_ends_the_process_within_2_s(small_calibration, sim_cache,
+                                                                         tmp_path):
+    # The real thing, in a process of its own: an empty numba cache, so the warm-up's import compiles
+    # every kernel (minutes on this machine), which no flag can interrupt. The worker thread doing it
+    # is a daemon thread: it must not keep the process from exiting.
+    config = write_config(tmp_path / "d.toml", tables=small_calibration.tables_dir, sim_cache=sim_cache,
+                          port=_free_port())
+    notify = NotifySocket(tmp_path / "notify.sock")
+    proc = _start(config, tmp_path, notify, env={"NUMBA_CACHE_DIR": str(tmp_path / "cold-numba-cache")})
+    try:
+        assert notify.wait_for("STATUS=compiling kernels", 120), (proc.poll(), _log(proc))
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(10)
+        stop_s = time.monotonic() - t0
+        msgs = notify.drain()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        notify.close()
+    assert rc == 0 and stop_s < 2.0, (stop_s, _log(proc))
+    assert "stopped during start-up (SIGTERM, during warm-up)" in _log(proc)
+    assert _kinds(msgs) == ["STOPPING=1"], msgs
 
 
 def test_sigterm_during_a_reload_abandons_it_and_stops(small_calibration, sim_cache, tmp_path, monkeypatch,
                                                       caplog):
     # Regression: a SIGTERM during SIGHUP's reload only set a flag, read once the whole reload (tables,
     # warm-up, camera, Zenoh, first frame: many seconds) was done, past the 2 s the spec gives a stop.
-    # The daemon runs in the main thread here, so the real signal handler interrupts the held warm-up.
+    # The daemon runs in the main thread here, with its real signal handlers; the warm-up is held.
     monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
     reload_held, release = _hold_the_reloads_warm_up(monkeypatch, 120)
     notify, daemon = _notified_daemon(tmp_path, small_calibration.tables_dir, sim_cache)
+    sent: dict = {}
 
     def drive():
         if notify.wait_for("READY=1", 240):
-            daemon.request_reload()
+            _signal(signal.SIGHUP)
             if reload_held.wait(60):
-                os.kill(os.getpid(), signal.SIGTERM)
+                sent["at"] = _signal(signal.SIGTERM)
                 return
         daemon.request_stop()  # start-up or the reload never got that far: end the test's daemon anyway
 
     try:
-        rc = _run_with_its_sigterm_handler(daemon, drive, release, caplog)
-    finally:
+        rc, ended = _run_with_its_signal_handlers(daemon, drive, release, caplog)
         msgs = notify.drain()
+    finally:
         notify.close()
-    assert reload_held.is_set(), caplog.text
+    assert reload_held.is_set() and "at" in sent, caplog.text
     assert rc == 0 and daemon.reloads == 0
-    assert "the reload was abandoned: a stop was requested" in caplog.text
-    reloading = [i for i, m in enumerate(msgs) if "RELOADING=1" in m]
-    assert reloading and not any("READY=1" in m for m in msgs[reloading[0]:]), msgs
-    assert any("STOPPING=1" in m for m in msgs[reloading[0]:])
+    assert ended - sent["at"] < 2.0, (ended - sent["at"], caplog.text)
+    assert "the reload was abandoned: a stop was requested (SIGTERM, during warm-up)" in caplog.text
+    assert _kinds(msgs) == ["READY=1", "RELOADING=1", "STOPPING=1"], msgs
     assert daemon._parts is None or not daemon._parts.closers  # everything closed
 
 
 def test_sigterm_while_a_reload_closes_the_old_pipeline_still_closes_all_of_it(small_calibration, sim_cache,
                                                                              tmp_path, monkeypatch, caplog):
-    # Regression: the SIGTERM handler raises to abandon a reload, and it did so wherever the main thread was,
+    # Regression: the SIGTERM handler raised to abandon a reload, and it did so wherever the main thread was,
     # also inside the old parts' closers. The exception was swallowed there as a "while shutting down"
     # traceback and the closer left half done: here Pipeline.stop, whose capture and worker threads then ran
-    # on (stop flag never set) until the process exited.
+    # on (stop flag never set) until the process exited. Handlers only set a flag now.
     from prismdepth import pipeline
 
     monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
@@ -761,26 +857,118 @@ def test_sigterm_while_a_reload_closes_the_old_pipeline_still_closes_all_of_it(s
 
     monkeypatch.setattr(pipeline.Pipeline, "stop", stop)
     notify, daemon = _notified_daemon(tmp_path, small_calibration.tables_dir, sim_cache)
+    sent: dict = {}
 
     def drive():
         if notify.wait_for("READY=1", 240):
-            daemon.request_reload()
+            _signal(signal.SIGHUP)
             if held.wait(60):
-                os.kill(os.getpid(), signal.SIGTERM)
-                daemon._stop.wait(10)  # the handler has run (in the main thread, inside release.wait)
+                sent["at"] = _signal(signal.SIGTERM)
+                # Its handler has run (in the main thread, inside release.wait): then let the close go on.
+                wait_for(lambda: daemon._stop_requests > 0, 10)
                 release.set()
                 return
         daemon.request_stop()
 
     try:
-        rc = _run_with_its_sigterm_handler(daemon, drive, release, caplog)
+        rc, ended = _run_with_its_signal_handlers(daemon, drive, release, caplog)
+        msgs = notify.drain()
     finally:
         notify.close()
-    assert held.is_set() and stopped, caplog.text
+    assert held.is_set() and stopped and "at" in sent, caplog.text
     assert rc == 0 and "the reload was abandoned: a stop was requested" in caplog.text
+    assert ended - sent["at"] < 2.0, (ended - sent["at"], caplog.text)
     assert "while shutting down" not in caplog.text, caplog.text
     alive = [t.name for t in stopped[0]._threads if t.is_alive()]
     assert not alive, alive
+    assert _kinds(msgs) == ["READY=1", "RELOADING=1", "STOPPING=1"], msgs
+
+
+def test_sighup_during_a_reload_reloads_once_more_after_it(small_calibration, sim_cache, tmp_path, monkeypatch,
+                                                          caplog):
+    # The file may have changed again since the running reload read it: a SIGHUP meanwhile is kept, and
+    # answered with one more reload once this one is done, not lost and not run inside it.
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+    reload_held, release = _hold_the_reloads_warm_up(monkeypatch, 120)
+    notify, daemon = _notified_daemon(tmp_path, small_calibration.tables_dir, sim_cache)
+    sent: dict = {}
+
+    def drive():
+        if notify.wait_for("READY=1", 240):
+            _signal(signal.SIGHUP)
+            if reload_held.wait(60):
+                _signal(signal.SIGHUP)
+                # Its handler has run (the main thread waits for the held warm-up meanwhile).
+                if wait_for(lambda: daemon._reload_requested, 10):
+                    release.set()
+                    if wait_for(lambda: daemon.reloads == 2 and _running(daemon), 120):
+                        sent["at"] = _signal(signal.SIGTERM)
+                        return
+        daemon.request_stop()
+
+    try:
+        rc, ended = _run_with_its_signal_handlers(daemon, drive, release, caplog)
+        msgs = notify.drain()
+    finally:
+        notify.close()
+    assert "at" in sent, caplog.text
+    assert rc == 0 and daemon.reloads == 2
+    assert ended - sent["at"] < 2.0, (ended - sent["at"], caplog.text)
+    assert _kinds(msgs) == ["READY=1", "RELOADING=1", "READY=1", "RELOADING=1", "READY=1", "STOPPING=1"], msgs
+
+
+def test_a_second_signal_while_closing_changes_nothing(small_calibration, sim_cache, tmp_path, monkeypatch,
+                                                      caplog):
+    # A second SIGTERM or a SIGINT (systemd's, an impatient operator's) while the daemon closes must neither
+    # cut a closer short nor start another close: the parts close once, in reverse order, within 2 s.
+    from prismdepth import pipeline, zenoh_io
+    from prismdepth.camera import SimCamera
+    from prismdepth.leds import BandLeds
+
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+    order: list[str] = []
+    for owner, name, what in ((zenoh_io.Outlet, "close", "zenoh"), (SimCamera, "close", "camera"),
+                              (BandLeds, "close", "leds")):
+        def spy(self, *args, _real=getattr(owner, name), _what=what, **kwargs):
+            order.append(_what)
+            return _real(self, *args, **kwargs)
+
+        monkeypatch.setattr(owner, name, spy)
+    real_stop = pipeline.Pipeline.stop
+    held, release, stopped = threading.Event(), threading.Event(), []
+
+    def stop(self, *args, **kwargs):
+        order.append("pipeline")
+        stopped.append(self)
+        held.set()
+        release.wait(30)
+        return real_stop(self, *args, **kwargs)
+
+    monkeypatch.setattr(pipeline.Pipeline, "stop", stop)
+    notify, daemon = _notified_daemon(tmp_path, small_calibration.tables_dir, sim_cache)
+    sent: dict = {}
+
+    def drive():
+        if notify.wait_for("READY=1", 240):
+            sent["at"] = _signal(signal.SIGTERM)
+            if held.wait(10):
+                _signal(signal.SIGINT)
+                wait_for(lambda: daemon._stop_requests >= 2, 10)  # its handler has run, inside the close
+                release.set()
+                return
+        daemon.request_stop()
+
+    try:
+        rc, ended = _run_with_its_signal_handlers(daemon, drive, release, caplog)
+        msgs = notify.drain()
+    finally:
+        notify.close()
+    assert "at" in sent and daemon._stop_requests >= 2, caplog.text
+    assert rc == 0 and ended - sent["at"] < 2.0, (ended - sent["at"], caplog.text)
+    assert "while shutting down" not in caplog.text, caplog.text
+    assert order == ["pipeline", "zenoh", "camera", "leds"], order
+    assert not [t.name for t in stopped[0]._threads if t.is_alive()]
+    assert _kinds(msgs) == ["READY=1", "STOPPING=1"], msgs
 
 
 def test_a_replay_without_loop_ends_the_run_with_exit_0(small_calibration, small_scene, tmp_path):

@@ -11,9 +11,21 @@ systemd keeps the watchdog armed through a reload, when no frames flow (the old
 pipeline is closed, kernels warmed and the camera restarted for the new one), so
 a thread feeds it then, for at most ``RELOAD_WATCHDOG_LIMIT_S``.
 
-Signals: SIGTERM and SIGINT stop within about 2 s (LEDs off, Zenoh closed,
-exit 0), also during start-up and during a reload (which is then abandoned).
-SIGHUP re-reads the config file: a new config that does not parse, whose
+Signals: SIGTERM and SIGINT stop within about 2 s (STOPPING=1, LEDs off,
+camera and Zenoh closed, exit 0), also during start-up and during a reload
+(which is then abandoned); a second one while the daemon closes changes
+nothing, the close goes on in order. The handlers, installed by :func:`run`
+(:meth:`Daemon.handling_signals`), only set a flag and wake the main thread
+through a self-pipe that is also the ``signal.set_wakeup_fd``, as in nobodd's
+``server.py``; the main thread looks at the flags between the steps of a start
+or a reload and in its loop. Steps that block for long and cannot look (the
+tables' hashing, a numba compile, the sim camera's first render, opening Zenoh)
+run on a worker thread that the main thread waits on together with the
+self-pipe; on a stop it leaves them to finish on their own, their results
+unused (see :class:`_Step`).
+
+SIGHUP re-reads the config file (one received during a reload is answered with
+one more reload after it): a new config that does not parse, whose
 tables do not load, or that does not fit them or Zenoh (frame size, bands,
 the Zenoh config file) is logged and the running one kept; a good one replaces
 the running pipeline (RELOADING=1 ... READY=1). One that passes those checks but
@@ -34,20 +46,26 @@ import json
 import logging
 import math
 import os
+import select
 import signal
+import socket
 import threading
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import TYPE_CHECKING, Any, Callable, Iterator
 
 from . import __version__
 from .config import DaemonConfig, apply_overrides, config_to_dict, load_config
 from .cpulatency import CpuLatencyRequest
-from .depth import DepthParams
 from .errors import ConfigError, PrismDepthError
 from .tables import Tables, load_tables
 from .wire import FORMAT as WIRE_FORMAT
+
+if TYPE_CHECKING:
+    # Not imported at run time: importing prismdepth.depth compiles the numba kernels (or loads
+    # numba's cache), which a stop could not interrupt. _warm_up imports it on a worker thread.
+    from .depth import DepthParams
 
 __all__ = ["Daemon", "run", "open_daemon_camera", "zenoh_settings", "check_config_fits", "sim_tables_dir",
            "read_cpu_temperature_c", "read_throttled"]
@@ -140,6 +158,8 @@ def pipeline_workers(configured: int) -> int:
 
 
 def depth_params(cfg: DaemonConfig) -> DepthParams:
+    from .depth import DepthParams
+
     d = cfg.depth
     base = DepthParams()
     return DepthParams(matcher=d.matcher, cell_px=d.cell_px, min_score=d.min_score, min_bands=d.min_bands,
@@ -240,8 +260,143 @@ def check_config_fits(cfg: DaemonConfig, tables: Tables) -> None:
     zenoh_config(zenoh_settings(cfg))
 
 
-class StartupInterrupted(Exception):
-    """SIGTERM or SIGINT arrived before the daemon was ready, or during a reload."""
+class StopRequested(BaseException):
+    """A stop (SIGTERM, SIGINT, :meth:`Daemon.request_stop`) ends the start or the reload in progress.
+
+    Raised by the main thread itself, only where it looks at the stop flag
+    (between the steps of a start or a reload, while it waits for one), never by
+    a signal handler, so never inside a closer. A ``BaseException``, like
+    ``SystemExit``: the ``except Exception`` that keeps the running config when
+    a reload fails must not catch it. ``during`` says what it interrupted.
+    """
+
+    def __init__(self, during: str):
+        super().__init__(during)
+        self.during = during
+
+
+class _Step:
+    """One step of a start or a reload that blocks for long, on a daemon thread of its own.
+
+    A numba compile, hashing 90 MB of tables on a Pi or the sim camera's first
+    render cannot look at a flag, and a Python signal handler runs only once
+    the main thread is back in Python code: on the main thread, such a step
+    would hold a stop for as long as it takes (a minute with a cold cache).
+    Here the main thread waits for the step and the wake-up socket at once
+    (:meth:`Daemon._step`).
+
+    The step works only on what it is given and what it makes (the config, the
+    tables, the object it returns), never on the parts the main thread may be
+    closing meanwhile. On a stop the main thread abandons it: it runs on to its
+    end, its result unused, which ``dispose`` (closing the camera or the Zenoh
+    session it opened) releases, called by whichever thread comes last; its
+    exception is dropped. As a daemon thread it never keeps the process alive.
+    """
+
+    def __init__(self, what: str, fn: Callable[..., Any], args: tuple, *,
+                 dispose: Callable[[Any], None] | None, wake: Callable[[], None]):
+        self.what = what
+        self._fn, self._args, self._dispose, self._wake = fn, args, dispose, wake
+        self._lock = threading.Lock()
+        self._finished = False
+        self._abandoned = False
+        self._result: Any = None
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name=f"prismdepth-{what.replace(' ', '-')}",
+                                        daemon=True)
+        self._thread.start()
+
+    @property
+    def finished(self) -> bool:
+        return self._finished
+
+    def result(self) -> Any:
+        """The step's return value, or its exception raised here (in the main thread)."""
+        if self._error is not None:
+            raise self._error
+        return self._result
+
+    def abandon(self) -> None:
+        """Nobody will take the result: dispose of it now if it is there, else when the step ends."""
+        with self._lock:
+            self._abandoned = True
+            finished = self._finished
+        if finished:
+            self._discard()
+
+    def _run(self) -> None:
+        try:
+            result, error = self._fn(*self._args), None
+        except BaseException as exc:  # noqa: BLE001  (handed to the main thread, which raises it)
+            result, error = None, exc
+        with self._lock:
+            self._result, self._error, self._finished = result, error, True
+            abandoned = self._abandoned
+        if abandoned:
+            self._discard()
+        else:
+            self._wake()
+
+    def _discard(self) -> None:
+        result, self._result, self._error = self._result, None, None
+        if result is not None and self._dispose is not None:
+            try:
+                self._dispose(result)
+            except Exception:  # noqa: BLE001,S110  (a result nobody uses; the process may be exiting)
+                pass
+
+
+def _warm_up(cfg: DaemonConfig, tables: Tables) -> tuple[Any, dict, float]:
+    """Import the kernels and run each once (a :class:`_Step`): (depth params, per-band cache, s taken).
+
+    The import belongs to the step: the kernels' eager signatures make numba
+    compile them (or load its cache) when prismdepth.depth is first imported.
+    """
+    t0 = time.monotonic()
+    from . import pipeline
+
+    params, cache = depth_params(cfg), {}
+    pipeline.warm_up(tables, params, cache)
+    return params, cache, time.monotonic() - t0
+
+
+def _open_camera(cfg: DaemonConfig, leds) -> Any:
+    """The camera, opened and prepared (a :class:`_Step`): a sim camera's first renders take a minute, cold.
+
+    ``SimCamera.prepare`` fills only the camera's own render buffers and reads
+    the LEDs' brightness setting; it never drives a pin. ``start()`` then finds
+    everything ready and only starts the frame clock, on the main thread.
+    """
+    camera = open_daemon_camera(cfg, leds)
+    try:
+        prepare = getattr(camera, "prepare", None)
+        if prepare is not None:
+            prepare()
+    except BaseException:
+        camera.close()
+        raise
+    return camera
+
+
+def _open_session(settings) -> Any:
+    """The Zenoh session (a :class:`_Step`: opening it can wait on the network)."""
+    from .zenoh_io import open_session
+
+    return open_session(settings)
+
+
+def _read_config(path: str, overrides: dict) -> tuple[DaemonConfig, Tables]:
+    """A reload's new config and tables, checked against each other (a :class:`_Step`).
+
+    Raises whatever :func:`load_config`, :func:`load_tables` and
+    :func:`check_config_fits` raise.
+    """
+    cfg = apply_overrides(load_config(path), **overrides)
+    tables = load_tables(cfg.tables.dir)
+    # Everything that could fail only once the hardware is opened, checked while the running
+    # pipeline still runs: a config that cannot work must not take a working sensor down.
+    check_config_fits(cfg, tables)
+    return cfg, tables
 
 
 @dataclass
@@ -291,8 +446,22 @@ class Daemon:
         self.overrides = overrides or {}
         self.duration_s = duration_s
         self.notifier = notifier or Notifier.from_environment()
-        self._stop = threading.Event()
-        self._reload = threading.Event()
+        # The flags the signal handlers set. Plain attributes, not threading.Events: a handler runs in
+        # the main thread between two bytecodes, maybe while that thread holds an Event's lock, and
+        # Event.set() would then wait for it for ever.
+        self._stop_requests = 0
+        self._stop_signal: int | None = None
+        self._reload_requested = False
+        self._stopping_sent = False
+        # The self-pipe: whatever sets a flag writes a byte here, and the main thread's waits return.
+        # Also the signal wake-up fd, which the C-level handler writes to from whichever thread the
+        # kernel picked, even while the main thread sits in poll(). Never closed while this object
+        # lives: a byte written to a closed, reused descriptor would land in somebody else's file.
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._poll = select.poll()
+        self._poll.register(self._wake_r, select.POLLIN)
         self._parts: _Parts | None = None
         self._t_start = time.monotonic()
         self.restarts = 0
@@ -300,40 +469,127 @@ class Daemon:
         self.first_points_s: float | None = None
         self._last_watchdog = 0.0
         self._ready = False
-        self._reloading = False
-        self._closing = 0  # > 0 while parts are being closed: a stop signal must not interrupt that
         self.status_errors = 0  # status messages that could not be built or sent
         self._status_error_logged = -math.inf
         self._stall_logged = False
         self._cpu0 = (time.monotonic(), os.times())
         self._rate0: tuple[Any, float, int, int] | None = None  # (pipeline, time, frames_in, fused_out)
 
+    def __del__(self):
+        # Safe to close here: whatever writes to the self-pipe (installed handlers, a running step)
+        # holds a reference to this object, so once it is collected nothing is left to write.
+        for sock in (getattr(self, "_wake_r", None), getattr(self, "_wake_w", None)):
+            if sock is not None:
+                sock.close()
+
+    # -- signals: flags and a wake-up -------------------------------------------------
+
+    def request_stop(self, signum: int | None = None, _frame=None) -> None:
+        """Ask the run to end (what SIGTERM and SIGINT do); returns at once.
+
+        Safe from any thread and from a signal handler: it sets a flag and
+        wakes the main thread, which stops at its next look at the flag.
+        """
+        if signum is not None and self._stop_signal is None:
+            self._stop_signal = signum
+        self._stop_requests += 1  # two threads at once may count one: still > 0, which is what stops
+        self._wake()
+
+    def request_reload(self, _signum: int | None = None, _frame=None) -> None:
+        """Ask for the config file to be read again (what SIGHUP does); returns at once, as request_stop."""
+        self._reload_requested = True
+        self._wake()
+
+    @property
+    def _stop_requested(self) -> bool:
+        return self._stop_requests > 0
+
+    def _wake(self) -> None:
+        try:
+            self._wake_w.send(b"\0")
+        except OSError:  # full (BlockingIOError): a wake-up is pending anyway
+            pass
+
+    @contextlib.contextmanager
+    def handling_signals(self) -> Iterator[None]:
+        """SIGTERM and SIGINT call :meth:`request_stop`, SIGHUP :meth:`request_reload`, while the block runs.
+
+        Call from the main thread (Python's rule for ``signal.signal``); the
+        previous handlers and wake-up fd are back afterwards. The handlers do
+        nothing else than set a flag, so whatever the main thread is doing
+        when one arrives, a close above all, goes on undisturbed.
+        """
+        previous_fd = signal.set_wakeup_fd(self._wake_w.fileno(), warn_on_full_buffer=False)
+        previous = {}
+        try:
+            previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, self.request_stop)
+            previous[signal.SIGINT] = signal.signal(signal.SIGINT, self.request_stop)
+            previous[signal.SIGHUP] = signal.signal(signal.SIGHUP, self.request_reload)
+            yield
+        finally:
+            for signum, handler in previous.items():
+                signal.signal(signum, signal.SIG_DFL if handler is None else handler)  # None: set from C
+            signal.set_wakeup_fd(previous_fd)
+
+    def _sleep(self, timeout_s: float) -> None:
+        """Wait up to ``timeout_s``, less when woken (a signal, request_stop/_reload, a step that ended)."""
+        if self._poll.poll(math.ceil(max(0.0, timeout_s) * 1000)):
+            try:
+                while self._wake_r.recv(4096):
+                    pass
+            except BlockingIOError:  # drained
+                pass
+
+    def _check_stop(self, during: str) -> None:
+        """Between the steps of a start or a reload: a stop requested meanwhile ends it here."""
+        if self._stop_requested:
+            self._send_stopping()
+            raise StopRequested(during)
+
+    def _send_stopping(self) -> None:
+        # Once, as soon as the stop is seen: before anything is closed, however the run ends.
+        if not self._stopping_sent:
+            self._stopping_sent = True
+            self.notifier.stopping()
+
+    def _step(self, what: str, fn: Callable[..., Any], *args: Any,
+              dispose: Callable[[Any], None] | None = None) -> Any:
+        """``fn(*args)`` on a worker thread (:class:`_Step`) while this thread waits for it or a stop.
+
+        Returns what ``fn`` returns, raises what it raises, or
+        :class:`StopRequested` at once on a stop (the step is then abandoned).
+        """
+        self._check_stop(what)
+        step = _Step(what, fn, args, dispose=dispose, wake=self._wake)
+        while not step.finished:
+            self._sleep(1.0)  # woken at once by the step's end or a stop; the timeout is only a fallback
+            if self._stop_requested:
+                step.abandon()
+                self._check_stop(what)
+        return step.result()
+
     # -- building and tearing down one configuration ---------------------------------
 
-    def _check_stop(self) -> None:
-        """Between the steps of a start or a reload: a stop requested meanwhile ends it here."""
-        if self._stop.is_set():
-            raise StartupInterrupted("stop requested")
-
     def _open(self, cfg: DaemonConfig, tables: Tables, first_seq: int = 0) -> _Parts:
+        """Open everything ``cfg`` needs, up to the camera's first frame; what was opened is closed on failure.
+
+        Raises :class:`StopRequested` on a stop, or whatever opening a part raises.
+        """
         from .bandsync import BandScheduler
         from .leds import BandLeds, make_pin_factory
-        from .pipeline import Pipeline, warm_up
-        from .zenoh_io import Outlet, open_session
 
         parts = _Parts(cfg, tables)
         try:
             cam = cfg.camera
-            check_config_fits(cfg, tables)
+            # A step: it reads a replay's capture set and imports the camera module (a numba kernel).
+            self._step("checking the config", check_config_fits, cfg, tables)
             # First: the warm-up's kernels run at the same wake-up latency as the frames will.
             parts.cpu_latency = CpuLatencyRequest(cfg.pipeline.cpu_wakeup_latency_us)
             parts.cpu_latency.open()
             parts.closers.append(parts.cpu_latency.close)
-            params = depth_params(cfg)
-            cache: dict = {}
             self.notifier.status("compiling kernels and filling caches")
-            log.info("warm-up (numba JIT or its cache) took %.2f s", warm_up(tables, params, cache))
-            self._check_stop()
+            params, cache, took_s = self._step("warm-up", _warm_up, cfg, tables)
+            log.info("warm-up (numba JIT or its cache) took %.2f s", took_s)
             bands = tuple(cfg.sync.order)
             if cam.backend != "replay":
                 factory = make_pin_factory(cfg.leds.pin_factory, pwm=cfg.leds.pwm)
@@ -343,17 +599,21 @@ class Daemon:
                                       active_high=cfg.leds.active_high, pin_factory=factory,
                                       close_pin_factory=factory is not None)
                 parts.closers.append(parts.leds.close)
-            parts.camera = open_daemon_camera(cfg, parts.leds)
+            self.notifier.status(f"opening the {cam.backend} camera")
+            parts.camera = self._step("opening the camera", _open_camera, cfg, parts.leds, dispose=_close)
             parts.closers.append(parts.camera.close)
             # Every backend knows its real frame size; a replay set's is its own, not [camera]'s.
             tables.check_frame_size(parts.camera.width, parts.camera.height, f"the {cam.backend} camera's frame")
             parts.scheduler = BandScheduler(parts.leds, order=bands, guard_us=cfg.sync.guard_us,
                                             image_check=cfg.sync.image_check)
             parts.closers.append(parts.scheduler.close)
-            self._check_stop()
             settings = zenoh_settings(cfg)
+            session = self._step("opening Zenoh", _open_session, settings, dispose=_close)
+            from .pipeline import Pipeline  # imported by the warm-up
+            from .zenoh_io import Outlet  # imported with the session
+
             # The outlet owns the session (its close() closes it; so does a failed init).
-            parts.outlet = Outlet(open_session(settings), settings, info=self.info)
+            parts.outlet = Outlet(session, settings, info=self.info)
             parts.closers.append(parts.outlet.close)
             parts.pipeline = Pipeline(camera=parts.camera, scheduler=parts.scheduler, tables=tables,
                                       outlet=parts.outlet, params=params, bands=bands,
@@ -368,32 +628,30 @@ class Daemon:
                                       nearest_band_mm=cfg.pipeline.nearest_band_mm if cfg.pipeline.publish_nearest
                                       else None,
                                       heartbeat=self._heartbeat, cache=cache, first_seq=first_seq)
+            self._check_stop("starting the pipeline")
             if parts.leds is not None:
                 parts.scheduler.start()  # lights the first band; switches once frames show the timing
+            # On this thread: a started camera is the main thread's to stop. Prepared above, a sim camera
+            # only starts its clock here; picamera2 configures and starts within about a second.
             parts.pipeline.start()
             parts.closers.append(parts.pipeline.stop)
-            deadline = time.monotonic() + FIRST_FRAME_TIMEOUT_S
-            while not parts.pipeline.wait_first_frame(min(0.1, max(0.0, deadline - time.monotonic()))):
-                self._check_stop()
-                if parts.pipeline.ended is not None or parts.pipeline.fatal is not None:
-                    raise PrismDepthError(f"the {cam.backend} camera delivered no frame: "
-                                          f"{parts.pipeline.ended or parts.pipeline.fatal}")
-                if time.monotonic() >= deadline:
-                    raise PrismDepthError(f"the {cam.backend} camera started but delivered no frame within "
-                                          f"{FIRST_FRAME_TIMEOUT_S:.0f} s; check the camera cable and "
-                                          "`rpicam-hello --list-cameras`")
+            self._wait_first_frame(parts.pipeline, cam.backend)
         except BaseException:
-            self._close_parts(parts)
+            parts.close()
             raise
         return parts
 
-    def _close_parts(self, parts: _Parts) -> None:
-        """Close ``parts`` without a stop signal raising inside a closer (which would leave it half done)."""
-        self._closing += 1
-        try:
-            parts.close()
-        finally:
-            self._closing -= 1
+    def _wait_first_frame(self, pipeline, backend: str) -> None:
+        deadline = time.monotonic() + FIRST_FRAME_TIMEOUT_S
+        while not pipeline.wait_first_frame(0.0):
+            self._check_stop("waiting for the first frame")
+            if pipeline.ended is not None or pipeline.fatal is not None:
+                raise PrismDepthError(f"the {backend} camera delivered no frame: {pipeline.ended or pipeline.fatal}")
+            if time.monotonic() >= deadline:
+                raise PrismDepthError(f"the {backend} camera started but delivered no frame within "
+                                      f"{FIRST_FRAME_TIMEOUT_S:.0f} s; check the camera cable and "
+                                      "`rpicam-hello --list-cameras`")
+            self._sleep(0.02)
 
     def _heartbeat(self) -> None:
         """Called by the capture thread once per frame: feeds systemd's watchdog (rate-limited).
@@ -474,136 +732,129 @@ class Daemon:
                 log.exception("the status message could not be built or sent (%d time(s) so far); the points "
                               "go on: %s", self.status_errors, exc)
 
-    def request_stop(self, *_args) -> None:
-        self._stop.set()
-        if _args and not self._closing and (not self._ready or self._reloading):
-            # A signal during start-up or a reload (tables, JIT, a first sim render can take a minute):
-            # abort it now rather than once it is done; _open closes what it had opened. Never inside a
-            # close: the closer would be left half done (threads running, Zenoh open); the next
-            # _check_stop() after the close ends the start or reload instead.
-            raise StartupInterrupted("stopped by a signal during " + ("a reload" if self._ready else "start-up"))
-
-    def request_reload(self, *_args) -> None:
-        self._reload.set()
-
     def run(self) -> int:
-        """Run until stopped; the exit status (0: stopped or done, 1: the pipeline failed)."""
+        """Run until stopped; the exit status (0: stopped or done, 1: the pipeline failed).
+
+        Raises what a start-up fails with (TablesError, CameraError, ...: the
+        command exits 2 before READY=1), or PrismDepthError when a reload's
+        config and the previous one both fail to open.
+        """
         self.restarts = _count_start()
-        try:
-            tables = load_tables(self.cfg.tables.dir)  # TablesError: caller exits 2 before READY
-            self._check_stop()
-            self._parts = self._open(self.cfg, tables)
-        except StartupInterrupted:
-            log.info("stopped during start-up; nothing was left running")
-            return 0
-        self._ready = True
-        if self._stop.is_set():
-            self._parts.close()
-            return 0
-        self.notifier.ready(status=f"publishing on {self.cfg.zenoh.prefix}/{self.cfg.device.name}/points")
-        log.info("ready after %.2f s: tables %s, camera %s", time.monotonic() - self._t_start,
-                 tables.table_id, self.cfg.camera.backend)
-        deadline = None if self.duration_s is None else time.monotonic() + self.duration_s
-        next_status = time.monotonic()
         rc = 0
         try:
-            while not self._stop.is_set():
-                now = time.monotonic()
-                if deadline is not None and now >= deadline:
-                    break
-                pipeline = self._parts.pipeline
-                if pipeline.fatal is not None:
-                    log.error("stopping: %s (exit 1, so that systemd restarts the daemon)", pipeline.fatal)
-                    rc = 1
-                    break
-                if pipeline.ended is not None and pipeline.idle:
-                    log.info("stopping: %s", pipeline.ended)
-                    break
-                if self.first_points_s is None and pipeline.published:
-                    self.first_points_s = round(now - self._t_start, 3)
-                    log.info("first points published %.2f s after start", self.first_points_s)
-                if now >= next_status:
-                    self._publish_status(now)
-                    next_status = now + self.cfg.status.interval_s
-                if self._reload.is_set():
-                    self._reload.clear()
-                    self._do_reload()
-                    if self._parts is None:  # stopped during the reload
-                        break
-                wake = min(next_status, deadline if deadline is not None else next_status)
-                self._stop.wait(max(0.0, min(0.1, wake - time.monotonic())))
+            tables = self._step("loading the tables", load_tables, self.cfg.tables.dir)
+            self._parts = self._open(self.cfg, tables)
+            self._check_stop("waiting for the first frame")  # it came, but so did the stop
+            self._ready = True
+            self.notifier.ready(status=f"publishing on {self.cfg.zenoh.prefix}/{self.cfg.device.name}/points")
+            log.info("ready after %.2f s: tables %s, camera %s", time.monotonic() - self._t_start,
+                     tables.table_id, self.cfg.camera.backend)
+            rc = self._serve()
+        except StopRequested as stop:
+            # _open closed what it had opened; a reload had closed the old parts before opening the new.
+            if self._ready:
+                log.info("SIGHUP: the reload was abandoned: a stop was requested (%s, during %s)",
+                         self._stop_reason(), stop.during)
+            else:
+                log.info("stopped during start-up (%s, during %s); nothing was left running",
+                         self._stop_reason(), stop.during)
         finally:
-            self.notifier.stopping()
-            t0 = time.monotonic()
+            self._send_stopping()
             if self._parts is not None:
+                t0 = time.monotonic()
                 self._parts.close()
-            log.info("stopped in %.2f s", time.monotonic() - t0)
+                log.info("stopped in %.2f s", time.monotonic() - t0)
         return rc
 
-    def _do_reload(self) -> None:
+    def _stop_reason(self) -> str:
+        return signal.Signals(self._stop_signal).name if self._stop_signal is not None else "stop requested"
+
+    def _serve(self) -> int:
+        """The main loop, from READY=1 on: the exit status (StopRequested from a reload a stop ended)."""
+        deadline = None if self.duration_s is None else time.monotonic() + self.duration_s
+        next_status = time.monotonic()
+        while not self._stop_requested:
+            now = time.monotonic()
+            if deadline is not None and now >= deadline:
+                return 0
+            pipeline = self._parts.pipeline
+            if pipeline.fatal is not None:
+                log.error("stopping: %s (exit 1, so that systemd restarts the daemon)", pipeline.fatal)
+                return 1
+            if pipeline.ended is not None and pipeline.idle:
+                log.info("stopping: %s", pipeline.ended)
+                return 0
+            if self.first_points_s is None and pipeline.published:
+                self.first_points_s = round(now - self._t_start, 3)
+                log.info("first points published %.2f s after start", self.first_points_s)
+            if now >= next_status:
+                self._publish_status(now)
+                next_status = now + self.cfg.status.interval_s
+            if self._reload_requested:
+                # Cleared first: a SIGHUP during this reload asks for another, once it is done (the file
+                # may have changed again since this one read it).
+                self._reload_requested = False
+                self._reload()
+                continue
+            wake = min(next_status, deadline if deadline is not None else next_status)
+            self._sleep(min(0.1, wake - time.monotonic()))  # pipeline.fatal/ended are polled
+        self._send_stopping()
+        log.info("stopping: %s", self._stop_reason())
+        return 0
+
+    def _reload(self) -> None:
+        """SIGHUP: see the module docstring. Raises StopRequested when a stop ends it."""
         if self.config_path is None:
             log.warning("SIGHUP: no config file to reload (started without --config)")
             return
-        self._reloading = True
         try:
-            try:
-                cfg = apply_overrides(load_config(self.config_path), **self.overrides)
-                tables = load_tables(cfg.tables.dir)
-                # Everything that could fail only once the hardware is opened, checked while the running
-                # pipeline still runs: a config that cannot work must not take a working sensor down.
-                check_config_fits(cfg, tables)
-            except Exception as exc:  # noqa: BLE001  (whatever is wrong with the new file, the running config works)
-                why = str(exc) if isinstance(exc, PrismDepthError) else f"{type(exc).__name__}: {exc}"
-                log.error("SIGHUP: keeping the running config; the new one is refused: %s", why)
-                return
-            self._check_stop()
-            self.notifier.reloading()
-            log.info("SIGHUP: reloading %s", self.config_path)
-            # From here until the new pipeline runs, no frame feeds the watchdog, which systemd keeps armed
-            # through a reload; the warm-up alone can outlast WatchdogSec= with a cold numba cache.
-            with _watchdog_fed(self.notifier, RELOAD_WATCHDOG_LIMIT_S, "reload"):
-                old_cfg, old_tables = self.cfg, self._parts.tables
-                old_pipeline = self._parts.pipeline
-                self._close_parts(self._parts)
-                self._parts = None
-                # Read once the old pipeline has stopped: its last message is counted.
-                seq = old_pipeline.seq if old_pipeline is not None else 0
-                self.cfg = cfg
-                self._check_stop()
-                try:
-                    self._parts = self._open(cfg, tables, first_seq=seq)
-                except StartupInterrupted:
-                    raise
-                except Exception as exc:  # noqa: BLE001  (whatever failed, the old config worked until now)
-                    # What only opening the hardware shows (an LED pin gpiozero refuses, a camera or a Zenoh
-                    # endpoint that does not open): going down would leave systemd restarting us with the same
-                    # file until StartLimitBurst gives up. The running config worked a moment ago: reopen it.
-                    self.cfg = old_cfg
-                    refused = f"{type(exc).__name__}: {exc}"
-                    log.error("SIGHUP: the new config failed to start (%s); reopening the running config", refused)
-                    self._check_stop()
-                    try:
-                        self._parts = self._open(old_cfg, old_tables, first_seq=seq)
-                    except StartupInterrupted:
-                        raise
-                    except Exception as again:
-                        raise PrismDepthError(f"SIGHUP: the new config failed to start ({refused}) and the running "
-                                              f"one could not be reopened: {type(again).__name__}: {again}; fix "
-                                              f"{self.config_path}: systemd restarts the daemon") from again
-                    log.info("SIGHUP: running the previous config again; fix %s and send SIGHUP again",
-                             self.config_path)
-                    self.notifier.ready(status=f"reload refused, running the previous config: {refused}")
-                    return
-        except StartupInterrupted:
-            # SIGTERM mid-reload: the spec's 2 s hold during a reload too; _open closed what it had opened.
-            # run()'s finally closes whatever of the old parts is still open.
-            log.info("SIGHUP: the reload was abandoned: a stop was requested")
-            self._stop.set()
+            cfg, tables = self._step("reading the new config", _read_config, self.config_path, self.overrides)
+        except Exception as exc:  # noqa: BLE001  (whatever is wrong with the new file, the running config works)
+            why = str(exc) if isinstance(exc, PrismDepthError) else f"{type(exc).__name__}: {exc}"
+            log.error("SIGHUP: keeping the running config; the new one is refused: %s", why)
             return
-        finally:
-            self._reloading = False
+        self._check_stop("reading the new config")  # it was read, but a stop came meanwhile
+        self.notifier.reloading()
+        log.info("SIGHUP: reloading %s", self.config_path)
+        # From here until the new pipeline runs, no frame feeds the watchdog, which systemd keeps armed
+        # through a reload; the warm-up alone can outlast WatchdogSec= with a cold numba cache.
+        with _watchdog_fed(self.notifier, RELOAD_WATCHDOG_LIMIT_S, "reload"):
+            old = self._parts
+            old.close()  # first: the new parts need the camera and the LED pins
+            self._parts = None
+            # Read once the old pipeline has stopped: its last message is counted.
+            seq = old.pipeline.seq if old.pipeline is not None else 0
+            self.cfg = cfg
+            try:
+                self._parts = self._open(cfg, tables, first_seq=seq)
+            except Exception as exc:  # noqa: BLE001  (whatever failed, the old config worked until now)
+                self._reopen(old, seq, refused=f"{type(exc).__name__}: {exc}")
+                return
         self.reloads += 1
         self.notifier.ready(status="reloaded")
+
+    def _reopen(self, old: _Parts, seq: int, refused: str) -> None:
+        """A reload's config failed to open: open the running one again (READY=1), or raise PrismDepthError.
+
+        What only opening the hardware shows (an LED pin gpiozero refuses, a camera or a Zenoh endpoint
+        that does not open): going down would leave systemd restarting us with the same file until
+        StartLimitBurst gives up. The running config worked a moment ago.
+        """
+        self.cfg = old.cfg
+        log.error("SIGHUP: the new config failed to start (%s); reopening the running config", refused)
+        try:
+            self._parts = self._open(old.cfg, old.tables, first_seq=seq)
+        except Exception as again:
+            raise PrismDepthError(f"SIGHUP: the new config failed to start ({refused}) and the running "
+                                  f"one could not be reopened: {type(again).__name__}: {again}; fix "
+                                  f"{self.config_path}: systemd restarts the daemon") from again
+        log.info("SIGHUP: running the previous config again; fix %s and send SIGHUP again", self.config_path)
+        self.notifier.ready(status=f"reload refused, running the previous config: {refused}")
+
+
+def _close(part) -> None:
+    """What an abandoned :class:`_Step` opened (a camera, a Zenoh session) is closed by the step's thread."""
+    part.close()
 
 
 @contextlib.contextmanager
@@ -662,11 +913,6 @@ def run(config_path: str | None, *, overrides: dict | None = None, duration_s: f
         overrides = {**sim_overrides(str(tables)), **{k: v for k, v in overrides.items() if v is not None}}
     cfg = apply_overrides(load_config(config_path), **overrides)
     daemon = Daemon(cfg, config_path=config_path, overrides=overrides, duration_s=duration_s)
-    signal.signal(signal.SIGTERM, daemon.request_stop)
-    signal.signal(signal.SIGINT, daemon.request_stop)
-    signal.signal(signal.SIGHUP, daemon.request_reload)
-    try:
+    # Here, not at import: only the process that runs the daemon changes its signal dispositions.
+    with daemon.handling_signals():
         return daemon.run()
-    except StartupInterrupted:
-        log.info("stopped during start-up; nothing was left running")
-        return 0
