@@ -711,6 +711,20 @@ def _signal(signum: int) -> float:
     return t
 
 
+def _taken(daemon: Daemon, signum: int) -> bool:
+    """Whether the process has taken ``signum`` since the daemon's main thread last emptied its wake-up socket.
+
+    The kernel hands a signal sent to the process to any of its threads, and Python runs the handler
+    in the main thread only once that is back in Python code: a main thread held in a test's wait may
+    run it only after. The C-level handler writes the signal's number to the wake-up fd at once,
+    whichever thread took it, and so shows that the signal has arrived.
+    """
+    try:
+        return bytes([signum]) in daemon._wake_r.recv(4096, socket.MSG_PEEK)
+    except BlockingIOError:  # empty
+        return False
+
+
 def _run_with_its_signal_handlers(daemon: Daemon, drive, release: threading.Event, caplog) -> tuple[int, float]:
     """``daemon.run()`` in this (the main) thread with the handlers run() installs, ``drive()`` in another.
 
@@ -864,8 +878,9 @@ def test_sigterm_while_a_reload_closes_the_old_pipeline_still_closes_all_of_it(s
             _signal(signal.SIGHUP)
             if held.wait(60):
                 sent["at"] = _signal(signal.SIGTERM)
-                # Its handler has run (in the main thread, inside release.wait): then let the close go on.
-                wait_for(lambda: daemon._stop_requests > 0, 10)
+                # Once it has arrived, let the close go on: its handler runs in the main thread inside the
+                # close at the latest (inside release.wait if the kernel gave the signal to that thread).
+                wait_for(lambda: _taken(daemon, signal.SIGTERM), 10)
                 release.set()
                 return
         daemon.request_stop()
@@ -935,14 +950,15 @@ def test_a_second_signal_while_closing_changes_nothing(small_calibration, sim_ca
 
         monkeypatch.setattr(owner, name, spy)
     real_stop = pipeline.Pipeline.stop
-    held, release, stopped = threading.Event(), threading.Event(), []
+    held, release, stopped, requests_in_close = threading.Event(), threading.Event(), [], []
 
     def stop(self, *args, **kwargs):
         order.append("pipeline")
         stopped.append(self)
         held.set()
         release.wait(30)
-        return real_stop(self, *args, **kwargs)
+        real_stop(self, *args, **kwargs)
+        requests_in_close.append(daemon._stop_requests)  # the second signal's handler has run by now
 
     monkeypatch.setattr(pipeline.Pipeline, "stop", stop)
     notify, daemon = _notified_daemon(tmp_path, small_calibration.tables_dir, sim_cache)
@@ -953,7 +969,7 @@ def test_a_second_signal_while_closing_changes_nothing(small_calibration, sim_ca
             sent["at"] = _signal(signal.SIGTERM)
             if held.wait(10):
                 _signal(signal.SIGINT)
-                wait_for(lambda: daemon._stop_requests >= 2, 10)  # its handler has run, inside the close
+                wait_for(lambda: _taken(daemon, signal.SIGINT), 10)  # arrived during the close
                 release.set()
                 return
         daemon.request_stop()
@@ -963,7 +979,7 @@ def test_a_second_signal_while_closing_changes_nothing(small_calibration, sim_ca
         msgs = notify.drain()
     finally:
         notify.close()
-    assert "at" in sent and daemon._stop_requests >= 2, caplog.text
+    assert "at" in sent and requests_in_close == [2], (requests_in_close, caplog.text)
     assert rc == 0 and ended - sent["at"] < 2.0, (ended - sent["at"], caplog.text)
     assert "while shutting down" not in caplog.text, caplog.text
     assert order == ["pipeline", "zenoh", "camera", "leds"], order
