@@ -56,14 +56,14 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-from prismdepth.optics.rig import load_rig
 
-from prismdepth.calib.run import run_calibration
 from prismdepth.baselines.paper_lookup import lookup_paper_band
+from prismdepth.calib.run import run_calibration
 from prismdepth.depth.cycle import depth_cycle
 from prismdepth.depth.params import DepthParams
 from prismdepth.formats.capture import read_capture_set
 from prismdepth.formats.tables import load_tables
+from prismdepth.optics.rig import load_rig
 from prismdepth.sim.scene import Plane, Scene, Texture, load_scene
 from prismdepth.sim.simulate import simulate_calibration, simulate_scene
 

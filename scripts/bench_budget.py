@@ -37,13 +37,13 @@ import numpy as np
 from scipy import ndimage
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from prismdepth.optics.rig import load_rig  # noqa: E402
-
 import bench_accuracy  # noqa: E402  (the same scenes and tables)
 from prismdepth.depth.band import depth_band  # noqa: E402
 from prismdepth.depth.lookup import _sample, lookup_dense  # noqa: E402
 from prismdepth.depth.params import DepthParams  # noqa: E402
+from prismdepth.formats.bands import BANDS  # noqa: E402
 from prismdepth.formats.tables import load_tables  # noqa: E402
+from prismdepth.optics.rig import load_rig  # noqa: E402
 from prismdepth.sim.render import render_band  # noqa: E402
 
 #: A point whose nearest curve position is farther than this from its scene point (mm) has no true match
@@ -81,7 +81,7 @@ def main(argv=None) -> int:
     parser.add_argument("--work", default=str(bench_accuracy.DEFAULT_WORK),
                         help="bench_accuracy's cache (tables per rig)")
     parser.add_argument("--scene", default="plane-980", choices=sorted(bench_accuracy.scenes()))
-    parser.add_argument("--band", default="green", choices=("red", "green", "blue"))
+    parser.add_argument("--band", default="green", choices=BANDS)
     parser.add_argument("--no-noise", action="store_true", help="render without sensor noise")
     parser.add_argument("--wavelengths", type=int, default=None, help="wavelengths per band in the render")
     parser.add_argument("--pre-blur-px", type=float, default=0.0, help="Gaussian sigma applied before matching")

@@ -29,8 +29,9 @@ import sys
 import traceback
 from typing import Sequence
 
-from ..errors import PrismDepthError
 from .. import __version__
+from ..errors import PrismDepthError
+from ..formats.bands import BANDS
 
 __all__ = ["main"]
 
@@ -64,8 +65,6 @@ def _seed(text: str) -> int:
 
 
 def _bands(text: str) -> list[str]:
-    from ..optics.rig import BANDS
-
     bands = [b.strip() for b in text.split(",") if b.strip()]
     bad = [b for b in bands if b not in BANDS]
     if bad or not bands or len(set(bands)) != len(bands):
@@ -217,7 +216,7 @@ def _parser() -> argparse.ArgumentParser:
     r = sub.add_parser("render", help="render one band frame to a PNG, for a look")
     r.add_argument("--rig", default="default")
     r.add_argument("--scene", default="default", help="scene file, packaged scene name, or board:Z_MM")
-    r.add_argument("--band", choices=("red", "green", "blue"), default="green")
+    r.add_argument("--band", choices=BANDS, default="green")
     r.add_argument("--size", type=_size)
     r.add_argument("--seed", type=_seed, default=0)
     r.add_argument("--out", required=True, help="PNG file to write")
@@ -359,10 +358,10 @@ def _cmd_score(args: argparse.Namespace) -> int:
 def _cmd_render(args: argparse.Namespace) -> int:
     import cv2
 
+    from ..formats.capture import DEFAULT_TARGET
     from ..optics.rig import load_rig
     from ..sim.render import render_band
     from ..sim.scene import calibration_scene, load_scene
-    from ..formats.capture import DEFAULT_TARGET
 
     if not args.out.lower().endswith(".png"):
         raise PrismDepthError(f"--out {args.out}: expected a file name ending in .png (frames are stored as PNG)")

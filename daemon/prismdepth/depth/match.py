@@ -46,7 +46,7 @@ from .corr import (
     integrals,
     inv_norms,
 )
-from .lookup import _bilinear_at
+from .lookup import _NODE_GRID_T, NodeGrid, _bilinear_at
 from .params import MAX_REFINE_RADIUS_PX, DepthParams
 from .rectify import Rectification
 
@@ -455,7 +455,7 @@ def _curve_param(s_k, i, s):  # pragma: no cover - compiled
     return math.nan
 
 
-@_nb.njit(_nt.void(_I8_2D_RO, _F8_1D_RO, _F8_2D_RO, _F8_2D_RO, _F8_1D_RO, _F8_4D_RO, _F8_1D_RO,
+@_nb.njit(_nt.void(_I8_2D_RO, _F8_1D_RO, _F8_2D_RO, _F8_2D_RO, _F8_1D_RO, _F8_4D_RO, _NODE_GRID_T,
                    _nt.float64[:, ::1], _nt.float64[::1], _nt.float64[:, ::1]), cache=True, nogil=True)
 def _frame_matches_kernel(pts, x_match, s_k, h_inv, origin, epi, grid, out_uv, out_t,
                           out_match_uv):  # pragma: no cover - compiled
@@ -473,8 +473,8 @@ def _frame_matches_kernel(pts, x_match, s_k, h_inv, origin, epi, grid, out_uv, o
         out_t[i] = t
         out_match_uv[i, 0] = math.nan
         out_match_uv[i, 1] = math.nan
-        fu = (u - grid[0]) / grid[2]
-        fv = (v - grid[1]) / grid[2]
+        fu = (u - grid.u0) / grid.step
+        fv = (v - grid.v0) / grid.step
         if math.isnan(t) or not (fu >= 0.0 and fv >= 0.0 and fu <= nu - 1 and fv <= nv - 1):
             continue
         # The point's own curve (the node table read bilinearly at the point, as lookup._sample) at its
@@ -515,9 +515,8 @@ def frame_matches(rect: Rectification, pts_xy: NDArray[np.int64], x_match: NDArr
     out_uv, out_t, out_match = np.empty((n, 2)), np.empty(n), np.empty((n, 2))
     h_inv = rect.h_left_inv
     origin = _readonly(rect.origin, np.float64)
-    grid_f8 = _readonly([grid.u0, grid.v0, grid.step], np.float64)
     _frame_matches_kernel(_readonly(pts_xy, np.int64), _readonly(x_match, np.float64), _readonly(s_k, np.float64),
-                          h_inv, origin, _readonly(epi, np.float64), grid_f8, out_uv, out_t, out_match)
+                          h_inv, origin, _readonly(epi, np.float64), NodeGrid.of(grid), out_uv, out_t, out_match)
     return out_uv, out_t, out_match
 
 

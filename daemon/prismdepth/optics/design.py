@@ -20,8 +20,9 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from ..formats.bands import BANDS
 from .prism import RAY_OK, PinholeCamera, trace_fast
-from .rig import BANDS, Rig
+from .rig import Rig
 
 __all__ = ["project_points", "DesignReport", "design_report", "format_report", "plot_report"]
 

@@ -458,7 +458,7 @@ def _trace_kernel(direction, n_glass, normals, offsets, rot, shift, half_base, h
                   out_o, out_d, out_t, out_status, out_face):  # pragma: no cover - compiled
     n_rays = direction.shape[0]
     for i in range(n_rays):
-        out_status[i] = 1  # RAY_BLOCKED
+        out_status[i] = RAY_BLOCKED
         out_face[i] = 0
         out_t[i] = 0.0
         for c in range(3):
@@ -488,7 +488,7 @@ def _trace_kernel(direction, n_glass, normals, offsets, rot, shift, half_base, h
         ct = math.sqrt(k)
         # t = eta d + (eta cos_i - cos_t) * normal, normal = (0, 0, -1)
         d0, d1, d2 = eta * d0, eta * d1, eta * d2 - (eta * d2 - ct)
-        out_status[i] = 2  # RAY_TIR until it leaves
+        out_status[i] = RAY_TIR  # until it leaves
         for _bounce in range(max_bounces + 1):
             best = np.inf
             which = -1
@@ -504,7 +504,7 @@ def _trace_kernel(direction, n_glass, normals, offsets, rot, shift, half_base, h
             cos_i = f0 * d0 + f1 * d1 + f2 * d2  # > 0: leaving through this face
             sin2_t = n * n * (1.0 - cos_i * cos_i)
             if which >= 3:
-                out_status[i] = 3  # RAY_END_FACE: ground face, the light scatters away
+                out_status[i] = RAY_END_FACE  # a ground face: the light scatters away
                 break
             if sin2_t > 1.0:
                 # Total internal reflection: mirror and go on.
@@ -520,7 +520,7 @@ def _trace_kernel(direction, n_glass, normals, offsets, rot, shift, half_base, h
                     out_o[i, c] = rot[c, 0] * p0 + rot[c, 1] * p1 + rot[c, 2] * p2 + shift[c]
                     out_d[i, c] = rot[c, 0] * e0 + rot[c, 1] * e1 + rot[c, 2] * e2
                 out_t[i] = weight * _fresnel_t_scalar(cos_i, n, 1.0)
-                out_status[i] = 0  # RAY_OK
+                out_status[i] = RAY_OK
                 out_face[i] = 1 if which == 1 else -1
             # which == 0: back out through the base towards the camera: stays RAY_TIR
             break

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import RigError
+from ..formats.bands import BANDS
 from .prism import SELLMEIER, PinholeCamera, Prism, PrismPose
 
 if sys.version_info >= (3, 11):
@@ -30,9 +31,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["BANDS", "Led", "Sensor", "RenderSettings", "Rig", "load_rig", "packaged_rigs"]
-
-from ..formats.bands import BANDS  # noqa: E402  (one definition of the band order)
+__all__ = ["Led", "Sensor", "RenderSettings", "Rig", "load_rig", "packaged_rigs"]
 
 
 @dataclass(frozen=True)

@@ -94,7 +94,7 @@ class LedsSection:
 
 @dataclass(frozen=True)
 class SyncSection:
-    order: list = _list_key(["red", "green", "blue"])
+    order: list = _list_key(list(BANDS))
     guard_us: int = _key(500, min=0, max=100_000)
     image_check: bool = _key(True)
 

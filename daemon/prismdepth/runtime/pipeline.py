@@ -45,6 +45,7 @@ from ..depth.cycle import fuse_results
 from ..depth.fuse import FusedPoints
 from ..depth.nearest import nearest_object
 from ..depth.params import DepthParams
+from ..formats.bands import BANDS
 from ..formats.tables import Tables
 from ..formats.wire import PointsMessage
 
@@ -238,7 +239,7 @@ class Pipeline:
     """
 
     def __init__(self, *, camera, scheduler, tables: Tables, outlet: Outlet, params: DepthParams = DepthParams(),
-                 bands: tuple[str, ...] = ("red", "green", "blue"), workers: int = 2, queue_frames: int = 3,
+                 bands: tuple[str, ...] = BANDS, workers: int = 2, queue_frames: int = 3,
                  queue_take: str = "newest",
                  max_cycle_ns: int = 200_000_000, publish_bands: bool = False, paced: bool = False,
                  frame_threads: int = 0, fuse_threads: int = 0, nearest_band_mm: float | None = None,

@@ -25,8 +25,9 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from ..formats.bands import BANDS
 from ..optics.prism import RAY_OK, PinholeCamera, trace_fast
-from ..optics.rig import BANDS, Rig, channel_response, led_wavelengths
+from ..optics.rig import Rig, channel_response, led_wavelengths
 from .scene import Scene
 
 __all__ = ["Frame", "render_band", "trace_pixels", "ROW_CHUNK"]

@@ -20,11 +20,11 @@ from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
+from .. import __version__
 from ..errors import CaptureError
 from ..formats.bands import BANDS
 from ..formats.capture import DEFAULT_TARGET, CaptureSet, CaptureWriter, Target, read_capture_set
 from ..optics.rig import Rig
-from .. import __version__
 from .render import render_band
 from .scene import Scene, calibration_scene
 
