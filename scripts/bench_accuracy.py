@@ -22,7 +22,7 @@ renders; those rows carry ``method``, ``section`` = ``methods`` and
 ``cycle_ms``. Existing rows carry ``method`` too (``model-free-dense`` or
 ``model-free-paper``).
 
-``--markdown`` prints the README's comparison tables instead; ``--from-json
+``--markdown`` prints daemon/docs/baselines.md's comparison tables instead; ``--from-json
 A.json,B.json --markdown`` renders them from saved ``--json`` output (one run
 per rig, or WLS rows from a venv with opencv-contrib) without recomputing.
 
@@ -309,7 +309,7 @@ def main(argv=None) -> int:
                              "DepthParams'; 0 off)")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--markdown", action="store_true",
-                        help="print the README's comparison tables (markdown) instead of the text table")
+                        help="print daemon/docs/baselines.md's comparison tables (markdown) instead of the text table")
     parser.add_argument("--from-json", default=None, metavar="FILE[,FILE...]",
                         help="render rows saved by --json (e.g. one file per rig) instead of running")
     args = parser.parse_args(argv)
@@ -407,7 +407,7 @@ CONVENTIONAL = ("virtual-stereo", "angle-per-pixel")
 
 
 def format_markdown(rows: list[dict]) -> str:
-    """The README's tables: every method per rig and in-range scene (raw and with the error model), the
+    """daemon/docs/baselines.md's tables: every method per rig and in-range scene (raw and with the error model), the
     target per rig and scene, the out-of-range scenes, and what was skipped."""
     meth = [r for r in rows if r.get("section") == "methods"]
     raw = [r for r in meth if not r["method"].endswith("+corrected")]

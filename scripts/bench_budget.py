@@ -19,8 +19,8 @@ sub-pixel peaks on bilinear samples), and ``--pre-blur-px`` blurs the frame
 ``--no-noise`` renders without sensor noise (what is left is deterministic:
 the same texture gives it in every band), ``--wavelengths 1`` without the
 glass's dispersion inside the band (the tables were calibrated with the rig's
-own setting, so expect an offset then). The README's "accuracy budget" table
-comes from ``--no-noise`` runs of this script. Prints one JSON object with
+own setting, so expect an offset then). daemon/docs/benchmarks.md's accuracy
+budget comes from ``--no-noise`` runs of this script. Prints one JSON object with
 ``--json``.
 """
 

@@ -172,7 +172,7 @@ class BandScheduler:
         While running, lower Python's thread switch interval
         (:func:`sys.setswitchinterval`, 5 ms by default) to this, so the
         switching thread gets the GIL soon after it wakes; None leaves it.
-        Measured with ``scripts/bench_camera.py`` (README).
+        Measured with ``scripts/bench_camera.py`` (daemon/docs/benchmarks.md).
     realtime_priority : int or None
         SCHED_FIFO priority for the switching thread, if the process may
         (root, CAP_SYS_NICE, or systemd's ``LimitRTPRIO=``); otherwise, or

@@ -5,8 +5,8 @@ sleep, and the frame that wakes it runs slower: its caches are cold and,
 on a virtual machine, the host may have given the core away. On the 2-core
 test machine (KVM, cpuidle ``haltpoll``) a band frame after a 2-30 ms pause
 took 30-32 ms (median) against 21 ms back to back; with a wake-up latency
-request of 0 us, 23-24 ms after 10-30 ms pauses (README, "The daemon end
-to end"). On a Raspberry Pi the same request keeps the cores out of their
+request of 0 us, 23-24 ms after 10-30 ms pauses (daemon/docs/benchmarks.md,
+"scripts/bench_daemon.py"). On a Raspberry Pi the same request keeps the cores out of their
 deeper idle states (where the kernel has any; the clock is the cpufreq
 governor's, see systemd/README.md). Not measured on a Pi.
 

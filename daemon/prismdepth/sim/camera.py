@@ -432,7 +432,7 @@ class SimCamera:
         mixed = np.flatnonzero(~pure_rows).astype(np.int64)
         if mixed.size:
             # The numba kernel: at 1640x1232 a switch mid-frame touches ~550 rows, which
-            # numpy temporaries made cost ~170 ms a frame on this machine (README).
+            # numpy temporaries made cost ~170 ms a frame on the 2-core test machine.
             _compose_rows(out, mixed, np.ascontiguousarray(weights[mixed], dtype=np.float32),
                           *(self._mean[b] for b in BANDS), self._z[i], np.float32(self._dn_per_e),
                           np.float32(self._read_dn ** 2), self.noise)
