@@ -3,7 +3,7 @@
 The I/O edge around :mod:`prismdepth.calib.build`: read the capture set, measure
 every (z, band), build the tables, run leave-one-distance-out validation,
 check them (coverage, leave-one-out error), write the set into a staging
-directory (:func:`prismdepth.formats.tables.write_tables`) with its report
+directory (:func:`prismdepth.formats.tables.write_table_files`) with its report
 (``report.json`` plus PNG plots when matplotlib is installed), load it back
 to prove it validates, and only then swap it into place.
 """
@@ -13,7 +13,6 @@ from __future__ import annotations
 import hashlib
 import math
 import os
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -22,9 +21,9 @@ from typing import Callable
 import numpy as np
 
 from ..errors import CalibrationError
-from ..formats.atomic import fsync_dir, sibling, swap_into_place, write_synced
+from ..formats.atomic import atomic_dir, write_synced
 from ..formats.capture import CaptureSet, read_capture_set
-from ..formats.tables import BandSamples, Tables, check_destination, json_text, load_tables, write_tables
+from ..formats.tables import BandSamples, Tables, check_destination, json_text, load_tables, write_table_files
 from .build import build_band_tables, check_steps, check_table_size, collect_samples, leave_one_distance_out
 
 __all__ = ["run_calibration", "format_loo", "MAX_LOO_MEDIAN_REL", "MIN_COVERAGE"]
@@ -110,16 +109,15 @@ def run_calibration(captures: str | Path, out: str | Path, *, grid_step_px: floa
                "coverage": coverage}
     source = {"captures": str(Path(captures).resolve()), "capture_json_sha256": capture_sha,
               "simulation": bool(cs.extra.get("simulation"))}
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    staging = sibling(dest, "staging")
-    try:
-        write_tables(staging, width=cs.width, height=cs.height, target=cs.target, tables=tables, samples=samples,
-                     source=source, quality=quality)
+    # Checked again before the swap: something may have appeared there meanwhile.
+    with atomic_dir(dest, replace=lambda p: check_destination(p, overwrite)) as staging:
+        write_table_files(staging, width=cs.width, height=cs.height, target=cs.target, tables=tables,
+                          samples=samples, source=source, quality=quality)
         staged = load_tables(staging)  # hashes, shapes, dtypes: what the daemon checks at start
         report = {"tables": str(dest), "table_id": staged.table_id, "elapsed_s": time.monotonic() - t0,
                   **quality, "plots": []}
         # The report before the plots, so that a failing plot cannot cost it.
-        write_synced(staging / "report.json", json_text(report).encode())
+        write_synced(staging / "report.json", json_text(report))
         if plots:
             try:
                 report["plots"] = _plots(staging, cs, samples, loo_rows)
@@ -128,12 +126,7 @@ def run_calibration(captures: str | Path, out: str | Path, *, grid_step_px: floa
                 if progress:
                     progress(f"  plots not written ({report['plots_error']}); the tables and report.json are")
             report["elapsed_s"] = time.monotonic() - t0
-            write_synced(staging / "report.json", json_text(report).encode())
-        fsync_dir(staging)
-        check_destination(dest, overwrite)  # again: something may have appeared there meanwhile
-        swap_into_place(staging, dest)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
+            write_synced(staging / "report.json", json_text(report))
     return load_tables(dest), report
 
 

@@ -24,9 +24,9 @@ import json
 import math
 import numbers
 import os
-import shutil
 import struct
 from collections.abc import Iterable, Mapping
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath, PureWindowsPath
 from types import TracebackType
@@ -37,7 +37,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..errors import CaptureError
-from .atomic import fsync_dir, make_temp_dir, swap_into_place, write_synced
+from .atomic import atomic_dir, write_synced
 from .bands import BANDS
 
 __all__ = [
@@ -1214,6 +1214,7 @@ class CaptureWriter:
         #: The written set, once the ``with`` block has ended without error.
         self.capture_set: CaptureSet | None = None
         self._dest = Path(os.path.abspath(self.path))
+        self._staging: ExitStack | None = None  # holds the atomic_dir block between __enter__ and __exit__
         self._tmp: Path | None = None
         self._entries: list[FrameEntry] = []
         self._names: set[str] = set()
@@ -1226,9 +1227,13 @@ class CaptureWriter:
                 "a CaptureWriter writes one set only; make a new one", path=os.fspath(self.path)
             )
         self._used = True
-        self._dest.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = make_temp_dir(self._dest)
+        staging = ExitStack()
+        self._tmp = staging.enter_context(atomic_dir(self._dest, replace=self._may_replace))
+        self._staging = staging
         return self
+
+    def _may_replace(self, dest: Path) -> None:
+        _check_destination(dest, self.overwrite)
 
     def __exit__(
         self,
@@ -1236,14 +1241,17 @@ class CaptureWriter:
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        if exc_type is not None:
-            self._abort()
-            return
+        staging, self._staging = self._staging, None
+        assert staging is not None
         try:
-            self._commit()
-        except BaseException:
-            self._abort()
-            raise
+            if exc_type is not None:
+                staging.__exit__(exc_type, exc, tb)  # removes the staging directory; the exception goes on
+                return
+            with staging:  # on leaving: swapped into place, or removed if _finish raised
+                capture_set = self._finish()
+        finally:
+            self._tmp = None
+        self.capture_set = capture_set
 
     @property
     def frames(self) -> tuple[FrameEntry, ...]:
@@ -1351,7 +1359,8 @@ class CaptureWriter:
         out.parent.mkdir(parents=True, exist_ok=True)
         return out
 
-    def _commit(self) -> None:
+    def _finish(self) -> CaptureSet:
+        """Write ``capture.json`` last, into the staging directory; the swap follows (``atomic_dir``)."""
         assert self._tmp is not None
         if not self._entries:
             raise CaptureError(
@@ -1367,18 +1376,8 @@ class CaptureWriter:
             extra=self.extra,
         )
         text = json.dumps(capture_set.to_json(), indent=2, allow_nan=False, ensure_ascii=False)
-        write_synced(self._tmp / CAPTURE_JSON, (text + "\n").encode("utf-8"))
-        fsync_dir(self._tmp)
-        # Check again: something may have appeared at the destination meanwhile.
-        _check_destination(self._dest, self.overwrite)
-        swap_into_place(self._tmp, self._dest)
-        self._tmp = None
-        self.capture_set = capture_set
-
-    def _abort(self) -> None:
-        if self._tmp is not None:
-            shutil.rmtree(self._tmp, ignore_errors=True)
-            self._tmp = None
+        write_synced(self._tmp / CAPTURE_JSON, text + "\n")
+        return capture_set
 
 
 def write_capture_set(

@@ -16,6 +16,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..errors import CaptureError, PrismDepthError
+from .atomic import atomic_write
 
 __all__ = ["write_cycles", "save_depth", "check_depth_out", "DEPTH_KEYS"]
 
@@ -42,19 +43,12 @@ def check_depth_out(path: str | Path) -> Path:
 
 
 def save_depth(path: str | Path, arrays: dict[str, np.ndarray]) -> None:
-    """Write the depth file atomically (temporary file + rename), with FORMATS.md's dtypes."""
+    """Write the depth file atomically (:func:`~prismdepth.formats.atomic.atomic_write`), with FORMATS.md's dtypes."""
     out = {k: np.ascontiguousarray(arrays[k], dtype=dt) for k, dt in DEPTH_KEYS.items()}
     n = {a.shape for a in out.values()}
     if len(n) != 1 or len(next(iter(n))) != 1:
         raise ValueError(f"depth arrays must be 1-D of one length, found shapes {[a.shape for a in out.values()]}")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.npz")
-    try:
-        np.savez(tmp, **out)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    atomic_write(path, lambda f: np.savez(f, **out))  # to the file object: numpy appends no .npz to `path`
 
 
 def write_cycles(cs, out: str | Path, depth_of_cycle: Callable[[dict[str, np.ndarray]], Any]) -> dict:

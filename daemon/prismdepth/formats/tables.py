@@ -30,7 +30,6 @@ import hashlib
 import json
 import math
 import os
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -40,12 +39,12 @@ from numpy.typing import NDArray
 
 from ..errors import TablesError
 from ._json import plain
-from .atomic import fsync_dir, make_temp_dir, swap_into_place, write_synced
+from .atomic import atomic_dir, write_synced
 from .bands import BANDS
 from .capture import Target
 
 __all__ = ["FORMAT", "Tables", "BandTables", "BandSamples", "GridSpec", "END_TOLERANCE_PX", "write_tables",
-           "load_tables", "check_destination", "json_text"]
+           "write_table_files", "load_tables", "check_destination", "json_text"]
 
 FORMAT = "prismdepth.tables/1"
 _PER_BAND = ("epi", "epi_back", "disp0", "off_max", "xyz", "samples", "lattice_left", "lattice_right")
@@ -198,68 +197,67 @@ def _grid_json(g: GridSpec) -> dict[str, Any]:
 def write_tables(path: str | Path, *, width: int, height: int, target: Target, tables: dict[str, BandTables],
                  samples: dict[str, BandSamples], source: dict[str, Any], quality: dict[str, Any],
                  overwrite: bool = False) -> Path:
-    """Write a table set atomically; returns the path of its ``tables.json``.
+    """Write a table set atomically (:func:`~prismdepth.formats.atomic.atomic_dir`); returns its ``tables.json``.
 
     An existing table set at ``path`` is replaced only with ``overwrite=True``;
     anything else there (a directory without ``tables.json``) never is.
-    :func:`prismdepth.calib.run.run_calibration` writes into a fresh staging
-    directory and checks it before it swaps it into place.
+    :func:`prismdepth.calib.run.run_calibration` stages the set itself, with
+    :func:`write_table_files`, to check it and add its report before the swap.
     """
     dest = Path(os.path.abspath(path))
-    check_destination(dest, overwrite)
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    tmp = make_temp_dir(dest)
-    try:
-        files: dict[str, Any] = {}
-
-        def save(name: str, array: np.ndarray) -> None:
-            p = tmp / f"{name}.npy"
-            with open(p, "wb") as f:
-                np.save(f, np.ascontiguousarray(array))
-                f.flush()
-                # Before the rename: otherwise a power cut soon after can leave the new names
-                # pointing at empty files (ext4 and others write data later than metadata).
-                os.fsync(f.fileno())
-            files[p.name] = {"shape": list(array.shape), "dtype": str(array.dtype), "sha256": _sha256(p)}
-
-        z_all = None
-        band_meta = {}
-        for band, t in tables.items():
-            if z_all is None:
-                z_all = t.z_mm
-            s = samples[band]
-            save(f"{band}_epi", t.epi)
-            save(f"{band}_epi_back", t.epi_back)
-            save(f"{band}_disp0", t.disp0)
-            save(f"{band}_off_max", t.off_max)
-            save(f"{band}_xyz", t.xyz)
-            save(f"{band}_samples", t.sparse)
-            save(f"{band}_lattice_left", s.left)
-            save(f"{band}_lattice_right", s.right)
-            band_meta[band] = {"z_mm": [float(z) for z in t.z_mm], "grid": _grid_json(t.grid),
-                               "back_grid": _grid_json(t.back_grid), "disp_step_px": t.disp_step,
-                               "disp_sign": t.disp_sign}
-        assert z_all is not None
-        save("cz", np.asarray(z_all, dtype=np.float64))
-        meta = {
-            "format": FORMAT,
-            "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-            "image": {"width": width, "height": height},
-            "bands": list(tables),
-            "z_mm": {"min": float(min(z_all)), "max": float(max(z_all)), "values": [float(z) for z in z_all]},
-            "target": target.to_json(),
-            "band_tables": band_meta,
-            "files": files,
-            "source": source,
-            "quality": quality,
-        }
-        write_synced(tmp / "tables.json", json_text(meta).encode())
-        fsync_dir(tmp)  # the names inside it, then the rename in the parent (swap_into_place)
-        swap_into_place(tmp, dest)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    with atomic_dir(dest, replace=lambda p: check_destination(p, overwrite)) as staging:
+        write_table_files(staging, width=width, height=height, target=target, tables=tables, samples=samples,
+                          source=source, quality=quality)
     return dest / "tables.json"
+
+
+def write_table_files(directory: Path, *, width: int, height: int, target: Target, tables: dict[str, BandTables],
+                      samples: dict[str, BandSamples], source: dict[str, Any], quality: dict[str, Any]) -> Path:
+    """Write the files of a table set into ``directory``, each fsynced; returns its ``tables.json``.
+
+    Not atomic by itself: ``directory`` is the staging directory of an
+    :func:`~prismdepth.formats.atomic.atomic_dir` block, as in :func:`write_tables`.
+    """
+    files: dict[str, Any] = {}
+
+    def save(name: str, array: np.ndarray) -> None:
+        p = directory / f"{name}.npy"
+        write_synced(p, lambda f: np.save(f, np.ascontiguousarray(array)))
+        files[p.name] = {"shape": list(array.shape), "dtype": str(array.dtype), "sha256": _sha256(p)}
+
+    z_all = None
+    band_meta = {}
+    for band, t in tables.items():
+        if z_all is None:
+            z_all = t.z_mm
+        s = samples[band]
+        save(f"{band}_epi", t.epi)
+        save(f"{band}_epi_back", t.epi_back)
+        save(f"{band}_disp0", t.disp0)
+        save(f"{band}_off_max", t.off_max)
+        save(f"{band}_xyz", t.xyz)
+        save(f"{band}_samples", t.sparse)
+        save(f"{band}_lattice_left", s.left)
+        save(f"{band}_lattice_right", s.right)
+        band_meta[band] = {"z_mm": [float(z) for z in t.z_mm], "grid": _grid_json(t.grid),
+                           "back_grid": _grid_json(t.back_grid), "disp_step_px": t.disp_step,
+                           "disp_sign": t.disp_sign}
+    assert z_all is not None
+    save("cz", np.asarray(z_all, dtype=np.float64))
+    meta = {
+        "format": FORMAT,
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "image": {"width": width, "height": height},
+        "bands": list(tables),
+        "z_mm": {"min": float(min(z_all)), "max": float(max(z_all)), "values": [float(z) for z in z_all]},
+        "target": target.to_json(),
+        "band_tables": band_meta,
+        "files": files,
+        "source": source,
+        "quality": quality,
+    }
+    write_synced(directory / "tables.json", json_text(meta))
+    return directory / "tables.json"
 
 
 def check_destination(dest: Path, overwrite: bool) -> None:
