@@ -23,7 +23,6 @@ A corrected point moves along its ray from the camera's optical centre
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -32,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..errors import ErrorModelError
+from ..formats.atomic import atomic_write
 
 __all__ = ["FORMAT", "MAX_ORDER", "ErrorModel", "board_pairs", "fit_error_model", "save_error_model",
            "load_error_model"]
@@ -151,11 +151,7 @@ def fit_error_model(z_true_mm: Sequence[float], z_measured_mm: Sequence[NDArray[
 
 def save_error_model(path: str | Path, model: ErrorModel) -> None:
     """Write the model as JSON, atomically."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(model.to_json(), indent=1) + "\n")
-    os.replace(tmp, p)
+    atomic_write(path, json.dumps(model.to_json(), indent=1) + "\n")
 
 
 def load_error_model(path: str | Path) -> ErrorModel:

@@ -36,7 +36,6 @@ that do not line up) and depth error.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -48,6 +47,7 @@ from numpy.typing import NDArray
 from ..calib.build import measure_frame
 from ..calib.dots import find_split
 from ..errors import CalibrationError, TablesError
+from ..formats.atomic import atomic_write
 from ..formats.bands import band_channel
 from ..formats.capture import CaptureSet, read_capture_set
 
@@ -306,13 +306,7 @@ def calibrate_virtual_stereo(posed: list[View], fronto: list[View], size: tuple[
 
 def save_calibration(path: str | Path, calib: StereoCalibration) -> Path:
     """Write ``DIR/virtual_stereo.json`` atomically; returns the file."""
-    d = Path(path)
-    d.mkdir(parents=True, exist_ok=True)
-    f = d / "virtual_stereo.json"
-    tmp = d / f".virtual_stereo.json.tmp-{os.getpid()}"
-    tmp.write_text(json.dumps(calib.to_json(), indent=1) + "\n")
-    os.replace(tmp, f)
-    return f
+    return atomic_write(Path(path) / "virtual_stereo.json", json.dumps(calib.to_json(), indent=1) + "\n")
 
 
 def load_calibration(path: str | Path) -> StereoCalibration:

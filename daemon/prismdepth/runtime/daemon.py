@@ -59,6 +59,7 @@ from typing import Any
 from .. import __version__
 from ..depth.params import DepthParams
 from ..errors import CameraError, ConfigError, PrismDepthError
+from ..formats.atomic import atomic_write
 from ..formats.tables import Tables, load_tables
 from ..formats.wire import FORMAT as WIRE_FORMAT
 from .camera import Camera, Picamera2Camera
@@ -132,10 +133,7 @@ def _count_start() -> int:
     except (OSError, ValueError, KeyError, TypeError):
         starts = 1
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"boot_id": boot, "starts": starts}))
-        tmp.replace(path)
+        atomic_write(path, json.dumps({"boot_id": boot, "starts": starts}))
     except OSError as exc:
         log.warning("cannot record the start count in %s: %s", path, exc)
     return starts - 1

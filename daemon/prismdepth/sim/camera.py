@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 
 from .. import __version__
 from ..errors import CameraError
+from ..formats.atomic import atomic_write
 from ..formats.bands import BANDS
 from ..runtime.camera import IMX219_1232P_READOUT_US, CameraFrame, _read_only
 
@@ -128,10 +129,7 @@ def _render_key(rig: Any, scene: Any, width: int, height: int) -> str:
 
 def _save_atomic(path: Path, array: NDArray) -> None:
     """np.save to a temporary name, then rename: a reader never sees half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}-{threading.get_ident()}.npy")
-    np.save(tmp, array)
-    os.replace(tmp, path)
+    atomic_write(path, lambda f: np.save(f, array))
 
 
 def _require_8bit(rig: Any) -> None:
