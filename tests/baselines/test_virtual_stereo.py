@@ -47,7 +47,7 @@ def test_depth_of_a_plane(vs, rig):
     frame = render_band(rig, plane_scene(900.0), "green", width=HALF[0], height=HALF[1], seed=3)
     pts = depth_virtual_stereo(calib, frame.image)
     assert len(pts.u_px) > 200
-    assert np.all(pts.u_px < calib.split_cols[0])  # FORMATS.md: the pixel in the left half
+    assert np.all(pts.u_px < calib.split_cols[0])  # formats.md: the pixel in the left half
     zt = frame.truth_xyz_mm[np.rint(pts.v_px).astype(int), np.rint(pts.u_px).astype(int), 2]
     rel = np.abs(pts.xyz_mm[:, 2] - zt) / zt
     # Measured 1.9 % median at this size (half the disparity of the full frame).

@@ -33,7 +33,7 @@ TARGET = Target(
     rows=31, cols=21, pitch_mm=20.0, dot_diameter_mm=10.0, ref_row=15, ref_col=10, inner_diameter_mm=5.0
 )
 
-# The example of FORMATS.md, verbatim: the contract this module implements.
+# The example of formats.md, verbatim: the contract this module implements.
 FORMATS_EXAMPLE = """
 {
   "format": "prismdepth.capture/1",

@@ -46,7 +46,7 @@ METHODS = ("model-free-dense", "model-free-paper", "virtual-stereo-sgbm", "virtu
 
 @dataclass(frozen=True)
 class MethodPoints:
-    """One R/G/B cycle's points by one method (FORMATS.md's columns, without seq)."""
+    """One R/G/B cycle's points by one method (formats.md's columns, without seq)."""
 
     u_px: NDArray[np.float64]
     v_px: NDArray[np.float64]
@@ -172,7 +172,7 @@ def calibration_cycles(cs) -> dict[float, dict[str, NDArray]]:
 
 def depth_capture_set(method: str, tables_dir: str | Path, captures: str | Path, out: str | Path,
                       correct: str | Path | None = None, params: Any = None) -> dict:
-    """``prismdepth depth``: every R/G/B cycle of a scene set by ``method``, written as FORMATS.md's npz.
+    """``prismdepth depth``: every R/G/B cycle of a scene set by ``method``, written as formats.md's npz.
 
     ``method`` is one of :data:`METHODS` (``model-free-dense`` is ``prismdepth depth``'s own); ``correct``
     an error model fitted by ``prismdepth calibrate --correct``; ``params`` as :func:`depth_method`'s.

@@ -11,7 +11,7 @@ and 002). Each half of the frame is treated as a camera of its own:
    bending go into the distortion model), ``cv2.stereoCalibrate`` on the
    dots both halves see, ``cv2.stereoRectify`` and
    ``cv2.initUndistortRectifyMap``;
-3. the stereo frame is registered to the camera frame of FORMATS.md with
+3. the stereo frame is registered to the camera frame of formats.md with
    ``cv2.solvePnP`` on the fronto-parallel board at its known distances (the
    same calibration set the model-free tables come from), so both methods
    report (X, Y, Z) in one frame;
@@ -120,7 +120,7 @@ class StereoCalibration:
 
     ``K1, D1`` belong to the stereo-left camera (the half whose virtual centre
     is at smaller X), ``K2, D2`` to the other; ``left_is_left_half`` says
-    which half that is. ``R_world, t_world`` map camera-frame (FORMATS.md)
+    which half that is. ``R_world, t_world`` map camera-frame (formats.md)
     points into the stereo-left camera: x_cam1 = R_world @ x + t_world.
     """
 
@@ -498,7 +498,7 @@ def depth_virtual_stereo(calib: StereoCalibration, image: NDArray, params: SgbmP
     x_rect = hom[:, :3] / hom[:, 3:4]
     x_cam1 = x_rect @ calib.R1  # R1 rotates camera 1 into the rectified frame: x_rect = R1 x_cam1
     xyz = (x_cam1 - calib.t_world) @ calib.R_world  # x_cam1 = R_world x + t_world
-    # The point's pixel in the LEFT half (FORMATS.md): through the maps of whichever camera that half is.
+    # The point's pixel in the LEFT half (formats.md): through the maps of whichever camera that half is.
     (m1x, m1y), (m2x, m2y) = maps
     if calib.left_is_left_half:
         u = m1x[ys.astype(int), xs.astype(int)].astype(np.float64)

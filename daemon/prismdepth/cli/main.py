@@ -184,7 +184,7 @@ def _parser() -> argparse.ArgumentParser:
     dp = sub.add_parser("depth", help="3-D points from the R/G/B cycles of a scene capture set")
     dp.add_argument("--tables", required=True, help="table directory written by prismdepth calibrate")
     dp.add_argument("--captures", required=True, help="scene capture set (frames with seq)")
-    dp.add_argument("--out", required=True, help="output .npz (format in FORMATS.md)")
+    dp.add_argument("--out", required=True, help="output .npz (its format: daemon/docs/formats.md)")
     dp.add_argument("--lookup", choices=("dense", "paper"), default="dense",
                     help="dense table (default) or the paper's 8-sample lookup in C_P")
     dp.add_argument("--method", help="depth method (default model-free-LOOKUP): virtual-stereo-sgbm[+prefilter]"

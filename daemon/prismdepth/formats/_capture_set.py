@@ -149,7 +149,7 @@ class Target:
         return x_b.copy(), y_b.copy()
 
     def to_json(self) -> dict[str, Any]:
-        """The ``target`` object of ``capture.json``, keys in FORMATS.md order.
+        """The ``target`` object of ``capture.json``, keys in formats.md order.
 
         Returns
         -------
@@ -195,7 +195,7 @@ class Target:
         return target
 
 
-#: The board of FORMATS.md's example: 31 x 21 dots of 10 mm at a 20 mm pitch, the reference dot (15, 10) with a
+#: The board of formats.md's example: 31 x 21 dots of 10 mm at a 20 mm pitch, the reference dot (15, 10) with a
 #: 5 mm inner dot. The simulator draws it and the live calibration assumes it.
 DEFAULT_TARGET = Target(rows=31, cols=21, pitch_mm=20.0, dot_diameter_mm=10.0, ref_row=15, ref_col=10,
                         inner_diameter_mm=5.0)
@@ -541,7 +541,7 @@ class CaptureSet:
         return cycles
 
     def to_json(self) -> dict[str, Any]:
-        """The ``capture.json`` document, keys in FORMATS.md order.
+        """The ``capture.json`` document, keys in formats.md order.
 
         Returns
         -------

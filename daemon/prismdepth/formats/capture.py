@@ -1,7 +1,7 @@
 """The capture set: the ``prismdepth.capture/1`` interchange format.
 
 A capture set is a directory holding ``capture.json`` and one PNG image per
-frame (see "Capture set: prismdepth.capture/1" in FORMATS.md). It is how
+frame (see "Capture set: prismdepth.capture/1" in daemon/docs/formats.md). It is how
 frames travel between the rig (or the simulator) and calibration or offline
 depth: calibration frames show the dot target at a known distance ``z_mm``,
 scene frames carry the ``seq`` of the R/G/B cycle they belong to.

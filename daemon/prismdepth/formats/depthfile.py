@@ -1,6 +1,6 @@
 """The offline depth file (``prismdepth depth ... --out FILE.npz``), and the loop that writes it.
 
-FORMATS.md, "Offline depth output": one entry per reported point,
+daemon/docs/formats.md, "Offline depth output": one entry per reported point,
 equal-length 1-D arrays ``seq`` int32, ``u``, ``v`` float32 (full-frame
 pixel of the point in the LEFT half), ``x_mm``, ``y_mm``, ``z_mm`` float32,
 ``n_bands`` uint8 and ``sigma_mm`` float32. Points outside the calibrated
@@ -43,7 +43,7 @@ def check_depth_out(path: str | Path) -> Path:
 
 
 def save_depth(path: str | Path, arrays: dict[str, np.ndarray]) -> None:
-    """Write the depth file atomically (:func:`~prismdepth.formats.atomic.atomic_write`), with FORMATS.md's dtypes."""
+    """Write the depth file atomically (:func:`~prismdepth.formats.atomic.atomic_write`), with formats.md's dtypes."""
     out = {k: np.ascontiguousarray(arrays[k], dtype=dt) for k, dt in DEPTH_KEYS.items()}
     n = {a.shape for a in out.values()}
     if len(n) != 1 or len(next(iter(n))) != 1:
@@ -52,7 +52,7 @@ def save_depth(path: str | Path, arrays: dict[str, np.ndarray]) -> None:
 
 
 def write_cycles(cs, out: str | Path, depth_of_cycle: Callable[[dict[str, np.ndarray]], Any]) -> dict:
-    """Run ``depth_of_cycle({band: image})`` on every R/G/B cycle of scene set ``cs``; write FORMATS.md's npz.
+    """Run ``depth_of_cycle({band: image})`` on every R/G/B cycle of scene set ``cs``; write formats.md's npz.
 
     ``depth_of_cycle`` returns the cycle's points (``u_px``, ``v_px``,
     ``xyz_mm``, ``n_bands``, ``sigma_mm``, as :class:`~prismdepth.depth.fuse.FusedPoints`);
@@ -62,7 +62,7 @@ def write_cycles(cs, out: str | Path, depth_of_cycle: Callable[[dict[str, np.nda
     the first listed in ``capture.json`` is used and the others are counted in the
     returned ``ignored_frames``, and a cycle without some band of the set is
     fused from the bands it has and named in ``incomplete`` (seq -> the bands
-    missing). ``seq`` is stored as int32 (FORMATS.md), so a ``seq`` outside its
+    missing). ``seq`` is stored as int32 (formats.md), so a ``seq`` outside its
     range is refused rather than wrapped.
     """
     check_depth_out(out)

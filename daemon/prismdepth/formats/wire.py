@@ -1,7 +1,7 @@
 """The ``prismdepth.points/1`` wire format: one message of 3-D points, as bytes.
 
 Little-endian throughout. A 32-byte header, then the per-point fields of
-FORMATS.md's offline depth output as packed arrays, in that order::
+formats.md's offline depth output as packed arrays, in that order::
 
     offset  size  type      field
          0     4  bytes     magic  b"PDPT"
@@ -81,7 +81,7 @@ class PointsMessage:
     u, v : (N,) float32
         Full-frame pixel coordinates (column, row) in the left half.
     x_mm, y_mm, z_mm : (N,) float32
-        The points in the calibration frame of ``../shared/FORMATS.md``, mm:
+        The points in the calibration frame of daemon/docs/formats.md, mm:
         X = 0 at the reference dot's column and growing to the right, Y = 0 at
         its row and growing downward (as the scene is seen from the camera,
         without the prism), Z the distance of the calibration board. Not a

@@ -18,12 +18,12 @@ from ..formats.capture import read_capture_set
 
 __all__ = ["score_depth", "format_scores"]
 
-#: The arrays of FORMATS.md's depth file (``depthfile.DEPTH_KEYS``; not imported from there, which loads numba).
+#: The arrays of formats.md's depth file (``depthfile.DEPTH_KEYS``; not imported from there, which loads numba).
 DEPTH_KEYS = ("seq", "u", "v", "x_mm", "y_mm", "z_mm", "n_bands", "sigma_mm")
 
 
 def _read_depth(path: Path) -> dict[str, np.ndarray]:
-    """The arrays of a depth file (FORMATS.md's), checked; PrismDepthError naming what is wrong."""
+    """The arrays of a depth file (formats.md's), checked; PrismDepthError naming what is wrong."""
     what = "expected the .npz that `prismdepth depth --out FILE.npz` writes"
     d = _read_npz(path, what, "depth file")
     missing = [k for k in DEPTH_KEYS if k not in d]
@@ -35,7 +35,7 @@ def _read_depth(path: Path) -> dict[str, np.ndarray]:
         raise PrismDepthError(f"{path}: expected equal-length 1-D arrays, found shapes {shapes}")
     not_numbers = {k: str(d[k].dtype) for k in DEPTH_KEYS if d[k].dtype.kind not in "iuf"}
     if not_numbers:
-        raise PrismDepthError(f"{path}: expected numeric arrays (FORMATS.md: seq int32, n_bands uint8, the rest "
+        raise PrismDepthError(f"{path}: expected numeric arrays (formats.md: seq int32, n_bands uint8, the rest "
                               f"float32), found {not_numbers}; {what}")
     return d
 
