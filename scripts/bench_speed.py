@@ -71,16 +71,21 @@ from prismdepth.formats.tables import load_tables  # noqa: E402
 
 
 def _calibrated_rows(t, shape: tuple[int, int], pad: int) -> slice:
-    """The frame rows whose pixels have four calibrated grid nodes around them, widened by ``pad``."""
+    """The frame rows holding a pixel whose four surrounding grid nodes are calibrated, widened by ``pad``.
+
+    Row by row (the grid cells a row's pixels fall in, then whether any is calibrated): a whole-frame mask
+    would add ~40 MB of temporaries to the peak RSS this script reports.
+    """
     g = t.grid
     ok = np.isfinite(t.disp0)
     quad = ok[:-1, :-1] & ok[1:, :-1] & ok[:-1, 1:] & ok[1:, 1:]
-    v, u = np.mgrid[0:shape[0], 0:shape[1]]
-    fu, fv = (u - g.u0) / g.step, (v - g.v0) / g.step
-    inside = (fu >= 0) & (fv >= 0) & (fu < g.nu - 1) & (fv < g.nv - 1)
-    mask = np.zeros(shape, dtype=bool)
-    mask[inside] = quad[fv[inside].astype(int), fu[inside].astype(int)]
-    rows = np.flatnonzero(mask.any(axis=1))
+    fu = (np.arange(shape[1]) - g.u0) / g.step
+    cols = np.unique(fu[(fu >= 0) & (fu < g.nu - 1)].astype(int))  # the cells the row's pixels fall in
+    fv = (np.arange(shape[0]) - g.v0) / g.step
+    inside = (fv >= 0) & (fv < g.nv - 1)
+    hit = np.zeros(shape[0], dtype=bool)
+    hit[inside] = quad[fv[inside].astype(int)][:, cols].any(axis=1)
+    rows = np.flatnonzero(hit)
     return slice(max(0, rows[0] - pad), rows[-1] + pad + 1) if rows.size else slice(0, 0)
 
 

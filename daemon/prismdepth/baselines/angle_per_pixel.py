@@ -53,7 +53,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from ..errors import CalibrationError
+from ..errors import CalibrationError, PrismDepthError
 from ..formats.capture import Target
 from ..formats.tables import BandSamples
 
@@ -133,8 +133,11 @@ def fit_angle_model(samples: BandSamples, target: Target, split_cols: tuple[int,
     ``split_cols`` are the first and last columns of the dark TIR band: the
     left half spans columns 0 .. first-1, the right half last+1 .. width-1.
     """
-    from scipy.optimize import least_squares
-
+    try:
+        from scipy.optimize import least_squares
+    except ImportError:
+        raise PrismDepthError("the angle-per-pixel baseline fits its model with scipy, which is not installed; "
+                              "pip install 'prismdepth[baselines]' (or scipy)") from None
     if variant not in VARIANTS:
         raise ValueError(f"angle-per-pixel variant must be one of {VARIANTS}, not {variant!r}")
     s = samples.sparse(target)
