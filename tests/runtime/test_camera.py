@@ -275,7 +275,7 @@ def test_replay_errors(tmp_path, replay_set, means):
 
 def test_the_daemon_opens_the_backend_its_config_names(replay_set, leds, sim_cache):
     from prismdepth.runtime.config import apply_overrides, load_config
-    from prismdepth.runtime.daemon import CAMERA_BACKENDS, open_daemon_camera
+    from prismdepth.runtime.wiring import CAMERA_BACKENDS, open_daemon_camera
     from prismdepth.sim.camera import open_sim_camera
 
     cfg = apply_overrides(load_config(None), camera__backend="replay", replay__captures=str(replay_set[0]))

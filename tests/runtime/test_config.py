@@ -107,7 +107,7 @@ def test_bad_values(section, key, value, needle):
 
 
 def test_depth_section_reaches_the_depth_params():
-    from prismdepth.runtime.daemon import depth_params
+    from prismdepth.runtime.wiring import depth_params
 
     cfg = parse_config({"depth": {"cell_px": 6, "edge_guard": False, "edge_tol_rel": 0.2, "lr_check": False}})
     p = depth_params(cfg)
@@ -117,7 +117,7 @@ def test_depth_section_reaches_the_depth_params():
 
 def test_default_depth_section_gives_the_offline_defaults():
     # The daemon and `prismdepth depth` / the benchmarks must match points the same way unless told otherwise.
-    from prismdepth.runtime.daemon import depth_params
+    from prismdepth.runtime.wiring import depth_params
 
     assert depth_params(load_config(None)) == DepthParams()
     assert depth_params(parse_config({})) == DepthParams()
@@ -143,7 +143,7 @@ def test_default_pipeline_section_gives_the_pipeline_defaults():
 def test_workers_0_means_one_per_usable_cpu_at_most_4(monkeypatch):
     import os
 
-    from prismdepth.runtime.daemon import MAX_AUTO_WORKERS, pipeline_workers
+    from prismdepth.runtime.host import MAX_AUTO_WORKERS, pipeline_workers
 
     assert load_config(None).pipeline.workers == 0  # the packaged default: automatic
     assert pipeline_workers(3) == 3  # a number given is taken as it is
@@ -160,7 +160,7 @@ def test_workers_0_means_one_per_usable_cpu_at_most_4(monkeypatch):
 def test_every_depth_key_is_a_depth_param_of_the_same_name_and_default():
     # One name and one default per setting: [depth] keys are DepthParams fields, their defaults DepthParams'.
     from prismdepth.runtime.config import DepthSection
-    from prismdepth.runtime.daemon import depth_params
+    from prismdepth.runtime.wiring import depth_params
 
     section = {f.name: f.default for f in dataclasses.fields(DepthSection)}
     params = {f.name: f.default for f in dataclasses.fields(DepthParams)}
@@ -255,7 +255,7 @@ def test_endpoints_the_session_would_refuse_are_refused_by_the_config_check(endp
     # Regression: the config only asked for a "/", so these passed `config check` and start-up then
     # stopped with "--connect '...': expected a Zenoh endpoint" (a flag the user never gave, and no file,
     # section or key). Now both use zenoh_io.ENDPOINT.
-    from prismdepth.runtime.daemon import zenoh_settings
+    from prismdepth.runtime.wiring import zenoh_settings
     from prismdepth.runtime.outlet import ZenohSettings, zenoh_config
 
     with pytest.raises(ZenohError, match="expected a Zenoh endpoint <protocol>/<address>"):

@@ -27,10 +27,11 @@ from prismdepth.formats.wire import decode_points
 from prismdepth.runtime.config import load_config
 from prismdepth.runtime import daemon as daemon_module
 from prismdepth.runtime.outlet import ZenohSettings, open_session
+from prismdepth.runtime.wiring import CAMERA_BACKENDS
 from prismdepth.sim.camera import open_sim_camera
 
 #: The camera backends `prismdepth run` hands the daemon: its own and the simulator's (runtime never imports sim).
-SIM_BACKENDS = {**daemon_module.CAMERA_BACKENDS, "sim": open_sim_camera}
+SIM_BACKENDS = {**CAMERA_BACKENDS, "sim": open_sim_camera}
 
 
 class Daemon(daemon_module.Daemon):

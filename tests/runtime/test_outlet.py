@@ -669,7 +669,7 @@ def test_a_zenoh_config_file_sets_mode_and_scouting_unless_the_daemon_config_doe
     # Regression: [zenoh] mode ("peer") and multicast_scouting (true) were always passed as overrides, so
     # a file's mode "client" and scouting.multicast.enabled false came out as peer with multicast on.
     from prismdepth.runtime.config import parse_config
-    from prismdepth.runtime.daemon import zenoh_settings
+    from prismdepth.runtime.wiring import zenoh_settings
 
     f = tmp_path / "zenoh.json5"
     f.write_text('{ mode: "client", scouting: { multicast: { enabled: false } } }')

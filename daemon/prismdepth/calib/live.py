@@ -213,7 +213,7 @@ def run_live(args, sim: SimRigHooks | None = None) -> int:
     import datetime
 
     from ..runtime.config import apply_overrides, load_config, sim_overrides
-    from ..runtime.daemon import open_daemon_camera
+    from ..runtime.wiring import open_daemon_camera
     from ..runtime.leds import BandLeds, make_pin_factory
 
     if not args.z:

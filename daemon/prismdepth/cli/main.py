@@ -393,7 +393,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     import faulthandler
     import logging
 
-    from ..runtime.daemon import CAMERA_BACKENDS, run
+    from ..runtime.daemon import run
+    from ..runtime.wiring import CAMERA_BACKENDS
 
     # When systemd's watchdog kills a hung daemon (SIGABRT), every thread's stack goes to the journal.
     faulthandler.enable()

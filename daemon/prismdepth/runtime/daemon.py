@@ -22,7 +22,7 @@ or a reload and in its loop. Steps that block for long and cannot look (the
 tables' hashing, a numba compile, the sim camera's first render, opening Zenoh)
 run on a worker thread that the main thread waits on together with the
 self-pipe; on a stop it leaves them to finish on their own, their results
-unused (see :class:`_Step`).
+unused (see :class:`.steps.Step`).
 
 SIGHUP re-reads the config file (one received during a reload is answered with
 one more reload after it): a new config that does not parse, whose
@@ -42,7 +42,6 @@ thread failed), so that systemd's ``Restart=on-failure`` restarts it.
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import math
 import os
@@ -53,22 +52,20 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from .. import __version__
-from ..depth.params import DepthParams
-from ..errors import CameraError, ConfigError, PrismDepthError
-from ..formats.atomic import atomic_write
+from ..errors import PrismDepthError
 from ..formats.tables import Tables, load_tables
 from ..formats.wire import FORMAT as WIRE_FORMAT
-from .camera import Camera, Picamera2Camera
 from .config import DaemonConfig, apply_overrides, config_to_dict, load_config
 from .cpulatency import CpuLatencyRequest
-from .replay import ReplayCamera
+from .host import count_start, pipeline_workers, read_cpu_temperature_c, read_throttled, rss_mb
+from .steps import Step, StopRequested
+from .wiring import (CameraOpener, check_config_fits, depth_params, open_daemon_camera, sim_tables_dir, tables_info,
+                     zenoh_settings)
 
-__all__ = ["Daemon", "run", "open_daemon_camera", "zenoh_settings", "check_config_fits", "sim_tables_dir",
-           "read_cpu_temperature_c", "read_throttled"]
+__all__ = ["Daemon", "run"]
 
 log = logging.getLogger("prismdepth")
 
@@ -81,274 +78,8 @@ FIRST_FRAME_TIMEOUT_S = 10.0
 RELOAD_WATCHDOG_LIMIT_S = 180.0
 
 
-def sim_tables_dir() -> Path:
-    """The shipped sim tables (``calib_tables/sim-default`` of the checkout, or $PRISMDEPTH_SIM_TABLES)."""
-    env = os.environ.get("PRISMDEPTH_SIM_TABLES")
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[3] / "calib_tables" / "sim-default"
-
-
-def read_cpu_temperature_c(path: str = "/sys/class/thermal/thermal_zone0/temp") -> float | None:
-    """SoC temperature in degC where the kernel exposes it (a Pi does; this machine may not)."""
-    try:
-        return int(Path(path).read_text().strip()) / 1000.0
-    except (OSError, ValueError):
-        return None
-
-
-def read_throttled(path: str = "/sys/devices/platform/soc/soc:firmware/get_throttled") -> int | None:
-    """The Pi firmware's throttling bits (as ``vcgencmd get_throttled``), None off a Pi."""
-    try:
-        return int(Path(path).read_text().strip(), 16)
-    except (OSError, ValueError):
-        return None
-
-
-def _state_dir() -> Path:
-    env = os.environ.get("STATE_DIRECTORY")  # set by systemd's StateDirectory=
-    if env:
-        return Path(env.split(":")[0])
-    return Path(os.environ.get("XDG_STATE_HOME", Path.home() / ".local" / "state")) / "prismdepth"
-
-
-def cache_dir() -> Path:
-    """The daemon's cache directory: systemd's CacheDirectory=, else ``$XDG_CACHE_HOME/prismdepth``."""
-    env = os.environ.get("CACHE_DIRECTORY")  # systemd's CacheDirectory=
-    if env:
-        return Path(env.split(":")[0])
-    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "prismdepth"
-
-
-def _count_start() -> int:
-    """Restarts of the service since boot: a start counter kept in the state directory, per boot id."""
-    try:
-        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip()
-    except OSError:
-        boot = "unknown"
-    path = _state_dir() / "starts.json"
-    try:
-        data = json.loads(path.read_text())
-        starts = data["starts"] + 1 if data.get("boot_id") == boot else 1
-    except (OSError, ValueError, KeyError, TypeError):
-        starts = 1
-    try:
-        atomic_write(path, json.dumps({"boot_id": boot, "starts": starts}))
-    except OSError as exc:
-        log.warning("cannot record the start count in %s: %s", path, exc)
-    return starts - 1
-
-
-#: ``[pipeline] workers = 0`` starts one worker per usable CPU, but no more than this: a band frame
-#: is matched by one worker, and at 30 frames/s more than four in flight only add latency.
-MAX_AUTO_WORKERS = 4
-
-
-def pipeline_workers(configured: int) -> int:
-    """The number of band-frame workers for ``[pipeline] workers`` (0: one per usable CPU, at most 4)."""
-    if configured > 0:
-        return configured
-    try:
-        cpus = len(os.sched_getaffinity(0))  # what this process may run on (CPUAffinity=, taskset, cgroups)
-    except (AttributeError, OSError):  # not Linux
-        cpus = os.cpu_count() or 1
-    return max(1, min(MAX_AUTO_WORKERS, cpus))
-
-
-def depth_params(cfg: DaemonConfig) -> DepthParams:
-    """The depth parameters of ``[depth]`` (same names, same defaults: :meth:`DepthSection.params`)."""
-    return cfg.depth.params()
-
-
-def tables_info(tables: Tables) -> dict[str, Any]:
-    """What the ``info`` queryable and the status say about the table set."""
-    meta = tables.meta
-    return {
-        "id": tables.table_id,
-        "dir": str(tables.root),
-        "tables_json_sha256": meta.get("_sha256"),  # hashed by load_tables while validating
-        "format": meta.get("format"),
-        "created": meta.get("created"),
-        "image": meta.get("image"),
-        "bands": meta.get("bands"),
-        "z_mm": meta.get("z_mm"),
-        "source": meta.get("source"),
-    }
-
-
-def open_picamera2(cfg: DaemonConfig, leds) -> Camera:
-    """``[camera] backend = "picamera2"``: the Pi's camera, set up from ``[camera]``."""
-    cam = cfg.camera
-    return Picamera2Camera(width=cam.width, height=cam.height, exposure_us=cam.exposure_us,
-                           analogue_gain=cam.analogue_gain, colour_gains=tuple(cam.colour_gains),
-                           frame_duration_us=cam.frame_duration_us, readout_us=cam.readout_us,
-                           camera_num=cam.camera_num, buffer_count=cam.buffer_count)
-
-
-def open_replay(cfg: DaemonConfig, leds) -> Camera:
-    """``[camera] backend = "replay"``: the capture set of ``[replay]`` played as a camera."""
-    r = cfg.replay
-    return ReplayCamera(Path(r.captures), fps=r.fps or None, loop=r.loop)
-
-
-#: ``open(cfg, leds) -> Camera`` for a ``[camera] backend``.
-CameraOpener = Callable[[DaemonConfig, Any], Camera]
-#: The backends the daemon opens by itself. The simulated camera belongs to the simulator
-#: (:func:`prismdepth.sim.camera.open_sim_camera`): the command line adds it
-#: (``camera_backends``), so that the daemon's modules never import the simulator.
-CAMERA_BACKENDS: dict[str, CameraOpener] = {"picamera2": open_picamera2, "replay": open_replay}
-
-
-def open_daemon_camera(cfg: DaemonConfig, leds, backends: Mapping[str, CameraOpener] | None = None) -> Camera:
-    """The camera ``[camera] backend`` names, opened by its entry in ``backends`` (default :data:`CAMERA_BACKENDS`)."""
-    backends = CAMERA_BACKENDS if backends is None else backends
-    opener = backends.get(cfg.camera.backend)
-    if opener is None:
-        hint = (" the simulated camera comes with the simulator: run the daemon with `prismdepth run` (the command "
-                "line adds it), or pass camera_backends={..., \"sim\": prismdepth.sim.camera.open_sim_camera}"
-                if cfg.camera.backend == "sim" else "")
-        raise CameraError(f"[camera] backend = {cfg.camera.backend!r}: expected one of {', '.join(sorted(backends))};"
-                          f"{hint}")
-    return opener(cfg, leds)
-
-
-def zenoh_settings(cfg: DaemonConfig):
-    """The :class:`~prismdepth.runtime.outlet.ZenohSettings` of ``[zenoh]`` and ``[pipeline]``.
-
-    ``mode = ""`` and an absent ``multicast_scouting`` are left to the Zenoh
-    config file (or Zenoh's defaults): only keys that were given override it.
-    """
-    from .outlet import ZenohSettings
-
-    z = cfg.zenoh
-    return ZenohSettings(config_file=Path(z.config_file) if z.config_file else None, mode=z.mode or None,
-                         connect=list(z.connect), listen=list(z.listen), prefix=z.prefix, device=cfg.device.name,
-                         publish_bands=cfg.pipeline.publish_bands,
-                         skip_without_subscribers=cfg.pipeline.skip_without_subscribers,
-                         multicast_scouting=z.multicast_scouting, publish_nearest=cfg.pipeline.publish_nearest)
-
-
-def check_config_fits(cfg: DaemonConfig, tables: Tables) -> None:
-    """What would fail only once the hardware is opened, checked without opening anything.
-
-    The configured frame size against the tables (a replay's own size, from its
-    ``capture.json``), the ``[sync] order`` bands against the tables' bands, and
-    the Zenoh config (the JSON5 file parsed, no session opened). A reload runs
-    this before it tears the running pipeline down.
-
-    Raises
-    ------
-    TablesError, ConfigError, ZenohError, CameraError
-    """
-    from .outlet import zenoh_config
-
-    if cfg.camera.backend == "replay":
-        from ..errors import CameraError, CaptureError
-        from ..formats.capture import read_capture_set
-
-        try:
-            cs = read_capture_set(cfg.replay.captures)
-        except CaptureError as exc:
-            raise CameraError(f"cannot replay {cfg.replay.captures}: {exc}") from None
-        tables.check_frame_size(cs.width, cs.height, f"the replay set {cfg.replay.captures}")
-    else:
-        tables.check_frame_size(cfg.camera.width, cfg.camera.height, "the [camera] width x height")
-    missing = [b for b in cfg.sync.order if b not in tables.bands]
-    if missing:
-        raise ConfigError(f"[sync] order cycles {', '.join(missing)} but the tables in {tables.root} hold only "
-                          f"{', '.join(tables.bands)}; remove {', '.join(missing)} from [sync] order or "
-                          "calibrate with every band", path=cfg.source)
-    zenoh_config(zenoh_settings(cfg))
-
-
-class StopRequested(BaseException):
-    """A stop (SIGTERM, SIGINT, :meth:`Daemon.request_stop`) ends the start or the reload in progress.
-
-    Raised by the main thread itself, only where it looks at the stop flag
-    (between the steps of a start or a reload, while it waits for one), never by
-    a signal handler, so never inside a closer. A ``BaseException``, like
-    ``SystemExit``: the ``except Exception`` that keeps the running config when
-    a reload fails must not catch it. ``during`` says what it interrupted.
-    """
-
-    def __init__(self, during: str):
-        super().__init__(during)
-        self.during = during
-
-
-class _Step:
-    """One step of a start or a reload that blocks for long, on a daemon thread of its own.
-
-    A numba compile, hashing 90 MB of tables on a Pi or the sim camera's first
-    render cannot look at a flag, and a Python signal handler runs only once
-    the main thread is back in Python code: on the main thread, such a step
-    would hold a stop for as long as it takes (a minute with a cold cache).
-    Here the main thread waits for the step and the wake-up socket at once
-    (:meth:`Daemon._step`).
-
-    The step works only on what it is given and what it makes (the config, the
-    tables, the object it returns), never on the parts the main thread may be
-    closing meanwhile. On a stop the main thread abandons it: it runs on to its
-    end, its result unused, which ``dispose`` (closing the camera or the Zenoh
-    session it opened) releases, called by whichever thread comes last; its
-    exception is dropped. As a daemon thread it never keeps the process alive.
-    """
-
-    def __init__(self, what: str, fn: Callable[..., Any], args: tuple, *,
-                 dispose: Callable[[Any], None] | None, wake: Callable[[], None]):
-        self.what = what
-        self._fn, self._args, self._dispose, self._wake = fn, args, dispose, wake
-        self._lock = threading.Lock()
-        self._finished = False
-        self._abandoned = False
-        self._result: Any = None
-        self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, name=f"prismdepth-{what.replace(' ', '-')}",
-                                        daemon=True)
-        self._thread.start()
-
-    @property
-    def finished(self) -> bool:
-        return self._finished
-
-    def result(self) -> Any:
-        """The step's return value, or its exception raised here (in the main thread)."""
-        if self._error is not None:
-            raise self._error
-        return self._result
-
-    def abandon(self) -> None:
-        """Nobody will take the result: dispose of it now if it is there, else when the step ends."""
-        with self._lock:
-            self._abandoned = True
-            finished = self._finished
-        if finished:
-            self._discard()
-
-    def _run(self) -> None:
-        try:
-            result, error = self._fn(*self._args), None
-        except BaseException as exc:  # noqa: BLE001  (handed to the main thread, which raises it)
-            result, error = None, exc
-        with self._lock:
-            self._result, self._error, self._finished = result, error, True
-            abandoned = self._abandoned
-        if abandoned:
-            self._discard()
-        else:
-            self._wake()
-
-    def _discard(self) -> None:
-        result, self._result, self._error = self._result, None, None
-        if result is not None and self._dispose is not None:
-            try:
-                self._dispose(result)
-            except Exception:  # noqa: BLE001,S110  (a result nobody uses; the process may be exiting)
-                pass
-
-
 def _warm_up(cfg: DaemonConfig, tables: Tables) -> tuple[Any, dict, float]:
-    """Import the kernels and run each once (a :class:`_Step`): (depth params, per-band cache, s taken).
+    """Import the kernels and run each once (a :class:`.steps.Step`): (depth params, per-band cache, s taken).
 
     The import belongs to the step: the kernels' eager signatures make numba
     compile them (or load its cache) when prismdepth.depth's modules are first imported.
@@ -362,7 +93,7 @@ def _warm_up(cfg: DaemonConfig, tables: Tables) -> tuple[Any, dict, float]:
 
 
 def _open_camera(cfg: DaemonConfig, leds, backends: Mapping[str, CameraOpener] | None) -> Any:
-    """The camera, opened and prepared (a :class:`_Step`): a sim camera's first renders take a minute, cold.
+    """The camera, opened and prepared (a :class:`.steps.Step`): a sim camera's first renders take a minute, cold.
 
     ``SimCamera.prepare`` fills only the camera's own render buffers and reads
     the LEDs' brightness setting; it never drives a pin. ``start()`` then finds
@@ -380,14 +111,14 @@ def _open_camera(cfg: DaemonConfig, leds, backends: Mapping[str, CameraOpener] |
 
 
 def _open_session(settings) -> Any:
-    """The Zenoh session (a :class:`_Step`: opening it can wait on the network)."""
+    """The Zenoh session (a :class:`.steps.Step`: opening it can wait on the network)."""
     from .outlet import open_session
 
     return open_session(settings)
 
 
 def _read_config(path: str, overrides: dict) -> tuple[DaemonConfig, Tables]:
-    """A reload's new config and tables, checked against each other (a :class:`_Step`).
+    """A reload's new config and tables, checked against each other (a :class:`.steps.Step`).
 
     Raises whatever :func:`load_config`, :func:`load_tables` and
     :func:`check_config_fits` raise.
@@ -557,13 +288,13 @@ class Daemon:
 
     def _step(self, what: str, fn: Callable[..., Any], *args: Any,
               dispose: Callable[[Any], None] | None = None) -> Any:
-        """``fn(*args)`` on a worker thread (:class:`_Step`) while this thread waits for it or a stop.
+        """``fn(*args)`` on a worker thread (:class:`.steps.Step`) while this thread waits for it or a stop.
 
         Returns what ``fn`` returns, raises what it raises, or
         :class:`StopRequested` at once on a stop (the step is then abandoned).
         """
         self._check_stop(what)
-        step = _Step(what, fn, args, dispose=dispose, wake=self._wake)
+        step = Step(what, fn, args, dispose=dispose, wake=self._wake)
         while not step.finished:
             self._sleep(1.0)  # woken at once by the step's end or a stop; the timeout is only a fallback
             if self._stop_requested:
@@ -706,7 +437,7 @@ class Daemon:
         return {
             "version": __version__, "device": self.cfg.device.name, "uptime_s": round(now - self._t_start, 3),
             "restarts": self.restarts, "reloads": self.reloads, "status_errors": self.status_errors, **rates, **pipe,
-            "cpu_percent": round(cpu, 1), "rss_mb": round(_rss_mb(), 1),
+            "cpu_percent": round(cpu, 1), "rss_mb": round(rss_mb(), 1),
             "cpu_temperature_c": read_cpu_temperature_c(), "throttled": read_throttled(),
             "cpu_latency": parts.cpu_latency.as_dict() if parts and parts.cpu_latency else None,
             "tables": {"id": parts.tables.table_id, "tables_json_sha256": parts.tables.meta.get("_sha256")}
@@ -743,7 +474,7 @@ class Daemon:
         command exits 2 before READY=1), or PrismDepthError when a reload's
         config and the previous one both fail to open.
         """
-        self.restarts = _count_start()
+        self.restarts = count_start()
         rc = 0
         try:
             tables = self._step("loading the tables", load_tables, self.cfg.tables.dir)
@@ -857,7 +588,7 @@ class Daemon:
 
 
 def _close(part) -> None:
-    """What an abandoned :class:`_Step` opened (a camera, a Zenoh session) is closed by the step's thread."""
+    """What an abandoned :class:`.steps.Step` opened (a camera, a Zenoh session) is closed by the step's thread."""
     part.close()
 
 
@@ -890,16 +621,6 @@ def _watchdog_fed(notifier, limit_s: float, what: str) -> Iterator[None]:
     finally:
         done.set()
         feeder.join(timeout=1.0)  # it wakes at once on done
-
-
-def _rss_mb() -> float:
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return float("nan")
 
 
 def run(config_path: str | None, *, overrides: dict | None = None, duration_s: float | None = None,

@@ -532,11 +532,11 @@ class SimCamera:
 def open_sim_camera(cfg: Any, leds: Any, scene: Any = None) -> SimCamera:
     """``[camera] backend = "sim"``: the simulated camera set up from the daemon config's ``[camera]`` and ``[sim]``.
 
-    A :data:`prismdepth.runtime.daemon.CameraOpener` (``scene`` overrides ``[sim] scene``: the live
+    A :data:`prismdepth.runtime.wiring.CameraOpener` (``scene`` overrides ``[sim] scene``: the live
     calibration puts the board at each distance). The command line hands it to the daemon.
     """
     from ..optics.rig import load_rig
-    from ..runtime.daemon import cache_dir
+    from ..runtime.host import cache_dir
     from .scene import load_scene
 
     cam, s = cfg.camera, cfg.sim
