@@ -22,14 +22,18 @@ def test_the_key_changes_with_any_source_file(tmp_path):
     assert len(key) == _numbacache.KEY_LENGTH and int(key, 16) >= 0
     assert _numbacache.sources_key(copy) == key  # stable
     assert key == _numbacache.sources_key(PACKAGE_DIR)  # only the .py files count, not caches or data
-    # A file whose own kernels did not change, but whose functions others compile in (match.py's intrinsics
-    # in rowmatch.py's kernels): numba's own stamps would not notice; the key does.
-    match_py = copy / "match.py"
-    match_py.write_text(match_py.read_text() + "\n# changed\n")
+    # A file whose own kernels did not change, but whose functions others compile in (depth/corr.py's
+    # intrinsics in depth/match.py's kernels), in a subpackage: numba's own stamps would not notice; the key does.
+    corr_py = copy / "depth" / "corr.py"
+    corr_py.write_text(corr_py.read_text() + "\n# changed\n")
     changed = _numbacache.sources_key(copy)
     assert changed != key
-    (copy / "new_module.py").write_text("")
-    assert _numbacache.sources_key(copy) not in (key, changed)
+    (copy / "depth" / "new_module.py").write_text("")
+    added = _numbacache.sources_key(copy)
+    assert added not in (key, changed)
+    # The path counts, not only the name: the same file in another subpackage is another state.
+    (copy / "depth" / "new_module.py").rename(copy / "runtime" / "new_module.py")
+    assert _numbacache.sources_key(copy) not in (key, changed, added)
 
 
 def test_the_directory_is_under_the_given_root_or_the_user_cache(tmp_path):

@@ -213,12 +213,12 @@ def test_combining_the_bands_matches_reference():
 
 def test_curve_kernel_matches_lattice_bilinear(rng):
     from prismdepth.calib.lattice import bilinear
-    from prismdepth.depth.lookup import _bilinear_kernel
+    from prismdepth.depth.lookup import NodeGrid, _bilinear_kernel
 
     table = rng.normal(size=(3, 9, 12, 2))
     table[1, 4, 5] = np.nan  # a missing node: NaN beside it
     table.flags.writeable = False
-    grid = np.array([10.0, 20.0, 4.0])
+    grid = NodeGrid(10.0, 20.0, 4.0)
     uv = np.column_stack([rng.uniform(0, 70, 300), rng.uniform(10, 70, 300)])
     uv[:4] = [(10.0, 20.0), (54.0, 52.0), (54.0001, 52.0), (9.99, 30.0)]  # corners, just outside
     uv.flags.writeable = False

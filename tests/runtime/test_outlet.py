@@ -382,7 +382,7 @@ def test_echo_ctrl_c_is_not_lost_in_a_finalizer(outlet, endpoint, device):
     # object-cache callback, say) was lost and echo ran on for ever. Here the interrupt is raised
     # inside a __del__ that runs when echo prints its first line (the liveliness token's "alive").
     code = ("import signal, sys\n"
-            "from prismdepth.runtime.outlet import ZenohSettings, echo\n"
+            "from prismdepth.cli.echo import echo\nfrom prismdepth.runtime.outlet import ZenohSettings\n"
             "class Finalizer:\n"
             "    def __del__(self):\n"
             "        signal.raise_signal(signal.SIGINT)\n"
