@@ -755,6 +755,33 @@ def _run_with_its_signal_handlers(daemon: Daemon, drive, release: threading.Even
         driver.join(10)
 
 
+def _daemon_with_a_held_reload(monkeypatch, tmp_path, small_calibration, sim_cache):
+    """A daemon (not started) whose reload will hold in its warm-up, and a reader on its notify socket:
+    ``(notify, daemon, reload_held, release)`` (see :func:`_hold_the_reloads_warm_up`)."""
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
+    reload_held, release = _hold_the_reloads_warm_up(monkeypatch, 120)
+    notify, daemon = _notified_daemon(tmp_path, small_calibration.tables_dir, sim_cache)
+    return notify, daemon, reload_held, release
+
+
+def _reload_reaches_its_warm_up(notify, reload_held: threading.Event) -> bool:
+    """Once the daemon is ready, SIGHUP it; whether its reload then reached the held warm-up."""
+    if not notify.wait_for("READY=1", 240):
+        return False
+    _signal(signal.SIGHUP)
+    return reload_held.wait(60)
+
+
+def _run_driven(daemon: Daemon, notify, drive, release: threading.Event, caplog) -> tuple[int, float, list[str]]:
+    """:func:`_run_with_its_signal_handlers`, then the notify messages it sent: ``(rc, ended, msgs)``; the
+    notify socket is closed either way."""
+    try:
+        rc, ended = _run_with_its_signal_handlers(daemon, drive, release, caplog)
+        return rc, ended, notify.drain()
+    finally:
+        notify.close()
+
+
 def _kinds(msgs: list[str]) -> list[str]:
     """The READY/RELOADING/STOPPING lines of sd_notify messages, in order (pings and status left out)."""
     return [m.split("\n", 1)[0] for m in msgs if m.startswith(("READY=1", "RELOADING=1", "STOPPING=1"))]
@@ -785,11 +812,7 @@ def test_sigterm_during_start_up_ends_it_within_2_s(step, during, small_calibrat
         else:
             daemon.request_stop()
 
-    try:
-        rc, ended = _run_with_its_signal_handlers(daemon, drive, hold.release, caplog)
-        msgs = notify.drain()
-    finally:
-        notify.close()
+    rc, ended, msgs = _run_driven(daemon, notify, drive, hold.release, caplog)
     assert "at" in sent, caplog.text
     assert rc == 0 and ended - sent["at"] < 2.0, (ended - sent["at"], caplog.text)
     assert f"stopped during start-up (SIGTERM, during {during}); nothing was left running" in caplog.text
@@ -836,24 +859,17 @@ def test_sigterm_during_a_reload_abandons_it_and_stops(small_calibration, sim_ca
     # Regression: a SIGTERM during SIGHUP's reload only set a flag, read once the whole reload (tables,
     # warm-up, camera, Zenoh, first frame: many seconds) was done, past the 2 s the spec gives a stop.
     # The daemon runs in the main thread here, with its real signal handlers; the warm-up is held.
-    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
-    reload_held, release = _hold_the_reloads_warm_up(monkeypatch, 120)
-    notify, daemon = _notified_daemon(tmp_path, small_calibration.tables_dir, sim_cache)
+    notify, daemon, reload_held, release = _daemon_with_a_held_reload(monkeypatch, tmp_path, small_calibration,
+                                                                      sim_cache)
     sent: dict = {}
 
     def drive():
-        if notify.wait_for("READY=1", 240):
-            _signal(signal.SIGHUP)
-            if reload_held.wait(60):
-                sent["at"] = _signal(signal.SIGTERM)
-                return
+        if _reload_reaches_its_warm_up(notify, reload_held):
+            sent["at"] = _signal(signal.SIGTERM)
+            return
         daemon.request_stop()  # start-up or the reload never got that far: end the test's daemon anyway
 
-    try:
-        rc, ended = _run_with_its_signal_handlers(daemon, drive, release, caplog)
-        msgs = notify.drain()
-    finally:
-        notify.close()
+    rc, ended, msgs = _run_driven(daemon, notify, drive, release, caplog)
     assert reload_held.is_set() and "at" in sent, caplog.text
     assert rc == 0 and daemon.reloads == 0
     assert ended - sent["at"] < 2.0, (ended - sent["at"], caplog.text)
@@ -897,11 +913,7 @@ def test_sigterm_while_a_reload_closes_the_old_pipeline_still_closes_all_of_it(s
                 return
         daemon.request_stop()
 
-    try:
-        rc, ended = _run_with_its_signal_handlers(daemon, drive, release, caplog)
-        msgs = notify.drain()
-    finally:
-        notify.close()
+    rc, ended, msgs = _run_driven(daemon, notify, drive, release, caplog)
     assert held.is_set() and stopped and "at" in sent, caplog.text
     assert rc == 0 and "the reload was abandoned: a stop was requested" in caplog.text
     assert ended - sent["at"] < 2.0, (ended - sent["at"], caplog.text)
@@ -915,29 +927,22 @@ def test_sighup_during_a_reload_reloads_once_more_after_it(small_calibration, si
                                                           caplog):
     # The file may have changed again since the running reload read it: a SIGHUP meanwhile is kept, and
     # answered with one more reload once this one is done, not lost and not run inside it.
-    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "state"))
-    reload_held, release = _hold_the_reloads_warm_up(monkeypatch, 120)
-    notify, daemon = _notified_daemon(tmp_path, small_calibration.tables_dir, sim_cache)
+    notify, daemon, reload_held, release = _daemon_with_a_held_reload(monkeypatch, tmp_path, small_calibration,
+                                                                      sim_cache)
     sent: dict = {}
 
     def drive():
-        if notify.wait_for("READY=1", 240):
+        if _reload_reaches_its_warm_up(notify, reload_held):
             _signal(signal.SIGHUP)
-            if reload_held.wait(60):
-                _signal(signal.SIGHUP)
-                # Its handler has run (the main thread waits for the held warm-up meanwhile).
-                if wait_for(lambda: daemon._reload_requested, 10):
-                    release.set()
-                    if wait_for(lambda: daemon.reloads == 2 and _running(daemon), 120):
-                        sent["at"] = _signal(signal.SIGTERM)
-                        return
+            # Its handler has run (the main thread waits for the held warm-up meanwhile).
+            if wait_for(lambda: daemon._reload_requested, 10):
+                release.set()
+                if wait_for(lambda: daemon.reloads == 2 and _running(daemon), 120):
+                    sent["at"] = _signal(signal.SIGTERM)
+                    return
         daemon.request_stop()
 
-    try:
-        rc, ended = _run_with_its_signal_handlers(daemon, drive, release, caplog)
-        msgs = notify.drain()
-    finally:
-        notify.close()
+    rc, ended, msgs = _run_driven(daemon, notify, drive, release, caplog)
     assert "at" in sent, caplog.text
     assert rc == 0 and daemon.reloads == 2
     assert ended - sent["at"] < 2.0, (ended - sent["at"], caplog.text)
@@ -987,11 +992,7 @@ def test_a_second_signal_while_closing_changes_nothing(small_calibration, sim_ca
                 return
         daemon.request_stop()
 
-    try:
-        rc, ended = _run_with_its_signal_handlers(daemon, drive, release, caplog)
-        msgs = notify.drain()
-    finally:
-        notify.close()
+    rc, ended, msgs = _run_driven(daemon, notify, drive, release, caplog)
     assert "at" in sent and requests_in_close == [2], (requests_in_close, caplog.text)
     assert rc == 0 and ended - sent["at"] < 2.0, (ended - sent["at"], caplog.text)
     assert "while shutting down" not in caplog.text, caplog.text

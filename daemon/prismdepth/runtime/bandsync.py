@@ -39,10 +39,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..errors import LedError, SwitchingFailed, SyncError
-from ..formats.bands import BANDS
+from ..formats.bands import BANDS, channel_dominance
 
 __all__ = ["SyncError", "SwitchingFailed", "Assignment", "SyncCounters", "SwitchRecord", "BandScheduler",
-           "check_image", "channel_dominance"]
+           "check_image"]
 
 
 class Assignment(NamedTuple):
@@ -87,48 +87,6 @@ class SwitchRecord(NamedTuple):
     t_ns: int
     band: str
     late: bool
-
-
-def channel_dominance(image: NDArray, band: str, *, stripes: int = 4, step: int = 6,
-                      min_level_dn: float = 6.0, min_lit_fraction: float = 0.02) -> list[float]:
-    """Per horizontal stripe: the band's channel sum over the largest other channel's sum.
-
-    Only pixels (every ``step``-th in both directions) whose brightest channel
-    reaches ``min_level_dn`` count, so the dark TIR band and unlit background
-    do not dilute the ratio. A stripe with fewer than ``min_lit_fraction`` of
-    its samples lit gives 0.0 (no evidence of the band).
-
-    Parameters
-    ----------
-    image : ndarray (H, W, 3), uint8 or uint16, RGB
-    band : {"red", "green", "blue"}
-
-    Returns
-    -------
-    list of float, one per stripe, top to bottom.
-    """
-    c = BANDS.index(band)
-    # One contiguous copy of the samples, then per-channel planes: reductions over a
-    # strided 3-wide last axis cost ~25 ms at 1640x1232, this ~1 ms.
-    sub = np.ascontiguousarray(np.asarray(image)[::step, ::step])
-    if sub.dtype == np.uint16:
-        sub = (sub >> 8).astype(np.uint8)
-    planes = [sub[..., j] for j in range(3)]
-    lit = np.maximum(np.maximum(planes[0], planes[1]), planes[2]) >= min_level_dn
-    out = []
-    for rows in np.array_split(np.arange(sub.shape[0]), stripes):
-        if rows.size == 0:
-            out.append(0.0)
-            continue
-        mask = lit[rows[0]:rows[-1] + 1]
-        n = int(mask.sum())
-        if n < min_lit_fraction * mask.size or n == 0:
-            out.append(0.0)
-            continue
-        sums = [int(p[rows[0]:rows[-1] + 1][mask].sum(dtype=np.int64)) for p in planes]
-        others = max(sums[j] for j in range(3) if j != c)
-        out.append(sums[c] / max(others, 1))
-    return out
 
 
 def check_image(image: NDArray, band: str, *, min_dominance: float = 2.0, stripes: int = 4) -> bool:
