@@ -52,6 +52,25 @@ def row_corr_reference(dl, dl_off, ldw, a, a_off, a_ld, a_mean, a_scale, size, w
 
 
 # ---------------------------------------------------------------------------
+# prismdepth.depth.buckets: the shared grid of cells
+
+
+def bucket_reference(points, grid):
+    """Twin of ``prismdepth.depth.buckets._bucket_kernel``: ``(order, start, points)`` of the finite points
+    (N, 2 or 3) in the cells of ``grid`` (a :class:`~prismdepth.depth.buckets.Grid`), by a stable argsort of
+    the cell keys; ``points`` are the points in that order."""
+    p = np.asarray(points, dtype=np.float64)
+    finite = np.flatnonzero(np.all(np.isfinite(p), axis=1))
+    origin = np.array([grid.ix0, grid.iy0, grid.iz0][:p.shape[1]])
+    abc = np.floor(p[finite] / grid.cell).astype(np.int64) - origin
+    c = abc[:, 2] if p.shape[1] == 3 else np.zeros(finite.size, dtype=np.int64)
+    key = (c * grid.ny + abc[:, 1]) * grid.nx + abc[:, 0]
+    order = finite[np.argsort(key, kind="stable")]
+    counts = np.bincount(key, minlength=grid.nx * grid.ny * grid.nz)
+    return order, np.concatenate([[0], np.cumsum(counts)]).astype(np.int64), p[order]
+
+
+# ---------------------------------------------------------------------------
 # prismdepth.depth.fuse: the neighbour searches (the Python loops the kernels replaced)
 
 
