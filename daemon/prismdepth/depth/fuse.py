@@ -26,6 +26,7 @@ from ..formats.bands import BANDS
 from ._arrays import finite_bbox
 from ._arrays import readonly as _ro
 from ._threads import share
+from .buckets import BUCKETS_TYPE, MAX_CELLS_ACROSS, Buckets, axis_cell, bucket, cell_span
 
 __all__ = ["BandPoints", "FusedPoints", "fuse_bands", "fusion_order", "ANCHOR_BAND"]
 
@@ -253,82 +254,10 @@ def _combine_rows(z: NDArray[np.float64], sig: NDArray[np.float64],
 
 
 # ---------------------------------------------------------------------------
-# Neighbour searches on a grid of cells (numba); numpy twins in tests/reference.py
+# Neighbour searches on the shared grid of cells (depth/buckets.py; numba); numpy twins in tests/reference.py
 
 _F8_1D_RO = _nt.Array(_nt.float64, 1, "C", readonly=True)
 _F8_2D_RO = _nt.Array(_nt.float64, 2, "C", readonly=True)
-_I8_1D_RO = _nt.Array(_nt.int64, 1, "C", readonly=True)
-
-
-@_nb.njit(cache=True, nogil=True, inline="always")
-def _cell_of(x, y, geo):  # pragma: no cover - compiled
-    return int(math.floor(x / geo[0])) - int(geo[1]), int(math.floor(y / geo[0])) - int(geo[2])
-
-
-@_nb.njit(cache=True, nogil=True, inline="always")
-def _cell_span(ca, cb, geo, start):  # pragma: no cover - compiled
-    """``(lo, hi)``: cell (ca, cb)'s points are ``order[lo:hi]``; (0, 0) for a cell outside the grid."""
-    nx, ny = int(geo[3]), int(geo[4])
-    if ca < 0 or cb < 0 or ca >= nx or cb >= ny:
-        return 0, 0
-    k = cb * nx + ca
-    return start[k], start[k + 1]
-
-
-def _cells(xy: NDArray[np.float64], cell: float) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
-    """Bucket the points (N, 2) in square cells of side ``cell``: (order, start, geo).
-
-    The points of cell ``k`` are ``order[start[k]:start[k + 1]]`` (ascending
-    index); ``geo`` = (cell, ix0, iy0, nx, ny), with a ring of empty cells
-    around the occupied ones so that a 3 x 3 (or 7 x 7) look-up never leaves
-    the grid; cells outside it are treated as empty by the kernels
-    (_cell_span). All three read-only, as the kernels take them.
-    """
-    xy = _ro(xy, np.float64)
-    geo = _cells_geo_kernel(xy, float(cell))
-    order = np.empty(xy.shape[0], dtype=np.int64)
-    start = np.zeros(int(geo[3]) * int(geo[4]) + 1, dtype=np.int64)
-    _cells_kernel(xy, geo, order, start)
-    return _ro(order, np.int64), _ro(start, np.int64), _ro(geo, np.float64)
-
-
-@_nb.njit(_nt.float64[::1](_F8_2D_RO, _nt.float64), cache=True, nogil=True)
-def _cells_geo_kernel(xy, cell):  # pragma: no cover - compiled
-    """``geo`` of _cells: the occupied cells' index range, and a ring of three empty cells around it."""
-    ix_lo = iy_lo = 1 << 62
-    ix_hi = iy_hi = -(1 << 62)
-    for i in range(xy.shape[0]):
-        ix = int(math.floor(xy[i, 0] / cell))
-        iy = int(math.floor(xy[i, 1] / cell))
-        ix_lo, ix_hi = min(ix_lo, ix), max(ix_hi, ix)
-        iy_lo, iy_hi = min(iy_lo, iy), max(iy_hi, iy)
-    geo = np.empty(5)
-    geo[0] = cell
-    geo[1] = ix_lo - 3
-    geo[2] = iy_lo - 3
-    geo[3] = ix_hi - (ix_lo - 3) + 4
-    geo[4] = iy_hi - (iy_lo - 3) + 4
-    return geo
-
-
-@_nb.njit(_nt.void(_F8_2D_RO, _F8_1D_RO, _nt.int64[::1], _nt.int64[::1]), cache=True, nogil=True)
-def _cells_kernel(xy, geo, order, start):  # pragma: no cover - compiled
-    """A counting sort of the points by cell: stable (ascending index within a cell), O(N + cells).
-
-    numpy's argsort and searchsorted took ~0.5 ms a call at 4,400 points.
-    """
-    nx = int(geo[3])
-    key = np.empty(xy.shape[0], dtype=np.int64)
-    for i in range(xy.shape[0]):
-        a, b = _cell_of(xy[i, 0], xy[i, 1], geo)
-        key[i] = b * nx + a
-        start[key[i] + 1] += 1
-    for k in range(start.shape[0] - 1):
-        start[k + 1] += start[k]
-    fill = start[:-1].copy()
-    for i in range(xy.shape[0]):
-        order[fill[key[i]]] = i
-        fill[key[i]] += 1
 
 
 def _span_max(xy: NDArray[np.float64]) -> tuple[float, float]:
@@ -338,27 +267,35 @@ def _span_max(xy: NDArray[np.float64]) -> tuple[float, float]:
 
 
 @_nb.njit(
-    _nt.void(_F8_2D_RO, _F8_1D_RO, _F8_1D_RO, _I8_1D_RO, _I8_1D_RO, _F8_1D_RO, _F8_2D_RO, _nt.float64,
+    _nt.void(_F8_2D_RO, _F8_1D_RO, _F8_1D_RO, BUCKETS_TYPE, _F8_2D_RO, _nt.float64,
              _nt.float64[::1], _nt.float64[::1], _nt.bool_[::1]),
     cache=True, nogil=True,
 )
-def _depth_at_kernel(pxy, pz, psig, order, start, geo, qxy, radius, out, out_sig, used):  # pragma: no cover - compiled
-    """Per query (X, Y): the local plane through the points within ``radius``, and their mean sigma; see _depth_at."""
+def _depth_at_kernel(pxy, pz, psig, cells, qxy, radius, out, out_sig, used):  # pragma: no cover - compiled
+    """Per query (X, Y): the local plane through the points within ``radius``, and their mean sigma; see _depth_at.
+
+    ``cells``: ``pxy`` bucketed in cells of side >= ``radius``, so that the 3 x 3 cells around the
+    query's hold every point within it. The neighbours are summed in the order they are found (the
+    columns of cells in ascending X, each in ascending Y, each cell's points in ascending index): a
+    plane fit's last bits depend on that order, and fused depths are compared bit for bit.
+    """
     nb = np.empty(64, dtype=np.int64)
     r2 = radius * radius
+    g, order, start, placed = cells.grid, cells.order, cells.start, cells.points
     for i in range(qxy.shape[0]):
         out[i] = np.nan
         out_sig[i] = np.nan
         px, py = qxy[i, 0], qxy[i, 1]
-        a, b = _cell_of(px, py, geo)
+        a = axis_cell(px, g.cell, g.ix0, g.nx)
+        b = axis_cell(py, g.cell, g.iy0, g.ny)
         n = 0
         for da in range(-1, 2):
             for db in range(-1, 2):
-                lo, hi = _cell_span(a + da, b + db, geo, start)
+                lo, hi = cell_span(g, start, a + da, b + db, 0)
                 for s in range(lo, hi):
                     j = order[s]
-                    dx = pxy[j, 0] - px
-                    dy = pxy[j, 1] - py
+                    dx = placed[s, 0] - px  # == pxy[j, 0], from memory read in order
+                    dy = placed[s, 1] - py
                     if dx * dx + dy * dy <= r2:  # squared: math.hypot is a libm call, ~10x dearer
                         if n == nb.shape[0]:
                             grown = np.empty(2 * n, dtype=np.int64)
@@ -416,42 +353,45 @@ def _depth_at_kernel(pxy, pz, psig, order, start, geo, qxy, radius, out, out_sig
                 out_sig[i] = psig[j]
 
 
-@_nb.njit(_nt.void(_F8_2D_RO, _I8_1D_RO, _I8_1D_RO, _F8_1D_RO, _F8_2D_RO, _nt.float64, _nt.bool_[::1]),
-          cache=True, nogil=True)
-def _near_any_kernel(rxy, order, start, geo, qxy, radius, out):  # pragma: no cover - compiled
-    """Per query: is any reference point within ``radius``?"""
+@_nb.njit(_nt.void(BUCKETS_TYPE, _F8_2D_RO, _nt.float64, _nt.bool_[::1]), cache=True, nogil=True)
+def _near_any_kernel(cells, qxy, radius, out):  # pragma: no cover - compiled
+    """Per query: is any reference point within ``radius``? (``cells``: the references, of side >= ``radius``.)"""
     r2 = radius * radius
+    g, start, placed = cells.grid, cells.start, cells.points
     for i in range(qxy.shape[0]):
         out[i] = False
         px, py = qxy[i, 0], qxy[i, 1]
-        a, b = _cell_of(px, py, geo)
+        a = axis_cell(px, g.cell, g.ix0, g.nx)
+        b = axis_cell(py, g.cell, g.iy0, g.ny)
         for da in range(-1, 2):
             for db in range(-1, 2):
                 if out[i]:
                     continue
-                lo, hi = _cell_span(a + da, b + db, geo, start)
+                lo, hi = cell_span(g, start, a + da, b + db, 0)
                 for s in range(lo, hi):
-                    j = order[s]
-                    dx = rxy[j, 0] - px
-                    dy = rxy[j, 1] - py
+                    dx = placed[s, 0] - px
+                    dy = placed[s, 1] - py
                     if dx * dx + dy * dy <= r2:
                         out[i] = True
                         break
 
 
-@_nb.njit(_nt.void(_F8_2D_RO, _I8_1D_RO, _I8_1D_RO, _F8_1D_RO, _nt.int64, _nt.float64[::1]), cache=True, nogil=True)
-def _nearest_kernel(xy, order, start, geo, step, out):  # pragma: no cover - compiled
+@_nb.njit(_nt.void(_F8_2D_RO, BUCKETS_TYPE, _nt.int64, _nt.float64[::1]), cache=True, nogil=True)
+def _nearest_kernel(xy, cells, step, out):  # pragma: no cover - compiled
     """Per ``step``-th point (into ``out[i // step]``): distance to the nearest other point in the first ring of
-    cells (1..3) that has one, else inf."""
+    cells (1..3) that has one, else inf. (An estimate for a spacing: a nearer point one ring further out is
+    not looked for; nearest.py needs, and has, the exact search.)"""
+    g, order, start = cells.grid, cells.order, cells.start
     for i in range(0, xy.shape[0], step):
         out[i // step] = np.inf
         px, py = xy[i, 0], xy[i, 1]
-        a, b = _cell_of(px, py, geo)
+        a = axis_cell(px, g.cell, g.ix0, g.nx)
+        b = axis_cell(py, g.cell, g.iy0, g.ny)
         for ring in range(1, 4):
             best = np.inf
             for da in range(-ring, ring + 1):
                 for db in range(-ring, ring + 1):
-                    lo, hi = _cell_span(a + da, b + db, geo, start)
+                    lo, hi = cell_span(g, start, a + da, b + db, 0)
                     for s in range(lo, hi):
                         j = order[s]
                         if j != i:
@@ -482,22 +422,21 @@ def _depth_at(band: BandPoints, xy: NDArray[np.float64],
     pxy = _ro(band.xyz_mm[:, :2], np.float64)
     # Cells at least the radius (a 3 x 3 look-up then sees every neighbour), and
     # no more than ~2000 across, so that a tiny radius cannot ask for a huge grid.
-    order, start, geo = _cells(pxy, max(radius, max(_span_max(pxy)) / 2000.0))
-    _depth_at_kernel(pxy, _ro(band.xyz_mm[:, 2], np.float64), _ro(band.sigmas_mm(), np.float64), order, start, geo,
+    cells = bucket(pxy, radius, max_across=MAX_CELLS_ACROSS)
+    _depth_at_kernel(pxy, _ro(band.xyz_mm[:, 2], np.float64), _ro(band.sigmas_mm(), np.float64), cells,
                      _ro(xy, np.float64), float(radius), out, out_sig, used)
     return out, out_sig, used
 
 
-def _anchor_cells(ref: NDArray[np.float64], radius: float) -> tuple | None:
+def _anchor_cells(ref: NDArray[np.float64], radius: float) -> Buckets | None:
     """The cells of ``ref`` that :func:`_near_any` builds for ``radius`` (None for no points), to pass to it."""
     if ref.shape[0] == 0:
         return None
-    ref = _ro(ref, np.float64)
-    return _cells(ref, max(radius, max(_span_max(ref)) / 2000.0))
+    return bucket(ref, radius, max_across=MAX_CELLS_ACROSS)
 
 
 def _near_any(xy: NDArray[np.float64], ref: NDArray[np.float64], radius: float,
-              ref_cells: tuple | None = None) -> tuple[NDArray[np.bool_], tuple | None]:
+              ref_cells: Buckets | None = None) -> tuple[NDArray[np.bool_], Buckets | None]:
     """Which of the points ``xy`` have a point of ``ref`` within ``radius``; and ``ref``'s cells, to pass back in.
 
     ``ref_cells`` is what an earlier call with the same ``ref`` and ``radius`` returned (None: build them).
@@ -508,8 +447,7 @@ def _near_any(xy: NDArray[np.float64], ref: NDArray[np.float64], radius: float,
     ref = _ro(ref, np.float64)
     if ref_cells is None:
         ref_cells = _anchor_cells(ref, radius)
-    order, start, geo = ref_cells
-    _near_any_kernel(ref, order, start, geo, _ro(xy, np.float64), float(radius), near)
+    _near_any_kernel(ref_cells, _ro(xy, np.float64), float(radius), near)
     return near, ref_cells
 
 
@@ -527,9 +465,9 @@ def _median_spacing(xy: NDArray[np.float64], sample: int = SPACING_SAMPLE) -> fl
     span = _span_max(xy)
     cell = max(float(np.sqrt(span[0] * span[1] / xy.shape[0])), 1e-3) if span[0] > 0 and span[1] > 0 else 1.0
     xy = _ro(xy, np.float64)
-    order, start, geo = _cells(xy, cell)
+    cells = bucket(xy, cell)
     step = max(1, -(-xy.shape[0] // max(1, int(sample))))
     nearest = np.empty(-(-xy.shape[0] // step))
-    _nearest_kernel(xy, order, start, geo, step, nearest)
+    _nearest_kernel(xy, cells, step, nearest)
     finite = nearest[np.isfinite(nearest)]
     return float(np.median(finite)) if finite.size else 0.0
