@@ -42,11 +42,23 @@ def test_conflict_counts_match_reference(rng, radius_px):
     assert np.all(got[:10] == 0) and np.all(got[20:25] == 0)  # NaN depth or position; far away
     if radius_px >= 7.0:
         assert np.count_nonzero(got) > 10  # the step at u = 120 is seen (28 of 900 queries at 7 px)
-    # Shared by threads (contiguous chunks of the queries, each bucketing the references itself): the same.
+    # Shared by threads (contiguous chunks of the queries, sharing the references' buckets): the same.
     q_many = np.concatenate([q_uv] * 3)
     z_many = np.concatenate([q_z] * 3)
     np.testing.assert_array_equal(edge_conflicts(q_many, z_many, ref_uv, ref_z, radius_px, 0.10, threads=2),
                                   np.concatenate([got] * 3))
+
+
+def test_conflict_counts_do_not_depend_on_where_the_image_is(rng):
+    # The cells' boundaries are multiples of their side (depth/buckets.py), not at the references' corner:
+    # points straddling the origin, or far from it, are counted as the twin counts them.
+    ref_uv, ref_z = _two_level_cloud(rng, 3000)
+    q_uv, q_z = _two_level_cloud(rng, 600)
+    for offset in ((-150.0, -100.0), (1e4 + 0.123, 7e3 - 0.456), (-3e4, 2e4)):
+        got = edge_conflicts(q_uv + offset, q_z, ref_uv + offset, ref_z, 9.5, 0.1)
+        want = edge_conflicts_reference(q_uv + offset, q_z, ref_uv + offset, ref_z, 9.5, 0.1)
+        np.testing.assert_array_equal(got, want)
+        assert np.count_nonzero(got) > 10
 
 
 def test_conflict_count_includes_points_exactly_at_the_radius():

@@ -47,6 +47,7 @@ kernel is numba (GIL released); its numpy twin is in tests/reference.py.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numba as _nb
 import numpy as np
@@ -55,6 +56,7 @@ from numpy.typing import NDArray
 
 from ._arrays import readonly as _ro
 from ._threads import share
+from .buckets import BUCKETS_TYPE, MAX_CELLS_ACROSS, Buckets, axis_cell, bucket, cell_key, row_cells
 from .fuse import BandPoints, FusedPoints
 
 __all__ = ["default_guard_radius_px", "edge_conflicts", "guard_depth_edges"]
@@ -74,76 +76,77 @@ def default_guard_radius_px(radius_px: int, cell_px: int) -> float:
 _F8_1D_RO = _nt.Array(_nt.float64, 1, "C", readonly=True)
 _F8_2D_RO = _nt.Array(_nt.float64, 2, "C", readonly=True)
 
-#: Cells of side radius / _CELLS_PER_RADIUS. Smaller cells fit the disc better but make shorter
-#: loops; on bench-a's sphere-box-wall and plane-980 (~13,000 band points, 3,300-4,000 queries),
-#: fastest CPU of 41 at a load average of 3-4: 1 -> 1.6-2.0 ms, 2 -> 1.5-1.8, 4 -> 1.8-2.1, 6 -> 2.2-2.7.
+#: Cells of side radius / _CELLS_PER_RADIUS (at least 1/MAX_CELLS_ACROSS of the extent). Smaller cells
+#: fit the disc better but make shorter loops; on bench-a's sphere-box-wall and plane-980 (~13,000 band
+#: points, 3,300-4,000 queries), fastest CPU of 41 at a load average of 3-4: 1 -> 1.6-2.0 ms,
+#: 2 -> 1.5-1.8, 4 -> 1.8-2.1, 6 -> 2.2-2.7.
 _CELLS_PER_RADIUS = 2
-#: ... but no more than this many cells across, so that a tiny radius cannot ask for a huge grid.
-_MAX_CELLS_ACROSS = 2000
 #: edge_conflicts gives a thread at least this many queries: below, the thread costs more than it saves.
 _MIN_CHUNK_QUERIES = 500
 
 
-@_nb.njit(_nt.void(_F8_2D_RO, _F8_1D_RO, _F8_2D_RO, _F8_1D_RO, _nt.float64, _nt.float64, _nt.int64[::1]),
+class _Evidence(NamedTuple):
+    """The reference points, bucketed (:mod:`~prismdepth.depth.buckets`) for the count: their (u, v) in
+    bucket order are ``cells.points``; their depths in that order, and each cell's depth range. All
+    arrays read-only."""
+
+    cells: Buckets
+    z: NDArray[np.float64]  #: (M,) the depths of the finite references in bucket order, mm (NaN allowed)
+    #: (cells,) each cell's least and greatest depth, NaN depths left out (inf, -inf: none)
+    z_lo: NDArray[np.float64]
+    z_hi: NDArray[np.float64]
+
+
+_EVIDENCE_TYPE = _nt.NamedTuple((BUCKETS_TYPE,) + (_F8_1D_RO,) * 3, _Evidence)
+
+
+@_nb.njit(_nt.UniTuple(_nt.float64[::1], 3)(_F8_1D_RO, BUCKETS_TYPE), cache=True, nogil=True)
+def _evidence_kernel(ref_z, cells):  # pragma: no cover - compiled
+    """``(z, z_lo, z_hi)`` of :class:`_Evidence`: the references' depths in bucket order, and each cell's
+    depth range (a query whose tolerance band holds a cell's whole range needs none of its points,
+    which on a smooth surface is most cells)."""
+    order, start = cells.order, cells.start
+    sz = np.empty(start[-1])
+    z_lo = np.full(start.shape[0] - 1, np.inf)
+    z_hi = np.full(start.shape[0] - 1, -np.inf)
+    for k in range(start.shape[0] - 1):
+        lo, hi = np.inf, -np.inf
+        for s in range(start[k], start[k + 1]):
+            z = ref_z[order[s]]
+            sz[s] = z
+            if z < lo:  # False for NaN: left out
+                lo = z
+            if z > hi:
+                hi = z
+        z_lo[k] = lo
+        z_hi[k] = hi
+    return sz, z_lo, z_hi
+
+
+def _evidence(ref_uv: NDArray[np.float64], ref_z: NDArray[np.float64], radius: float) -> _Evidence:
+    """The references, (u, v) (N, 2) px and depths (N,) mm, bucketed in cells of side
+    ``radius / _CELLS_PER_RADIUS`` (at least 1/MAX_CELLS_ACROSS of their extent); those whose u or v
+    is not finite are left out (nobody's neighbour)."""
+    cells = bucket(ref_uv, radius / _CELLS_PER_RADIUS, max_across=MAX_CELLS_ACROSS)
+    return _Evidence(cells, *(_ro(a, np.float64) for a in _evidence_kernel(ref_z, cells)))
+
+
+@_nb.njit(_nt.void(_EVIDENCE_TYPE, _F8_2D_RO, _F8_1D_RO, _nt.float64, _nt.float64, _nt.int64[::1]),
           cache=True, nogil=True)
-def _conflicts_kernel(ref_uv, ref_z, q_uv, q_z, radius, tol_rel, out):  # pragma: no cover - compiled
+def _conflicts_kernel(ev, q_uv, q_z, radius, tol_rel, out):  # pragma: no cover - compiled
     """Per query: how many reference points within ``radius`` lie more than ``tol_rel * |z|`` from its depth.
 
-    Buckets the references in square cells, row by row (a counting sort), so
-    that the cells of one row that the query's disc reaches are one span of
-    consecutive points; reads, in each row of cells within reach, the span
-    under the disc's chord at the row's nearest v, skipping each cell whose
-    depth range lies within the tolerance of the query's. Squared distances:
-    ``du^2 + dv^2 <= radius^2``, as the twin computes them. A point whose
-    u or v is not finite is nobody's neighbour (a query: count 0); a NaN
-    depth never counts, as every comparison with it is false. (All in one
-    kernel because numpy's per-axis min/max and argsort cost more than the
-    search itself at ~13,000 points.)
+    In each row of cells within reach of the query, reads the cells under
+    the disc's chord at the row's nearest v (consecutive cells: one span of
+    the references in bucket order), skipping each cell whose depth range
+    lies within the tolerance of the query's. Squared distances:
+    ``du^2 + dv^2 <= radius^2``, as the twin computes them. A query whose
+    u or v is not finite counts 0; a NaN depth never counts, as every
+    comparison with it is false.
     """
-    n_ref = ref_uv.shape[0]
-    u_lo = v_lo = np.inf
-    u_hi = v_hi = -np.inf
-    for j in range(n_ref):
-        u, v = ref_uv[j, 0], ref_uv[j, 1]
-        if math.isfinite(u) and math.isfinite(v):
-            u_lo, u_hi = min(u_lo, u), max(u_hi, u)
-            v_lo, v_hi = min(v_lo, v), max(v_hi, v)
-    if not u_lo <= u_hi:  # no finite reference point
-        out[:] = 0
-        return
-    side = max(radius / _CELLS_PER_RADIUS, max(u_hi - u_lo, v_hi - v_lo) / _MAX_CELLS_ACROSS)
-    nx = int((u_hi - u_lo) / side) + 1
-    ny = int((v_hi - v_lo) / side) + 1
-    key = np.empty(n_ref, dtype=np.int64)
-    start = np.zeros(nx * ny + 1, dtype=np.int64)
-    for j in range(n_ref):
-        u, v = ref_uv[j, 0], ref_uv[j, 1]
-        if math.isfinite(u) and math.isfinite(v):
-            k = min(int((v - v_lo) / side), ny - 1) * nx + min(int((u - u_lo) / side), nx - 1)
-            key[j] = k
-            start[k + 1] += 1
-        else:
-            key[j] = -1
-    for k in range(nx * ny):
-        start[k + 1] += start[k]
-    fill = start[:-1].copy()
-    su = np.empty(start[-1])
-    sv = np.empty(start[-1])
-    sz = np.empty(start[-1])
-    # Each cell's depth range (NaN depths left out: they never count): a query whose tolerance band
-    # holds a cell's whole range needs none of its points, which on a smooth surface is most cells.
-    z_lo = np.full(nx * ny, np.inf)
-    z_hi = np.full(nx * ny, -np.inf)
-    for j in range(n_ref):
-        k = key[j]
-        if k >= 0:
-            su[fill[k]], sv[fill[k]], sz[fill[k]] = ref_uv[j, 0], ref_uv[j, 1], ref_z[j]
-            fill[k] += 1
-            z = ref_z[j]
-            if z < z_lo[k]:
-                z_lo[k] = z
-            if z > z_hi[k]:
-                z_hi[k] = z
+    g, start, uv = ev.cells.grid, ev.cells.start, ev.cells.points
+    sz, z_lo, z_hi = ev.z, ev.z_lo, ev.z_hi
+    side = g.cell
     reach = int(math.ceil(radius / side))
     r2 = radius * radius
     # The spans are widened by a hair so that rounding cannot skip a point at exactly ``radius``.
@@ -151,19 +154,17 @@ def _conflicts_kernel(ref_uv, ref_z, q_uv, q_z, radius, tol_rel, out):  # pragma
     for i in range(q_uv.shape[0]):
         out[i] = 0
         pu, pv, pz = q_uv[i, 0], q_uv[i, 1], q_z[i]
-        fu = (pu - u_lo) / side
-        fv = (pv - v_lo) / side
-        if not (fu > -reach - 1 and fu < nx + reach + 1 and fv > -reach - 1 and fv < ny + reach + 1):
-            continue  # not finite, or no reference within reach
-        b = int(math.floor(fv))
-        ov = pv - (v_lo + b * side)  # the query's offset within its row of cells, px
+        b = axis_cell(pv, side, g.iy0, g.ny)
+        if not (math.isfinite(pu) and b >= -reach and b < g.ny + reach):
+            continue  # not finite (axis_cell puts a NaN v far outside), or no reference within reach
+        ov = pv - (g.iy0 + b) * side  # the query's offset within its row of cells, px
         limit = tol_rel * abs(pz)
         # A cell is skipped only when its range is inside the band by more than rounding: one with a
         # depth at the very limit is tested point by point, as the twin does.
         z_ok_lo = pz - limit * (1.0 - 1e-9)
         z_ok_hi = pz + limit * (1.0 - 1e-9)
         count = 0
-        for cb in range(max(b - reach, 0), min(b + reach, ny - 1) + 1):
+        for cb in range(max(b - reach, 0), min(b + reach, g.ny - 1) + 1):
             db = cb - b
             gv = 0.0 if db == 0 else (db * side - ov if db > 0 else ov - (db + 1) * side)
             if gv * gv > r2_cells:
@@ -171,19 +172,16 @@ def _conflicts_kernel(ref_uv, ref_z, q_uv, q_z, radius, tol_rel, out):  # pragma
             # The disc's chord at this row's nearest v: the row's cells from ca_lo to ca_hi are
             # consecutive in memory, so one span of points.
             half = math.sqrt(r2_cells - gv * gv) * (1.0 + 1e-9)
-            ca_lo = max(int(math.floor((pu - half - u_lo) / side)), 0)
-            ca_hi = min(int(math.floor((pu + half - u_lo) / side)), nx - 1)
-            if ca_lo > ca_hi:
-                continue
+            ca_lo, ca_hi = row_cells(g, pu - half, pu + half)
             for ca in range(ca_lo, ca_hi + 1):
-                k = cb * nx + ca
+                k = cell_key(g, ca, cb, 0)
                 if z_lo[k] >= z_ok_lo and z_hi[k] <= z_ok_hi:
                     continue  # no depth in this cell differs by more than the tolerance (or it is empty)
                 for s in range(start[k], start[k + 1]):
                     # The depth test first: it is false for most neighbours, which then need no distance.
                     if abs(sz[s] - pz) > limit:
-                        du = su[s] - pu
-                        dv = sv[s] - pv
+                        du = uv[s, 0] - pu
+                        dv = uv[s, 1] - pv
                         if du * du + dv * dv <= r2:
                             count += 1
         out[i] = count
@@ -209,9 +207,9 @@ def edge_conflicts(q_uv_px: NDArray[np.float64], q_z_mm: NDArray[np.float64], re
     tol_rel : float
         A reference point counts when ``|z_ref - z_q| > tol_rel * |z_q|`` (> 0).
     threads : int
-        Threads sharing the queries, in contiguous chunks (each chunk's kernel
-        buckets the references itself: ~0.1 ms at 14,000 of them, against
-        ~2 ms for 6,000 queries). The counts do not depend on it.
+        Threads sharing the queries, in contiguous chunks (the references are
+        bucketed once, before, and the chunks share the buckets). The counts do
+        not depend on it.
 
     Returns
     -------
@@ -234,13 +232,16 @@ def edge_conflicts(q_uv_px: NDArray[np.float64], q_z_mm: NDArray[np.float64], re
     n = q_uv.shape[0]
     out = np.empty(n, dtype=np.int64)
     ref_uv, ref_z, q_uv, q_z = (_ro(a, np.float64) for a in (ref_uv, ref_z, q_uv, q_z))
+    if n == 0:
+        return out
+    ev = _evidence(ref_uv, ref_z, float(radius_px))
     n_chunks = max(1, min(int(threads), n // _MIN_CHUNK_QUERIES))
     bounds = [n * k // n_chunks for k in range(n_chunks + 1)]
 
     def run(k):
         lo, hi = bounds[k], bounds[k + 1]
         if hi > lo:
-            _conflicts_kernel(ref_uv, ref_z, q_uv[lo:hi], q_z[lo:hi], float(radius_px), float(tol_rel), out[lo:hi])
+            _conflicts_kernel(ev, q_uv[lo:hi], q_z[lo:hi], float(radius_px), float(tol_rel), out[lo:hi])
 
     share(run, n_chunks, int(threads))
     return out
