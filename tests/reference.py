@@ -227,6 +227,70 @@ def combine_rows_reference(z, sig, reject_sigma):
 
 
 # ---------------------------------------------------------------------------
+# prismdepth.depth.nearest: what it was with scipy (cKDTree and connected_components), kept as its twin
+
+
+def nearest_distances_reference(p):
+    """Twin of :func:`prismdepth.depth.nearest.nearest_distances`: each point's distance to its nearest other."""
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(p, dtype=np.float64)
+    if p.shape[0] == 0:
+        return np.zeros(0)
+    return cKDTree(p).query(p, k=2)[0][:, 1]
+
+
+def link_components_reference(p, link_mm):
+    """Twin of :func:`prismdepth.depth.nearest.link_components`: the components of the pairs within ``link_mm``."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(p, dtype=np.float64)
+    n = p.shape[0]
+    pairs = cKDTree(p).query_pairs(link_mm, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)) if len(pairs) else \
+        coo_matrix((n, n))
+    return connected_components(graph, directed=False)[1]
+
+
+def nearest_object_reference(x_mm, y_mm, z_mm, *, z_min_mm=None, z_max_mm=None, band_mm=150.0, link_mm=None,
+                             min_points=20):
+    """Twin of :func:`prismdepth.depth.nearest.nearest_object`: its code as it was with scipy, returning a tuple
+    ``(found, centroid, extent_min, extent_max, near, points, indices)``."""
+    x, y, z = (np.asarray(a, dtype=np.float64).ravel() for a in (x_mm, y_mm, z_mm))
+    keep = np.isfinite(x) & np.isfinite(y) & np.isfinite(z)
+    if z_min_mm is not None:
+        keep &= z >= z_min_mm
+    if z_max_mm is not None:
+        keep &= z <= z_max_mm
+    idx = np.flatnonzero(keep)
+    nothing = (False, (math.nan,) * 3, (math.nan,) * 3, (math.nan,) * 3, math.nan, 0, ())
+    if idx.size < min_points:
+        return nothing
+    p = np.column_stack([x[idx], y[idx], z[idx]])
+    if link_mm is None:
+        link_mm = 3.0 * float(np.median(nearest_distances_reference(p)))
+    labels = link_components_reference(p, link_mm)
+    counts = np.bincount(labels)
+    best, best_near = -1, np.inf
+    for lab in np.flatnonzero(counts >= min_points):
+        near = float(np.percentile(p[labels == lab, 2], 10))
+        if near < best_near:
+            best, best_near = lab, near
+    if best < 0:
+        return nothing
+    sel = (labels == best) & (p[:, 2] <= best_near + band_mm)
+    q = p[sel]
+    if q.shape[0] < min_points:
+        return nothing
+    lo = np.percentile(q, 5, axis=0)
+    hi = np.percentile(q, 95, axis=0)
+    return (True, tuple(float(v) for v in q.mean(axis=0)), tuple(float(v) for v in lo),
+            tuple(float(v) for v in hi), best_near, int(q.shape[0]), tuple(int(i) for i in idx[sel]))
+
+
+# ---------------------------------------------------------------------------
 # prismdepth.depth.match: around the searches (the numpy the kernels replaced)
 
 
