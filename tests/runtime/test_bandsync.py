@@ -147,8 +147,11 @@ def test_a_frame_the_log_calls_red_but_that_looks_green_fails_the_image_check(ri
     period = 33_333_333
     leds.light("red")
     t0 = time.monotonic_ns()
-    time.sleep(0.07)
+    time.sleep(0.07)  # at least: frames 0 and 1 (exposure and readout end by t0 + 61 ms) lie wholly inside
     leds.off()
+    # The last frame starts after the switch-off as logged, however late a loaded machine woke from the sleep:
+    # frame 3, or a later one on the same frame clock (the frames between are lost).
+    last = max(3, -(-(time.monotonic_ns() - t0) // period) + 1)
     green = np.clip(np.rint(band_mean_dn(rig, scene, "green", W, H, sim_cache)), 0, 255).astype(np.uint8)
     red = np.clip(np.rint(band_mean_dn(rig, scene, "red", W, H, sim_cache)), 0, 255).astype(np.uint8)
 
@@ -158,10 +161,10 @@ def test_a_frame_the_log_calls_red_but_that_looks_green_fails_the_image_check(ri
     assert sched.assign(frame(green, 0)) == Assignment("red", "lit")
     assert sched.process(frame(green, 0)) == Assignment(None, "image-check")
     assert sched.process(frame(red, 1)) == Assignment("red", "lit")
-    assert sched.process(frame(red, 3)) == Assignment(None, "dark")  # after the LEDs went off
+    assert sched.process(frame(red, last)) == Assignment(None, "dark")  # after the LEDs went off
     c = sched.counters
     assert (c.image_check_failures, c.assigned["red"], c.rejected_dark, c.frames_seen, c.frames_lost) == \
-        (1, 1, 1, 3, 1)
+        (1, 1, 1, 3, last - 2)
 
 
 def test_replayed_frames_take_the_capture_sets_band(tmp_path, rig, scene, sim_cache):
