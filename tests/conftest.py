@@ -14,6 +14,17 @@ from helpers import CALIB_Z, HALF
 from prismdepth.optics.rig import load_rig
 
 
+#: The fixtures below that simulate (and calibrate) a set before their first test; see pytest_collection_modifyitems.
+SET_FIXTURES = frozenset({"small_calibration", "tables_copy", "small_scene", "sim_cache", "plane_sets"})
+
+
+def pytest_collection_modifyitems(config, items):
+    # Marked by what they take, not by hand, so no new test that needs a set can miss the mark.
+    for item in items:
+        if SET_FIXTURES.intersection(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.builds_sets)
+
+
 @pytest.fixture(scope="session")
 def rig():
     return load_rig("default")

@@ -1,9 +1,11 @@
-"""Writing a table set durably (prismdepth.formats.tables.write_tables), on real files.
+"""Writing a table set durably (prismdepth.formats.tables.write_tables), and loading it, on real files.
 
-Loading and validation are tested with the calibration in test_calib.py; here
-the small calibration's tables are written again through ``write_tables`` while
-``os.fsync`` and ``os.rename`` are watched (both still do their real work), to
-check what reaches the disk before the set takes its name.
+Loading a calibration's own tables is tested in calib/test_calibration.py; here
+the shipped set (calib_tables/sim-default) is written again through
+``write_tables`` while ``os.fsync`` and ``os.rename`` are watched (both still do
+their real work), to check what reaches the disk before the set takes its name,
+and damaged copies of it are refused. No test here builds a set, so the file
+runs under emulation too (scripts/check-arm64).
 """
 
 from __future__ import annotations
@@ -27,6 +29,21 @@ def _rewrite(src: Path, dest: Path, overwrite: bool = False) -> Path:
     t = load_tables(src)
     return write_tables(dest, width=t.width, height=t.height, target=t.target, tables=t.bands, samples=t.samples,
                         source=t.meta["source"], quality=t.meta.get("quality", {}), overwrite=overwrite)
+
+
+SHIPPED = Path(__file__).resolve().parents[2] / "calib_tables" / "sim-default"
+
+
+@pytest.fixture
+def tables_copy(tmp_path):
+    """A writable copy of the shipped sim tables (this module's own: conftest's is the small calibration's)."""
+    import shutil
+
+    dest = tmp_path / "tables"
+    shutil.copytree(SHIPPED, dest)
+    for p in [dest, *dest.iterdir()]:
+        p.chmod(0o755 if p.is_dir() else 0o644)
+    return dest
 
 
 def _path_of(fd: int) -> str:
@@ -148,11 +165,12 @@ def _set(key, value):
     (_set("disp_step_px", float("nan")), r"band_tables\.green\.disp_step_px: expected .* found nan"),
     (_set("disp_step_px", 0.05), r"green_xyz\.npy: holds \d+ disparity steps of disp_step_px = 0\.05 px .* "
                                  r"does not match the table"),
-    (_set("z_mm", [600.0, 750.0, 900.0, 1050.0, 1300.0]),
-     r"band_tables\.green\.z_mm: expected the distances of cz\.npy \[600\.0, 750\.0, 900\.0, 1050\.0, 1200\.0\], "
-     r"found \[600\.0, 750\.0, 900\.0, 1050\.0, 1300\.0\]"),
-    (lambda m: m["z_mm"].__setitem__("values", [600.0, 700.0, 900.0, 1050.0, 1200.0]),
-     r"expected the set's z_mm\.values \[600\.0, 700\.0, .*found \[600\.0, 750\.0"),
+    # The shipped set is calibrated at 600, 700, ..., 1200 mm.
+    (_set("z_mm", [600.0, 700.0, 800.0, 900.0, 1000.0, 1100.0, 1300.0]),
+     r"band_tables\.green\.z_mm: expected the distances of cz\.npy \[600\.0, 700\.0, 800\.0, .*, 1200\.0\], "
+     r"found \[600\.0, 700\.0, 800\.0, 900\.0, 1000\.0, 1100\.0, 1300\.0\]"),
+    (lambda m: m["z_mm"].__setitem__("values", [600.0, 750.0, 800.0, 900.0, 1000.0, 1100.0, 1200.0]),
+     r"expected the set's z_mm\.values \[600\.0, 750\.0, .*found \[600\.0, 700\.0"),
 ], ids=["no-disp-step", "no-disp-sign", "sign-0", "step-negative", "step-nan", "step-not-the-tables",
         "band-z-not-cz", "values-not-band-z"])
 def test_per_band_metadata_is_required_and_range_checked(tables_copy, edit, match):
@@ -193,7 +211,12 @@ def test_an_empty_file_and_an_npz_under_a_npy_name_are_named(tables_copy):
     assert "2 problem(s)" in msg
 
 
-def test_the_shipped_sim_tables_load():
-    t = load_tables(Path(__file__).resolve().parents[2] / "calib_tables" / "sim-default")
+def test_the_shipped_sim_tables_load_memory_mapped_and_read_only():
+    t = load_tables(SHIPPED)
+    assert (t.width, t.height) == (1640, 1232) and tuple(t.bands) == ("red", "green", "blue")
     for b in t.bands.values():
         assert b.disp_step == 0.5 and b.disp_sign in (-1.0, 1.0) and b.xyz.dtype == np.float32
+        # Mapped from the file, not read into memory: the daemon's RSS holds only the pages it touches.
+        assert isinstance(b.xyz.base, np.memmap) or isinstance(b.xyz, np.memmap)
+        assert not b.xyz.flags.writeable
+        assert np.isfinite(b.xyz).any()
