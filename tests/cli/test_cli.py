@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers import LEDS
+from helpers import HALF, LEDS
 from prismdepth import __version__
 from prismdepth.cli.main import main
 from prismdepth.formats.bands import BANDS
@@ -539,3 +539,29 @@ def test_a_config_path_that_is_a_directory_says_what_is_expected(tmp_path: Path,
     assert status == 2
     assert "cannot read the config file (it is a directory); expected a TOML file such as " \
            "`prismdepth config default > FILE` writes" in err
+
+
+def test_warm_compiles_into_the_keyed_cache_and_says_where(small_calibration, capsys: pytest.CaptureFixture[str],
+                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    # install-pi.sh's step: the kernels the daemon's warm-up runs, for the config's [depth] settings.
+    from prismdepth.runtime import pipeline
+
+    warmed = []
+    real = pipeline.warm_up
+
+    def warm_up(tables, params, cache, **kwargs):
+        warmed.append(tuple(tables.bands))
+        return real(tables, params, cache, **kwargs)
+
+    monkeypatch.setattr(pipeline, "warm_up", warm_up)
+    status, out, err = _run(capsys, "warm", "--tables", str(small_calibration.tables_dir))
+    assert status == 0, err
+    assert warmed == [BANDS]
+    assert out.startswith(f"warmed the kernels for {', '.join(BANDS)} at {HALF[0]}x{HALF[1]} in "), out
+    assert f"numba cache: {os.environ['NUMBA_CACHE_DIR']}" in out and len(Path(os.environ["NUMBA_CACHE_DIR"]).name) == 16
+
+
+def test_warm_without_tables_says_what_to_do(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    status, out, err = _run(capsys, "warm", "--tables", str(tmp_path / "none"))
+    assert status == 2 and out == ""
+    assert f"prismdepth warm: error: {tmp_path / 'none'}: no tables.json" in err and "calibrate first" in err

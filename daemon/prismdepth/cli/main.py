@@ -12,6 +12,7 @@ Subcommands::
     prismdepth render   --rig RIG --scene SCENE --band red --out FILE.png   (one frame, for a look)
     prismdepth run      [--config FILE] [--sim] [--connect EP] [--listen EP] [--duration S]   (the daemon)
     prismdepth config   default | check FILE
+    prismdepth warm     [--config FILE] [--tables DIR]   (fill numba's cache, as install-pi.sh does)
     prismdepth echo     [--connect EP] [--listen EP] [--device NAME|*] [--duration S] [--count N] [--json]
     prismdepth snapshot --out depth.png [--connect EP] [--device NAME] [--size WxH] [--z-range MIN:MAX]
 
@@ -212,6 +213,10 @@ def _parser() -> argparse.ArgumentParser:
     cfsub.add_parser("default", help="print the packaged default config (every key, commented)")
     cfc = cfsub.add_parser("check", help="validate a config file and print the effective config as JSON")
     cfc.add_argument("file")
+
+    w = sub.add_parser("warm", help="compile the daemon's kernels into numba's cache (install time), and time it")
+    w.add_argument("--config", help="daemon config file whose [depth] settings to warm (default: the packaged one)")
+    w.add_argument("--tables", help="any table set of the rig's frame size (default: the config's [tables] dir)")
 
     r = sub.add_parser("render", help="render one band frame to a PNG, for a look")
     r.add_argument("--rig", default="default")
@@ -436,6 +441,20 @@ def _cmd_config(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_warm(args: argparse.Namespace) -> int:
+    from ..formats.tables import load_tables
+    from ..runtime.config import load_config
+    from ..runtime.daemon import warm_kernels
+
+    cfg = load_config(args.config)
+    tables = load_tables(args.tables or cfg.tables.dir)
+    _, _, took_s = warm_kernels(cfg, tables)
+    # The cache directory is known only now: the package keys it by its sources when imported (_numbacache).
+    print(f"warmed the kernels for {', '.join(tables.bands)} at {tables.width}x{tables.height} in {took_s:.1f} s; "
+          f"numba cache: {os.environ.get('NUMBA_CACHE_DIR', '(numba default)')}")
+    return 0
+
+
 def _zenoh_settings(args: argparse.Namespace):
     from pathlib import Path
 
@@ -478,7 +497,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     handlers = {"design": _cmd_design, "simulate": _cmd_simulate, "render": _cmd_render,
                 "calibrate": _cmd_calibrate, "depth": _cmd_depth, "score": _cmd_score,
-                "run": _cmd_run, "config": _cmd_config, "echo": _cmd_echo, "snapshot": _cmd_snapshot}
+                "run": _cmd_run, "config": _cmd_config, "warm": _cmd_warm, "echo": _cmd_echo, "snapshot": _cmd_snapshot}
     try:
         return handlers[args.command](args)
     except (PrismDepthError, RuntimeError) as exc:

@@ -65,7 +65,7 @@ from .steps import Step, StopRequested
 from .wiring import (CameraOpener, check_config_fits, depth_params, open_daemon_camera, sim_tables_dir, tables_info,
                      zenoh_settings)
 
-__all__ = ["Daemon", "run"]
+__all__ = ["Daemon", "run", "warm_kernels"]
 
 log = logging.getLogger("prismdepth")
 
@@ -78,8 +78,11 @@ FIRST_FRAME_TIMEOUT_S = 10.0
 RELOAD_WATCHDOG_LIMIT_S = 180.0
 
 
-def _warm_up(cfg: DaemonConfig, tables: Tables) -> tuple[Any, dict, float]:
+def warm_kernels(cfg: DaemonConfig, tables: Tables) -> tuple[Any, dict, float]:
     """Import the kernels and run each once (a :class:`.steps.Step`): (depth params, per-band cache, s taken).
+
+    Also ``prismdepth warm``'s work: install-pi.sh runs it so that the service's
+    first start finds numba's cache full.
 
     The import belongs to the step: the kernels' eager signatures make numba
     compile them (or load its cache) when prismdepth.depth's modules are first imported.
@@ -322,7 +325,7 @@ class Daemon:
             parts.cpu_latency.open()
             parts.closers.append(parts.cpu_latency.close)
             self.notifier.status("compiling kernels and filling caches")
-            params, cache, took_s = self._step("warm-up", _warm_up, cfg, tables)
+            params, cache, took_s = self._step("warm-up", warm_kernels, cfg, tables)
             log.info("warm-up (numba JIT or its cache) took %.2f s", took_s)
             bands = tuple(cfg.sync.order)
             if cam.backend != "replay":
