@@ -1,21 +1,27 @@
 #!/usr/bin/env bash
 # Install prismdepth on a Raspberry Pi as the systemd service prismdepth.service.
 #
-#   sudo scripts/install-pi.sh [--dry-run] [--start] [--offline] [--python PY] [--root DIR]
+#   sudo scripts/install-pi.sh [--dry-run] [--start] [--offline] [--no-camera] [--no-warm] [--python PY] [--root DIR]
 #
 # Idempotent: run it again after `git pull` to upgrade. It creates the system
 # user prismdepth (groups video and gpio), a virtual environment in
 # /opt/prismdepth that sees the system's site packages (Raspberry Pi OS ships
 # picamera2 and libcamera's bindings only as apt packages, python3-picamera2),
 # pip-installs this checkout into it, installs the unit and, when there is
-# none yet, the default config /etc/prismdepth/prismdepth.toml. It never
-# overwrites that config. systemd/README.md explains the unit.
+# none yet, the default config /etc/prismdepth/prismdepth.toml, and fills
+# numba's cache for the service (/var/cache/prismdepth/numba), so that its first
+# start does not compile for minutes. It never overwrites that config.
+# systemd/README.md explains the unit. In a chroot or container (systemd not
+# running), the steps that talk to systemd or udev are shown, not run.
 #
 #   --dry-run     print every action, do none of them (no root needed)
 #   --start       also start the service now (default: enable it, restart it
 #                 if it was running, and print what to do before starting it)
 #   --offline     pip install with --no-deps --no-index: every dependency must
 #                 already be visible (apt packages, or PYTHONPATH in tests)
+#   --no-camera   go on without python3-picamera2 (a system without Raspberry
+#                 Pi's archive): an install for the replay or sim camera only
+#   --no-warm     leave numba's cache empty (the first start then compiles)
 #   --python PY   the interpreter the venv is made from (default /usr/bin/python3,
 #                 the one python3-picamera2 is installed for)
 #   --root DIR    install into DIR instead of / (tests): files are placed for
@@ -38,6 +44,8 @@ repo_root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 dry_run=0
 start=0
 offline=0
+no_camera=0
+warm=1
 python_bin=/usr/bin/python3
 root=""
 
@@ -56,6 +64,8 @@ while [ $# -gt 0 ]; do
         --dry-run) dry_run=1 ;;
         --start) start=1 ;;
         --offline) offline=1 ;;
+        --no-camera) no_camera=1 ;;
+        --no-warm) warm=0 ;;
         --python)
             [ $# -ge 2 ] || die "--python needs an interpreter path, e.g. --python /usr/bin/python3"
             python_bin=$2
@@ -70,7 +80,7 @@ while [ $# -gt 0 ]; do
             usage
             exit 0
             ;;
-        *) die "unknown option '$1'; expected --dry-run, --start, --offline, --python PY, --root DIR or --help" ;;
+        *) die "unknown option '$1'; expected --dry-run, --start, --offline, --no-camera, --no-warm, --python PY, --root DIR or --help" ;;
     esac
     shift
 done
@@ -120,6 +130,23 @@ run_system() {
         "$@"
     fi
 }
+# run_running DAEMON: a request to the running systemd or udev; in a chroot or a
+# container without it there is nobody to ask (systemd's own test, sd_booted()).
+run_running() {
+    local daemon=$1
+    shift
+    if [ "$dry_run" = 0 ] && [ -z "$root" ] && ! running "$daemon"; then
+        printf 'skipped (%s is not running: a chroot or container): %s\n' "$daemon" "$(show "$@")"
+    else
+        run_system "$@"
+    fi
+}
+running() {
+    case $1 in
+        systemd) [ -d /run/systemd/system ] ;;
+        udev) [ -S /run/udev/control ] ;;
+    esac
+}
 
 # -- checks that change nothing ----------------------------------------------------
 
@@ -130,7 +157,11 @@ command -v "$python_bin" >/dev/null 2>&1 \
 "$python_bin" -c 'import venv, ensurepip' 2>/dev/null \
     || die "$python_bin cannot make virtual environments; apt-get install python3-venv"
 if ! "$python_bin" -c 'import picamera2' >/dev/null 2>&1; then
-    warn "$python_bin cannot import picamera2: the camera backend will not work until you apt-get install python3-picamera2 (the sim and replay backends work without it)"
+    if [ "$no_camera" = 1 ]; then
+        warn "$python_bin cannot import picamera2 (python3-picamera2 is missing); going on as --no-camera asks: set [camera] backend = \"replay\" or \"sim\" in $CONF_FILE before starting"
+    else
+        die "$python_bin cannot import picamera2: python3-picamera2, from Raspberry Pi's archive, is missing; on Raspberry Pi OS run apt-get install python3-picamera2 and this again, or, for a replay or sim install without the camera, this again with --no-camera"
+    fi
 fi
 if [ -z "$root" ]; then
     model=$(tr -d '\0' </proc/device-tree/model 2>/dev/null || true)
@@ -246,6 +277,19 @@ else
         || die "$conf_dest is not a valid config (the message above says where); fix it and run this again"
 fi
 
+# systemd creates these at start (StateDirectory=, CacheDirectory=); creating
+# them now lets tables be copied in before the first start, and numba's cache be filled.
+run install -d -m 0755 "$root$STATE_DIR" "$root$CACHE_DIR"
+if [ "$warm" = 1 ]; then
+    # Kernels compile by type, not by table contents: the repository's sim tables (the
+    # Pi's frame size) stand in for the rig's, which come later. The cache is keyed by
+    # the installed sources (prismdepth/_numbacache.py), so it is the service's.
+    run env NUMBA_CACHE_DIR="$root$CACHE_DIR/numba" "$venv/bin/prismdepth" warm --config "$conf_dest" \
+        --tables "$repo_root/calib_tables/sim-default"
+fi
+# -R: the cache was just written by root.
+run_system chown -R "$SERVICE_USER:$SERVICE_USER" "$STATE_DIR" "$CACHE_DIR"
+
 # The daemon holds a CPU wake-up latency request ([pipeline] cpu_wakeup_latency_us)
 # on /dev/cpu_dma_latency, root's only by default: its group may write it.
 rules_src=$repo_root/systemd/60-prismdepth.rules
@@ -255,27 +299,22 @@ if cmp -s "$rules_src" "$rules_dest"; then
 else
     run install -D -m 0644 "$rules_src" "$rules_dest"
 fi
-run_system udevadm control --reload
-run_system udevadm trigger --sysname-match=cpu_dma_latency
-
-# systemd creates these at start (StateDirectory=, CacheDirectory=); creating
-# them now lets tables be copied in before the first start.
-run install -d -m 0755 "$root$STATE_DIR" "$root$CACHE_DIR"
-run_system chown "$SERVICE_USER:$SERVICE_USER" "$STATE_DIR" "$CACHE_DIR"
+run_running udev udevadm control --reload
+run_running udev udevadm trigger --sysname-match=cpu_dma_latency
 
 # -- systemd -------------------------------------------------------------------------
 
 if [ "$unit_changed" = 1 ] || [ "$dry_run" = 1 ] || [ -n "$root" ]; then
-    run_system systemctl daemon-reload
+    run_running systemd systemctl daemon-reload
 fi
 run_system systemd-analyze verify "$UNIT_DIR/$UNIT_NAME"
 run_system systemctl enable "$UNIT_NAME"
 if [ "$start" = 1 ]; then
     # restart, not start: after an upgrade the new code must run.
-    run_system systemctl restart "$UNIT_NAME"
+    run_running systemd systemctl restart "$UNIT_NAME"
 else
     # Restarts it only if it was running (an upgrade); a fresh install waits for tables.
-    run_system systemctl try-restart "$UNIT_NAME"
+    run_running systemd systemctl try-restart "$UNIT_NAME"
 fi
 
 say "done."

@@ -146,7 +146,9 @@ def installer_env() -> tuple[list[str], dict[str, str]]:
     """
     paths = dict.fromkeys([sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]])
     env = {"PYTHONPATH": os.pathsep.join(paths)}
-    return ["--python", _offline_base_python(env), "--offline"], env
+    # No picamera2 here (it needs Raspberry Pi OS's libcamera), and warming numba's cache for a new venv is a
+    # minute and more of compiling: scripts/check-arm64 runs both steps for real, in a Debian 12 arm64 root.
+    return ["--python", _offline_base_python(env), "--offline", "--no-camera", "--no-warm"], env
 
 
 def _offline_base_python(env: dict[str, str]) -> str:
@@ -207,7 +209,7 @@ def test_installer_places_unit_config_and_venv(installed_root):
     for step in ("useradd --system --user-group", "usermod --append --groups video,gpio prismdepth",
                  "udevadm control --reload", "udevadm trigger --sysname-match=cpu_dma_latency",
                  "systemctl daemon-reload", "systemctl enable prismdepth.service",
-                 "chown prismdepth:prismdepth /var/lib/prismdepth /var/cache/prismdepth"):
+                 "chown -R prismdepth:prismdepth /var/lib/prismdepth /var/cache/prismdepth"):
         assert re.search(rf"^skipped \(--root\): {re.escape(step)}", output, re.M), step
     assert re.search(r"^\+ .* -m venv --system-site-packages ", output, re.M)
     assert not list(root.glob("etc/passwd*")), "the installer must not write users into the root"
@@ -233,7 +235,7 @@ def test_installer_again_keeps_config_and_venv(installed_root):
 def test_dry_run_shows_every_step_and_does_none(tmp_path):
     root = tmp_path / "root"
     root.mkdir()
-    proc = run_installer("--dry-run", "--root", str(root), "--start")
+    proc = run_installer("--dry-run", "--root", str(root), "--start", "--no-camera")
     assert proc.returncode == 0, proc.stderr
     assert list(root.iterdir()) == []
     lines = proc.stdout.splitlines()
@@ -246,6 +248,8 @@ def test_dry_run_shows_every_step_and_does_none(tmp_path):
         f"install -D -m 0644 {UNIT} {root}/etc/systemd/system/prismdepth.service",
         f"{root}/opt/prismdepth/bin/prismdepth config default > {root}/etc/prismdepth/prismdepth.toml",
         f"install -D -m 0644 {RULES} {root}/etc/udev/rules.d/60-prismdepth.rules",
+        f"env NUMBA_CACHE_DIR={root}/var/cache/prismdepth/numba {root}/opt/prismdepth/bin/prismdepth warm "
+        f"--config {root}/etc/prismdepth/prismdepth.toml --tables {REPO}/calib_tables/sim-default",
         "systemctl daemon-reload",
         "systemctl enable prismdepth.service",
         "systemctl restart prismdepth.service",
@@ -258,6 +262,22 @@ def test_a_real_install_needs_root():
     proc = run_installer(user=65534 if os.geteuid() == 0 else None)
     assert proc.returncode == 2
     assert "must be run as root" in proc.stderr and "sudo" in proc.stderr
+
+
+def test_missing_picamera2_says_what_to_do_unless_no_camera(tmp_path):
+    args, env = installer_env()
+    if subprocess.run([args[1], "-c", "import picamera2"], env=dict(os.environ, **env),
+                      capture_output=True, timeout=60).returncode == 0:
+        pytest.skip("picamera2 imports here: this is a Pi")
+    root = tmp_path / "root"
+    root.mkdir()
+    proc = run_installer("--dry-run", "--root", str(root), "--python", args[1], env_extra=env)
+    assert proc.returncode == 2
+    assert "python3-picamera2, from Raspberry Pi's archive, is missing" in proc.stderr
+    assert "apt-get install python3-picamera2" in proc.stderr and "--no-camera" in proc.stderr
+    proc = run_installer("--dry-run", "--root", str(root), "--python", args[1], "--no-camera", env_extra=env)
+    assert proc.returncode == 0, proc.stderr
+    assert 'set [camera] backend = "replay" or "sim"' in proc.stderr
 
 
 def test_bad_arguments_say_what_was_expected(tmp_path):
