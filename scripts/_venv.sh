@@ -24,7 +24,7 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
 fi
 export PATH="$venv/bin:$PATH"
 # numba's cache, so JIT results survive between runs. The package keys it by the state of its sources
-# (prismdepth/_numbacache.py: $NUMBA_CACHE_DIR/<hash of daemon/prismdepth/*.py>) and removes other states'
+# (prismdepth/_numbacache.py: $NUMBA_CACHE_DIR/<hash of every .py under daemon/prismdepth>) and removes other states.
 # caches after an hour unused; here only the root is chosen.
 export NUMBA_CACHE_DIR="${NUMBA_CACHE_DIR:-$repo_root/.venv/numba-cache}"
 cd "$repo_root"

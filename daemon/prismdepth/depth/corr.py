@@ -9,8 +9,13 @@ and typed, each with a numpy twin in ``tests/reference.py``:
   fractional column blends come in four reads;
 * :func:`inv_norms` -- 1 / ||patch - mean|| of every window of a half;
 * the correlation block (:func:`_make_corr_block`), an LLVM intrinsic that
-  keeps eight candidates per AVX2 vector in registers across all the taps,
-  with a plain loop where there is no JIT (``NUMBA_DISABLE_JIT=1``);
+  keeps eight candidates per vector in registers across all the taps, with a
+  plain loop where there is no JIT (``NUMBA_DISABLE_JIT=1``). It is written in
+  LLVM's target-independent vector IR (``<8 x float>``, ``llvm.fma.v8f32``), not
+  in x86 intrinsics: LLVM gives it one AVX2 register per vector on x86-64 and
+  two NEON registers on aarch64 (a Pi 4 or 5), with the same fused multiply-adds
+  in the same order, so the points are the same bit for bit on both
+  (``scripts/check-arm64`` compares them);
 * ZNCC at a fractional column (:func:`_frac_zncc`), the parabola vertex
   (:func:`_vertex`) and the uniqueness test's competitor (:func:`_second_peak`).
 """
@@ -38,7 +43,7 @@ FLAT_ABS_STD = 1e-12
 
 
 
-_VW = 8  #: float32 lanes of one AVX2 vector
+_VW = 8  #: float32 lanes of one vector (an AVX2 register on x86-64, two NEON registers on aarch64)
 
 
 def _make_corr_block(n_vec: int, tap_row_sets: int = 2):
@@ -175,7 +180,7 @@ def _vertex(f_m, f_0, f_p, limit):  # pragma: no cover - compiled
 
 
 
-#: Largest number of candidates per point: blocks of up to four AVX2 vectors (32 candidates) each.
+#: Largest number of candidates per point: blocks of up to four vectors (32 candidates) each.
 #: The benchmark rigs need ~22 (a 9-10 px span and a 6 px margin either side); a rig with curves
 #: longer than this, less the margins, is refused by build_rectification.
 MAX_CANDIDATES = 16 * _VW

@@ -33,7 +33,7 @@ class DepthParams:
     #: points and 2 fused ones got through on bench-a's plane at 480 mm (a texture's secondary peak
     #: inside the range with the true one beyond the search); with 6 px no fused point on either rig's
     #: planes outside the range (single bands: at most 5 of ~4,500 candidates), at the same cost
-    #: (three AVX2 vectors of candidates either way).
+    #: (three 8-lane vectors of candidates either way).
     margin_px: float = 6.0
     #: Lowest accepted ZNCC at the peak.
     min_zncc: float = 0.8
