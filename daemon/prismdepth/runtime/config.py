@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import sys
 import types
 import typing
@@ -152,6 +153,13 @@ class ZenohSection:
 
 
 @dataclass(frozen=True)
+class Ros2Section:
+    enabled: bool = _key(False)
+    domain_id: int = _key(-1, min=-1, max=232)  # -1: $ROS_DOMAIN_ID when set, else 0 (runtime.ros2.domain_id)
+    frame_id: str = _key("prismdepth_optical_frame")
+
+
+@dataclass(frozen=True)
 class StatusSection:
     interval_s: float = _key(1.0, min=0.05, max=3600.0)
 
@@ -168,6 +176,7 @@ class DaemonConfig:
     pipeline: PipelineSection = field(default_factory=PipelineSection)
     depth: DepthSection = field(default_factory=DepthSection)
     zenoh: ZenohSection = field(default_factory=ZenohSection)
+    ros2: Ros2Section = field(default_factory=Ros2Section)
     status: StatusSection = field(default_factory=StatusSection)
     source: str | None = field(default=None, compare=False)
 
@@ -294,6 +303,10 @@ def _check_list(section: str, key: str, value: list, default: list, meta: dict) 
     return None
 
 
+#: A tf2 frame id the daemon accepts: ROS name tokens joined by '/', no leading or trailing '/'.
+_FRAME_ID = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*")
+
+
 #: Characters a Zenoh key-expression chunk may not hold (wildcards, separators, ...).
 _KEY_FORBIDDEN = set("/*$?#") | {" "}
 
@@ -316,6 +329,17 @@ def _cross_checks(cfg: DaemonConfig, where: str) -> list[str]:
     pins = list(cfg.leds.pins.values())
     if len(set(map(str, pins))) != len(pins):
         problems.append(f"{where}: [leds.pins]: each band needs its own pin, found {cfg.leds.pins}")
+    if cfg.ros2.enabled:
+        from .ros2 import ros_name_problem
+
+        problem = ros_name_problem("[device] name", cfg.device.name)
+        if problem:
+            problems.append(f"{where}: {problem}; rename the device or set [ros2] enabled = false")
+    # tf2 refuses frame ids with a leading slash (and RViz shows nothing for them).
+    if not _FRAME_ID.fullmatch(cfg.ros2.frame_id):
+        problems.append(f"{where}: [ros2] frame_id: expected a tf frame name of letters, digits, '_' and inner "
+                        f"'/', not starting with '/', such as \"prismdepth_optical_frame\", "
+                        f"found {cfg.ros2.frame_id!r}")
     if cfg.depth.min_bands > len(cfg.sync.order):
         problems.append(f"{where}: [depth] min_bands = {cfg.depth.min_bands} but [sync] order cycles only "
                         f"{len(cfg.sync.order)} band(s)")

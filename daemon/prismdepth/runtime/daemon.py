@@ -72,6 +72,9 @@ log = logging.getLogger("prismdepth")
 #: Seconds a first frame may take after the camera starts before start-up fails.
 FIRST_FRAME_TIMEOUT_S = 10.0
 
+#: Period of the ROS 2 DiagnosticArray on /diagnostics (with [ros2] enabled), s: 1 Hz, as camera drivers publish it.
+DIAGNOSTICS_INTERVAL_S = 1.0
+
 #: Longest a reload keeps systemd's watchdog fed, s. systemd gives a reload (RELOADING=1 ... READY=1)
 #: the unit's TimeoutStartSec (180 s in systemd/prismdepth.service), like a start: as long may a cold
 #: numba cache take. A reload hung for longer stops feeding it, and the watchdog restarts the daemon.
@@ -467,6 +470,18 @@ class Daemon:
                 log.exception("the status message could not be built or sent (%d time(s) so far); the points "
                               "go on: %s", self.status_errors, exc)
 
+    def _publish_diagnostics(self, now: float) -> None:
+        """ROS 2's /diagnostics: the pipeline's counters (and the CPU temperature); never fatal, like the status."""
+        try:
+            self._parts.outlet.put_diagnostics({**self._parts.pipeline.status(),
+                                                "cpu_temperature_c": read_cpu_temperature_c()})
+        except Exception as exc:  # noqa: BLE001
+            self.status_errors += 1
+            if now - self._status_error_logged >= 60.0:
+                self._status_error_logged = now
+                log.exception("the ROS 2 diagnostics could not be built or sent (%d status error(s) so far); the "
+                              "points go on: %s", self.status_errors, exc)
+
     def run(self) -> int:
         """Run until stopped; the exit status (0: stopped or done, 1: the pipeline failed).
 
@@ -507,7 +522,7 @@ class Daemon:
     def _serve(self) -> int:
         """The main loop, from READY=1 on: the exit status (StopRequested from a reload a stop ended)."""
         deadline = None if self.duration_s is None else time.monotonic() + self.duration_s
-        next_status = time.monotonic()
+        next_status = next_diagnostics = time.monotonic()
         while not self._stop_requested:
             now = time.monotonic()
             if deadline is not None and now >= deadline:
@@ -525,13 +540,17 @@ class Daemon:
             if now >= next_status:
                 self._publish_status(now)
                 next_status = now + self.cfg.status.interval_s
+            if self.cfg.ros2.enabled and now >= next_diagnostics:
+                self._publish_diagnostics(now)
+                next_diagnostics = now + DIAGNOSTICS_INTERVAL_S
             if self._reload_requested:
                 # Cleared first: a SIGHUP during this reload asks for another, once it is done (the file
                 # may have changed again since this one read it).
                 self._reload_requested = False
                 self._reload()
                 continue
-            wake = min(next_status, deadline if deadline is not None else next_status)
+            wake = min(next_status, next_diagnostics if self.cfg.ros2.enabled else next_status,
+                       deadline if deadline is not None else next_status)
             self._sleep(min(0.1, wake - time.monotonic()))  # pipeline.fatal/ended are polled
         self._send_stopping()
         log.info("stopping: %s", self._stop_reason())

@@ -13,6 +13,12 @@ key                kind        what
 ``alive``          liveliness  present while the daemon runs
 =================  ==========  ==================================================
 
+With ``ZenohSettings.ros2`` (``[ros2] enabled``) the outlet also publishes for
+ROS 2 over rmw_zenoh on the same session: the fused points as
+``sensor_msgs/msg/PointCloud2`` and the daemon's health as
+``diagnostic_msgs/msg/DiagnosticArray`` (:meth:`Outlet.put_diagnostics`), on the
+keys and with the liveliness tokens and attachments of :mod:`prismdepth.runtime.ros2`.
+
 Points are put with congestion control DROP and ``express`` (no batching):
 a slow or vanished subscriber costs a dropped message, never a stalled
 capture thread. Each points sample carries a 17-byte attachment (seq, t_ns,
@@ -41,7 +47,10 @@ import zenoh
 from ..errors import ZenohError
 from ..formats._json import plain as _plain
 from ..formats.bands import BANDS
+from ..formats.ros2 import (DIAGNOSTIC_ARRAY_DDS, DIAGNOSTIC_ARRAY_RIHS01, POINTCLOUD2_DDS, POINTCLOUD2_RIHS01,
+                            encode_diagnostic_array, encode_pointcloud2)
 from ..formats.wire import FORMAT, PointsMessage, encode_attachment, encode_points
+from . import ros2 as _ros2
 
 __all__ = ["ZenohSettings", "Keys", "open_session", "zenoh_config", "Outlet", "to_json", "ENDPOINT"]
 
@@ -54,6 +63,10 @@ _SUFFIXES = ("points", "status", "info", "alive", "nearest")
 
 #: The nearest key's entry among the matching states, which are otherwise keyed by band (None: fused).
 _NEAREST = "nearest"
+
+
+#: The ROS 2 points key's entry among the matching states.
+_ROS2_POINTS = "ros2:points"
 
 
 #: A Zenoh endpoint, ``<protocol>/<address>`` (``[zenoh] connect``/``listen`` in the config are checked with it too).
@@ -87,6 +100,7 @@ class ZenohSettings:
     skip_without_subscribers: bool = True
     multicast_scouting: bool | None = None
     publish_nearest: bool = False
+    ros2: _ros2.Ros2Settings | None = None  #: publish for ROS 2 over rmw_zenoh too (None: not)
 
 
 def _check_chunks(what: str, text: str, *, wildcard: bool = False) -> None:
@@ -248,6 +262,15 @@ def to_json(obj: Any) -> str:
     return json.dumps(_plain(obj), allow_nan=False)
 
 
+@dataclass
+class _Ros2Publisher:
+    """A ROS 2 publisher: its Zenoh publisher, GID and the count of samples put (the attachment's seq)."""
+
+    pub: zenoh.Publisher
+    gid: bytes
+    seq: int = 0
+
+
 class Outlet:
     """What the daemon declares on one session under ``<prefix>/<device>/`` (see the module docstring).
 
@@ -303,6 +326,10 @@ class Outlet:
                                                               congestion_control=zenoh.CongestionControl.DROP)
                 self._declared.append(self._nearest_pub)
                 self._watch_matching(_NEAREST, self._nearest_pub)
+            self._ros2_pubs: dict[str, _Ros2Publisher] = {}
+            self.ros2_tokens: list[str] = []
+            if settings.ros2 is not None:
+                self._declare_ros2(settings.ros2)
             self._queryable = session.declare_queryable(self.keys.info, zenoh.handlers.RingChannel(16))
             self._declared.append(self._queryable)
             # Declared last, so that "alive" means every other key is in place.
@@ -325,6 +352,29 @@ class Outlet:
         self._pubs[band] = pub
         self._sent[band] = 0
         self._watch_matching(band, pub)
+
+    def _declare_ros2(self, r: _ros2.Ros2Settings) -> None:
+        """The ROS 2 publishers, then the node's and their liveliness tokens (the graph ``ros2 topic list`` reads)."""
+        zid = str(self._session.info.zid())
+        self._ros2_clock = _ros2.ClockMap()
+        self._ros2_diagnostics = _ros2.Diagnostics(r.device)
+        tokens = [_ros2.node_token(r, zid)]
+        # Entity ids count within the node, from 1 (the node is 0), as rmw_zenoh's do.
+        entities = (("points", r.points_topic, r.points_key, POINTCLOUD2_DDS, POINTCLOUD2_RIHS01),
+                    ("diagnostics", r.diagnostics_topic, r.diagnostics_key, DIAGNOSTIC_ARRAY_DDS,
+                     DIAGNOSTIC_ARRAY_RIHS01))
+        for entity_id, (name, topic, key, dds_type, type_hash) in enumerate(entities, start=1):
+            # As an rmw_zenoh RELIABLE, KEEP_LAST, VOLATILE publisher: reliable transport, DROP, no cache.
+            pub = self._session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
+                                                  reliability=zenoh.Reliability.RELIABLE, express=name == "points")
+            self._declared.append(pub)
+            token = _ros2.publisher_token(r, zid, entity_id, topic, dds_type, type_hash)
+            self._ros2_pubs[name] = _Ros2Publisher(pub, _ros2.publisher_gid(token))
+            tokens.append(token)
+        self._watch_matching(_ROS2_POINTS, self._ros2_pubs["points"].pub)
+        for token in tokens:  # after the publishers: a token says its publisher is there
+            self._declared.append(self._session.liveliness().declare_token(token))
+        self.ros2_tokens = tokens
 
     def _watch_matching(self, key: str | None, pub: zenoh.Publisher) -> None:
         """Follow whether ``pub`` has subscribers, as ``self._matching[key]`` (see ``_refresh_matching``)."""
@@ -386,7 +436,13 @@ class Outlet:
         """
         if self._closed or band not in self._pubs:
             return False
+        if band is None and self._wants_ros2_points():
+            return True
         return not self.settings.skip_without_subscribers or self._refresh_matching(band)
+
+    def _wants_ros2_points(self) -> bool:
+        return bool(self._ros2_pubs) and (not self.settings.skip_without_subscribers
+                                          or self._refresh_matching(_ROS2_POINTS))
 
     def wants_nearest(self) -> bool:
         """Whether the nearest object is worth computing: ``publish_nearest`` on, and a subscriber or no skipping."""
@@ -409,9 +465,43 @@ class Outlet:
         payload = encode_points(msg)
         attachment = encode_attachment(msg.seq, msg.t_ns, msg.band)
         with self._lock:
-            if not self._put_locked(pub, payload, attachment=attachment):
+            sent = self._put_locked(pub, payload, attachment=attachment)
+            if sent:
+                self._sent[band] += 1
+                self.bytes_sent += len(payload)
+        # The PointCloud2 only when a ROS subscriber takes it: encoding one costs a copy of the points.
+        if band is None and self._ros2_pubs and self._refresh_matching(_ROS2_POINTS):
+            self.put_ros2_points(msg)
+        return sent
+
+    def put_ros2_points(self, msg: PointsMessage) -> bool:
+        """Publish a fused message as PointCloud2 (metres, stamped on the UNIX clock); True if handed to Zenoh."""
+        r = self.settings.ros2
+        if r is None or msg.band is not None:
+            raise ValueError("put_ros2_points: expected a fused message and [ros2] enabled")
+        payload = encode_pointcloud2(self._ros2_clock.to_unix_ns(msg.t_ns), r.frame_id, msg.x_mm / 1000.0,
+                                     msg.y_mm / 1000.0, msg.z_mm / 1000.0, msg.sigma_mm / 1000.0, msg.n_bands)
+        return self._put_ros2("points", payload)
+
+    def put_diagnostics(self, pipeline_status: dict[str, Any]) -> bool:
+        """Publish the daemon's health on /diagnostics (with ``[ros2]``; else a no-op returning False).
+
+        Called once a second by the daemon; each call also measures the monotonic-to-UNIX
+        clock offset again (:class:`~prismdepth.runtime.ros2.ClockMap`).
+        """
+        if not self._ros2_pubs:
+            return False
+        self._ros2_clock.measure()
+        status = self._ros2_diagnostics.status(pipeline_status)
+        return self._put_ros2("diagnostics", encode_diagnostic_array(time.time_ns(), [status]))
+
+    def _put_ros2(self, name: str, payload: bytes) -> bool:
+        p = self._ros2_pubs[name]
+        with self._lock:  # seq in the order of the puts
+            attachment = _ros2.encode_attachment(p.seq + 1, time.time_ns(), p.gid)
+            if not self._put_locked(p.pub, payload, attachment=attachment):
                 return False
-            self._sent[band] += 1
+            p.seq += 1
             self.bytes_sent += len(payload)
         return True
 
@@ -453,7 +543,17 @@ class Outlet:
         return {"points_sent": {name.get(b, b): n for b, n in self._sent.items()},
                 "subscribed": {name.get(b, b): self._matching.get(b, False) for b in self._pubs},
                 "bytes_sent": self.bytes_sent, "status_sent": self.status_sent, "put_errors": self.put_errors,
-                "info_queries": self.info_queries, "last_error": self.last_error}
+                "info_queries": self.info_queries, "last_error": self.last_error, "ros2": self._ros2_stats()}
+
+    def _ros2_stats(self) -> dict[str, Any] | None:
+        if not self._ros2_pubs:
+            return None
+        r = self.settings.ros2
+        return {"domain_id": r.domain_id, "points_key": r.points_key,
+                "sent": {name: p.seq for name, p in self._ros2_pubs.items()},
+                "subscribed": self._matching.get(_ROS2_POINTS, False) if self._closed
+                else self._refresh_matching(_ROS2_POINTS),
+                "clock_offset_ns": self._ros2_clock.offset_ns, "clock_uncertainty_ns": self._ros2_clock.uncertainty_ns}
 
     def close(self) -> None:
         """Undeclare everything (the token last goes first) and close the session. Idempotent.

@@ -93,19 +93,26 @@ def open_daemon_camera(cfg: DaemonConfig, leds, backends: Mapping[str, CameraOpe
 
 
 def zenoh_settings(cfg: DaemonConfig):
-    """The :class:`~prismdepth.runtime.outlet.ZenohSettings` of ``[zenoh]`` and ``[pipeline]``.
+    """The :class:`~prismdepth.runtime.outlet.ZenohSettings` of ``[zenoh]``, ``[pipeline]`` and ``[ros2]``.
 
     ``mode = ""`` and an absent ``multicast_scouting`` are left to the Zenoh
     config file (or Zenoh's defaults): only keys that were given override it.
     """
     from .outlet import ZenohSettings
+    from .ros2 import Ros2Settings, domain_id
 
     z = cfg.zenoh
+    r = cfg.ros2
+    # The domain is read from the environment here, so that a bad $ROS_DOMAIN_ID stops a start or a reload
+    # (check_config_fits) with the variable's name, before anything is opened.
+    ros2 = Ros2Settings(domain_id=domain_id(r.domain_id), device=cfg.device.name,
+                        frame_id=r.frame_id) if r.enabled else None
     return ZenohSettings(config_file=Path(z.config_file) if z.config_file else None, mode=z.mode or None,
                          connect=list(z.connect), listen=list(z.listen), prefix=z.prefix, device=cfg.device.name,
                          publish_bands=cfg.pipeline.publish_bands,
                          skip_without_subscribers=cfg.pipeline.skip_without_subscribers,
-                         multicast_scouting=z.multicast_scouting, publish_nearest=cfg.pipeline.publish_nearest)
+                         multicast_scouting=z.multicast_scouting, publish_nearest=cfg.pipeline.publish_nearest,
+                         ros2=ros2)
 
 
 def check_config_fits(cfg: DaemonConfig, tables: Tables) -> None:
