@@ -184,7 +184,8 @@ def _parser() -> argparse.ArgumentParser:
     dp = sub.add_parser("depth", help="3-D points from the R/G/B cycles of a scene capture set")
     dp.add_argument("--tables", required=True, help="table directory written by prismdepth calibrate")
     dp.add_argument("--captures", required=True, help="scene capture set (frames with seq)")
-    dp.add_argument("--out", required=True, help="output .npz (its format: daemon/docs/formats.md)")
+    dp.add_argument("--out", required=True, help="output .npz, or .ply for a binary PLY cloud of every cycle "
+                    "(x, y, z, sigma in mm, n_bands, seq; formats: daemon/docs/formats.md)")
     dp.add_argument("--lookup", choices=("dense", "paper"), default="dense",
                     help="dense table (default) or the paper's 8-sample lookup in C_P")
     dp.add_argument("--method", help="depth method (default model-free-LOOKUP): virtual-stereo-sgbm[+prefilter]"
@@ -321,6 +322,9 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 def _cmd_depth(args: argparse.Namespace) -> int:
     from ..baselines.methods import depth_capture_set
 
+    if args.nearest and str(args.out).lower().endswith(".ply"):
+        raise PrismDepthError(f"--nearest reads the depth file back as .npz, found --out {args.out}; write "
+                              "FILE.npz for --nearest, or leave --nearest out for the PLY")
     summary = depth_capture_set(args.method or f"model-free-{args.lookup}", args.tables, args.captures, args.out,
                                 correct=args.correct)
     per_band = f", per band {summary['per_band']}" if summary.get("per_band") else ""

@@ -1,4 +1,4 @@
-"""The offline depth file (``prismdepth depth ... --out FILE.npz``), and the loop that writes it.
+"""The offline depth file (``prismdepth depth ... --out FILE.npz`` or ``FILE.ply``), and the loop that writes it.
 
 daemon/docs/formats.md, "Offline depth output": one entry per reported point,
 equal-length 1-D arrays ``seq`` int32, ``u``, ``v`` float32 (full-frame
@@ -43,11 +43,19 @@ def check_depth_out(path: str | Path) -> Path:
 
 
 def save_depth(path: str | Path, arrays: dict[str, np.ndarray]) -> None:
-    """Write the depth file atomically (:func:`~prismdepth.formats.atomic.atomic_write`), with formats.md's dtypes."""
+    """Write the depth file atomically (:func:`~prismdepth.formats.atomic.atomic_write`), with formats.md's dtypes.
+
+    A path ending in ``.ply`` gets the same points as a binary PLY cloud (:mod:`prismdepth.formats.ply`).
+    """
     out = {k: np.ascontiguousarray(arrays[k], dtype=dt) for k, dt in DEPTH_KEYS.items()}
     n = {a.shape for a in out.values()}
     if len(n) != 1 or len(next(iter(n))) != 1:
         raise ValueError(f"depth arrays must be 1-D of one length, found shapes {[a.shape for a in out.values()]}")
+    if Path(path).suffix.lower() == ".ply":
+        from .ply import write_ply
+
+        write_ply(path, out)
+        return
     atomic_write(path, lambda f: np.savez(f, **out))  # to the file object: numpy appends no .npz to `path`
 
 
