@@ -14,6 +14,7 @@ Subcommands::
     prismdepth config   default | check FILE
     prismdepth echo     [--connect EP] [--listen EP] [--device NAME|*] [--duration S] [--count N] [--json]
     prismdepth snapshot --out depth.png [--connect EP] [--device NAME] [--size WxH] [--z-range MIN:MAX]
+    prismdepth record   --out FILE.mcap [--connect EP] [--device NAME|*] [--duration S]   (MCAP, ros2 profile)
 
 ``RIG`` and ``SCENE`` are files (TOML or JSON) or the names of packaged ones
 (``default``). Errors print one clear line and exit with status 2; set
@@ -238,6 +239,12 @@ def _parser() -> argparse.ArgumentParser:
     sn.add_argument("--z-range", metavar="MIN:MAX", help="depth of the colour scale's ends, mm "
                     "(default: the tables' calibrated range)")
     sn.add_argument("--timeout", type=_positive_float, default=5.0, help="seconds to wait for points (default 5)")
+    rc = sub.add_parser("record", parents=[zc], help="record a daemon's points and status as MCAP (ros2 profile)")
+    rc.add_argument("--out", required=True, help="MCAP file to write (FILE.mcap)")
+    rc.add_argument("--device", default="*", help="device name, or * for every device (default)")
+    rc.add_argument("--duration", type=_positive_float, metavar="SECONDS", help="stop after this long (else Ctrl-C)")
+    rc.add_argument("--frame-id", default="prismdepth_optical_frame",
+                    help="header.frame_id of the clouds (default: %(default)s, as [ros2] frame_id)")
     return parser
 
 
@@ -477,12 +484,20 @@ def _cmd_snapshot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_record(args: argparse.Namespace) -> int:
+    from .record import record
+
+    record(_zenoh_settings(args), args.out, device=args.device, duration_s=args.duration, frame_id=args.frame_id)
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``prismdepth`` command; returns the exit status."""
     args = _parser().parse_args(argv)
     handlers = {"design": _cmd_design, "simulate": _cmd_simulate, "render": _cmd_render,
                 "calibrate": _cmd_calibrate, "depth": _cmd_depth, "score": _cmd_score,
-                "run": _cmd_run, "config": _cmd_config, "echo": _cmd_echo, "snapshot": _cmd_snapshot}
+                "run": _cmd_run, "config": _cmd_config, "echo": _cmd_echo, "snapshot": _cmd_snapshot,
+                "record": _cmd_record}
     try:
         return handlers[args.command](args)
     except (PrismDepthError, RuntimeError) as exc:

@@ -28,10 +28,12 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
+from .wire import PointsMessage
+
 __all__ = ["CDR_LE_HEADER", "POINTCLOUD2", "POINTCLOUD2_DDS", "POINTCLOUD2_RIHS01", "POINTCLOUD2_MSGDEF",
            "DIAGNOSTIC_ARRAY", "DIAGNOSTIC_ARRAY_DDS", "DIAGNOSTIC_ARRAY_RIHS01", "DIAGNOSTIC_ARRAY_MSGDEF",
            "POINT_FIELDS", "POINT_STEP", "POINT_DTYPE", "OK", "WARN", "ERROR", "STALE", "DiagnosticStatus",
-           "dds_type_name", "split_stamp", "encode_pointcloud2", "encode_diagnostic_array"]
+           "dds_type_name", "split_stamp", "encode_pointcloud2", "pointcloud2_of", "encode_diagnostic_array"]
 
 #: The encapsulation header of little-endian plain CDR (representation id CDR_LE, options 0).
 CDR_LE_HEADER = b"\x00\x01\x00\x00"
@@ -167,6 +169,12 @@ def encode_pointcloud2(stamp_ns: int, frame_id: str, x_m: NDArray, y_m: NDArray,
     cdr.u32(POINT_STEP * points.size)  # row_step
     cdr.u32(POINT_STEP * points.size)  # data: the uint8 sequence's length, then its bytes (no alignment)
     return b"".join((cdr.buf, points.tobytes(), b"\x01" if dense else b"\x00"))
+
+
+def pointcloud2_of(msg: PointsMessage, stamp_ns: int, frame_id: str) -> bytes:
+    """A ``prismdepth.points/1`` message as PointCloud2: its points and sigma in metres, its n_bands."""
+    return encode_pointcloud2(stamp_ns, frame_id, msg.x_mm / 1000.0, msg.y_mm / 1000.0, msg.z_mm / 1000.0,
+                              msg.sigma_mm / 1000.0, msg.n_bands)
 
 
 def encode_diagnostic_array(stamp_ns: int, statuses: Sequence[DiagnosticStatus], frame_id: str = "") -> bytes:

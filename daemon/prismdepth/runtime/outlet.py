@@ -48,7 +48,7 @@ from ..errors import ZenohError
 from ..formats._json import plain as _plain
 from ..formats.bands import BANDS
 from ..formats.ros2 import (DIAGNOSTIC_ARRAY_DDS, DIAGNOSTIC_ARRAY_RIHS01, POINTCLOUD2_DDS, POINTCLOUD2_RIHS01,
-                            encode_diagnostic_array, encode_pointcloud2)
+                            encode_diagnostic_array, pointcloud2_of)
 from ..formats.wire import FORMAT, PointsMessage, encode_attachment, encode_points
 from . import ros2 as _ros2
 
@@ -479,9 +479,7 @@ class Outlet:
         r = self.settings.ros2
         if r is None or msg.band is not None:
             raise ValueError("put_ros2_points: expected a fused message and [ros2] enabled")
-        payload = encode_pointcloud2(self._ros2_clock.to_unix_ns(msg.t_ns), r.frame_id, msg.x_mm / 1000.0,
-                                     msg.y_mm / 1000.0, msg.z_mm / 1000.0, msg.sigma_mm / 1000.0, msg.n_bands)
-        return self._put_ros2("points", payload)
+        return self._put_ros2("points", pointcloud2_of(msg, self._ros2_clock.to_unix_ns(msg.t_ns), r.frame_id))
 
     def put_diagnostics(self, pipeline_status: dict[str, Any]) -> bool:
         """Publish the daemon's health on /diagnostics (with ``[ros2]``; else a no-op returning False).
