@@ -21,6 +21,10 @@ clock) and where the put latency goes (delivery, queue wait, band frame,
 fusion: the daemon's split), CPU % and RSS of the daemon, drops, and the time
 from process start to the first points received.
 
+``--rows ros2`` runs the 30 fps row with ``[ros2]`` off and on, side by side
+(on: the subscriber here also takes the PointCloud2 on its rmw_zenoh key, so the
+daemon encodes and sends it; its receipt latency is from the cloud's UNIX stamp).
+
 ``--json`` prints one object per mode plus ``startup``. ``--rows default``
 runs only the 30 fps and flat-out rows of one layout (``--layout``, default
 2x0, the packaged config's; threads 0 is two threads for a frame that runs
@@ -53,6 +57,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_accuracy  # noqa: E402  (its renders and tables)
+from prismdepth.formats.ros2 import POINTCLOUD2_DDS, POINTCLOUD2_RIHS01  # noqa: E402
 from prismdepth.formats.wire import decode_points  # noqa: E402
 from prismdepth.runtime.outlet import ZenohSettings, open_session  # noqa: E402
 
@@ -73,7 +78,7 @@ _RECEIVER_ZENOH = "{connect: {retry: {period_init_ms: 50, period_max_ms: 50, per
 class _Receiver:
     """Subscribes to the daemon's points and status; records receipt latency and the first arrival."""
 
-    def __init__(self, endpoint: str, device: str, zenoh_config: Path | None = None):
+    def __init__(self, endpoint: str, device: str, zenoh_config: Path | None = None, ros2: bool = False):
         self.session = open_session(ZenohSettings(config_file=zenoh_config, mode="peer", connect=[endpoint],
                                                   listen=[], prefix="prismdepth", device=device,
                                                   publish_bands=False, multicast_scouting=False))
@@ -83,7 +88,10 @@ class _Receiver:
         self.seqs: list[int] = []
         self.first_t: float | None = None
         self.status: dict | None = None
-        self._subs = [
+        self.ros2_latency_ms: list[float] = []
+        self.ros2_bytes: list[int] = []
+        self._subs = [*([self.session.declare_subscriber(
+            f"0/prismdepth/{device}/points/{POINTCLOUD2_DDS}/{POINTCLOUD2_RIHS01}", self._on_ros2)] if ros2 else []),
             self.session.declare_subscriber(f"prismdepth/{device}/points", self._on_points),
             self.session.declare_subscriber(f"prismdepth/{device}/status", self._on_status),
         ]
@@ -98,6 +106,14 @@ class _Receiver:
             self.points.append(len(msg.u))
             self.seqs.append(msg.seq)
 
+    def _on_ros2(self, sample) -> None:
+        now = time.time_ns()
+        raw = sample.payload.to_bytes()
+        sec, nanosec = int.from_bytes(raw[4:8], "little", signed=True), int.from_bytes(raw[8:12], "little")
+        with self.lock:
+            self.ros2_latency_ms.append((now - (sec * 10**9 + nanosec)) / 1e6)
+            self.ros2_bytes.append(len(raw))
+
     def _on_status(self, sample) -> None:
         self.status = json.loads(sample.payload.to_bytes())
 
@@ -106,6 +122,8 @@ class _Receiver:
             self.latency_ms.clear()
             self.points.clear()
             self.seqs.clear()
+            self.ros2_latency_ms.clear()
+            self.ros2_bytes.clear()
 
     def close(self) -> None:
         for s in self._subs:
@@ -113,7 +131,8 @@ class _Receiver:
         self.session.close()
 
 
-def _connect(proc: subprocess.Popen, endpoint: str, device: str, timeout_s: float, log_path: Path) -> "_Receiver":
+def _connect(proc: subprocess.Popen, endpoint: str, device: str, timeout_s: float, log_path: Path,
+             ros2: bool = False) -> "_Receiver":
     """Connect to a starting daemon and wait for its first points; raises if it exits or times out."""
     def check() -> None:
         if proc.poll() is not None:
@@ -128,7 +147,7 @@ def _connect(proc: subprocess.Popen, endpoint: str, device: str, timeout_s: floa
     while rx is None:
         check()
         try:
-            rx = _Receiver(endpoint, device, zenoh_config)
+            rx = _Receiver(endpoint, device, zenoh_config, ros2=ros2)
         except Exception:  # noqa: BLE001  (the daemon is not listening yet)
             time.sleep(0.05)
     try:
@@ -188,7 +207,7 @@ ROW_PIPELINE_KEYS = ("workers", "frame_threads", "queue_frames", "queue_take")
 def _config(path: Path, *, captures: Path, tables: Path, fps: float, endpoint: str, device: str,
             workers: int = 2, frame_threads: int = 0, queue_frames: int = 3, queue_take: str = "newest",
             lr_check: bool | None = None, depth_keys: tuple[str, ...] = (),
-            pipeline_keys: tuple[str, ...] = ()) -> None:
+            pipeline_keys: tuple[str, ...] = (), ros2: bool = False) -> None:
     lines = ([] if lr_check is None else [f"lr_check = {'true' if lr_check else 'false'}"]) + list(depth_keys)
     pipeline_extra = "".join(f"{line}\n" for line in pipeline_keys)
     depth = "[depth]\n" + "".join(f"{line}\n" for line in lines) if lines else ""
@@ -215,11 +234,15 @@ queue_frames = {queue_frames}
 queue_take = "{queue_take}"
 {pipeline_extra}[status]
 interval_s = 1.0
+[ros2]
+enabled = {'true' if ros2 else 'false'}
+domain_id = 0
 """)
 
 
 def _run_mode(args, name: str, fps: float, numba_cache: Path, seconds: float, warmup_s: float,
-              workers: int = 2, frame_threads: int = 0, queue_frames: int = 3, queue_take: str = "newest") -> dict:
+              workers: int = 2, frame_threads: int = 0, queue_frames: int = 3, queue_take: str = "newest",
+              ros2: bool = False) -> dict:
     lr_check = {"on": True, "off": False}.get(args.lr_check)
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -228,7 +251,7 @@ def _run_mode(args, name: str, fps: float, numba_cache: Path, seconds: float, wa
         cfg = Path(tmp) / "daemon.toml"
         _config(cfg, captures=args.captures, tables=args.tables, fps=fps, endpoint=endpoint, device=device,
                 workers=workers, frame_threads=frame_threads, queue_frames=queue_frames, queue_take=queue_take,
-                lr_check=lr_check, depth_keys=tuple(args.depth), pipeline_keys=tuple(args.pipeline))
+                lr_check=lr_check, depth_keys=tuple(args.depth), pipeline_keys=tuple(args.pipeline), ros2=ros2)
         env = {**os.environ, "NUMBA_CACHE_DIR": str(numba_cache), "XDG_STATE_HOME": tmp}
         t_spawn = time.monotonic()
         log_path = Path(tmp) / "daemon.log"
@@ -236,7 +259,7 @@ def _run_mode(args, name: str, fps: float, numba_cache: Path, seconds: float, wa
                        "--log-level", "WARNING"], env, log_path)
         rx = None
         try:
-            rx = _connect(proc, endpoint, device, 120, log_path)
+            rx = _connect(proc, endpoint, device, 120, log_path, ros2=ros2)
             first_points_s = rx.first_t - t_spawn
             time.sleep(warmup_s)
             rx.reset()
@@ -249,6 +272,8 @@ def _run_mode(args, name: str, fps: float, numba_cache: Path, seconds: float, wa
                 lat = np.array(rx.latency_ms)
                 pts = np.array(rx.points)
                 seqs = np.array(rx.seqs)
+                ros2_lat = np.array(rx.ros2_latency_ms)
+                ros2_bytes = np.array(rx.ros2_bytes)
         finally:
             _shutdown(proc, rx)
     done0 = sum(s0["band_frames_done"].values())
@@ -273,6 +298,11 @@ def _run_mode(args, name: str, fps: float, numba_cache: Path, seconds: float, wa
         "fuse_ms": s1.get("fuse_ms"),
         "cpu_percent": s1["cpu_percent"], "rss_mb": s1["rss_mb"],
         "first_points_s": round(first_points_s, 2) if first_points_s else None,
+        "ros2": ros2,
+        "ros2_per_s": round(ros2_lat.size / dt, 2) if ros2 else None,
+        "ros2_latency_receipt_ms": {"p50": round(float(np.percentile(ros2_lat, 50)), 2),
+                                    "p99": round(float(np.percentile(ros2_lat, 99)), 2)} if ros2_lat.size else None,
+        "ros2_message_bytes": float(np.median(ros2_bytes)) if ros2_bytes.size else None,
     }
 
 
@@ -302,8 +332,9 @@ def main(argv=None) -> int:
     parser.add_argument("--pipeline", action="append", default=[], metavar="KEY=VALUE",
                         help="another [pipeline] key of the daemon's config, VALUE in TOML (repeatable), e.g. "
                              "cpu_wakeup_latency_us=-1")
-    parser.add_argument("--rows", choices=("all", "default"), default="all",
-                        help="default: only the 30 fps and flat-out rows of the default layout and queue")
+    parser.add_argument("--rows", choices=("all", "default", "ros2"), default="all",
+                        help="default: only the 30 fps and flat-out rows of the default layout and queue; ros2: "
+                             "the 30 fps row with [ros2] off, on, off, on")
     parser.add_argument("--layout", default=(2, 0), type=_layout, metavar="WORKERSxTHREADS",
                         help="[pipeline] workers x frame_threads of the --rows default rows (default 2x0; "
                              "threads 0: two while the other worker is idle)")
@@ -325,6 +356,13 @@ def main(argv=None) -> int:
         bench_accuracy.run(args.rig, Path(args.work), None, lambda m: print(m, file=sys.stderr))
     rows = []
     with tempfile.TemporaryDirectory() as cold:
+        if args.rows == "ros2":
+            _run_mode(args, "warm-up", 30.0, Path(cold), 1.0, 1.0)  # fills the numba cache
+            workers, threads = args.layout
+            for ros2 in (False, True, False, True):  # interleaved: a slow spell of the host hits both
+                rows.append(_run_mode(args, "30fps", 30.0, Path(cold), args.seconds, args.warmup, workers,
+                                      threads, ros2=ros2))
+            return _report(args, rows)
         if args.rows == "default":
             _run_mode(args, "warm-up", 30.0, Path(cold), 1.0, 1.0)  # fills the numba cache
             workers, threads = args.layout

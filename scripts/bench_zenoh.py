@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Cost of the Zenoh output: wire encode/decode, put, loopback latency, close.
+"""Cost of the Zenoh output: wire encode/decode, the ROS 2 PointCloud2 encoder, put, loopback latency, close.
 
 Two peer sessions on tcp/127.0.0.1 in one process (multicast scouting off),
 as the tests use them. Prints medians (and p99 for latency); ``--json`` for a
@@ -22,7 +22,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "daemon"))
+from prismdepth.formats.ros2 import pointcloud2_of  # noqa: E402
 from prismdepth.formats.wire import PointsMessage, decode_points, encode_points  # noqa: E402
+from prismdepth.runtime.ros2 import encode_attachment as ros2_attachment  # noqa: E402
 from prismdepth.runtime.outlet import Outlet, ZenohSettings, open_session  # noqa: E402
 
 
@@ -51,6 +53,12 @@ def main(argv=None) -> int:
     r["encode_us"] = _median_us(lambda: encode_points(msg), args.runs)
     r["decode_us"] = _median_us(lambda: decode_points(payload), args.runs)
     r["decode_and_copy_z_us"] = _median_us(lambda: decode_points(payload).z_mm.copy(), args.runs)
+    # The ROS 2 side's extra work per fused message ([ros2] enabled): the PointCloud2 CDR and its attachment.
+    r["ros2_pointcloud2_bytes"] = len(pointcloud2_of(msg, time.time_ns(), "prismdepth_optical_frame"))
+    r["ros2_encode_us"] = _median_us(lambda: pointcloud2_of(msg, time.time_ns(), "prismdepth_optical_frame"),
+                                     args.runs)
+    r["ros2_attachment_us"] = _median_us(lambda: ros2_attachment(1, time.time_ns(), bytes(16)), args.runs)
+    r["ros2_encode_over_wire_encode"] = round(r["ros2_encode_us"] / r["encode_us"], 2)
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -94,9 +102,11 @@ def main(argv=None) -> int:
         print(json.dumps(r, indent=2))
     else:
         print(f"{n} points, {len(payload)} bytes per message (medians of {args.runs})")
-        for k in ("encode_us", "decode_us", "decode_and_copy_z_us", "put_no_subscriber_us", "put_with_subscriber_us",
-                  "wants_points_us"):
+        for k in ("encode_us", "decode_us", "decode_and_copy_z_us", "ros2_encode_us", "ros2_attachment_us",
+                  "put_no_subscriber_us", "put_with_subscriber_us", "wants_points_us"):
             print(f"  {k:<26} {r[k]:9.1f} us")
+        print(f"  PointCloud2                {r['ros2_pointcloud2_bytes']} bytes, encode "
+              f"{r['ros2_encode_over_wire_encode']:.2f}x the wire format's")
         lat = r["latency_put_to_callback_ms"]
         print(f"  latency put -> callback    p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms "
               f"({r['received']}/{args.runs} received)")

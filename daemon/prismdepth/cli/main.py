@@ -14,6 +14,7 @@ Subcommands::
     prismdepth config   default | check FILE
     prismdepth echo     [--connect EP] [--listen EP] [--device NAME|*] [--duration S] [--count N] [--json]
     prismdepth snapshot --out depth.png [--connect EP] [--device NAME] [--size WxH] [--z-range MIN:MAX]
+    prismdepth view     [--connect EP] [--device NAME|*] [--port 8765]   (Foxglove live view)
     prismdepth record   --out FILE.mcap [--connect EP] [--device NAME|*] [--duration S]   (MCAP, ros2 profile)
 
 ``RIG`` and ``SCENE`` are files (TOML or JSON) or the names of packaged ones
@@ -245,6 +246,13 @@ def _parser() -> argparse.ArgumentParser:
     rc.add_argument("--duration", type=_positive_float, metavar="SECONDS", help="stop after this long (else Ctrl-C)")
     rc.add_argument("--frame-id", default="prismdepth_optical_frame",
                     help="header.frame_id of the clouds (default: %(default)s, as [ros2] frame_id)")
+    vw = sub.add_parser("view", parents=[zc], help="serve a daemon's points and status to Foxglove (WebSocket)")
+    vw.add_argument("--device", default="*", help="device name, or * for every device (default)")
+    vw.add_argument("--port", type=int, default=8765, help="WebSocket port (default %(default)s; 0: any free one)")
+    vw.add_argument("--host", default="127.0.0.1",
+                    help="address to serve on (default %(default)s; 0.0.0.0 for other hosts)")
+    vw.add_argument("--duration", type=_positive_float, metavar="SECONDS", help="stop after this long (else Ctrl-C)")
+    vw.add_argument("--frame-id", default="prismdepth_optical_frame", help="frame of the clouds (default: %(default)s)")
     return parser
 
 
@@ -491,13 +499,21 @@ def _cmd_record(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_view(args: argparse.Namespace) -> int:
+    from .view import view
+
+    view(_zenoh_settings(args), device=args.device, port=args.port, host=args.host, frame_id=args.frame_id,
+         duration_s=args.duration)
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``prismdepth`` command; returns the exit status."""
     args = _parser().parse_args(argv)
     handlers = {"design": _cmd_design, "simulate": _cmd_simulate, "render": _cmd_render,
                 "calibrate": _cmd_calibrate, "depth": _cmd_depth, "score": _cmd_score,
                 "run": _cmd_run, "config": _cmd_config, "echo": _cmd_echo, "snapshot": _cmd_snapshot,
-                "record": _cmd_record}
+                "record": _cmd_record, "view": _cmd_view}
     try:
         return handlers[args.command](args)
     except (PrismDepthError, RuntimeError) as exc:
