@@ -461,26 +461,22 @@ class Daemon:
         hold, must not stop the points (the run would exit, systemd restart it, and it would fail the
         same way again).
         """
-        try:
-            self._parts.outlet.put_status(self.status())
-        except Exception as exc:  # noqa: BLE001
-            self.status_errors += 1
-            if now - self._status_error_logged >= 60.0:
-                self._status_error_logged = now
-                log.exception("the status message could not be built or sent (%d time(s) so far); the points "
-                              "go on: %s", self.status_errors, exc)
+        self._never_fatal(now, "the status message", lambda: self._parts.outlet.put_status(self.status()))
 
     def _publish_diagnostics(self, now: float) -> None:
         """ROS 2's /diagnostics: the pipeline's counters (and the CPU temperature); never fatal, like the status."""
+        self._never_fatal(now, "the ROS 2 diagnostics", lambda: self._parts.outlet.put_diagnostics(
+            {**self._parts.pipeline.status(), "cpu_temperature_c": read_cpu_temperature_c()}))
+
+    def _never_fatal(self, now: float, what: str, publish: Callable[[], Any]) -> None:
         try:
-            self._parts.outlet.put_diagnostics({**self._parts.pipeline.status(),
-                                                "cpu_temperature_c": read_cpu_temperature_c()})
+            publish()
         except Exception as exc:  # noqa: BLE001
             self.status_errors += 1
             if now - self._status_error_logged >= 60.0:
                 self._status_error_logged = now
-                log.exception("the ROS 2 diagnostics could not be built or sent (%d status error(s) so far); the "
-                              "points go on: %s", self.status_errors, exc)
+                log.exception("%s could not be built or sent (%d status error(s) so far); the points go on: %s",
+                              what, self.status_errors, exc)
 
     def run(self) -> int:
         """Run until stopped; the exit status (0: stopped or done, 1: the pipeline failed).
