@@ -59,6 +59,12 @@ def main(argv=None) -> int:
                                      args.runs)
     r["ros2_attachment_us"] = _median_us(lambda: ros2_attachment(1, time.time_ns(), bytes(16)), args.runs)
     r["ros2_encode_over_wire_encode"] = round(r["ros2_encode_us"] / r["encode_us"], 2)
+    # A band image for aiming the rig ([pipeline] image_interval_s): one 1640x1232 frame, its channel, 4x down, JPEG.
+    from prismdepth.runtime.pipeline import band_image_jpeg
+
+    frame = (rng.random((1232, 1640, 3)) * 60 + np.linspace(0, 150, 1640)[None, :, None]).astype(np.uint8)
+    r["band_image_bytes"] = len(band_image_jpeg(frame, "green"))
+    r["band_image_us"] = _median_us(lambda: band_image_jpeg(frame, "green"), max(20, args.runs // 10))
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -107,6 +113,7 @@ def main(argv=None) -> int:
             print(f"  {k:<26} {r[k]:9.1f} us")
         print(f"  PointCloud2                {r['ros2_pointcloud2_bytes']} bytes, encode "
               f"{r['ros2_encode_over_wire_encode']:.2f}x the wire format's")
+        print(f"  band image (1640x1232 in)  {r['band_image_us']:9.1f} us, {r['band_image_bytes']} bytes JPEG")
         lat = r["latency_put_to_callback_ms"]
         print(f"  latency put -> callback    p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms "
               f"({r['received']}/{args.runs} received)")

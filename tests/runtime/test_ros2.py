@@ -18,6 +18,7 @@ import threading
 import time
 import zlib
 
+import cv2
 import numpy as np
 import pytest
 import zenoh
@@ -26,7 +27,7 @@ from rosbags.typesys import Stores, get_typestore
 from helpers import wait_for
 from prismdepth.errors import ConfigError
 from prismdepth.formats import ros2 as msgs
-from prismdepth.formats.wire import PointsMessage
+from prismdepth.formats.wire import PointsMessage, decode_attachment
 from prismdepth.runtime import ros2
 from prismdepth.runtime.config import load_config, parse_config
 from prismdepth.runtime.outlet import Outlet, ZenohSettings, open_session
@@ -266,6 +267,8 @@ dir = "{tables}"
 [zenoh]
 listen = ["tcp/127.0.0.1:{port}"]
 multicast_scouting = false
+[pipeline]
+image_interval_s = 0.5
 [ros2]
 enabled = true
 frame_id = "rig_optical"
@@ -287,12 +290,16 @@ def test_the_daemon_end_to_end_on_the_exact_key_with_tokens_gone_after_sigterm(s
     peer = None
     try:
         peer = _connect(port, proc, tmp_path)
-        tokens, points, diags = Inbox(), Inbox(), Inbox()
+        tokens, points, diags, images = Inbox(), Inbox(), Inbox(), Inbox()
         watch = peer.liveliness().declare_subscriber(f"@ros2_lv/{domain}/**", tokens, history=True)
         subs = [peer.declare_subscriber(key, points),
                 peer.declare_subscriber(f"{domain}/diagnostics/{msgs.DIAGNOSTIC_ARRAY_DDS}/"
-                                        f"{msgs.DIAGNOSTIC_ARRAY_RIHS01}", diags)]
-        assert wait_for(lambda: len(points) >= 6 and len(diags) >= 2, 180), (tmp_path / "daemon.log").read_text()
+                                        f"{msgs.DIAGNOSTIC_ARRAY_RIHS01}", diags),
+                # the band images for aiming the rig ([pipeline] image_interval_s), on the daemon's own keys
+                peer.declare_subscriber(f"prismdepth/{device}/image/*", images)]
+        bands_seen = lambda: len({str(i.key_expr) for i in images.samples})  # noqa: E731
+        assert wait_for(lambda: len(points) >= 6 and len(diags) >= 2 and bands_seen() == 3, 180), \
+            (tmp_path / "daemon.log").read_text()
         with points.lock:
             got = list(points.samples)
         assert _check_attachments(got, time.time_ns()) == list(range(1, len(got) + 1))
@@ -303,6 +310,11 @@ def test_the_daemon_end_to_end_on_the_exact_key_with_tokens_gone_after_sigterm(s
         assert abs(cloud.header.stamp.sec - time.time()) < 60
         arr = TYPESTORE.deserialize_cdr(diags.samples[-1].payload.to_bytes(), msgs.DIAGNOSTIC_ARRAY)
         assert float(dict((kv.key, kv.value) for kv in arr.status[0].values)["frames_per_s"]) > 0
+        for sample in images.samples[:3]:
+            image = cv2.imdecode(np.frombuffer(sample.payload.to_bytes(), np.uint8), cv2.IMREAD_UNCHANGED)
+            assert image.shape == (616 // 4, 820 // 4) and image.max() > 50  # the band's channel, a quarter a side
+            seq, t_ns, band = decode_attachment(sample.attachment.to_bytes())
+            assert str(sample.key_expr).endswith(f"/image/{band}") and 0 < time.monotonic_ns() - t_ns < 120 * 10**9
         live = {str(t.key_expr) for t in tokens.samples if t.kind == zenoh.SampleKind.PUT}
         assert {parse_token(k)["kind"] for k in live} == {"NN", "MP"} and len(live) == 3
         proc.send_signal(signal.SIGTERM)

@@ -56,7 +56,7 @@ def record(settings: ZenohSettings, out: str | Path, *, device: str = "*", durat
                 if got.device not in channels:
                     channels[got.device] = w.register_channel(f"/prismdepth/{ros_device_name(got.device)}/points",
                                                               "cdr", cloud_schema)
-                data = pointcloud2_of(got.value, stamp_ns(got.value, clock, got.unix_ns), frame_id)
+                data = pointcloud2_of(got.value, stamp_ns(got.value.t_ns, clock, got.unix_ns), frame_id)
                 channel, counts["points"] = channels[got.device], counts["points"] + 1
                 seq = counts["points"]
             else:

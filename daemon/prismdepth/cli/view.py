@@ -5,8 +5,11 @@ in it: the daemon's process stays free of the SDK. Each fused message is served
 as ``sensor_msgs/msg/PointCloud2`` (message encoding ``cdr``, schema ``ros2msg``,
 the very bytes of the daemon's ``[ros2]`` output, built by
 :func:`prismdepth.formats.ros2.pointcloud2_of`) on ``/prismdepth/<device>/points``,
-and each status message as JSON on ``/prismdepth/<device>/status``. In
-Foxglove's 3D panel, colour the cloud by ``z`` (depth) or ``sigma``.
+each status message as JSON on ``/prismdepth/<device>/status``, and the band
+images a daemon with ``[pipeline] image_interval_s`` publishes (downsampled JPEG,
+for aiming the rig) as ``foxglove.CompressedImage`` on
+``/prismdepth/<device>/image/<band>``. In Foxglove's 3D panel, colour the cloud by
+``z`` (depth) or ``sigma``; an Image panel shows a band.
 
 Open Foxglove, "Open connection", Foxglove WebSocket, ``ws://<host>:8765``.
 Needs ``foxglove-sdk`` (``pip install 'prismdepth[view]'``).
@@ -16,6 +19,7 @@ from __future__ import annotations
 
 import sys
 import threading
+from typing import Any
 
 from ..errors import PrismDepthError
 from ..formats.ros2 import POINTCLOUD2, POINTCLOUD2_MSGDEF, pointcloud2_of
@@ -32,6 +36,8 @@ def view(settings: ZenohSettings, *, device: str = "*", port: int = 8765, host: 
     """Serve until ``duration_s`` or Ctrl-C; returns the counts of messages served and the port."""
     try:
         import foxglove
+        from foxglove.channels import CompressedImageChannel
+        from foxglove.messages import CompressedImage, Timestamp
     except ImportError:
         raise PrismDepthError("prismdepth view needs foxglove-sdk: pip install 'prismdepth[view]'") from None
     if not 0 <= port <= 65535:
@@ -44,18 +50,26 @@ def view(settings: ZenohSettings, *, device: str = "*", port: int = 8765, host: 
     schema = foxglove.Schema(name=POINTCLOUD2, encoding="ros2msg", data=POINTCLOUD2_MSGDEF.encode())
     clouds: dict[str, foxglove.Channel] = {}
     statuses: dict[str, foxglove.Channel] = {}
-    counts = {"points": 0, "status": 0, "port": server.port}
+    images: dict[tuple[str, str], Any] = {}
+    counts = {"points": 0, "status": 0, "image": 0, "port": server.port}
     print(f"# Foxglove: open ws://{host}:{server.port}", file=sys.stderr, flush=True)
     clock = ClockMap()
     try:
-        for got in receive(settings, device=device, duration_s=duration_s, ready=ready):
+        for got in receive(settings, device=device, duration_s=duration_s, ready=ready, images=True):
             name = ros_device_name(got.device)
             if got.kind == "points":
                 if name not in clouds:
                     clouds[name] = foxglove.Channel(f"/prismdepth/{name}/points", schema=schema,
                                                     message_encoding="cdr")
-                clouds[name].log(pointcloud2_of(got.value, stamp_ns(got.value, clock, got.unix_ns), frame_id),
+                clouds[name].log(pointcloud2_of(got.value, stamp_ns(got.value.t_ns, clock, got.unix_ns), frame_id),
                                  log_time=got.unix_ns)
+            elif got.kind == "image":
+                band = got.value["band"]
+                if (name, band) not in images:
+                    images[name, band] = CompressedImageChannel(f"/prismdepth/{name}/image/{band}")
+                sec, nsec = divmod(stamp_ns(got.value["t_ns"], clock, got.unix_ns), 10**9)
+                images[name, band].log(CompressedImage(timestamp=Timestamp(sec, nsec), frame_id=frame_id,
+                                                       data=got.value["jpeg"], format="jpeg"), log_time=got.unix_ns)
             else:
                 if name not in statuses:
                     statuses[name] = foxglove.Channel(f"/prismdepth/{name}/status", message_encoding="json")

@@ -118,6 +118,7 @@ class PipelineSection:
     publish_nearest: bool = _key(False)
     nearest_band_mm: float = _key(150.0, min=1.0, max=10_000.0)
     skip_without_subscribers: bool = _key(True)
+    image_interval_s: float = _key(0.0, min=0.0, max=3600.0)  # 0: no band images on image/<band>
 
 
 @dataclass(frozen=True)

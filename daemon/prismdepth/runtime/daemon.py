@@ -365,7 +365,9 @@ class Daemon:
                                       fuse_threads=cfg.pipeline.fuse_threads,
                                       nearest_band_mm=cfg.pipeline.nearest_band_mm if cfg.pipeline.publish_nearest
                                       else None,
-                                      heartbeat=self._heartbeat, cache=cache, first_seq=first_seq)
+                                      heartbeat=self._heartbeat, cache=cache, first_seq=first_seq,
+                                      image_interval_ns=int(cfg.pipeline.image_interval_s * 1e9)
+                                      if cfg.pipeline.image_interval_s > 0 else None)
             self._check_stop("starting the pipeline")
             if parts.leds is not None:
                 parts.scheduler.start()  # lights the first band; switches once frames show the timing

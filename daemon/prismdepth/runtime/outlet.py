@@ -11,6 +11,7 @@ key                kind        what
 ``status``         publisher   periodic JSON (counters, rates, latency, temperature)
 ``info``           queryable   JSON: tables metadata, effective config, version, keys
 ``alive``          liveliness  present while the daemon runs
+``image/<band>``   publisher   a band frame, downsampled, JPEG (only with ``publish_images``)
 =================  ==========  ==================================================
 
 With ``ZenohSettings.ros2`` (``[ros2] enabled``) the outlet also publishes for
@@ -65,6 +66,9 @@ _SUFFIXES = ("points", "status", "info", "alive", "nearest")
 _NEAREST = "nearest"
 
 
+_IMAGE_ENCODING = zenoh.Encoding.IMAGE_JPEG
+
+
 #: The ROS 2 points key's entry among the matching states.
 _ROS2_POINTS = "ros2:points"
 
@@ -101,6 +105,7 @@ class ZenohSettings:
     multicast_scouting: bool | None = None
     publish_nearest: bool = False
     ros2: _ros2.Ros2Settings | None = None  #: publish for ROS 2 over rmw_zenoh too (None: not)
+    publish_images: bool = False  #: declare image/<band> ([pipeline] image_interval_s > 0)
 
 
 def _check_chunks(what: str, text: str, *, wildcard: bool = False) -> None:
@@ -139,11 +144,12 @@ class Keys:
 
     def points(self, band: str | None = None) -> str:
         """``.../points`` (fused) or ``.../points/<band>``."""
-        if band is None:
-            return f"{self.base}/points"
+        return f"{self.base}/points" if band is None else self._band_key("points", band, " or None (fused)")
+
+    def _band_key(self, kind: str, band: str, also: str = "") -> str:
         if band not in BANDS:
-            raise ValueError(f"band: expected one of {', '.join(BANDS)} or None (fused), found {band!r}")
-        return f"{self.base}/points/{band}"
+            raise ValueError(f"band: expected one of {', '.join(BANDS)}{also}, found {band!r}")
+        return f"{self.base}/{kind}/{band}"
 
     @property
     def all_points(self) -> str:
@@ -157,6 +163,14 @@ class Keys:
     @property
     def info(self) -> str:
         return f"{self.base}/info"
+
+    def image(self, band: str) -> str:
+        """``.../image/<band>``: that band's frames, downsampled, as JPEG."""
+        return self._band_key("image", band)
+
+    @property
+    def all_images(self) -> str:
+        return f"{self.base}/image/*"
 
     @property
     def alive(self) -> str:
@@ -182,7 +196,7 @@ class Keys:
         key = str(key)
         chunks = key.split("/")
         prefix = self.prefix.split("/")
-        tail = 2 if len(chunks) >= 2 and chunks[-2] == "points" and chunks[-1] in BANDS else 1
+        tail = 2 if len(chunks) >= 2 and chunks[-2] in ("points", "image") and chunks[-1] in BANDS else 1
         if (chunks[:len(prefix)] != prefix or len(chunks) < len(prefix) + 1 + tail
                 or (tail == 1 and chunks[-1] not in _SUFFIXES)):
             raise ValueError(f"key {key!r}: expected {self.prefix}/<device>/<suffix> with a suffix of "
@@ -326,6 +340,14 @@ class Outlet:
                                                               congestion_control=zenoh.CongestionControl.DROP)
                 self._declared.append(self._nearest_pub)
                 self._watch_matching(_NEAREST, self._nearest_pub)
+            self._image_pubs: dict[str, zenoh.Publisher] = {}
+            for band in BANDS if settings.publish_images else ():
+                pub = session.declare_publisher(self.keys.image(band), encoding=_IMAGE_ENCODING,
+                                                congestion_control=zenoh.CongestionControl.DROP)
+                self._declared.append(pub)
+                self._image_pubs[band] = pub
+                self._watch_matching(f"image:{band}", pub)
+            self.images_sent = 0
             self._ros2_pubs: dict[str, _Ros2Publisher] = {}
             self.ros2_tokens: list[str] = []
             if settings.ros2 is not None:
@@ -450,6 +472,24 @@ class Outlet:
             return False
         return not self.settings.skip_without_subscribers or self._refresh_matching(_NEAREST)
 
+    def wants_image(self, band: str) -> bool:
+        """Whether a band image is worth encoding: ``publish_images`` on, and a subscriber or no skipping."""
+        if self._closed or band not in self._image_pubs:
+            return False
+        return not self.settings.skip_without_subscribers or self._refresh_matching(f"image:{band}")
+
+    def put_image(self, band: str, seq: int, t_ns: int, jpeg: bytes) -> bool:
+        """Publish a band frame's JPEG on ``image/<band>``, with the points' 17-byte attachment (seq, t_ns, band)."""
+        pub = self._image_pubs.get(band)
+        if pub is None:
+            raise ValueError(f"put_image: no key for band {band!r}: publish_images is off for {self.keys.base}")
+        with self._lock:
+            if not self._put_locked(pub, jpeg, attachment=encode_attachment(seq, t_ns, band)):
+                return False
+            self.images_sent += 1
+            self.bytes_sent += len(jpeg)
+        return True
+
     def put_points(self, msg: PointsMessage, band: str | None = None) -> bool:
         """Publish ``msg`` on ``points`` (``band`` None) or ``points/<band>``; True if it was handed to Zenoh.
 
@@ -541,7 +581,8 @@ class Outlet:
         return {"points_sent": {name.get(b, b): n for b, n in self._sent.items()},
                 "subscribed": {name.get(b, b): self._matching.get(b, False) for b in self._pubs},
                 "bytes_sent": self.bytes_sent, "status_sent": self.status_sent, "put_errors": self.put_errors,
-                "info_queries": self.info_queries, "last_error": self.last_error, "ros2": self._ros2_stats()}
+                "info_queries": self.info_queries, "last_error": self.last_error, "images_sent": self.images_sent,
+                "ros2": self._ros2_stats()}
 
     def _ros2_stats(self) -> dict[str, Any] | None:
         if not self._ros2_pubs:

@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
 
 import numpy as np
+from numpy.typing import NDArray
 
 from ..depth._threads import release_scratch
 from ..depth.band import BandResult, depth_band
@@ -45,11 +46,11 @@ from ..depth.cycle import fuse_results
 from ..depth.fuse import FusedPoints
 from ..depth.nearest import nearest_object
 from ..depth.params import DepthParams
-from ..formats.bands import BANDS
+from ..formats.bands import BANDS, CHANNEL
 from ..formats.tables import Tables
 from ..formats.wire import PointsMessage
 
-__all__ = ["Pipeline", "PipelineStats", "Outlet", "band_message", "fused_message", "warm_up"]
+__all__ = ["Pipeline", "PipelineStats", "Outlet", "band_message", "fused_message", "band_image_jpeg", "warm_up"]
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +63,10 @@ class Outlet(Protocol):
     def put_nearest(self, nearest: dict) -> None: ...  # only called with nearest_band_mm set
 
     def wants_nearest(self) -> bool: ...  # only called with nearest_band_mm set
+
+    def wants_image(self, band: str) -> bool: ...  # only called with image_interval_ns set
+
+    def put_image(self, band: str, seq: int, t_ns: int, jpeg: bytes) -> bool: ...  # likewise
 
 
 class _DropOldestQueue:
@@ -192,12 +197,36 @@ class PipelineStats:
     worker_errors: int = 0
     fused_out: int = 0
     points_out: int = 0
+    images_out: int = 0
     last_error: str | None = None
 
 
 def _message(seq: int, t_ns: int, band: str | None, u, v, xyz, n_bands, sigma) -> PointsMessage:
     return PointsMessage(seq=seq, t_ns=t_ns, band=band, u=u, v=v, x_mm=xyz[:, 0], y_mm=xyz[:, 1], z_mm=xyz[:, 2],
                          n_bands=n_bands, sigma_mm=sigma)  # PointsMessage converts to the wire dtypes
+
+
+#: How much a published band image is reduced, per side: 1640x1232 becomes 410x308, enough to aim the rig.
+IMAGE_DOWNSAMPLE = 4
+#: Its JPEG quality (OpenCV's 0..100).
+IMAGE_JPEG_QUALITY = 80
+
+
+def band_image_jpeg(image: NDArray[np.uint8], band: str) -> bytes:
+    """One band frame for a person to look at: its band's colour channel, downsampled, as greyscale JPEG.
+
+    The scene is lit by that band's LED alone, so the other channels hold little;
+    one channel is a third of the data.
+    """
+    import cv2
+
+    h, w = image.shape[:2]
+    small = cv2.resize(np.ascontiguousarray(image[..., CHANNEL[band]]),
+                       (max(1, w // IMAGE_DOWNSAMPLE), max(1, h // IMAGE_DOWNSAMPLE)), interpolation=cv2.INTER_AREA)
+    ok, jpeg = cv2.imencode(".jpg", small, [cv2.IMWRITE_JPEG_QUALITY, IMAGE_JPEG_QUALITY])
+    if not ok:
+        raise RuntimeError(f"OpenCV could not encode the {band} frame as JPEG")
+    return jpeg.tobytes()
 
 
 def band_message(seq: int, t_ns: int, band: str, r: BandResult) -> PointsMessage:
@@ -244,7 +273,7 @@ class Pipeline:
                  max_cycle_ns: int = 200_000_000, publish_bands: bool = False, paced: bool = False,
                  frame_threads: int = 0, fuse_threads: int = 0, nearest_band_mm: float | None = None,
                  heartbeat: Callable[[], None] | None = None, clock: Callable[[], int] = time.monotonic_ns,
-                 cache: dict | None = None, first_seq: int = 0):
+                 cache: dict | None = None, first_seq: int = 0, image_interval_ns: int | None = None):
         missing = [b for b in bands if b not in tables.bands]
         if missing:
             raise ValueError(f"the tables hold no {', '.join(missing)} band; the band order needs {list(bands)}")
@@ -260,6 +289,10 @@ class Pipeline:
         self.fuse_threads = fuse_threads
         #: publish the nearest object of every fused message (None: off), within the calibrated z range
         self.nearest_band_mm = nearest_band_mm
+        #: publish each band's image, downsampled, at most this often (None: never)
+        self.image_interval_ns = image_interval_ns
+        self._image_due_ns = {b: 0 for b in bands}
+        self._image_lock = threading.Lock()
         z = tables.meta.get("z_mm", {})
         self._nearest_z_mm = (z.get("min"), z.get("max"))
         self.heartbeat = heartbeat or (lambda: None)
@@ -492,6 +525,23 @@ class Pipeline:
 
     def _wanted(self, band: str | None) -> bool:
         """Whether a frame of ``band`` (None: of any band) feeds something a subscriber (or no-skip) wants."""
+        return self._points_wanted(band) or (band is not None and self._image_due(band))
+
+    def _image_due(self, band: str) -> bool:
+        return (self.image_interval_ns is not None and self.clock() >= self._image_due_ns[band]
+                and self.outlet.wants_image(band))
+
+    def _put_image(self, frame, band: str) -> None:
+        with self._image_lock:  # two workers on two frames of one band: one image
+            now = self.clock()
+            if now < self._image_due_ns[band]:
+                return
+            self._image_due_ns[band] = now + self.image_interval_ns
+        if self.outlet.put_image(band, frame.seq, frame.t_ns, band_image_jpeg(frame.image, band)):
+            with self._fuse_lock:
+                self.stats.images_out += 1
+
+    def _points_wanted(self, band: str | None) -> bool:
         o = self.outlet
         if o.wants_points(None) or (self.nearest_band_mm is not None and o.wants_nearest()):
             return True
@@ -529,6 +579,11 @@ class Pipeline:
     def _work(self, frame, band: str, t_read_ns: int) -> None:
         st = self.stats
         self.queue_wait_ms.add((self.clock() - t_read_ns) / 1e6)
+        if self._image_due(band):
+            self._put_image(frame, band)
+            if not self._points_wanted(band):
+                self._last_done_ns = time.monotonic_ns()  # a frame finished: not a stall
+                return  # queued for its image alone
         t0 = time.perf_counter()
         # frame_threads 0: two threads while no other worker is busy (a lone frame takes the idle core),
         # else one (two frames in flight already use both; more threads would only contend).
@@ -605,6 +660,7 @@ class Pipeline:
             "band_points": dict(st.band_points),
             "fused_out": st.fused_out,
             "points_out": st.points_out,
+            "images_out": st.images_out,
             "dropped_queue": self._queue.dropped,
             "queued": len(self._queue),
             "skipped_no_subscriber": st.skipped_no_subscriber,

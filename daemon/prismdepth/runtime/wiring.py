@@ -112,7 +112,7 @@ def zenoh_settings(cfg: DaemonConfig):
                          publish_bands=cfg.pipeline.publish_bands,
                          skip_without_subscribers=cfg.pipeline.skip_without_subscribers,
                          multicast_scouting=z.multicast_scouting, publish_nearest=cfg.pipeline.publish_nearest,
-                         ros2=ros2)
+                         ros2=ros2, publish_images=cfg.pipeline.image_interval_s > 0)
 
 
 def check_config_fits(cfg: DaemonConfig, tables: Tables) -> None:
