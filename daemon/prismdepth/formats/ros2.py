@@ -14,7 +14,7 @@ decoder.
 The type hashes are REP 2011's RIHS01 (the SHA-256 of the type description),
 as ``rosidl`` generates them for Jazzy and later; rmw_zenoh puts them in every
 key expression, so a wrong one means silence. They are constants here and
-``tests/formats/test_ros2.py`` checks them against ``rosbags``' ``hash_rihs01``
+``tests/formats/test_ros2_cdr.py`` checks them against ``rosbags``' ``hash_rihs01``
 (which also gives ``std_msgs/msg/String`` the hash that rmw_zenoh's design
 document shows). The ``*_MSGDEF`` texts are the ``ros2msg`` schemas MCAP files
 carry (the same test compares them with ``rosbags``' ``generate_msgdef``).
