@@ -306,6 +306,19 @@ def _run_mode(args, name: str, fps: float, numba_cache: Path, seconds: float, wa
     }
 
 
+def _ros2_summary(rows: list[dict]) -> dict:
+    """The ``--rows ros2`` rows as medians with [ros2] off and on, and on / off."""
+    def figure(row: dict, name: str) -> float:
+        return row["latency_receipt_ms"]["p99"] if name == "latency_receipt_p99_ms" else row[name]
+
+    out: dict = {"mode": "ros2 off/on medians"}
+    for name in ("band_frames_per_s", "fused_per_s", "dropped_queue", "latency_receipt_p99_ms"):
+        off = float(np.median([figure(r, name) for r in rows if not r["ros2"]]))
+        on = float(np.median([figure(r, name) for r in rows if r["ros2"]]))
+        out[name] = {"off": round(off, 2), "on": round(on, 2), "on/off": round(on / off, 3) if off else None}
+    return out
+
+
 def _layout(text: str) -> tuple[int, int]:
     """``--layout``: "2x1" -> (2, 1)."""
     try:
@@ -362,6 +375,7 @@ def main(argv=None) -> int:
             for ros2 in (False, True, False, True):  # interleaved: a slow spell of the host hits both
                 rows.append(_run_mode(args, "30fps", 30.0, Path(cold), args.seconds, args.warmup, workers,
                                       threads, ros2=ros2))
+            rows.append(_ros2_summary(rows))
             return _report(args, rows)
         if args.rows == "default":
             _run_mode(args, "warm-up", 30.0, Path(cold), 1.0, 1.0)  # fills the numba cache
