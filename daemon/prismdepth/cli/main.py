@@ -15,6 +15,8 @@ Subcommands::
     prismdepth warm     [--config FILE] [--tables DIR]   (fill numba's cache, as install-pi.sh does)
     prismdepth echo     [--connect EP] [--listen EP] [--device NAME|*] [--duration S] [--count N] [--json]
     prismdepth snapshot --out depth.png [--connect EP] [--device NAME] [--size WxH] [--z-range MIN:MAX]
+    prismdepth view     [--connect EP] [--device NAME|*] [--port 8765]   (Foxglove live view)
+    prismdepth record   --out FILE.mcap [--connect EP] [--device NAME|*] [--duration S]   (MCAP, ros2 profile)
 
 ``RIG`` and ``SCENE`` are files (TOML or JSON) or the names of packaged ones
 (``default``). Errors print one clear line and exit with status 2; set
@@ -185,7 +187,8 @@ def _parser() -> argparse.ArgumentParser:
     dp = sub.add_parser("depth", help="3-D points from the R/G/B cycles of a scene capture set")
     dp.add_argument("--tables", required=True, help="table directory written by prismdepth calibrate")
     dp.add_argument("--captures", required=True, help="scene capture set (frames with seq)")
-    dp.add_argument("--out", required=True, help="output .npz (its format: daemon/docs/formats.md)")
+    dp.add_argument("--out", required=True, help="output .npz, or .ply for a binary PLY cloud of every cycle "
+                    "(x, y, z, sigma in mm, n_bands, seq; formats: daemon/docs/formats.md)")
     dp.add_argument("--lookup", choices=("dense", "paper"), default="dense",
                     help="dense table (default) or the paper's 8-sample lookup in C_P")
     dp.add_argument("--method", help="depth method (default model-free-LOOKUP): virtual-stereo-sgbm[+prefilter]"
@@ -242,6 +245,19 @@ def _parser() -> argparse.ArgumentParser:
     sn.add_argument("--z-range", metavar="MIN:MAX", help="depth of the colour scale's ends, mm "
                     "(default: the tables' calibrated range)")
     sn.add_argument("--timeout", type=_positive_float, default=5.0, help="seconds to wait for points (default 5)")
+    rc = sub.add_parser("record", parents=[zc], help="record a daemon's points and status as MCAP (ros2 profile)")
+    rc.add_argument("--out", required=True, help="MCAP file to write (FILE.mcap)")
+    rc.add_argument("--device", default="*", help="device name, or * for every device (default)")
+    rc.add_argument("--duration", type=_positive_float, metavar="SECONDS", help="stop after this long (else Ctrl-C)")
+    rc.add_argument("--frame-id", default="prismdepth_optical_frame",
+                    help="header.frame_id of the clouds (default: %(default)s, as [ros2] frame_id)")
+    vw = sub.add_parser("view", parents=[zc], help="serve a daemon's points and status to Foxglove (WebSocket)")
+    vw.add_argument("--device", default="*", help="device name, or * for every device (default)")
+    vw.add_argument("--port", type=int, default=8765, help="WebSocket port (default %(default)s; 0: any free one)")
+    vw.add_argument("--host", default="127.0.0.1",
+                    help="address to serve on (default %(default)s; 0.0.0.0 for other hosts)")
+    vw.add_argument("--duration", type=_positive_float, metavar="SECONDS", help="stop after this long (else Ctrl-C)")
+    vw.add_argument("--frame-id", default="prismdepth_optical_frame", help="frame of the clouds (default: %(default)s)")
     return parser
 
 
@@ -326,6 +342,9 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 def _cmd_depth(args: argparse.Namespace) -> int:
     from ..baselines.methods import depth_capture_set
 
+    if args.nearest and str(args.out).lower().endswith(".ply"):
+        raise PrismDepthError(f"--nearest reads the depth file back as .npz, found --out {args.out}; write "
+                              "FILE.npz for --nearest, or leave --nearest out for the PLY")
     summary = depth_capture_set(args.method or f"model-free-{args.lookup}", args.tables, args.captures, args.out,
                                 correct=args.correct)
     per_band = f", per band {summary['per_band']}" if summary.get("per_band") else ""
@@ -492,12 +511,28 @@ def _cmd_snapshot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_record(args: argparse.Namespace) -> int:
+    from .record import record
+
+    record(_zenoh_settings(args), args.out, device=args.device, duration_s=args.duration, frame_id=args.frame_id)
+    return 0
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    from .view import view
+
+    view(_zenoh_settings(args), device=args.device, port=args.port, host=args.host, frame_id=args.frame_id,
+         duration_s=args.duration)
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``prismdepth`` command; returns the exit status."""
     args = _parser().parse_args(argv)
     handlers = {"design": _cmd_design, "simulate": _cmd_simulate, "render": _cmd_render,
                 "calibrate": _cmd_calibrate, "depth": _cmd_depth, "score": _cmd_score,
-                "run": _cmd_run, "config": _cmd_config, "warm": _cmd_warm, "echo": _cmd_echo, "snapshot": _cmd_snapshot}
+                "run": _cmd_run, "config": _cmd_config, "warm": _cmd_warm, "echo": _cmd_echo,
+                "snapshot": _cmd_snapshot, "record": _cmd_record, "view": _cmd_view}
     try:
         return handlers[args.command](args)
     except (PrismDepthError, RuntimeError) as exc:
