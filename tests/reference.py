@@ -237,7 +237,21 @@ def nearest_distances_reference(p):
     p = np.asarray(p, dtype=np.float64)
     if p.shape[0] == 0:
         return np.zeros(0)
-    return cKDTree(p).query(p, k=2)[0][:, 1]
+    # cKDTree finds the neighbours; their distances are summed here in the kernel's order, with no fused
+    # multiply-add: scipy's compiled sum is fused on aarch64 (1 ulp off for 10 % of the points there),
+    # not on x86-64. The two nearest others, so that a near-tie that the fused sum ordered the other
+    # way still finds the least distance.
+    k = min(3, p.shape[0])
+    dist, idx = cKDTree(p).query(p, k=k)
+    if k == 1:
+        return np.full(1, np.inf)
+    best = np.full(p.shape[0], np.inf)
+    for j in range(1, k):
+        found = np.isfinite(dist[:, j])
+        d = p[np.where(found, idx[:, j], 0)] - p
+        sq = np.where(found, d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2], np.inf)
+        best = np.minimum(best, sq)
+    return np.sqrt(best)
 
 
 def link_components_reference(p, link_mm):

@@ -558,7 +558,8 @@ def test_warm_compiles_into_the_keyed_cache_and_says_where(small_calibration, ca
     assert status == 0, err
     assert warmed == [BANDS]
     assert out.startswith(f"warmed the kernels for {', '.join(BANDS)} at {HALF[0]}x{HALF[1]} in "), out
-    assert f"numba cache: {os.environ['NUMBA_CACHE_DIR']}" in out and len(Path(os.environ["NUMBA_CACHE_DIR"]).name) == 16
+    cache_dir = os.environ["NUMBA_CACHE_DIR"]  # keyed by the sources: <root>/<16 hex digits>
+    assert f"numba cache: {cache_dir}" in out and len(Path(cache_dir).name) == 16
 
 
 def test_warm_without_tables_says_what_to_do(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

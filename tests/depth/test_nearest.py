@@ -86,7 +86,7 @@ def _clouds(rng):
     return {"mixed": mixed[rng.permutation(len(mixed))], "grid": grid, "line": line, "far": far}
 
 
-def test_nearest_distances_are_ckdtrees_bit_for_bit(rng):
+def test_nearest_distances_are_ckdtrees_neighbours_bit_for_bit(rng):
     from prismdepth.depth.nearest import nearest_distances
     from reference import nearest_distances_reference
 
